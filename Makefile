@@ -1,0 +1,34 @@
+# The two commands a newcomer types: `make run` and `make test`.
+# Both create or refresh .venv/ when pyproject.toml changed, then run.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed
+SCENARIO ?= paper-exp1
+ARGS ?=
+
+.PHONY: run test lint typecheck unit setup clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test]'
+	touch $(STAMP)
+
+setup: $(STAMP)
+
+run: $(STAMP)
+	$(BIN)/vservo run --scenario $(SCENARIO) $(ARGS)
+
+lint: $(STAMP)
+	$(BIN)/ruff check shared services deploy tests
+	$(BIN)/ruff format --check shared services deploy tests
+
+typecheck: $(STAMP)
+	$(BIN)/mypy shared
+
+test: lint typecheck
+	$(BIN)/python -m pytest -q tests
+
+clean:
+	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -1,0 +1,2 @@
+"""How vservo's processes are started together: the supervisor, the CLI, stack and scenario
+files, Zenoh configurations."""

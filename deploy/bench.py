@@ -1,0 +1,180 @@
+"""``vservo bench …``: benchmarks that print a table and save their numbers as JSON.
+
+``loop``: per-stage latency (render, detect, match, estimate, control, transport) and
+image→command latency (median, p99) in real-time mode, and lockstep iterations per second.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+import os
+import platform
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deploy.runner import RunOptions, run
+from deploy.supervisor import Supervisor
+from shared.bus import DEFAULT_ENDPOINT
+from shared.messages import Command, Image, Matches, ServoError
+
+
+def machine() -> dict[str, Any]:
+    """What the numbers were measured on."""
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+    }
+
+
+def _percentiles(values: list[float]) -> dict[str, float | None]:
+    if not values:
+        return {"median": None, "p90": None, "p99": None, "n": 0}
+    a = np.asarray(values)
+    return {
+        "median": float(np.median(a)),
+        "p90": float(np.percentile(a, 90)),
+        "p99": float(np.percentile(a, 99)),
+        "n": len(values),
+    }
+
+
+def bench_realtime(scenario: str, seconds: float, robot: str, endpoint: str) -> dict[str, Any]:
+    """Run the stack in real time for ``seconds`` and measure, in this process, when each
+    frame's image and command arrive (one clock)."""
+    sup = Supervisor(
+        scenario,
+        robot=robot,
+        endpoint=endpoint,
+        overrides=['run.mode="realtime"'],
+        service_args={"recorder": ["--output", str(Path("runs") / "bench-loop.rrd")]},
+        log=lambda line: None,
+    )
+    Path("runs").mkdir(exist_ok=True)
+    Path("runs/bench-loop.rrd").unlink(missing_ok=True)
+    image_at: dict[int, float] = {}
+    command_at: dict[int, float] = {}
+    stages: dict[str, list[float]] = {}
+    lock = threading.Lock()
+    sup.start()
+    try:
+        keys = sup.bus.keys
+        images = sup.bus.subscribe({keys.image: Image}, depth=4096)
+        commands = sup.bus.subscribe({keys.command: Command}, depth=4096)
+        matches = sup.bus.subscribe({keys.matches: Matches}, depth=4096)
+        errors = sup.bus.subscribe({keys.servo_error: ServoError}, depth=4096)
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            img = images.get(timeout=0.05)
+            now = time.perf_counter()
+            with lock:
+                if img is not None:
+                    image_at.setdefault(img.seq, now)
+                for c in commands.drain():
+                    command_at.setdefault(c.seq, time.perf_counter())
+            for m in matches.drain():
+                for k, v in m.timings_ms.items():
+                    stages.setdefault(k, []).append(v)
+            for e in errors.drain():
+                stages.setdefault("control", []).append(e.control_ms)
+        restarts = sup.restarts()
+    finally:
+        sup.stop()
+    latency = [(command_at[s] - image_at[s]) * 1e3 for s in command_at if s in image_at]
+    stage = {k: _percentiles(v) for k, v in stages.items()}
+    processing = sum(
+        (stage[k]["median"] or 0.0)
+        for k in ("detect", "match", "estimate", "control")
+        if k in stage
+    )
+    e2e = _percentiles(latency)
+    transport = (e2e["median"] - processing) if e2e["median"] is not None else None
+    return {
+        "image_to_command_ms": e2e,
+        "stage_ms": stage,
+        "transport_ms": transport,
+        "frames": len(image_at),
+        "commands": len(command_at),
+        "restarts": restarts,
+    }
+
+
+def cmd_loop(args: argparse.Namespace) -> int:
+    print(f"lockstep: {args.scenario}, {args.iterations} iterations at most …", flush=True)
+    lock = run(
+        RunOptions(
+            scenario=args.scenario,
+            max_iterations=args.iterations,
+            record=str(Path("runs") / "bench-lockstep.rrd"),
+            robot=args.robot,
+            endpoint=args.endpoint,
+            # keep going past convergence: the rate is what is measured
+            overrides=["control.convergence_frames=100000"],
+            quiet_services=True,
+        ),
+        out=io.StringIO(),
+    )
+    print(f"real time: {args.scenario}, {args.seconds:.0f} s …", flush=True)
+    rt = bench_realtime(args.scenario, args.seconds, args.robot, args.endpoint)
+    result = {
+        "benchmark": "loop",
+        "scenario": args.scenario,
+        "machine": machine(),
+        "lockstep": {
+            "iterations": lock["iterations"],
+            "iterations_per_s": lock["iterations_per_s"],
+            "stage_ms": lock["stage_ms"],
+        },
+        "realtime": rt,
+    }
+    print()
+    print(f"{'stage':<22}{'lockstep median':>16}{'real-time median':>18}{'real-time p99':>15}")
+    for name in ("render", "detect", "match", "estimate", "control"):
+        rs = rt["stage_ms"].get(name, {})
+        print(
+            f"{name + ' (ms)':<22}{lock['stage_ms'].get(name, float('nan')):>16.2f}"
+            f"{(rs.get('median') or float('nan')):>18.2f}{(rs.get('p99') or float('nan')):>15.2f}"
+        )
+    e2e = rt["image_to_command_ms"]
+    print(f"{'transport (ms)':<22}{'':>16}{(rt['transport_ms'] or float('nan')):>18.2f}")
+    print(
+        f"{'image→command (ms)':<22}{'':>16}{(e2e['median'] or float('nan')):>18.2f}"
+        f"{(e2e['p99'] or float('nan')):>15.2f}"
+    )
+    print(
+        f"lockstep iterations/s: {lock['iterations_per_s']:.2f}   "
+        f"(real time: {rt['frames']} frames, {rt['commands']} commands)"
+    )
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("bench", help="benchmarks (print a table, --json saves it)")
+    bsub = p.add_subparsers(dest="bench", required=True)
+    loop = bsub.add_parser("loop", help="stage and end-to-end latency, lockstep rate")
+    loop.add_argument("--scenario", default="paper-exp1")
+    loop.add_argument("--iterations", type=int, default=80)
+    loop.add_argument("--seconds", type=float, default=20.0)
+    loop.add_argument("--json", default=None)
+    loop.add_argument("--robot", default="bench")
+    loop.add_argument("--endpoint", default=os.environ.get("VSERVO_ENDPOINT", DEFAULT_ENDPOINT))
+    loop.set_defaults(func=cmd_loop)

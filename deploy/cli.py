@@ -1,0 +1,129 @@
+"""The ``vservo`` command: ``run``, ``up``, ``status``, ``bench``."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+from deploy import bench
+from deploy.runner import RunFailed, RunOptions, format_summary, run
+from deploy.supervisor import SupervisorError, add_up_arguments, query_status, run_foreground
+from shared.bus import DEFAULT_ENDPOINT
+from shared.config import ConfigError, scenario_names
+
+
+def _write_json(path: str | None, data: Any) -> None:
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    opts = RunOptions(
+        scenario=args.scenario,
+        max_iterations=args.max_iterations,
+        realtime=args.realtime,
+        record=args.record,
+        runs_dir=args.runs_dir,
+        robot=args.robot,
+        endpoint=args.endpoint,
+        overrides=args.set,
+        zenoh_config=args.zenoh_config,
+        quiet_services=not args.verbose,
+    )
+    try:
+        summary = run(opts)
+    except (RunFailed, SupervisorError) as exc:
+        print(f"vservo run: {exc}", file=sys.stderr)
+        return 3
+    print(format_summary(summary))
+    _write_json(args.json, summary)
+    if args.json:
+        print(f"summary       {args.json}")
+    return 0 if summary["converged"] else 1
+
+
+def cmd_status(args: argparse.Namespace) -> int:
+    answer = query_status(args.robot, args.endpoint, timeout=args.timeout)
+    if answer is None:
+        print(
+            f"vservo status: no supervisor answered for robot {args.robot!r} on {args.endpoint}",
+            file=sys.stderr,
+        )
+        return 1
+    if args.json:
+        print(json.dumps(answer, indent=2))
+        return 0
+    print(f"robot {answer['robot']}   scenario {answer['scenario']}")
+    print(f"{'service':<12}{'pid':>8}  {'state':<11}{'restarts':>8}{'seq':>8}  rejected")
+    for row in answer["services"]:
+        rejected = ", ".join(f"{k.rsplit('/', 1)[-1]} {v}" for k, v in row["rejected"].items())
+        print(
+            f"{row['name']:<12}{row['pid'] or '-':>8}  {row['state']:<11}{row['restarts']:>8}"
+            f"{row['seq'] if row['seq'] is not None else '-':>8}  {rejected or '0'}"
+        )
+    if answer.get("failure"):
+        print(f"failure: {answer['failure']}")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="vservo", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    robot_default = os.environ.get("VSERVO_ROBOT", "robot0")
+    endpoint_default = os.environ.get("VSERVO_ENDPOINT", DEFAULT_ENDPOINT)
+
+    p = sub.add_parser("run", help="run a scenario headless until convergence or the limit")
+    p.add_argument(
+        "--scenario",
+        default="paper-exp1",
+        help=f"scenario name or TOML file (known: {', '.join(scenario_names())})",
+    )
+    p.add_argument("--max-iterations", type=int, default=None)
+    p.add_argument("--json", default=None, help="write the summary JSON here")
+    p.add_argument(
+        "--record", default=None, help="recording path (default runs/<scenario>-<time>.rrd)"
+    )
+    p.add_argument("--realtime", action="store_true", help="real-time mode instead of lockstep")
+    p.add_argument("--runs-dir", default="runs")
+    p.add_argument("--robot", default=robot_default)
+    p.add_argument("--endpoint", default=endpoint_default)
+    p.add_argument("--zenoh-config", default=None)
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="override a scenario field, e.g. --set control.gain=0.5",
+    )
+    p.add_argument("--verbose", action="store_true", help="show the services' logs")
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("up", help="run the stack in the foreground until Ctrl-C")
+    add_up_arguments(p)
+    p.set_defaults(func=run_foreground)
+
+    p = sub.add_parser("status", help="ask the running supervisor for its services")
+    p.add_argument("--robot", default=robot_default)
+    p.add_argument("--endpoint", default=endpoint_default)
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--timeout", type=float, default=3.0)
+    p.set_defaults(func=cmd_status)
+
+    bench.add_parser(sub)
+
+    args = parser.parse_args(argv)
+    try:
+        code: int = args.func(args)
+    except ConfigError as exc:
+        print(f"vservo: {exc}", file=sys.stderr)
+        return 2
+    return code
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

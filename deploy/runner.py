@@ -1,0 +1,213 @@
+"""``vservo run``: one servoing run of a scenario from start to summary.
+
+The runner starts the supervisor in-process, watches the servo error, matches and states on
+the bus, shows progress, stops at convergence or at the iteration limit, waits for the
+recorder to catch up, stops the stack and returns the summary.
+"""
+
+from __future__ import annotations
+
+import math
+import statistics
+import sys
+import time
+import uuid
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from deploy.supervisor import Supervisor, SupervisorError
+from shared.bus import DEFAULT_ENDPOINT
+from shared.config import load_scenario
+from shared.messages import Matches, ServoError, State
+from shared.runtime import parse_overrides
+from shared.sim.kinematics import pose_error
+
+RECORDER_CATCH_UP_S = 15.0
+
+
+@dataclass
+class RunOptions:
+    """What ``vservo run`` was asked for."""
+
+    scenario: str = "paper-exp1"
+    max_iterations: int | None = None
+    realtime: bool = False
+    record: str | None = None
+    runs_dir: str = "runs"
+    robot: str = "robot0"
+    endpoint: str = DEFAULT_ENDPOINT
+    overrides: list[str] = field(default_factory=list)
+    zenoh_config: str | None = None
+    quiet_services: bool = False
+
+
+class RunFailed(RuntimeError):
+    """The stack could not run (not: the run did not converge)."""
+
+
+def _median(values: list[float]) -> float:
+    return float(statistics.median(values)) if values else math.nan
+
+
+def run(opts: RunOptions, out: TextIO = sys.stdout) -> dict[str, Any]:
+    """Run a scenario and return its summary (see the README for the fields)."""
+    overrides = list(opts.overrides)
+    if opts.max_iterations is not None:
+        overrides.append(f"run.max_iterations={opts.max_iterations}")
+    if opts.realtime:
+        overrides.append('run.mode="realtime"')
+    scenario = load_scenario(opts.scenario).with_overrides(**parse_overrides(overrides))
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    recording = (
+        Path(opts.record) if opts.record else Path(opts.runs_dir) / f"{scenario.name}-{stamp}.rrd"
+    )
+    recording.parent.mkdir(parents=True, exist_ok=True)
+    state_file = recording.with_suffix(".sim-state")
+    state_file.unlink(missing_ok=True)
+    tty = out.isatty()
+
+    def log(line: str) -> None:
+        if opts.quiet_services and not line.startswith("[supervisor]"):
+            return
+        out.write(("\n" if tty else "") + line + "\n")
+        out.flush()
+
+    supervisor = Supervisor(
+        opts.scenario,
+        robot=opts.robot,
+        endpoint=opts.endpoint,
+        overrides=overrides,
+        service_args={
+            "recorder": ["--output", str(recording), "--recording-id", str(uuid.uuid4())],
+            "simulator": ["--state-file", str(state_file)],
+        },
+        zenoh_config=opts.zenoh_config,
+        log=log,
+    )
+    started = time.monotonic()
+    bus = supervisor.bus
+    try:
+        supervisor.start()
+    except SupervisorError as exc:
+        raise RunFailed(str(exc)) from None
+    try:
+        keys = bus.keys
+        errors = bus.subscribe({keys.servo_error: ServoError}, depth=4096)
+        matches = bus.subscribe({keys.matches: Matches}, depth=4096)
+        states = bus.subscribe({keys.state: State}, depth=4096)
+    except Exception:
+        supervisor.stop()
+        raise
+    # Subscribed after the simulator started: frame 0 may already be past. Lockstep cannot
+    # advance without us noticing (every frame produces a servo error), so count from seq.
+    poses: dict[int, Any] = {}
+    stage: dict[str, list[float]] = defaultdict(list)
+    last: ServoError | None = None
+    converged = False
+    loop_started: float | None = None
+    deadline = started + scenario.run.timeout_s
+    max_it = scenario.run.max_iterations
+    try:
+        while True:
+            if supervisor.failure:
+                raise RunFailed(supervisor.failure)
+            if time.monotonic() > deadline:
+                raise RunFailed(f"no result within run.timeout_s = {scenario.run.timeout_s} s")
+            err = errors.get(timeout=0.5)
+            for st in states.drain():
+                poses[st.seq] = st.pose
+            for m in matches.drain():
+                for name, ms in m.timings_ms.items():
+                    stage[name].append(ms)
+            if err is None:
+                continue
+            if last is not None and err.seq <= last.seq:
+                continue  # a re-sent frame after a restart: already counted
+            if loop_started is None:
+                loop_started = time.monotonic()
+            last = err
+            stage["control"].append(err.control_ms)
+            if tty:
+                out.write(
+                    f"\r  iteration {err.seq + 1:5d}   feature error {err.mean_px:8.2f} px"
+                    f"   inliers {err.n_features:5d}   {err.status:4s} "
+                )
+                out.flush()
+            if err.converged:
+                converged = True
+                break
+            if err.seq + 1 >= max_it:
+                break
+        loop_s = time.monotonic() - loop_started if loop_started else math.nan
+        _wait_for_recorder(supervisor, last.seq)
+    finally:
+        supervisor.stop()
+        state_file.unlink(missing_ok=True)
+    if tty:
+        out.write("\n")
+    for st in states.drain():
+        poses[st.seq] = st.pose
+    final_pose = poses.get(last.seq)
+    iterations = last.seq + 1
+    summary: dict[str, Any] = {
+        "scenario": scenario.name,
+        "converged": converged,
+        "iterations": iterations,
+        "final_feature_error_px": last.mean_px if last.status == "ok" else None,
+        "final_pose_error": pose_error(final_pose) if final_pose is not None else None,
+        "recording": str(recording),
+        "detector": scenario.features.detector,
+        "estimator": scenario.features.estimator,
+        "restarts": supervisor.restarts(),
+        "stage_ms": {name: _median(v) for name, v in sorted(stage.items())},
+        "wall_s": time.monotonic() - started,
+        "mode": scenario.run.mode,
+        "iterations_per_s": (iterations - 1) / loop_s if iterations > 1 and loop_s > 0 else None,
+    }
+    return summary
+
+
+def _wait_for_recorder(supervisor: Supervisor, seq: int) -> None:
+    """Give the recorder time to log everything up to ``seq`` before it is stopped."""
+    deadline = time.monotonic() + RECORDER_CATCH_UP_S
+    while time.monotonic() < deadline:
+        row = next((r for r in supervisor.table() if r["name"] == "recorder"), None)
+        if row is None or row["state"] not in ("ready", "starting", "restarting"):
+            return
+        if row["seq"] is not None and row["seq"] >= seq:
+            return
+        time.sleep(0.1)
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    """The one-screen summary printed after a run."""
+    pe = summary["final_pose_error"] or {}
+    fe = summary["final_feature_error_px"]
+    lines = [
+        f"scenario      {summary['scenario']} ({summary['mode']}, "
+        f"{summary['detector']} + {summary['estimator']})",
+        f"converged     {'yes' if summary['converged'] else 'NO'} after "
+        f"{summary['iterations']} iterations",
+        f"feature error {fe:.3f} px" if fe is not None else "feature error (target lost)",
+        "pose error    "
+        + (
+            f"x {pe['x_m'] * 100:+.2f} cm   z {pe['z_m'] * 100:+.2f} cm   "
+            f"θ {pe['theta_rad']:+.4f} rad"
+            if pe
+            else "(unknown)"
+        ),
+        "stages (median ms)  " + "  ".join(f"{k} {v:.1f}" for k, v in summary["stage_ms"].items()),
+        f"wall time     {summary['wall_s']:.1f} s"
+        + (
+            f"   ({summary['iterations_per_s']:.1f} iterations/s)"
+            if summary["iterations_per_s"]
+            else ""
+        ),
+        "restarts      "
+        + (", ".join(f"{k} {v}" for k, v in summary["restarts"].items() if v) or "none"),
+        f"recording     {summary['recording']}",
+        f"view it with  rerun {summary['recording']}   (the viewer in the venv: .venv/bin/rerun)",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,400 @@
+"""The process supervisor: starts the stack's services, waits for each stage's liveliness
+tokens, forwards their logs with a ``[name]`` prefix, restarts a crashed service with backoff,
+answers status queries over Zenoh, and stops everything cleanly.
+
+Run it as ``vservo up`` (or ``python -m deploy.supervisor``); ``vservo run`` uses the same
+class in-process. The supervisor's session listens on the stack's endpoint; services connect
+to it. Children get SIGTERM if the supervisor dies (Linux parent-death signal) and run in
+their own session, so a terminal's Ctrl-C reaches only the supervisor, which then stops them
+in order.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig
+from shared.config import StackConfig, load_scenario, load_stack
+from shared.messages import Status
+from shared.runtime import parse_overrides
+
+STOP_TIMEOUT_S = 10.0
+_PR_SET_PDEATHSIG = 1
+
+
+def _child_setup(nice: int) -> Callable[[], None]:
+    def setup() -> None:  # runs in the child between fork and exec
+        try:
+            ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+        except OSError:
+            pass
+        if nice:
+            os.nice(nice)
+
+    return setup
+
+
+class SupervisorError(RuntimeError):
+    """The stack could not be started or a service keeps failing."""
+
+
+@dataclass
+class Child:
+    """One supervised service: its command line, process, state and restart bookkeeping."""
+
+    name: str
+    argv: list[str]
+    proc: subprocess.Popen[str] | None = None
+    state: str = "starting"  # starting, ready, restarting, exited, failed, stopped
+    restarts: int = 0
+    exit_code: int | None = None
+    restart_at: float | None = None
+    status: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc else None
+
+
+class Supervisor:
+    """Supervise the stack of one robot namespace.
+
+    ``scenario``: name or path; ``overrides``: ``section.field=value`` strings passed to every
+    service; ``service_args``: extra arguments per service (e.g. the recorder's output).
+    ``log``: where prefixed log lines go.
+    """
+
+    def __init__(
+        self,
+        scenario: str,
+        *,
+        robot: str = "robot0",
+        endpoint: str = DEFAULT_ENDPOINT,
+        stack: StackConfig | None = None,
+        overrides: Sequence[str] = (),
+        service_args: dict[str, list[str]] | None = None,
+        zenoh_config: str | None = None,
+        log: Callable[[str], None] = print,
+    ) -> None:
+        self.scenario = scenario
+        load_scenario(scenario).with_overrides(**parse_overrides(overrides))  # fail fast
+        self.robot = robot
+        self.endpoint = endpoint
+        self.stack = stack or load_stack()
+        self.log = log
+        self.bus = Bus(
+            BusConfig(robot=robot, listen=(endpoint,), connect=(), config_file=zenoh_config)
+        )
+        common = ["--scenario", scenario, "--robot", robot, "--connect", endpoint]
+        for item in overrides:
+            common += ["--set", item]
+        if zenoh_config:
+            common += ["--zenoh-config", zenoh_config]
+        extra = service_args or {}
+        self.children = {
+            name: Child(
+                name, [sys.executable, "-m", f"services.{name}", *common, *extra.get(name, [])]
+            )
+            for name in self.stack.order
+        }
+        self.failure: str | None = None
+        self._alive: set[str] = set()
+        self._cond = threading.Condition()
+        self._stop = threading.Event()
+        self._monitor: threading.Thread | None = None
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self) -> None:
+        """Open the bus and start every stage, waiting for its tokens; raise
+        ``SupervisorError`` (after stopping what started) if a stage does not come up."""
+        try:
+            self.bus.open()
+        except Exception as exc:
+            raise SupervisorError(f"cannot listen on {self.endpoint}: {exc}") from None
+        self.bus.declare_alive("supervisor")
+        self.bus.watch_alive(self._on_alive)
+        status_inbox = self.bus.subscribe({self.bus.keys.status_all: Status}, depth=256)
+        threading.Thread(
+            target=self._collect_status, args=(status_inbox,), daemon=True, name="status"
+        ).start()
+        self.bus.queryable(self.bus.keys.supervisor, self._answer_status)
+        self._monitor = threading.Thread(target=self._watch, name="monitor", daemon=True)
+        self._monitor.start()
+        try:
+            for stage in self.stack.stages:
+                with self._cond:
+                    for name in stage:
+                        self._spawn(self.children[name])
+                timeout = max(self.stack.policy(n).ready_timeout_s for n in stage)
+                self._wait_ready(stage, timeout)
+        except SupervisorError:
+            self.stop()
+            raise
+
+    def _wait_ready(self, stage: Sequence[str], timeout: float) -> None:
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while True:
+                missing = [n for n in stage if n not in self._alive]
+                if not missing:
+                    return
+                if self.failure:
+                    raise SupervisorError(self.failure)
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise SupervisorError(
+                        f"{', '.join(missing)} not ready within {timeout:.0f} s "
+                        "(no liveliness token)"
+                    )
+                self._cond.wait(min(remaining, 0.2))
+
+    def stop(self) -> None:
+        """SIGTERM every child (last stage first), SIGKILL what has not exited after
+        ``STOP_TIMEOUT_S``; close the bus. Safe to call twice."""
+        self._stop.set()
+        if self._monitor is not None and self._monitor is not threading.current_thread():
+            self._monitor.join(timeout=5.0)
+        with self._cond:
+            children = [self.children[n] for n in reversed(self.stack.order)]
+        for child in children:
+            if child.proc and child.proc.poll() is None:
+                child.proc.send_signal(signal.SIGTERM)
+        deadline = time.monotonic() + STOP_TIMEOUT_S
+        for child in children:
+            if child.proc is None:
+                continue
+            try:
+                child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self.log(f"[supervisor] {child.name} did not stop in time; killing it")
+                child.proc.kill()
+                child.proc.wait(timeout=5.0)
+            child.exit_code = child.proc.returncode
+            if child.state != "failed":
+                child.state = "stopped"
+        self.bus.close()
+
+    def wait(self, stop_when: Callable[[], bool] = lambda: False) -> None:
+        """Block until a signal, a service failing for good, or ``stop_when()``."""
+        while not self._stop.is_set() and not self.failure and not stop_when():
+            self._stop.wait(0.2)
+
+    # ------------------------------------------------------------------ internals
+    def _spawn(self, child: Child) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        child.proc = subprocess.Popen(
+            child.argv,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            bufsize=1,
+            env=env,
+            start_new_session=True,
+            preexec_fn=_child_setup(self.stack.policy(child.name).nice),
+        )
+        child.state = "starting"
+        child.restart_at = None
+        threading.Thread(
+            target=self._forward,
+            args=(child.name, child.proc),
+            daemon=True,
+            name=f"log-{child.name}",
+        ).start()
+
+    def _forward(self, name: str, proc: subprocess.Popen[str]) -> None:
+        assert proc.stdout is not None
+        for line in proc.stdout:
+            self.log(f"[{name}] {line.rstrip()}")
+
+    def _on_alive(self, name: str, alive: bool) -> None:
+        with self._cond:
+            if alive:
+                self._alive.add(name)
+                child = self.children.get(name)
+                if child and child.state in ("starting", "restarting"):
+                    child.state = "ready"
+            else:
+                self._alive.discard(name)
+            self._cond.notify_all()
+
+    def _collect_status(self, inbox: Any) -> None:
+        while not self._stop.is_set():
+            status = inbox.get(timeout=0.5)
+            if status is None:
+                continue
+            with self._cond:
+                child = self.children.get(status.service)
+                if child and child.pid == status.pid:
+                    child.status = {
+                        "seq": status.seq,
+                        "counters": status.counters,
+                        "rejected": status.rejected,
+                        "service_state": status.state,
+                    }
+
+    def _watch(self) -> None:
+        """Reap exits and restart with backoff; runs until ``stop``."""
+        while not self._stop.wait(0.1):
+            with self._cond:
+                for child in self.children.values():
+                    self._check(child)
+                self._cond.notify_all()
+
+    def _check(self, child: Child) -> None:
+        now = time.monotonic()
+        if child.restart_at is not None:
+            if now >= child.restart_at:
+                child.restarts += 1
+                self.log(f"[supervisor] restarting {child.name} (restart {child.restarts})")
+                self._spawn(child)
+                child.state = "restarting"
+            return
+        if child.proc is None or child.state in ("exited", "failed", "stopped"):
+            return
+        code = child.proc.poll()
+        if code is None:
+            return
+        child.exit_code = code
+        self._alive.discard(child.name)
+        policy = self.stack.policy(child.name)
+        wants = policy.restart == "always" or (policy.restart == "on-failure" and code != 0)
+        how = f"exit code {code}" if code >= 0 else f"signal {signal.Signals(-code).name}"
+        if not wants:
+            child.state = "exited"
+            self.log(f"[supervisor] {child.name} exited ({how})")
+            return
+        if child.restarts >= policy.max_restarts:
+            child.state = "failed"
+            self.failure = (
+                f"{child.name} keeps failing ({how}; "
+                f"{child.restarts} restarts, limit {policy.max_restarts})"
+            )
+            self.log(f"[supervisor] {self.failure}")
+            return
+        delay = min(policy.backoff_max_s, policy.backoff_s * 2**child.restarts)
+        self.log(f"[supervisor] {child.name} died ({how}); restarting in {delay:.1f} s")
+        child.state = "restarting"
+        child.restart_at = now + delay
+
+    # ------------------------------------------------------------------ status
+    def table(self) -> list[dict[str, Any]]:
+        """One row per service: name, pid, state, restarts, exit_code, last seq, counters,
+        rejected (malformed messages per key)."""
+        with self._cond:
+            return [
+                {
+                    "name": c.name,
+                    "pid": c.pid,
+                    "state": c.state,
+                    "restarts": c.restarts,
+                    "exit_code": c.exit_code,
+                    "seq": c.status.get("seq"),
+                    "counters": c.status.get("counters", {}),
+                    "rejected": c.status.get("rejected", {}),
+                }
+                for c in self.children.values()
+            ]
+
+    def _answer_status(self) -> bytes:
+        return msgpack.packb(
+            {
+                "robot": self.robot,
+                "scenario": self.scenario,
+                "services": self.table(),
+                "failure": self.failure,
+            },
+            use_bin_type=True,
+        )
+
+    def restarts(self) -> dict[str, int]:
+        with self._cond:
+            return {c.name: c.restarts for c in self.children.values()}
+
+
+def query_status(robot: str, endpoint: str, timeout: float = 3.0) -> dict[str, Any] | None:
+    """Ask a running supervisor for its table over Zenoh; None if none answered."""
+    with Bus(BusConfig(robot=robot, connect=(endpoint,))) as bus:
+        payload = bus.query(bus.keys.supervisor, timeout=timeout)
+    if payload is None:
+        return None
+    answer: dict[str, Any] = msgpack.unpackb(payload, raw=False)
+    return answer
+
+
+def run_foreground(args: argparse.Namespace) -> int:
+    """``vservo up``: run the stack until SIGINT/SIGTERM; non-zero if a service keeps failing."""
+    run_dir = Path(args.runs_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    name = Path(args.scenario).stem
+    recording = Path(args.record) if args.record else run_dir / f"{name}-{stamp}.rrd"
+    service_args = {
+        "recorder": ["--output", str(recording)],
+        "simulator": ["--state-file", str(recording.with_suffix(".sim-state"))],
+    }
+    supervisor = Supervisor(
+        args.scenario,
+        robot=args.robot,
+        endpoint=args.endpoint,
+        overrides=args.set,
+        service_args=service_args,
+        zenoh_config=args.zenoh_config,
+    )
+
+    def on_signal(signum: int, _frame: object) -> None:
+        supervisor.log(f"[supervisor] {signal.Signals(signum).name}: stopping the stack")
+        supervisor._stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        supervisor.start()
+    except SupervisorError as exc:
+        print(f"vservo up: {exc}", file=sys.stderr)
+        return 1
+    print(
+        f"[supervisor] stack up on {args.endpoint} (robot {args.robot}); recording to "
+        f"{recording}; Ctrl-C stops it",
+        flush=True,
+    )
+    supervisor.wait()
+    supervisor.stop()
+    recording.with_suffix(".sim-state").unlink(missing_ok=True)
+    if supervisor.failure:
+        print(f"vservo up: {supervisor.failure}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def add_up_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", default="paper-exp1", help="scenario name or TOML file")
+    parser.add_argument("--robot", default=os.environ.get("VSERVO_ROBOT", "robot0"))
+    parser.add_argument(
+        "--endpoint",
+        default=os.environ.get("VSERVO_ENDPOINT", DEFAULT_ENDPOINT),
+        help=f"Zenoh endpoint the stack listens on (default {DEFAULT_ENDPOINT})",
+    )
+    parser.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
+    parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
+    parser.add_argument("--record", default=None, help="recording path (.rrd)")
+    parser.add_argument("--runs-dir", default="runs", help="where recordings go (default runs/)")
+
+
+if __name__ == "__main__":
+    parser = argparse.ArgumentParser(prog="python -m deploy.supervisor")
+    add_up_arguments(parser)
+    raise SystemExit(run_foreground(parser.parse_args()))

@@ -1,0 +1,1 @@
+"""vservo's services, one process each: ``python -m services.<name>``."""

@@ -1,0 +1,1 @@
+"""The camera service: renders the robot camera's view of each state."""

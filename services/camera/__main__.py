@@ -1,0 +1,51 @@
+"""Camera: render the view of each simulator state with pybullet, apply the scenario's
+perturbations and publish it; answer queries for the reference image at the desired pose.
+
+Noise is drawn from a generator seeded with (scenario seed, tick), so a frame's image does not
+depend on which frames were rendered before it — lockstep runs repeat bit for bit, also across
+a restart of this process.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from shared.messages import Image, State
+from shared.runtime import POLL_S, Service, service_main
+from shared.sim.camera import perturb
+from shared.sim.scene import Scene
+
+
+def loop(svc: Service) -> None:
+    sc = svc.require_scenario()
+    keys = svc.bus.keys
+    with Scene(sc) as scene:
+        desired = np.zeros(3)
+        pixels, ms = scene.render(desired)
+        reference = Image(seq=0, stamp=0.0, pose=desired, pixels=pixels, render_ms=ms).encode()
+        svc.bus.queryable(keys.reference, lambda: reference)
+        states = svc.bus.subscribe({keys.state: State}, depth=1)
+        image_pub = svc.bus.publisher(keys.image, latest=True)
+        svc.ready()
+        while not svc.stopping:
+            state = states.get(timeout=POLL_S)
+            if state is None:
+                continue
+            rgb, render_ms = scene.render(state.pose, sc.perturbations.illumination)
+            rng = np.random.default_rng([sc.seed, state.seq])
+            rgb = perturb(rgb, sc.perturbations, rng)
+            image_pub.put(
+                Image(
+                    seq=state.seq,
+                    stamp=state.stamp,
+                    pose=state.pose,
+                    pixels=rgb,
+                    render_ms=render_ms,
+                )
+            )
+            svc.seq = state.seq
+            svc.counters["published"] += 1
+
+
+if __name__ == "__main__":
+    service_main("camera", loop)

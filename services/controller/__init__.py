@@ -1,0 +1,1 @@
+"""The controller service: turns inlier matches into velocity commands."""

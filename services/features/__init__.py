@@ -1,0 +1,1 @@
+"""The features service: matches each image against the reference view."""

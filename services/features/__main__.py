@@ -1,0 +1,76 @@
+"""Features: reference features from the desired view (asked from the camera, or read from
+``features.reference_image``), then per image: detect and describe, ratio-test matching sorted
+best-first, robust homography; publish the matches with the inlier mask and timings."""
+
+from __future__ import annotations
+
+import time
+
+import cv2
+
+from shared.messages import Image, Matches
+from shared.runtime import POLL_S, Service, service_main
+from shared.vision.pipeline import FeaturePipeline
+
+REFERENCE_TIMEOUT_S = 60.0
+
+
+def _reference(svc: Service) -> Image | None:
+    sc = svc.require_scenario()
+    if sc.features.reference_image:
+        path = sc.resolve(sc.features.reference_image)
+        bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise RuntimeError(f"cannot read the reference image {path}")
+        rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        return Image(seq=0, stamp=0.0, pose=[0.0, 0.0, 0.0], pixels=rgb, render_ms=0.0)
+    deadline = time.monotonic() + REFERENCE_TIMEOUT_S
+    while not svc.stopping and time.monotonic() < deadline:
+        payload = svc.bus.query(svc.bus.keys.reference, timeout=2.0)
+        if payload is not None:
+            return Image.decode(payload)
+    return None
+
+
+def loop(svc: Service) -> None:
+    sc = svc.require_scenario()
+    keys = svc.bus.keys
+    reference = _reference(svc)
+    if reference is None:
+        if not svc.stopping:
+            raise RuntimeError(
+                f"no reference image on {keys.reference} within {REFERENCE_TIMEOUT_S:.0f} s"
+            )
+        return
+    pipeline = FeaturePipeline(sc.features, reference.pixels)
+    svc.log.info("%d reference features (%s)", len(pipeline.reference), sc.features.detector)
+    images = svc.bus.subscribe({keys.image: Image}, depth=1)
+    matches_pub = svc.bus.publisher(keys.matches)
+    svc.ready()
+    while not svc.stopping:
+        image = images.get(timeout=POLL_S)
+        if image is None:
+            continue
+        fm = pipeline.process(image.pixels)
+        matches_pub.put(
+            Matches(
+                seq=image.seq,
+                stamp=image.stamp,
+                desired_xy=fm.desired_xy,
+                current_xy=fm.current_xy,
+                score=fm.score,
+                inlier=fm.inlier,
+                homography=fm.H,
+                keypoints_xy=fm.keypoints_xy,
+                n_reference=len(pipeline.reference),
+                detector=sc.features.detector,
+                estimator=sc.features.estimator,
+                timings_ms={"render": image.render_ms, **fm.timings_ms},
+            )
+        )
+        svc.seq = image.seq
+        svc.counters["published"] += 1
+
+
+if __name__ == "__main__":
+    service_main("features", loop)

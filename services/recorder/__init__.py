@@ -1,0 +1,1 @@
+"""The recorder service: writes the run into a rerun .rrd file."""

@@ -1,0 +1,1 @@
+"""The simulator service: integrates the robot and publishes its state every tick."""

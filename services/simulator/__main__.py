@@ -1,0 +1,125 @@
+"""Simulator: the robot's kinematics, ticking in lockstep or in real time.
+
+Lockstep: publish state(k), wait for command(k), apply it for ``dt_s`` and publish state(k+1);
+while waiting, re-send state(k) every ``resend_s`` so that a restarted downstream service picks
+the run up again, and the robot holds still. Real time: tick at ``rate_hz`` with the latest
+command, zero velocity once it is older than ``stale_command_s``. With ``--state-file`` the
+state survives a restart of this process (written atomically every tick).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+
+from shared.messages import Command, State
+from shared.runtime import POLL_S, Service, service_main
+from shared.sim.robot import Robot
+
+
+def _arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--state-file", default=None, help="resume from / persist the robot state in this file"
+    )
+
+
+def _load_state(path: Path | None) -> tuple[int, np.ndarray] | None:
+    if path is None or not path.exists():
+        return None
+    data = msgpack.unpackb(path.read_bytes())
+    return int(data["seq"]), np.array(data["pose"], dtype=np.float64)
+
+
+def _save_state(path: Path | None, seq: int, pose: np.ndarray) -> None:
+    if path is None:
+        return
+    tmp = path.with_suffix(".tmp")
+    tmp.write_bytes(msgpack.packb({"seq": seq, "pose": [float(v) for v in pose]}))
+    os.replace(tmp, path)
+
+
+def loop(svc: Service) -> None:
+    sc = svc.require_scenario()
+    keys = svc.bus.keys
+    state_file = Path(svc.args.state_file) if svc.args.state_file else None
+    start = np.array([sc.start.x_m, sc.start.z_m, sc.start.theta_rad])
+    resumed = _load_state(state_file)
+    seq, pose = resumed if resumed else (0, start)
+    if resumed:
+        svc.log.info("resumed at tick %d from %s", seq, state_file)
+    robot = Robot(sc.robot, pose)
+    mode = sc.run.mode
+    dt = sc.run.dt_s if mode == "lockstep" else 1.0 / sc.run.rate_hz
+    state_pub = svc.bus.publisher(keys.state)
+    commands = svc.bus.subscribe({keys.command: Command}, depth=16)
+    svc.ready()
+    if not state_pub.wait_for_subscribers(timeout=30.0):
+        svc.log.warning("nobody subscribes to %s yet; publishing anyway", keys.state)
+    applied = np.zeros(3)
+
+    def publish() -> None:
+        state_pub.put(State(seq=seq, stamp=seq * dt, pose=robot.pose, twist=applied, mode=mode))
+        svc.seq = seq
+        svc.counters["published"] += 1
+
+    def twist_of(cmd: Command) -> np.ndarray | None:
+        try:
+            return robot.twist_for(cmd.model, cmd.values)
+        except ValueError as exc:
+            svc.counters["refused"] += 1
+            svc.log.warning("refused command %d: %s", cmd.seq, exc)
+            return None
+
+    _save_state(state_file, seq, robot.pose)
+    publish()
+    if mode == "lockstep":
+        last_sent = time.monotonic()
+        while not svc.stopping:
+            cmd = commands.get(timeout=POLL_S)
+            if cmd is None or cmd.seq != seq:
+                if cmd is not None:
+                    svc.counters["ignored_stale"] += 1
+                if time.monotonic() - last_sent >= sc.run.resend_s:
+                    svc.counters["resent"] += 1
+                    publish()
+                    last_sent = time.monotonic()
+                continue
+            twist = twist_of(cmd)
+            if twist is None:
+                continue
+            applied = twist
+            robot.step(applied, dt)
+            seq += 1
+            _save_state(state_file, seq, robot.pose)
+            publish()
+            last_sent = time.monotonic()
+        return
+    # Real time: fixed-rate ticks with the latest command, zero once it is stale.
+    latest: tuple[float, np.ndarray] | None = None
+    next_tick = time.monotonic() + dt
+    while not svc.stopping:
+        cmd = commands.get(timeout=max(0.0, min(POLL_S, next_tick - time.monotonic())))
+        if cmd is not None:
+            twist = twist_of(cmd)
+            if twist is not None:
+                latest = (time.monotonic(), twist)
+        if time.monotonic() < next_tick:
+            continue
+        next_tick += dt
+        fresh = latest is not None and time.monotonic() - latest[0] <= sc.run.stale_command_s
+        applied = latest[1] if fresh and latest is not None else np.zeros(3)
+        if not fresh:
+            svc.counters["stale_ticks"] += 1
+        robot.step(applied, dt)
+        seq += 1
+        _save_state(state_file, seq, robot.pose)
+        publish()
+
+
+if __name__ == "__main__":
+    service_main("simulator", loop, _arguments)

@@ -1,0 +1,309 @@
+"""The message bus: the only module that imports zenoh.
+
+Topology: one process (the supervisor, or a test) listens on the stack's endpoint, by default
+``tcp/127.0.0.1:7447``; every service connects to it and listens on an ephemeral loopback port
+of its own, and Zenoh's gossip introduces the peers to each other. Multicast scouting is off and
+nothing listens beyond 127.0.0.1 unless a configuration says so.
+
+Receiving: a subscription delivers decoded messages into an ``Inbox``, a bounded thread-safe
+queue filled directly on Zenoh's network thread. ``depth=1`` is latest-wins (images); larger
+depths are FIFO that drop the oldest when full, counted. A payload that fails to decode is
+dropped, logged (rate-limited) and counted per key — it never reaches the service loop.
+"""
+
+from __future__ import annotations
+
+import collections
+import json
+import logging
+import threading
+import time
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any, Generic, TypeVar
+
+import zenoh
+
+from shared.keys import Keys
+from shared.messages import Message, MessageError
+
+DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+EPHEMERAL_LOOPBACK = "tcp/127.0.0.1:0"
+
+log = logging.getLogger("vservo.bus")
+M = TypeVar("M", bound=Message)
+
+
+@dataclass(frozen=True)
+class BusConfig:
+    """How a process joins the bus.
+
+    ``listen``/``connect``: Zenoh endpoints such as ``tcp/127.0.0.1:7447``. ``robot``: the
+    namespace chunk of ``vservo/<robot>/…``. ``config_file``: an optional Zenoh JSON5 file
+    (multi-host or secure profiles) applied first; ``listen``/``connect`` then override it.
+    """
+
+    robot: str = "robot0"
+    listen: tuple[str, ...] = (EPHEMERAL_LOOPBACK,)
+    connect: tuple[str, ...] = ()
+    config_file: str | None = None
+
+    def to_zenoh(self) -> zenoh.Config:
+        conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
+        conf.insert_json5("mode", json.dumps("peer"))
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        return conf
+
+
+class _RateLimitedLog:
+    """At most ``per_second`` lines a second; the rest are summarised in the next line."""
+
+    def __init__(self, per_second: float = 5.0) -> None:
+        self._interval = 1.0 / per_second
+        self._last = 0.0
+        self._skipped = 0
+        self._lock = threading.Lock()
+
+    def warning(self, text: str) -> None:
+        with self._lock:
+            now = time.monotonic()
+            if now - self._last < self._interval:
+                self._skipped += 1
+                return
+            skipped, self._skipped, self._last = self._skipped, 0, now
+        suffix = f" (+{skipped} more dropped since the last line)" if skipped else ""
+        log.warning("%s%s", text, suffix)
+
+
+class Inbox(Generic[M]):
+    """A bounded queue of decoded messages from one or more keys.
+
+    ``depth`` 1 keeps only the latest message. ``received``/``rejected``/``overflow`` count
+    per key: decoded, malformed, and dropped because the consumer was behind.
+    """
+
+    def __init__(self, decoders: Mapping[str, type[M]], depth: int) -> None:
+        if depth < 1:
+            raise ValueError("inbox depth must be at least 1")
+        self._decoders = dict(decoders)
+        self._items: collections.deque[M] = collections.deque(maxlen=depth)
+        self._cond = threading.Condition()
+        self.received: collections.Counter[str] = collections.Counter()
+        self.rejected: collections.Counter[str] = collections.Counter()
+        self.overflow: collections.Counter[str] = collections.Counter()
+        self._log = _RateLimitedLog()
+
+    def _deliver(self, key: str, msg_type: type[M], payload: bytes) -> None:
+        try:
+            msg = msg_type.decode(payload)
+        except MessageError as exc:
+            with self._cond:
+                self.rejected[key] += 1
+            self._log.warning(f"dropped malformed message on {key}: {exc}")
+            return
+        with self._cond:
+            if len(self._items) == self._items.maxlen:
+                self.overflow[key] += 1
+            self._items.append(msg)
+            self.received[key] += 1
+            self._cond.notify_all()
+
+    def get(self, timeout: float) -> M | None:
+        """The oldest queued message, waiting at most ``timeout`` seconds; None on timeout."""
+        with self._cond:
+            if not self._cond.wait_for(lambda: bool(self._items), timeout=timeout):
+                return None
+            return self._items.popleft()
+
+    def drain(self) -> list[M]:
+        """Everything queued now, oldest first, without waiting."""
+        with self._cond:
+            items = list(self._items)
+            self._items.clear()
+            return items
+
+    def rejected_total(self) -> dict[str, int]:
+        with self._cond:
+            return dict(self.rejected)
+
+
+class Publisher:
+    """Publishes messages on one key. ``latest=True`` (images): congestion control DROP, so a
+    slow subscriber never stalls the publisher; otherwise BLOCK and express (commands)."""
+
+    def __init__(self, session: zenoh.Session, key: str, *, latest: bool) -> None:
+        self.key = key
+        if latest:
+            self._pub = session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.DROP
+            )
+        else:
+            self._pub = session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK, express=True
+            )
+        self.published = 0
+
+    def put(self, msg: Message) -> None:
+        self._pub.put(msg.encode())
+        self.published += 1
+
+    def put_bytes(self, payload: bytes) -> None:
+        """Raw bytes, for tests and tools that must send what no encoder would make."""
+        self._pub.put(payload)
+
+    def has_subscribers(self) -> bool:
+        status = self._pub.matching_status
+        return bool(getattr(status, "matching", status))
+
+    def wait_for_subscribers(self, timeout: float) -> bool:
+        """Wait until some subscriber matches this key, at most ``timeout`` seconds."""
+        deadline = time.monotonic() + timeout
+        event = threading.Event()
+
+        def on_change(status: zenoh.MatchingStatus) -> None:
+            if status.matching:
+                event.set()
+
+        listener = self._pub.declare_matching_listener(
+            zenoh.handlers.Callback(on_change, indirect=False)
+        )
+        try:
+            while not self.has_subscribers():
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                event.wait(min(remaining, 0.05))
+            return True
+        finally:
+            listener.undeclare()
+
+
+class Bus:
+    """A Zenoh session plus vservo's typed helpers; use as a context manager."""
+
+    def __init__(self, config: BusConfig) -> None:
+        self.config = config
+        self.keys = Keys(config.robot)
+        self._session: zenoh.Session | None = None
+        self._declared: list[Any] = []
+        self._inboxes: list[Inbox[Any]] = []
+
+    def __enter__(self) -> Bus:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def open(self) -> None:
+        self._session = zenoh.open(self.config.to_zenoh())
+
+    def close(self) -> None:
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with its session
+                pass
+        self._declared.clear()
+        if self._session is not None:
+            self._session.close()
+            self._session = None
+
+    @property
+    def session(self) -> zenoh.Session:
+        if self._session is None:
+            raise RuntimeError("the bus is not open")
+        return self._session
+
+    def publisher(self, key: str, *, latest: bool = False) -> Publisher:
+        pub = Publisher(self.session, key, latest=latest)
+        self._declared.append(pub._pub)
+        return pub
+
+    def subscribe(self, decoders: Mapping[str, type[M]], *, depth: int) -> Inbox[M]:
+        """One inbox fed by every key in ``decoders`` ({key: message class})."""
+        inbox: Inbox[M] = Inbox(decoders, depth)
+        for key, msg_type in decoders.items():
+
+            def deliver(sample: zenoh.Sample, key: str = key, msg_type: type[M] = msg_type) -> None:
+                inbox._deliver(key, msg_type, sample.payload.to_bytes())
+
+            sub = self.session.declare_subscriber(
+                key, zenoh.handlers.Callback(deliver, indirect=False)
+            )
+            self._declared.append(sub)
+        self._inboxes.append(inbox)
+        return inbox
+
+    def rejected(self) -> dict[str, int]:
+        """Malformed payloads dropped so far, per key, over all inboxes."""
+        total: collections.Counter[str] = collections.Counter()
+        for inbox in self._inboxes:
+            total.update(inbox.rejected_total())
+        return dict(total)
+
+    def declare_alive(self, name: str) -> None:
+        """Declare this process's liveliness token ``vservo/<robot>/alive/<name>``."""
+        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(name)))
+
+    def alive(self, timeout: float = 1.0) -> set[str]:
+        """Names whose liveliness tokens are present now."""
+        replies = self.session.liveliness().get(self.keys.alive_all, timeout=timeout)
+        names = set()
+        for reply in replies:
+            if reply.ok is not None:
+                names.add(Keys.service_of(str(reply.ok.key_expr)))
+        return names
+
+    def watch_alive(self, on_change: Callable[[str, bool], None]) -> None:
+        """Call ``on_change(name, alive)`` for every token present now and every later change."""
+
+        def changed(sample: zenoh.Sample) -> None:
+            on_change(Keys.service_of(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT)
+
+        sub = self.session.liveliness().declare_subscriber(
+            self.keys.alive_all, zenoh.handlers.Callback(changed, indirect=False), history=True
+        )
+        self._declared.append(sub)
+
+    def wait_alive(self, names: Iterable[str], timeout: float) -> set[str]:
+        """Wait until all ``names`` have liveliness tokens; return those still missing."""
+        missing = set(names)
+        cond = threading.Condition()
+
+        def changed(name: str, alive: bool) -> None:
+            with cond:
+                if alive:
+                    missing.discard(name)
+                cond.notify_all()
+
+        self.watch_alive(changed)
+        with cond:
+            cond.wait_for(lambda: not missing, timeout=timeout)
+            return set(missing)
+
+    def queryable(self, key: str, answer: Callable[[], bytes]) -> None:
+        """Answer every query on ``key`` with ``answer()`` (run on a Python thread)."""
+
+        def handle(query: zenoh.Query) -> None:
+            try:
+                payload = answer()
+            except Exception as exc:  # report to the querier instead of killing the thread
+                query.reply_err(f"{type(exc).__name__}: {exc}".encode())
+                return
+            query.reply(key, payload)
+
+        self._declared.append(self.session.declare_queryable(key, zenoh.handlers.Callback(handle)))
+
+    def query(self, key: str, timeout: float) -> bytes | None:
+        """The first successful reply to a query on ``key``, or None if none came in time."""
+        for reply in self.session.get(key, timeout=timeout):
+            if reply.ok is not None:
+                return reply.ok.payload.to_bytes()
+            if reply.err is not None:
+                log.warning(
+                    "query %s answered with an error: %r", key, reply.err.payload.to_bytes()
+                )
+        return None

@@ -1,0 +1,1 @@
+"""Image-based visual servoing: interaction matrices, the control law, gains, depth."""

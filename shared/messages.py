@@ -1,0 +1,311 @@
+"""Versioned msgpack schemas for everything that crosses the bus.
+
+A message is a msgpack map ``{"schema": NAME, "v": MAJOR, "seq": k, "stamp": t, ...}``. ``seq``
+is the simulator tick (frame index) the message belongs to, ``stamp`` the simulated time of
+that tick in seconds. Arrays travel as ``{"dtype", "shape", "data"}`` with raw little-endian
+bytes. Decoding validates types, dtypes, shapes and finiteness and raises ``MessageError`` —
+the only exception a decoder raises — so a service can drop and count a bad payload.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Self
+
+import msgpack
+import numpy as np
+
+VERSION = 1
+MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
+MAX_MATCHES = 100_000
+
+
+class MessageError(ValueError):
+    """A payload that is not a valid message of the expected schema."""
+
+
+def _array_spec(dtype: str, shape: tuple[int | None, ...], *, optional: bool = False) -> Any:
+    return field(metadata={"array": (np.dtype(dtype), shape, optional)})
+
+
+def _choice(*values: str) -> Any:
+    return field(default=values[0], metadata={"choices": values})
+
+
+def _encode_array(a: np.ndarray, dtype: np.dtype) -> dict[str, Any]:
+    a = np.ascontiguousarray(a, dtype=dtype.newbyteorder("<"))
+    return {"dtype": dtype.str.lstrip("<>|="), "shape": list(a.shape), "data": a.tobytes()}
+
+
+def _decode_array(
+    where: str, raw: Any, dtype: np.dtype, shape: tuple[int | None, ...]
+) -> np.ndarray:
+    if not isinstance(raw, dict) or set(raw) != {"dtype", "shape", "data"}:
+        raise MessageError(f"{where}: expected an array map with dtype, shape and data")
+    if raw["dtype"] != dtype.str.lstrip("<>|="):
+        raise MessageError(f"{where}: dtype {raw['dtype']!r}, expected {dtype.name}")
+    got = raw["shape"]
+    if not isinstance(got, list) or len(got) != len(shape):
+        raise MessageError(f"{where}: shape {got!r}, expected {len(shape)} dimensions")
+    for dim, want in zip(got, shape, strict=True):
+        if not isinstance(dim, int) or isinstance(dim, bool) or dim < 0:
+            raise MessageError(f"{where}: shape {got!r} is not a list of sizes")
+        if want is not None and dim != want:
+            raise MessageError(f"{where}: shape {got!r}, expected {list(shape)}")
+    data = raw["data"]
+    count = math.prod(got)
+    if not isinstance(data, bytes) or len(data) != count * dtype.itemsize:
+        raise MessageError(
+            f"{where}: {len(data) if isinstance(data, bytes) else 'no'} data bytes "
+            f"for shape {got} of {dtype.name}"
+        )
+    a = np.frombuffer(data, dtype=dtype.newbyteorder("<")).reshape(got).astype(dtype, copy=False)
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        raise MessageError(f"{where}: contains NaN or Inf")
+    return a
+
+
+def _decode_scalar(where: str, kind: Any, raw: Any) -> Any:
+    if kind is bool:
+        if not isinstance(raw, bool):
+            raise MessageError(f"{where}: expected a boolean, got {type(raw).__name__}")
+        return raw
+    if kind is int:
+        if not isinstance(raw, int) or isinstance(raw, bool):
+            raise MessageError(f"{where}: expected an integer, got {type(raw).__name__}")
+        return raw
+    if kind is float:
+        if not isinstance(raw, int | float) or isinstance(raw, bool):
+            raise MessageError(f"{where}: expected a number, got {type(raw).__name__}")
+        if not math.isfinite(raw):
+            raise MessageError(f"{where}: {raw} is not finite")
+        return float(raw)
+    if kind is str:
+        if not isinstance(raw, str) or len(raw) > 4096:
+            raise MessageError(f"{where}: expected a string")
+        return raw
+    raise TypeError(f"unsupported field kind {kind!r}")  # programming error, not bad input
+
+
+def _decode_mapping(where: str, raw: Any, value_kind: Any) -> dict[str, Any]:
+    if not isinstance(raw, dict) or len(raw) > 256:
+        raise MessageError(f"{where}: expected a map of at most 256 entries")
+    out = {}
+    for k, v in raw.items():
+        if not isinstance(k, str):
+            raise MessageError(f"{where}: keys must be strings")
+        out[k] = _decode_scalar(f"{where}.{k}", value_kind, v)
+    return out
+
+
+_KINDS: dict[str, Any] = {
+    "int": int,
+    "float": float,
+    "str": str,
+    "bool": bool,
+    "dict[str, float]": ("map", float),
+    "dict[str, int]": ("map", int),
+    "np.ndarray": "array",
+    "np.ndarray | None": "array",
+}
+
+
+@dataclass(kw_only=True)
+class Message:
+    """Base of all messages: ``seq`` (tick index, ≥ 0) and ``stamp`` (simulated time, s)."""
+
+    SCHEMA: ClassVar[str] = ""
+    seq: int
+    stamp: float
+
+    def encode(self) -> bytes:
+        body: dict[str, Any] = {"schema": self.SCHEMA, "v": VERSION}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if "array" in f.metadata and value is not None:
+                value = _encode_array(np.asarray(value), f.metadata["array"][0])
+            body[f.name] = value
+        return msgpack.packb(body, use_bin_type=True)
+
+    @classmethod
+    def decode(cls, payload: bytes) -> Self:
+        where = cls.SCHEMA
+        if not isinstance(payload, bytes | bytearray | memoryview):
+            raise MessageError(f"{where}: payload is not bytes")
+        if len(payload) > MAX_PAYLOAD_BYTES:
+            raise MessageError(f"{where}: payload of {len(payload)} bytes is too large")
+        try:
+            obj = msgpack.unpackb(payload, raw=False, strict_map_key=True)
+        except Exception as exc:  # msgpack raises several unrelated types
+            raise MessageError(
+                f"{where}: not valid msgpack ({type(exc).__name__}: {exc})"
+            ) from None
+        if not isinstance(obj, dict):
+            raise MessageError(f"{where}: expected a map, got {type(obj).__name__}")
+        if obj.get("schema") != cls.SCHEMA:
+            raise MessageError(f"{where}: schema is {obj.get('schema')!r}")
+        version = obj.get("v")
+        if version != VERSION:
+            raise MessageError(
+                f"{where}: unsupported version {version!r} (this build reads {VERSION})"
+            )
+        values: dict[str, Any] = {}
+        for f in dataclasses.fields(cls):
+            fw = f"{where}.{f.name}"
+            if f.name not in obj:
+                raise MessageError(f"{fw}: missing")
+            raw = obj[f.name]
+            kind = _KINDS[str(f.type)]
+            if kind == "array":
+                dtype, shape, optional = f.metadata["array"]
+                if raw is None and optional:
+                    values[f.name] = None
+                    continue
+                values[f.name] = _decode_array(fw, raw, dtype, shape)
+            elif isinstance(kind, tuple):
+                values[f.name] = _decode_mapping(fw, raw, kind[1])
+            else:
+                values[f.name] = _decode_scalar(fw, kind, raw)
+                choices = f.metadata.get("choices")
+                if choices and values[f.name] not in choices:
+                    raise MessageError(f"{fw}: {raw!r} is not one of {', '.join(choices)}")
+        msg = cls(**values)
+        msg.validate()
+        return msg
+
+    def validate(self) -> None:
+        """Cross-field checks after decoding; raise ``MessageError``."""
+        if self.seq < 0:
+            raise MessageError(f"{self.SCHEMA}.seq: {self.seq} is negative")
+
+
+@dataclass(kw_only=True)
+class State(Message):
+    """Simulator state at tick ``seq``.
+
+    ``pose``: (3,) float64, the true camera pose in the ground frame of the desired pose —
+    (x_m, z_m, theta_rad): lateral, forward, heading about the camera's y axis (down).
+    The desired pose is (0, 0, 0), so ``pose`` is also the pose error (ΔTx, ΔTz, Δθy).
+    ``twist``: (3,) float64, the camera twist (vx m/s, vz m/s, ωy rad/s) applied during the
+    previous tick, after saturation. ``mode``: ``lockstep`` or ``realtime``.
+    """
+
+    SCHEMA: ClassVar[str] = "vservo.state"
+    pose: np.ndarray = _array_spec("float64", (3,))
+    twist: np.ndarray = _array_spec("float64", (3,))
+    mode: str = _choice("lockstep", "realtime")
+
+
+@dataclass(kw_only=True)
+class Image(Message):
+    """A camera image for the state of tick ``seq``.
+
+    ``pixels``: (H, W, 3) uint8 RGB, rows top to bottom. ``pose``: (3,) float64, the true pose
+    it was rendered at (see ``State``). ``render_ms``: time to render and perturb it.
+    """
+
+    SCHEMA: ClassVar[str] = "vservo.image"
+    pose: np.ndarray = _array_spec("float64", (3,))
+    pixels: np.ndarray = _array_spec("uint8", (None, None, 3))
+    render_ms: float = 0.0
+
+    def validate(self) -> None:
+        super().validate()
+        h, w, _ = self.pixels.shape
+        if not (8 <= h <= 8192 and 8 <= w <= 8192):
+            raise MessageError(f"{self.SCHEMA}.pixels: {w}x{h} is not a plausible image size")
+
+
+@dataclass(kw_only=True)
+class Matches(Message):
+    """Matches between the reference image (desired pose) and the image of tick ``seq``.
+
+    ``desired_xy``, ``current_xy``: (N, 2) float32 pixel coordinates (x right, y down, origin at
+    the centre of the top-left pixel), row i a putative correspondence, sorted best-first.
+    ``score``: (N,) float32 Lowe ratio (lower is better). ``inlier``: (N,) bool, kept by the
+    robust estimator. ``homography``: (3, 3) float64 mapping desired to current pixels, or None.
+    ``keypoints_xy``: (M, 2) float32 all keypoints detected in the current image.
+    ``timings_ms``: per-stage wall time (detect, match, estimate).
+    """
+
+    SCHEMA: ClassVar[str] = "vservo.matches"
+    desired_xy: np.ndarray = _array_spec("float32", (None, 2))
+    current_xy: np.ndarray = _array_spec("float32", (None, 2))
+    score: np.ndarray = _array_spec("float32", (None,))
+    inlier: np.ndarray = _array_spec("bool", (None,))
+    homography: np.ndarray | None = _array_spec("float64", (3, 3), optional=True)
+    keypoints_xy: np.ndarray = _array_spec("float32", (None, 2))
+    n_reference: int = 0
+    detector: str = ""
+    estimator: str = ""
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        super().validate()
+        n = self.desired_xy.shape[0]
+        if n > MAX_MATCHES:
+            raise MessageError(f"{self.SCHEMA}: {n} matches is more than {MAX_MATCHES}")
+        for name in ("current_xy", "score", "inlier"):
+            if getattr(self, name).shape[0] != n:
+                raise MessageError(
+                    f"{self.SCHEMA}.{name}: {getattr(self, name).shape[0]} rows, desired_xy has {n}"
+                )
+
+
+@dataclass(kw_only=True)
+class ServoError(Message):
+    """The servo error of tick ``seq`` (spec ibvs.md, eqs. 5–6 of the paper).
+
+    ``error``: (2N,) float64, e = s − s* in normalised image coordinates, stacked (x, y) per
+    feature. ``mean_px``: mean pixel distance between current and desired features.
+    ``status``: ``ok`` or ``lost`` (too few inliers: the command is zero).
+    """
+
+    SCHEMA: ClassVar[str] = "vservo.servo_error"
+    error: np.ndarray = _array_spec("float64", (None,))
+    error_norm: float = 0.0
+    mean_px: float = 0.0
+    n_features: int = 0
+    converged: bool = False
+    status: str = _choice("ok", "lost")
+    gain: float = 0.0
+    control_ms: float = 0.0
+
+
+@dataclass(kw_only=True)
+class Command(Message):
+    """The velocity command computed from the image of tick ``seq``.
+
+    ``model`` ``planar3``: ``values`` (3,) = camera twist (vx m/s, vz m/s, ωy rad/s) in the
+    camera frame. ``unicycle``: ``values`` (2,) = (v m/s forward, ω rad/s about the camera's
+    y axis, positive turning right).
+    """
+
+    SCHEMA: ClassVar[str] = "vservo.command"
+    model: str = _choice("planar3", "unicycle")
+    values: np.ndarray = _array_spec("float64", (None,))
+
+    def validate(self) -> None:
+        super().validate()
+        want = {"planar3": 3, "unicycle": 2}[self.model]
+        if self.values.shape != (want,):
+            raise MessageError(
+                f"{self.SCHEMA}.values: {self.model} takes {want} values, "
+                f"got {self.values.shape[0]}"
+            )
+
+
+@dataclass(kw_only=True)
+class Status(Message):
+    """Periodic status of one service: ``state`` in starting, ready, stopping; ``seq`` the last
+    tick it handled (or 0); ``counters`` of handled/published messages; ``rejected`` counts of
+    malformed payloads per key."""
+
+    SCHEMA: ClassVar[str] = "vservo.status"
+    service: str = ""
+    pid: int = 0
+    state: str = _choice("starting", "ready", "stopping")
+    counters: dict[str, int] = field(default_factory=dict)
+    rejected: dict[str, int] = field(default_factory=dict)

@@ -1,0 +1,201 @@
+"""What every service process shares: command-line options, logging, the scenario, the bus,
+signals, readiness and a periodic status heartbeat.
+
+A service's ``main`` builds a ``Service`` and hands its loop to ``Service.run``; the loop
+checks ``service.stopping`` at least every ``POLL_S`` seconds, so SIGTERM/SIGINT end it
+cleanly within that time. Exit codes: 0 clean stop, 1 crashed, 2 bad configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import logging
+import os
+import signal
+import sys
+import threading
+import time
+import tomllib
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from shared.bus import DEFAULT_ENDPOINT, EPHEMERAL_LOOPBACK, Bus, BusConfig
+from shared.config import ConfigError, Scenario, load_scenario
+from shared.messages import Status
+
+POLL_S = 0.2
+HEARTBEAT_S = 1.0
+EXIT_CRASH, EXIT_CONFIG = 1, 2
+
+
+def parse_overrides(items: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """``["run.mode=\\"realtime\\"", "run.max_iterations=5"]`` → ``{"run": {...}}``; values
+    are TOML. Raises ``ConfigError``."""
+    out: dict[str, dict[str, Any]] = collections.defaultdict(dict)
+    for item in items:
+        name, sep, value = item.partition("=")
+        section, dot, field = name.strip().partition(".")
+        if not sep or not dot or not field:
+            raise ConfigError(f"--set {item!r}: expected section.field=value")
+        try:
+            out[section][field] = tomllib.loads(f"v = {value}")["v"]
+        except tomllib.TOMLDecodeError as exc:
+            raise ConfigError(f"--set {item!r}: value is not TOML ({exc})") from None
+    return dict(out)
+
+
+def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--robot",
+        default=os.environ.get("VSERVO_ROBOT", "robot0"),
+        help="namespace chunk: keys live under vservo/<robot>/ (default robot0)",
+    )
+    parser.add_argument(
+        "--connect",
+        action="append",
+        default=[],
+        help=f"Zenoh endpoint to connect to (repeatable; default {DEFAULT_ENDPOINT})",
+    )
+    parser.add_argument(
+        "--listen",
+        action="append",
+        default=[],
+        help=f"Zenoh endpoint to listen on (repeatable; default {EPHEMERAL_LOOPBACK})",
+    )
+    parser.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
+
+
+def bus_config_from(args: argparse.Namespace, *, default_connect: bool = True) -> BusConfig:
+    connect = tuple(args.connect) or (
+        (os.environ.get("VSERVO_ENDPOINT", DEFAULT_ENDPOINT),) if default_connect else ()
+    )
+    return BusConfig(
+        robot=args.robot,
+        listen=tuple(args.listen) or (EPHEMERAL_LOOPBACK,),
+        connect=connect,
+        config_file=args.zenoh_config,
+    )
+
+
+def setup_logging(name: str) -> logging.Logger:
+    logging.basicConfig(
+        level=os.environ.get("VSERVO_LOG_LEVEL", "INFO"),
+        format="%(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    return logging.getLogger(f"vservo.{name}")
+
+
+class Service:
+    """One service process. ``counters`` are reported in the heartbeat; ``seq`` is the last
+    tick handled."""
+
+    def __init__(
+        self,
+        name: str,
+        argv: Sequence[str] | None = None,
+        extra_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+    ) -> None:
+        self.name = name
+        parser = argparse.ArgumentParser(prog=f"python -m services.{name}")
+        parser.add_argument("--scenario", default="paper-exp1", help="scenario name or TOML file")
+        parser.add_argument(
+            "--set",
+            action="append",
+            default=[],
+            metavar="SECTION.FIELD=VALUE",
+            help="override a scenario field (TOML value)",
+        )
+        add_bus_arguments(parser)
+        if extra_arguments:
+            extra_arguments(parser)
+        self.args = parser.parse_args(argv)
+        self.log = setup_logging(name)
+        self.stop_event = threading.Event()
+        self.counters: collections.Counter[str] = collections.Counter()
+        self.seq = 0
+        self.state = "starting"
+        self.scenario: Scenario | None = None
+        self.bus = Bus(bus_config_from(self.args))
+
+    @property
+    def stopping(self) -> bool:
+        return self.stop_event.is_set()
+
+    def _on_signal(self, signum: int, _frame: object) -> None:
+        self.log.info("received %s, stopping", signal.Signals(signum).name)
+        self.stop_event.set()
+
+    def ready(self) -> None:
+        """Declare the liveliness token: the supervisor starts the next service on it."""
+        self.bus.declare_alive(self.name)
+        self.state = "ready"
+        self._publish_status()
+        self.log.info("ready")
+
+    def _publish_status(self) -> None:
+        status = Status(
+            seq=self.seq,
+            stamp=time.time(),
+            service=self.name,
+            pid=os.getpid(),
+            state=self.state,
+            counters=dict(self.counters),
+            rejected=self.bus.rejected(),
+        )
+        self._status_pub.put(status)
+
+    def _heartbeat(self) -> None:
+        while not self.stop_event.wait(HEARTBEAT_S):
+            try:
+                self._publish_status()
+            except Exception as exc:  # the session may be closing
+                self.log.debug("status not published: %s", exc)
+
+    def run(self, loop: Callable[[Service], None]) -> int:
+        """Load the scenario, open the bus, run ``loop(self)`` until it returns or a signal
+        asks to stop; return the process exit code."""
+        signal.signal(signal.SIGTERM, self._on_signal)
+        signal.signal(signal.SIGINT, self._on_signal)
+        try:
+            scenario = load_scenario(self.args.scenario)
+            overrides = parse_overrides(self.args.set)
+            self.scenario = scenario.with_overrides(**overrides) if overrides else scenario
+        except ConfigError as exc:
+            self.log.error("%s", exc)
+            return EXIT_CONFIG
+        try:
+            with self.bus:
+                self._status_pub = self.bus.publisher(self.bus.keys.status(self.name))
+                beat = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
+                beat.start()
+                try:
+                    loop(self)
+                finally:
+                    self.state = "stopping"
+                    self.stop_event.set()
+                    try:
+                        self._publish_status()
+                    except Exception:  # shutting down: the status is best effort
+                        pass
+                    beat.join(timeout=2 * HEARTBEAT_S)
+        except Exception:
+            self.log.exception("crashed")
+            return EXIT_CRASH
+        self.log.info("stopped")
+        return 0
+
+    def require_scenario(self) -> Scenario:
+        if self.scenario is None:
+            raise RuntimeError("the scenario is loaded by run()")
+        return self.scenario
+
+
+def service_main(
+    name: str,
+    loop: Callable[[Service], None],
+    extra_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
+) -> None:
+    """Entry point of ``python -m services.<name>``."""
+    raise SystemExit(Service(name, extra_arguments=extra_arguments).run(loop))

@@ -1,0 +1,1 @@
+"""Simulation: robot kinematics, the camera model and the pybullet scene."""

@@ -1,0 +1,64 @@
+"""The pinhole camera: intrinsics, projection, and image perturbations.
+
+Pixel coordinates: u right, v down, origin at the centre of the top-left pixel (OpenCV).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from shared.config import CameraConfig, PerturbationConfig
+
+
+def intrinsic_matrix(cam: CameraConfig) -> np.ndarray:
+    """K (3, 3) from the camera configuration."""
+    return np.array([[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]])
+
+
+def normalise(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) → normalised coordinates (N, 2): x = (u − cx)/fx, y = (v − cy)/fy."""
+    uv = np.asarray(uv, dtype=np.float64)
+    return np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]])
+
+
+def project(points_c: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame points (N, 3), Z > 0, → pixels (N, 2)."""
+    p = np.asarray(points_c, dtype=np.float64)
+    return np.column_stack(
+        [K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]]
+    )
+
+
+def gl_projection(cam: CameraConfig, near: float, far: float) -> np.ndarray:
+    """OpenGL projection matrix (4, 4, row-major) equivalent to K for a width×height image.
+
+    The GL camera looks down −z with y up. Pixel u's centre is at NDC 2(u + 0.5)/W − 1 and row
+    v's at 1 − 2(v + 0.5)/H, which fixes the principal-point terms below.
+    """
+    w, h = cam.width, cam.height
+    return np.array(
+        [
+            [2 * cam.fx / w, 0.0, 1 - (2 * cam.cx + 1) / w, 0.0],
+            [0.0, 2 * cam.fy / h, (2 * cam.cy + 1) / h - 1, 0.0],
+            [0.0, 0.0, -(far + near) / (far - near), -2 * far * near / (far - near)],
+            [0.0, 0.0, -1.0, 0.0],
+        ]
+    )
+
+
+def perturb(rgb: np.ndarray, pert: PerturbationConfig, rng: np.random.Generator) -> np.ndarray:
+    """Blur, occlusions and noise applied to a rendered (H, W, 3) uint8 image (illumination is
+    applied by the renderer's light). ``rng`` makes the noise; seed it per frame."""
+    img = rgb
+    if pert.blur_sigma_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), pert.blur_sigma_px)
+    if pert.occlusions:
+        img = img.copy()
+        h, w = img.shape[:2]
+        for u0, v0, u1, v1 in pert.occlusions:
+            img[round(v0 * h) : round(v1 * h), round(u0 * w) : round(u1 * w)] = 128
+    if pert.noise_sigma > 0:
+        noisy = img.astype(np.float32) + rng.normal(0.0, pert.noise_sigma, img.shape)
+        img = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(img)

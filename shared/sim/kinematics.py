@@ -1,0 +1,57 @@
+"""Planar robot kinematics in the ground frame of the desired pose.
+
+Ground frame g: origin at the desired camera position, x right, y down, z forward (the desired
+camera's axes). A pose is (x_m, z_m, theta_rad): the camera's position on the ground plane and
+its heading about y (positive turns the optical axis toward +x). The camera's axes in g are
+x_c = (cos θ, −sin θ) and z_c = (sin θ, cos θ) in (x, z) components.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from shared.control.interaction import unicycle_jacobian
+
+
+def integrate_planar(pose: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarray:
+    """Exact pose after holding the camera twist (vx, vz, ωy) — camera frame, m/s and rad/s —
+    for ``dt`` seconds (the SE(2) exponential). ``pose``, result: (3,) (x_m, z_m, theta_rad)."""
+    x, z, th = (float(v) for v in pose)
+    vx, vz, w = (float(v) for v in twist)
+    phi = w * dt
+    if abs(phi) < 1e-9:  # straight line: the limit of the expressions below
+        s, c = math.sin(th), math.cos(th)
+        dx, dz = (vx * c + vz * s) * dt, (-vx * s + vz * c) * dt
+    else:
+        s0, c0, s1, c1 = math.sin(th), math.cos(th), math.sin(th + phi), math.cos(th + phi)
+        # ∫ R(θ0 + ωt) dt over [0, dt], R mapping camera (vx, vz) to ground (ẋ, ż).
+        dx = ((s1 - s0) * vx + (c0 - c1) * vz) / w
+        dz = ((c1 - c0) * vx + (s1 - s0) * vz) / w
+    return np.array([x + dx, z + dz, th + phi])
+
+
+def camera_twist(model: str, values: np.ndarray, camera_offset_m: float) -> np.ndarray:
+    """The camera twist (vx, vz, ωy) produced by a command of ``model`` (planar3: itself;
+    unicycle: J·(v, ω), see ``shared.control.interaction.unicycle_jacobian``)."""
+    values = np.asarray(values, dtype=np.float64)
+    if model == "planar3":
+        return values.copy()
+    if model == "unicycle":
+        return unicycle_jacobian(camera_offset_m) @ values
+    raise ValueError(f"unknown robot model {model!r}")
+
+
+def ground_to_camera(points_g: np.ndarray, pose: np.ndarray) -> np.ndarray:
+    """Points (N, 3) in the ground frame (x, y down, z) expressed in the camera frame of
+    ``pose`` (the camera is at height y = 0 of the ground frame)."""
+    x, z, th = (float(v) for v in pose)
+    c, s = math.cos(th), math.sin(th)
+    d = np.asarray(points_g, dtype=np.float64) - np.array([x, 0.0, z])
+    return np.column_stack([c * d[:, 0] - s * d[:, 2], d[:, 1], s * d[:, 0] + c * d[:, 2]])
+
+
+def pose_error(pose: np.ndarray) -> dict[str, float]:
+    """Pose error (ΔTx, ΔTz, Δθy) with respect to the desired pose (0, 0, 0)."""
+    return {"x_m": float(pose[0]), "z_m": float(pose[1]), "theta_rad": float(pose[2])}

@@ -1,0 +1,1 @@
+"""Vision: feature detection and description, matching, robust homography estimation."""

@@ -1,0 +1,73 @@
+"""The features stage as a pure function: current features against the reference, ratio
+test sorted best-first, robust homography (the paper's Figure 3)."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.config import FeaturesConfig
+from shared.vision.features import Detector, Features
+from shared.vision.matching import match
+from shared.vision.robust import estimate_homography
+
+
+@dataclass(frozen=True)
+class FrameMatches:
+    """Correspondences of one frame, best first: ``desired_xy``/``current_xy`` (N, 2) float32
+    pixels, ``score`` (N,) ratio, ``inlier`` (N,) bool, ``H`` (3, 3) desired → current or None,
+    ``keypoints_xy`` (M, 2) current keypoints, ``timings_ms`` detect/match/estimate,
+    ``stop_reason`` of the estimator."""
+
+    desired_xy: np.ndarray
+    current_xy: np.ndarray
+    score: np.ndarray
+    inlier: np.ndarray
+    H: np.ndarray | None
+    keypoints_xy: np.ndarray
+    timings_ms: dict[str, float]
+    stop_reason: str
+
+
+class FeaturePipeline:
+    """Holds the detector and the reference features; ``process(image)`` per frame."""
+
+    def __init__(self, config: FeaturesConfig, reference_image: np.ndarray) -> None:
+        self.config = config
+        self.detector = Detector(config.detector, config.max_features)
+        self.reference: Features = self.detector.detect_and_describe(reference_image)
+
+    def process(self, image: np.ndarray) -> FrameMatches:
+        cfg = self.config
+        t0 = time.perf_counter()
+        current = self.detector.detect_and_describe(image)
+        t1 = time.perf_counter()
+        m = match(self.reference.descriptors, current.descriptors, ratio=cfg.ratio)
+        desired_xy = self.reference.xy[m.idx_a]
+        current_xy = current.xy[m.idx_b]
+        t2 = time.perf_counter()
+        result = estimate_homography(
+            desired_xy,
+            current_xy,
+            method=cfg.estimator,
+            threshold_px=cfg.threshold_px,
+            confidence=cfg.confidence,
+            max_iterations=cfg.max_iterations,
+        )
+        t3 = time.perf_counter()
+        return FrameMatches(
+            desired_xy=desired_xy,
+            current_xy=current_xy,
+            score=m.ratio,
+            inlier=result.inliers,
+            H=result.H,
+            keypoints_xy=current.xy,
+            timings_ms={
+                "detect": (t1 - t0) * 1e3,
+                "match": (t2 - t1) * 1e3,
+                "estimate": (t3 - t2) * 1e3,
+            },
+            stop_reason=result.stop_reason,
+        )
