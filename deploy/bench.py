@@ -136,9 +136,9 @@ def cmd_loop(args: argparse.Namespace) -> int:
         "scenario": args.scenario,
         "machine": machine(),
         "lockstep": {
-            "iterations": lock["iterations"],
-            "iterations_per_s": lock["iterations_per_s"],
-            "stage_ms": lock["stage_ms"],
+            "iterations": lock.summary["iterations"],
+            "iterations_per_s": lock.iterations_per_s,
+            "stage_ms": lock.summary["stage_ms"],
         },
         "realtime": rt,
     }
@@ -147,7 +147,7 @@ def cmd_loop(args: argparse.Namespace) -> int:
     for name in ("render", "detect", "match", "estimate", "control"):
         rs = rt["stage_ms"].get(name, {})
         print(
-            f"{name + ' (ms)':<22}{lock['stage_ms'].get(name, float('nan')):>16.2f}"
+            f"{name + ' (ms)':<22}{lock.summary['stage_ms'].get(name, float('nan')):>16.2f}"
             f"{(rs.get('median') or float('nan')):>18.2f}{(rs.get('p99') or float('nan')):>15.2f}"
         )
     e2e = rt["image_to_command_ms"]
@@ -157,7 +157,7 @@ def cmd_loop(args: argparse.Namespace) -> int:
         f"{(e2e['p99'] or float('nan')):>15.2f}"
     )
     print(
-        f"lockstep iterations/s: {lock['iterations_per_s']:.2f}   "
+        f"lockstep iterations/s: {lock.iterations_per_s or float('nan'):.2f}   "
         f"(real time: {rt['frames']} frames, {rt['commands']} commands)"
     )
     if args.json:

@@ -36,15 +36,15 @@ def cmd_run(args: argparse.Namespace) -> int:
         quiet_services=not args.verbose,
     )
     try:
-        summary = run(opts)
+        result = run(opts)
     except (RunFailed, SupervisorError) as exc:
         print(f"vservo run: {exc}", file=sys.stderr)
         return 3
-    print(format_summary(summary))
-    _write_json(args.json, summary)
+    print(format_summary(result))
+    _write_json(args.json, result.summary)
     if args.json:
         print(f"summary       {args.json}")
-    return 0 if summary["converged"] else 1
+    return 0 if result.summary["converged"] else 1
 
 
 def cmd_status(args: argparse.Namespace) -> int:

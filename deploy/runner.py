@@ -51,8 +51,18 @@ def _median(values: list[float]) -> float:
     return float(statistics.median(values)) if values else math.nan
 
 
-def run(opts: RunOptions, out: TextIO = sys.stdout) -> dict[str, Any]:
-    """Run a scenario and return its summary (see the README for the fields)."""
+@dataclass
+class RunResult:
+    """``summary``: exactly the fields of the summary JSON (see the README); ``mode``
+    lockstep or realtime; ``iterations_per_s`` over the servo loop (None for one iteration)."""
+
+    summary: dict[str, Any]
+    mode: str
+    iterations_per_s: float | None
+
+
+def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
+    """Run a scenario to convergence or its iteration limit."""
     overrides = list(opts.overrides)
     if opts.max_iterations is not None:
         overrides.append(f"run.max_iterations={opts.max_iterations}")
@@ -163,10 +173,9 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> dict[str, Any]:
         "restarts": supervisor.restarts(),
         "stage_ms": {name: _median(v) for name, v in sorted(stage.items())},
         "wall_s": time.monotonic() - started,
-        "mode": scenario.run.mode,
-        "iterations_per_s": (iterations - 1) / loop_s if iterations > 1 and loop_s > 0 else None,
     }
-    return summary
+    rate = (iterations - 1) / loop_s if iterations > 1 and loop_s > 0 else None
+    return RunResult(summary, scenario.run.mode, rate)
 
 
 def _wait_for_recorder(supervisor: Supervisor, seq: int) -> None:
@@ -181,12 +190,13 @@ def _wait_for_recorder(supervisor: Supervisor, seq: int) -> None:
         time.sleep(0.1)
 
 
-def format_summary(summary: dict[str, Any]) -> str:
+def format_summary(result: RunResult) -> str:
     """The one-screen summary printed after a run."""
+    summary = result.summary
     pe = summary["final_pose_error"] or {}
     fe = summary["final_feature_error_px"]
     lines = [
-        f"scenario      {summary['scenario']} ({summary['mode']}, "
+        f"scenario      {summary['scenario']} ({result.mode}, "
         f"{summary['detector']} + {summary['estimator']})",
         f"converged     {'yes' if summary['converged'] else 'NO'} after "
         f"{summary['iterations']} iterations",
@@ -200,11 +210,7 @@ def format_summary(summary: dict[str, Any]) -> str:
         ),
         "stages (median ms)  " + "  ".join(f"{k} {v:.1f}" for k, v in summary["stage_ms"].items()),
         f"wall time     {summary['wall_s']:.1f} s"
-        + (
-            f"   ({summary['iterations_per_s']:.1f} iterations/s)"
-            if summary["iterations_per_s"]
-            else ""
-        ),
+        + (f"   ({result.iterations_per_s:.1f} iterations/s)" if result.iterations_per_s else ""),
         "restarts      "
         + (", ".join(f"{k} {v}" for k, v in summary["restarts"].items() if v) or "none"),
         f"recording     {summary['recording']}",

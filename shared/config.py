@@ -252,12 +252,16 @@ class Scenario:
         """A copy with fields replaced, e.g. ``with_overrides(run={"max_iterations": 5})``;
         validated like a file."""
         values: dict[str, Any] = {}
+        hints = typing.get_type_hints(Scenario)
         for name, changes in sections.items():
-            current = getattr(self, name)
+            where = self.path or self.name
+            if name not in hints or not dataclasses.is_dataclass(hints[name]):
+                raise ConfigError(f"{where}: {name}: unknown section")
+            merged = {**dataclasses.asdict(getattr(self, name)), **changes}
             try:
-                values[name] = dataclasses.replace(current, **changes)
-            except (TypeError, _FieldError) as exc:
-                raise ConfigError(f"{self.path or self.name}: {name}: {exc}") from None
+                values[name] = _build(hints[name], merged, name)
+            except _FieldError as exc:
+                raise ConfigError(f"{where}: {exc.path}: {exc.reason}") from None
         return dataclasses.replace(self, **values)
 
 

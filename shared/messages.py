@@ -2,9 +2,10 @@
 
 A message is a msgpack map ``{"schema": NAME, "v": MAJOR, "seq": k, "stamp": t, ...}``. ``seq``
 is the simulator tick (frame index) the message belongs to, ``stamp`` the simulated time of
-that tick in seconds. Arrays travel as ``{"dtype", "shape", "data"}`` with raw little-endian
-bytes. Decoding validates types, dtypes, shapes and finiteness and raises ``MessageError`` —
-the only exception a decoder raises — so a service can drop and count a bad payload.
+that tick in seconds. Arrays travel as ``{"dtype", "shape", "data"}``: the numpy dtype name
+(``float64``, ``uint8``, ``bool`` …), the shape, and raw little-endian C-order bytes.
+Decoding validates types, dtypes, shapes and finiteness and raises ``MessageError`` — the only
+exception a decoder raises — so a service can drop and count a bad payload.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ def _choice(*values: str) -> Any:
 
 def _encode_array(a: np.ndarray, dtype: np.dtype) -> dict[str, Any]:
     a = np.ascontiguousarray(a, dtype=dtype.newbyteorder("<"))
-    return {"dtype": dtype.str.lstrip("<>|="), "shape": list(a.shape), "data": a.tobytes()}
+    return {"dtype": dtype.name, "shape": list(a.shape), "data": a.tobytes()}
 
 
 def _decode_array(
@@ -44,7 +45,7 @@ def _decode_array(
 ) -> np.ndarray:
     if not isinstance(raw, dict) or set(raw) != {"dtype", "shape", "data"}:
         raise MessageError(f"{where}: expected an array map with dtype, shape and data")
-    if raw["dtype"] != dtype.str.lstrip("<>|="):
+    if raw["dtype"] != dtype.name:
         raise MessageError(f"{where}: dtype {raw['dtype']!r}, expected {dtype.name}")
     got = raw["shape"]
     if not isinstance(got, list) or len(got) != len(shape):

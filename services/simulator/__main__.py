@@ -58,8 +58,14 @@ def loop(svc: Service) -> None:
     state_pub = svc.bus.publisher(keys.state)
     commands = svc.bus.subscribe({keys.command: Command}, depth=16)
     svc.ready()
-    if not state_pub.wait_for_subscribers(timeout=30.0):
-        svc.log.warning("nobody subscribes to %s yet; publishing anyway", keys.state)
+    # Do not tick into the void: wait (stoppably) until the camera's subscription is known.
+    deadline = time.monotonic() + 30.0
+    while not state_pub.wait_for_subscribers(timeout=POLL_S):
+        if svc.stopping:
+            return
+        if time.monotonic() > deadline:
+            svc.log.warning("nobody subscribes to %s yet; publishing anyway", keys.state)
+            break
     applied = np.zeros(3)
 
     def publish() -> None:

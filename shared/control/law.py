@@ -140,6 +140,8 @@ def compute_command(
     """
     s = np.asarray(s, dtype=np.float64)
     s_star = np.asarray(s_star, dtype=np.float64)
+    if s.shape != s_star.shape or s.ndim != 2 or s.shape[1] != 2:
+        raise ValueError(f"s and s* must be (N, 2) of the same shape: {s.shape}, {s_star.shape}")
     e = (s - s_star).reshape(-1)
     if settings.interaction == "current":
         L = planar3_interaction(s, z)

@@ -31,16 +31,20 @@ def project(points_c: np.ndarray, K: np.ndarray) -> np.ndarray:
 
 
 def gl_projection(cam: CameraConfig, near: float, far: float) -> np.ndarray:
-    """OpenGL projection matrix (4, 4, row-major) equivalent to K for a width×height image.
+    """OpenGL projection matrix (4, 4, row-major) for pybullet's TinyRenderer, equivalent to K
+    for a width×height image.
 
-    The GL camera looks down −z with y up. Pixel u's centre is at NDC 2(u + 0.5)/W − 1 and row
-    v's at 1 − 2(v + 0.5)/H, which fixes the principal-point terms below.
+    The GL camera looks down −z with y up. In exact GL conventions pixel u's centre is at NDC
+    2(u + 0.5)/W − 1 and row v's at 1 − 2(v + 0.5)/H. The TinyRenderer rasterises half a pixel
+    right and half a pixel up of that (measured: the centroid of a rendered quad sat at
+    (+0.5, −0.5) px from its pinhole projection), so the principal-point terms below absorb
+    that offset; ``tests/test_scene.py`` checks the result to a quarter of a pixel.
     """
     w, h = cam.width, cam.height
     return np.array(
         [
-            [2 * cam.fx / w, 0.0, 1 - (2 * cam.cx + 1) / w, 0.0],
-            [0.0, 2 * cam.fy / h, (2 * cam.cy + 1) / h - 1, 0.0],
+            [2 * cam.fx / w, 0.0, 1 - 2 * cam.cx / w, 0.0],
+            [0.0, 2 * cam.fy / h, (2 * cam.cy + 2) / h - 1, 0.0],
             [0.0, 0.0, -(far + near) / (far - near), -2 * far * near / (far - near)],
             [0.0, 0.0, -1.0, 0.0],
         ]

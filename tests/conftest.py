@@ -1,0 +1,132 @@
+"""Shared fixtures: free loopback ports, unique namespaces, a hub bus session, service
+processes, and real photographs from scikit-image."""
+
+from __future__ import annotations
+
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared.bus import Bus, BusConfig
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def endpoint() -> str:
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+@pytest.fixture
+def robot() -> str:
+    return f"t{uuid.uuid4().hex[:10]}"
+
+
+@pytest.fixture
+def hub(endpoint: str, robot: str) -> Iterator[Bus]:
+    """A bus session listening on ``endpoint``: what services under test connect to."""
+    with Bus(BusConfig(robot=robot, listen=(endpoint,), connect=())) as bus:
+        yield bus
+
+
+class ServiceProcess:
+    """A real ``python -m services.<name>`` process; its output is collected in ``lines``."""
+
+    def __init__(self, name: str, args: list[str]) -> None:
+        self.name = name
+        self.lines: list[str] = []
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", f"services.{name}", *args],
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
+            text=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1"),
+        )
+        self._reader = threading.Thread(target=self._read, daemon=True)
+        self._reader.start()
+
+    def _read(self) -> None:
+        assert self.proc.stdout is not None
+        for line in self.proc.stdout:
+            self.lines.append(line.rstrip())
+
+    def output(self) -> str:
+        return "\n".join(self.lines)
+
+    def stop(self, timeout: float = 15.0) -> int:
+        if self.proc.poll() is None:
+            self.proc.terminate()
+        code = self.proc.wait(timeout=timeout)
+        self._reader.join(timeout=5.0)
+        return code
+
+
+@pytest.fixture
+def start_service(endpoint: str, robot: str, hub: Bus) -> Iterator:
+    """``start_service(name, *args, scenario=...)``: start a service connected to the hub and
+    wait for its liveliness token."""
+    started: list[ServiceProcess] = []
+
+    def start(
+        name: str,
+        *args: str,
+        scenario: str = "paper-exp1",
+        ready_timeout: float = 60.0,
+        wait_ready: bool = True,
+    ) -> ServiceProcess:
+        svc = ServiceProcess(
+            name, ["--scenario", scenario, "--robot", robot, "--connect", endpoint, *args]
+        )
+        started.append(svc)
+        if not wait_ready:
+            return svc
+        missing = hub.wait_alive([name], timeout=ready_timeout)
+        assert not missing, f"{name} not ready:\n{svc.output()}"
+        return svc
+
+    yield start
+    for svc in started:
+        if svc.proc.poll() is None:
+            svc.stop()
+
+
+def wait_for(predicate, timeout: float, interval: float = 0.05):  # type: ignore[no-untyped-def]
+    """Poll ``predicate`` until it returns something truthy or ``timeout`` passes."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        value = predicate()
+        if value:
+            return value
+        time.sleep(interval)
+    return predicate()
+
+
+@pytest.fixture(scope="session")
+def photos() -> dict[str, np.ndarray]:
+    """Real photographs shipped with scikit-image, as uint8 grey images."""
+    import skimage.data
+    from skimage.color import rgb2gray
+
+    out = {}
+    for name in ("astronaut", "coffee", "chelsea", "rocket"):
+        img = getattr(skimage.data, name)()
+        out[name] = (rgb2gray(img) * 255).round().astype(np.uint8)
+    out["camera"] = skimage.data.camera()
+    return out

@@ -1,0 +1,81 @@
+"""The pybullet scene renders what the pinhole model predicts, deterministically."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from shared.config import PerturbationConfig, load_scenario
+from shared.sim.camera import intrinsic_matrix, perturb, project
+from shared.sim.kinematics import ground_to_camera
+from shared.sim.scene import Scene
+
+
+@pytest.fixture
+def dark_target(tmp_path: Path):  # type: ignore[no-untyped-def]
+    """A small, uniformly dark target on the white background: easy to segment."""
+    texture = tmp_path / "dark.png"
+    cv2.imwrite(str(texture), np.full((64, 64, 3), 30, np.uint8))
+    sc = load_scenario("paper-exp1")
+    return dataclasses.replace(
+        sc, target=dataclasses.replace(sc.target, texture=str(texture), width_m=0.6, height_m=0.45)
+    )
+
+
+def _polygon_centroid_area(p: np.ndarray) -> tuple[np.ndarray, float]:
+    x, y = p[:, 0], p[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    area = cross.sum() / 2
+    cx = ((x + xn) * cross).sum() / (6 * area)
+    cy = ((y + yn) * cross).sum() / (6 * area)
+    return np.array([cx, cy]), abs(area)
+
+
+@pytest.mark.parametrize(
+    "pose", [[0.0, 0.0, 0.0], [0.05, 0.1, -0.05], [0.08, -0.2, 0.15], [-0.1, -0.3, -0.08]]
+)
+def test_render_matches_the_pinhole_projection(dark_target, pose: list[float]) -> None:  # type: ignore[no-untyped-def]
+    pose_a = np.array(pose)
+    with Scene(dark_target) as scene:
+        rgb, _ = scene.render(pose_a)
+        corners = project(
+            ground_to_camera(scene.target_corners_ground(), pose_a),
+            intrinsic_matrix(dark_target.camera),
+        )
+    mask = np.all(rgb < 128, axis=2)
+    vs, us = np.nonzero(mask)
+    centroid = np.array([us.mean(), vs.mean()])
+    want, area = _polygon_centroid_area(corners)
+    # A principal point off by one pixel would show as a 1 px shift of the centroid.
+    np.testing.assert_allclose(centroid, want, atol=0.25)
+    assert mask.sum() == pytest.approx(area, rel=0.01)
+
+
+def test_same_pose_same_bytes_and_illumination_scales(dark_target) -> None:  # type: ignore[no-untyped-def]
+    sc = load_scenario("paper-exp1")
+    with Scene(sc) as scene:
+        a, _ = scene.render(np.array([0.1, 0.1, 0.1]))
+        dim, _ = scene.render(np.array([0.1, 0.1, 0.1]), illumination=0.6)
+        b, _ = scene.render(np.array([0.1, 0.1, 0.1]))
+    assert np.array_equal(a, b)
+    target = np.any(a < 250, axis=2)  # the photo, not the white background
+    ratio = dim[target].astype(float).mean() / a[target].astype(float).mean()
+    assert ratio == pytest.approx(0.6, abs=0.03)
+
+
+def test_perturbations_are_seeded() -> None:
+    img = np.full((48, 64, 3), 100, np.uint8)
+    pert = PerturbationConfig(
+        noise_sigma=5.0, blur_sigma_px=1.0, occlusions=((0.0, 0.0, 0.5, 0.5),)
+    )
+    a = perturb(img, pert, np.random.default_rng([1, 7]))
+    b = perturb(img, pert, np.random.default_rng([1, 7]))
+    c = perturb(img, pert, np.random.default_rng([1, 8]))
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    assert abs(a[:24, :32].mean() - 128) < 3  # the occluded quarter is grey
+    assert 4.0 < a[30:, 40:].astype(float).std() < 6.0

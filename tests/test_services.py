@@ -1,0 +1,273 @@
+"""Each service as a real process, driven over a loopback Zenoh session by the test."""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import cv2
+import msgpack
+import numpy as np
+import pytest
+
+from shared.bus import Bus
+from shared.config import load_scenario
+from shared.messages import Command, Image, Matches, ServoError, State, Status
+from shared.sim.camera import intrinsic_matrix, project
+from shared.sim.kinematics import ground_to_camera, integrate_planar
+from shared.sim.scene import Scene
+from tests.conftest import wait_for
+
+GRID = np.array([[x, y, 1.0] for x in np.linspace(-0.3, 0.3, 5) for y in np.linspace(-0.2, 0.2, 4)])
+
+
+def _get(inbox, timeout: float = 20.0):  # type: ignore[no-untyped-def]
+    msg = inbox.get(timeout=timeout)
+    assert msg is not None, "nothing arrived in time"
+    return msg
+
+
+def _status_of(hub: Bus, name: str, predicate, timeout: float = 10.0) -> Status:  # type: ignore[no-untyped-def]
+    inbox = hub.subscribe({hub.keys.status(name): Status}, depth=64)
+    deadline = time.monotonic() + timeout
+    last = None
+    while time.monotonic() < deadline:
+        st = inbox.get(timeout=0.5)
+        if st is not None:
+            last = st
+            if predicate(st):
+                return st
+    raise AssertionError(f"no matching status from {name}; last: {last}")
+
+
+def test_camera_renders_each_state_and_serves_the_reference(hub: Bus, start_service) -> None:  # type: ignore[no-untyped-def]
+    images = hub.subscribe({hub.keys.image: Image}, depth=8)
+    cam = start_service("camera")
+    pub = hub.publisher(hub.keys.state)
+    assert pub.wait_for_subscribers(10.0)
+    pose = np.array([0.05, 0.02, -0.03])
+    pub.put(State(seq=5, stamp=0.5, pose=pose, twist=np.zeros(3), mode="lockstep"))
+    img = _get(images)
+    assert img.seq == 5 and img.stamp == 0.5 and img.pixels.shape == (480, 640, 3)
+    np.testing.assert_array_equal(img.pose, pose)
+    with Scene(load_scenario("paper-exp1")) as scene:
+        expected, _ = scene.render(pose, illumination=0.6)
+    np.testing.assert_array_equal(img.pixels, expected)  # no noise in paper-exp1
+    ref = Image.decode(hub.query(hub.keys.reference, timeout=10.0))
+    assert ref.seq == 0 and ref.pixels.mean() > img.pixels.mean()  # not darkened
+    pub.put_bytes(b"\x93garbage")
+    st = _status_of(hub, "camera", lambda s: sum(s.rejected.values()) >= 1)
+    assert st.rejected == {hub.keys.state: 1}
+    assert cam.stop() == 0
+    assert "dropped malformed message on" in cam.output()
+
+
+def test_features_matches_a_rendered_view(hub: Bus, start_service, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    sc = load_scenario("paper-exp1")
+    with Scene(sc) as scene:
+        ref, _ = scene.render(np.zeros(3))
+        cur, _ = scene.render(np.array([0.05, 0.05, 0.05]), illumination=0.6)
+    ref_file = tmp_path / "ref.png"
+    cv2.imwrite(str(ref_file), cv2.cvtColor(ref, cv2.COLOR_RGB2BGR))
+    out = hub.subscribe({hub.keys.matches: Matches}, depth=8)
+    start_service("features", "--set", f'features.reference_image="{ref_file}"')
+    pub = hub.publisher(hub.keys.image, latest=True)
+    assert pub.wait_for_subscribers(10.0)
+    pub.put(Image(seq=3, stamp=0.3, pose=np.zeros(3), pixels=cur, render_ms=1.0))
+    m = _get(out, 30.0)
+    assert m.seq == 3 and m.detector == "sift" and m.estimator == "opencv-prosac"
+    assert m.homography is not None and int(m.inlier.sum()) > 100
+    assert np.all(np.diff(m.score) >= 0)
+    assert {"render", "detect", "match", "estimate"} <= set(m.timings_ms)
+    # The homography maps the desired inliers onto the current ones.
+    d = m.desired_xy[m.inlier].astype(np.float64)
+    c = m.current_xy[m.inlier].astype(np.float64)
+    err = np.linalg.norm(cv2.perspectiveTransform(d[None], m.homography)[0] - c, axis=1)
+    assert np.median(err) < 1.0
+
+
+def _geometric_matches(seq: int, pose: np.ndarray, n_inliers: int | None = None) -> Matches:
+    K = intrinsic_matrix(load_scenario("paper-exp1").camera)
+    des = project(ground_to_camera(GRID, np.zeros(3)), K).astype(np.float32)
+    cur = project(ground_to_camera(GRID, pose), K).astype(np.float32)
+    inl = np.ones(len(GRID), bool)
+    if n_inliers is not None:
+        inl[n_inliers:] = False
+    H, _ = cv2.findHomography(des, cur)
+    return Matches(
+        seq=seq,
+        stamp=seq * 0.1,
+        desired_xy=des,
+        current_xy=cur,
+        score=np.linspace(0.1, 0.5, len(GRID), dtype=np.float32),
+        inlier=inl,
+        homography=H,
+        keypoints_xy=cur,
+        n_reference=len(GRID),
+    )
+
+
+def test_controller_commands_toward_the_goal(hub: Bus, start_service) -> None:  # type: ignore[no-untyped-def]
+    commands = hub.subscribe({hub.keys.command: Command}, depth=8)
+    errors = hub.subscribe({hub.keys.servo_error: ServoError}, depth=8)
+    ctl = start_service("controller")
+    pub = hub.publisher(hub.keys.matches)
+    assert pub.wait_for_subscribers(10.0)
+    pub.put(_geometric_matches(1, np.array([0.05, 0.0, 0.0])))  # 5 cm right of the goal
+    cmd, err = _get(commands), _get(errors)
+    assert cmd.seq == 1 and err.seq == 1 and err.status == "ok" and cmd.model == "planar3"
+    assert cmd.values[0] < 0, "must move left"
+    assert err.n_features == len(GRID) and err.mean_px > 10
+    pub.put(_geometric_matches(2, np.array([0.0, -0.1, 0.0])))  # 10 cm too far back
+    cmd, err = _get(commands), _get(errors)
+    assert cmd.values[1] > 0 and err.seq == 2, "must move forward"
+    pub.put(_geometric_matches(3, np.array([0.05, 0.0, 0.0]), n_inliers=3))
+    cmd, err = _get(commands), _get(errors)
+    assert err.status == "lost" and not cmd.values.any()
+    # A NaN payload never reaches the law.
+    bad = msgpack.unpackb(_geometric_matches(4, np.zeros(3)).encode())
+    bad["current_xy"]["data"] = np.full((len(GRID), 2), np.nan, np.float32).tobytes()
+    pub.put_bytes(msgpack.packb(bad))
+    st = _status_of(hub, "controller", lambda s: s.rejected.get(hub.keys.matches, 0) >= 1)
+    assert st.counters["published"] == 3
+    assert commands.get(timeout=0.5) is None
+    assert ctl.stop() == 0
+
+
+def test_simulator_lockstep(hub: Bus, start_service) -> None:  # type: ignore[no-untyped-def]
+    sc = load_scenario("paper-exp1")
+    states = hub.subscribe({hub.keys.state: State}, depth=32)
+    sim = start_service("simulator", "--set", "run.resend_s=0.3")
+    s0 = _get(states)
+    start = np.array([sc.start.x_m, sc.start.z_m, sc.start.theta_rad])
+    assert s0.seq == 0 and s0.mode == "lockstep"
+    np.testing.assert_array_equal(s0.pose, start)
+    pub = hub.publisher(hub.keys.command)
+    assert pub.wait_for_subscribers(10.0)
+    pub.put(Command(seq=7, stamp=0.0, model="planar3", values=np.array([0.1, 0.0, 0.0])))
+    again = _get(states)  # a command for another tick is ignored; the state is re-sent
+    assert again.seq == 0
+    np.testing.assert_array_equal(again.pose, start)
+    # Too fast: saturated to the limits with its direction kept.
+    pub.put(Command(seq=0, stamp=0.0, model="planar3", values=np.array([1.0, 0.0, 0.6])))
+    s1 = wait_for(lambda: next((s for s in states.drain() if s.seq == 1), None), 10.0)
+    assert s1 is not None
+    expected_twist = np.array([0.25, 0.0, 0.15])
+    np.testing.assert_allclose(s1.twist, expected_twist)
+    np.testing.assert_allclose(s1.pose, integrate_planar(start, expected_twist, sc.run.dt_s))
+    # A command for another robot model is refused; NaN never decodes.
+    pub.put(Command(seq=1, stamp=0.1, model="unicycle", values=np.array([0.1, 0.0])))
+    bad = msgpack.unpackb(Command(seq=1, stamp=0.1, model="planar3", values=np.zeros(3)).encode())
+    bad["values"]["data"] = np.array([np.nan, 0, 0]).tobytes()
+    pub.put_bytes(msgpack.packb(bad))
+    st = _status_of(
+        hub,
+        "simulator",
+        lambda s: s.counters.get("refused", 0) >= 1 and s.rejected.get(hub.keys.command, 0) >= 1,
+    )
+    assert st.seq == 1, "the robot must not have moved on"
+    sim.proc.send_signal(signal.SIGINT)
+    assert sim.proc.wait(timeout=10) == 0
+
+
+def test_simulator_realtime_holds_still_without_commands(hub: Bus, start_service) -> None:  # type: ignore[no-untyped-def]
+    states = hub.subscribe({hub.keys.state: State}, depth=64)
+    start_service("simulator", "--set", 'run.mode="realtime"', "--set", "run.rate_hz=50.0")
+    first = _get(states)
+    seen = wait_for(lambda: [s for s in states.drain() if s.seq >= first.seq + 10], 10.0)
+    assert seen and all(s.mode == "realtime" for s in seen)
+    np.testing.assert_array_equal(seen[-1].pose, first.pose)
+    pub = hub.publisher(hub.keys.command)
+    assert pub.wait_for_subscribers(10.0)
+    pub.put(Command(seq=0, stamp=0.0, model="planar3", values=np.array([0.0, 0.1, 0.0])))
+    moved = wait_for(lambda: [s for s in states.drain() if s.twist[1] > 0], 5.0)
+    assert moved, "a fresh command is applied"
+    # …and once it is older than stale_command_s (0.5 s) the robot stops.
+    time.sleep(0.8)  # let the command go stale: this is the behaviour under test
+    states.drain()
+    later = _get(states)
+    assert not later.twist.any()
+
+
+def test_recorder_writes_a_readable_recording(hub: Bus, start_service, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    from rerun.chunk import RrdReader
+
+    out = tmp_path / "run.rrd"
+    rec = start_service("recorder", "--output", str(out))
+    pubs = {
+        k: hub.publisher(getattr(hub.keys, k)) for k in ("state", "image", "servo_error", "command")
+    }
+    for p in pubs.values():
+        assert p.wait_for_subscribers(10.0)
+    rng = np.random.default_rng(0)
+    for k in range(5):
+        pubs["state"].put(
+            State(
+                seq=k,
+                stamp=k * 0.1,
+                pose=np.array([0.1 / (k + 1), 0, 0]),
+                twist=np.zeros(3),
+                mode="lockstep",
+            )
+        )
+        pubs["image"].put(
+            Image(
+                seq=k,
+                stamp=k * 0.1,
+                pose=np.zeros(3),
+                pixels=rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
+            )
+        )
+        pubs["servo_error"].put(
+            ServoError(
+                seq=k, stamp=k * 0.1, error=np.ones(4), error_norm=2.0, mean_px=1.0, n_features=2
+            )
+        )
+        pubs["command"].put(
+            Command(seq=k, stamp=k * 0.1, model="planar3", values=np.array([0.1, 0.0, 0.0]))
+        )
+    _status_of(hub, "recorder", lambda s: s.counters.get("recorded", 0) >= 20)
+    assert rec.stop() == 0
+    chunks = RrdReader(out).stream().to_chunks()
+    rows: dict[str, int] = {}
+    for c in chunks:
+        rows[str(c.entity_path)] = rows.get(str(c.entity_path), 0) + c.num_rows
+    for entity in ("/camera/image", "/servo/error_norm", "/command/vx_mps", "/pose_error/x_m"):
+        assert rows.get(entity) == 5, (entity, rows)
+
+
+def test_a_bad_scenario_fails_fast_with_the_field(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "bad"\n[control]\ngain = 0.0\n')
+    proc = subprocess.run(
+        [sys.executable, "-m", "services.controller", "--scenario", str(bad)],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 2
+    assert f"{bad}: control.gain: must be in (0, 20]" in proc.stderr
+
+
+@pytest.mark.parametrize(
+    ("name", "ready"),
+    [("simulator", True), ("camera", True), ("features", False), ("controller", True)],
+    ids=[
+        "simulator-waiting-for-subscribers",
+        "camera",
+        "features-waiting-for-reference",
+        "controller",
+    ],
+)
+def test_every_service_stops_on_sigterm(hub: Bus, start_service, name: str, ready: bool) -> None:  # type: ignore[no-untyped-def]
+    svc = start_service(name, wait_ready=ready)
+    if not ready:
+        assert wait_for(lambda: any("waiting for the reference" in x for x in svc.lines), 30.0)
+    started = time.monotonic()
+    assert svc.stop(timeout=10.0) == 0
+    assert time.monotonic() - started < 10.0
+    assert "stopped" in svc.output()

@@ -1,0 +1,242 @@
+"""The whole stack: ``vservo run`` end to end, determinism, the supervisor's status, restarts
+and bad input, each with real processes on a loopback Zenoh."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from deploy.supervisor import Supervisor
+from shared.bus import Bus, BusConfig
+from shared.keys import SERVICES, Keys
+from shared.messages import State
+from tests.conftest import REPO, free_port, wait_for
+
+SUMMARY_FIELDS = {
+    "scenario",
+    "converged",
+    "iterations",
+    "final_feature_error_px",
+    "final_pose_error",
+    "recording",
+    "detector",
+    "estimator",
+    "restarts",
+    "stage_ms",
+    "wall_s",
+}
+VSERVO = [sys.executable, "-m", "deploy.cli"]
+
+
+def _vservo(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [*VSERVO, *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        stdin=subprocess.DEVNULL,
+    )
+
+
+def _run(tmp_path: Path, tag: str) -> dict:
+    out = tmp_path / f"{tag}.json"
+    proc = _vservo(
+        "run",
+        "--scenario",
+        "paper-exp1",
+        "--json",
+        str(out),
+        "--record",
+        str(tmp_path / f"{tag}.rrd"),
+        "--endpoint",
+        f"tcp/127.0.0.1:{free_port()}",
+        "--robot",
+        f"e2e{tag}",
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "converged     yes" in proc.stdout and "rerun " in proc.stdout
+    return json.loads(out.read_text())
+
+
+@pytest.mark.slow
+def test_run_converges_and_lockstep_runs_repeat_exactly(tmp_path: Path) -> None:
+    a, b = _run(tmp_path, "a"), _run(tmp_path, "b")
+    assert set(a) == SUMMARY_FIELDS
+    assert a["converged"] is True and a["scenario"] == "paper-exp1"
+    assert 10 < a["iterations"] <= 300
+    assert a["final_feature_error_px"] < 0.5
+    pe = a["final_pose_error"]
+    assert abs(pe["x_m"]) < 0.005 and abs(pe["z_m"]) < 0.005 and abs(pe["theta_rad"]) < 0.005
+    assert a["restarts"] == dict.fromkeys(SERVICES, 0)
+    assert {"render", "detect", "match", "estimate", "control"} <= set(a["stage_ms"])
+    assert (a["detector"], a["estimator"]) == ("sift", "opencv-prosac")
+    # Determinism: everything but the recording path and the timings is identical.
+    for key in SUMMARY_FIELDS - {"recording", "wall_s", "stage_ms"}:
+        assert a[key] == b[key], key
+    # The recording holds every frame of the run.
+    from rerun.chunk import RrdReader
+
+    rows = sum(
+        c.num_rows
+        for c in RrdReader(a["recording"]).stream().to_chunks()
+        if str(c.entity_path) == "/servo/mean_px"
+    )
+    assert rows >= a["iterations"]
+
+
+def test_run_with_a_bad_scenario_names_the_field(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text('name = "bad"\n[robot]\nmodel = "tank"\n')
+    proc = _vservo("run", "--scenario", str(bad))
+    assert proc.returncode == 2
+    assert f"{bad}: robot.model: 'tank' is not one of planar3, unicycle" in proc.stderr
+    proc = _vservo("run", "--set", "control.gain=-1")
+    assert proc.returncode == 2 and "control.gain: must be in (0, 20]" in proc.stderr
+
+
+def _status(endpoint: str, robot: str) -> dict | None:
+    proc = _vservo("status", "--json", "--robot", robot, "--endpoint", endpoint, timeout=60)
+    return json.loads(proc.stdout) if proc.returncode == 0 else None
+
+
+def _rows(status: dict | None) -> dict:
+    return {row["name"]: row for row in (status or {}).get("services", [])}
+
+
+@pytest.mark.slow
+def test_up_status_bad_input_restart_and_clean_stop(tmp_path: Path) -> None:
+    endpoint, robot = f"tcp/127.0.0.1:{free_port()}", "uptest"
+    up = subprocess.Popen(
+        [
+            *VSERVO,
+            "up",
+            "--endpoint",
+            endpoint,
+            "--robot",
+            robot,
+            "--record",
+            str(tmp_path / "up.rrd"),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        stdin=subprocess.DEVNULL,
+    )
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(up.stdout or []), daemon=True).start()
+    try:
+        ready = wait_for(
+            lambda: (
+                (s := _status(endpoint, robot))
+                and all(r["state"] == "ready" for r in s["services"])
+                and s
+            ),
+            90.0,
+            interval=0.5,
+        )
+        assert ready, "".join(lines)
+        rows = _rows(ready)
+        assert set(rows) == set(SERVICES)
+        assert all(r["pid"] and r["restarts"] == 0 for r in rows.values())
+        # Malformed messages on every key a service subscribes to: dropped and counted.
+        keys = Keys(robot)
+        with Bus(BusConfig(robot=robot, connect=(endpoint,))) as bus:
+            pubs = {
+                key: bus.publisher(key) for name in SERVICES for key in keys.subscribed_by(name)
+            }
+            for pub in pubs.values():
+                assert pub.wait_for_subscribers(10.0)
+            garbage = [
+                b"",
+                b"\xc1\xc1",
+                msgpack.packb({"schema": "vservo.state", "v": 99}),
+                msgpack.packb([1, 2, 3]),
+            ]
+            for pub in pubs.values():
+                for payload in garbage:
+                    pub.put_bytes(payload)
+
+            def counted() -> dict | None:
+                s = _rows(_status(endpoint, robot))
+                ok = all(
+                    s.get(name, {}).get("rejected", {}).get(key, 0) >= len(garbage)
+                    for name in SERVICES
+                    for key in keys.subscribed_by(name)
+                )
+                return s if ok else None
+
+            rows = wait_for(counted, 30.0, interval=0.5)
+            assert rows, _rows(_status(endpoint, robot))
+        human = _vservo("status", "--robot", robot, "--endpoint", endpoint)
+        assert human.returncode == 0 and "controller" in human.stdout
+        # A crashed service is restarted.
+        os.kill(rows["controller"]["pid"], signal.SIGKILL)
+        restarted = wait_for(
+            lambda: (
+                (r := _rows(_status(endpoint, robot)).get("controller"))
+                and r["restarts"] == 1
+                and r["state"] == "ready"
+                and r
+            ),
+            60.0,
+            interval=0.5,
+        )
+        assert restarted and restarted["pid"] != rows["controller"]["pid"], "".join(lines)
+        pids = [r["pid"] for r in _rows(_status(endpoint, robot)).values()]
+    finally:
+        up.send_signal(signal.SIGINT)
+        code = up.wait(timeout=60)
+    assert code == 0, "".join(lines)
+    for pid in pids:  # every child is gone
+        assert wait_for(lambda pid=pid: not Path(f"/proc/{pid}").exists(), 10.0)
+    assert any("restarting controller" in line for line in lines)
+
+
+@pytest.mark.slow
+def test_lockstep_robot_holds_still_while_the_controller_is_down(tmp_path: Path) -> None:
+    endpoint, robot = f"tcp/127.0.0.1:{free_port()}", "hold"
+    sup = Supervisor(
+        "paper-exp1",
+        robot=robot,
+        endpoint=endpoint,
+        overrides=["run.resend_s=0.5"],
+        service_args={
+            "recorder": ["--output", str(tmp_path / "hold.rrd")],
+            "simulator": ["--state-file", str(tmp_path / "hold.sim-state")],
+        },
+        log=lambda line: None,
+    )
+    sup.start()
+    try:
+        states = sup.bus.subscribe({sup.bus.keys.state: State}, depth=4096)
+        seen: list[State] = []
+        assert wait_for(lambda: seen.extend(states.drain()) or (seen and seen[-1].seq >= 10), 60.0)
+        pid = _rows({"services": sup.table()})["controller"]["pid"]
+        os.kill(pid, signal.SIGKILL)
+        killed_at = time.monotonic()
+        assert wait_for(lambda: sup.restarts()["controller"] == 1, 30.0)
+        frozen_seq = max(s.seq for s in seen + states.drain())
+        # While it was down the simulator only re-sent its state; now the run goes on.
+        assert wait_for(lambda: seen.extend(states.drain()) or seen[-1].seq >= frozen_seq + 5, 60.0)
+        by_seq: dict[int, list[np.ndarray]] = {}
+        for s in seen:
+            by_seq.setdefault(s.seq, []).append(s.pose)
+        for poses in by_seq.values():  # a re-sent state is the same state
+            for p in poses:
+                np.testing.assert_array_equal(p, poses[0])
+        assert len(by_seq[frozen_seq]) >= 2 or time.monotonic() - killed_at < 1.0
+        assert sup.failure is None
+    finally:
+        sup.stop()

@@ -1,0 +1,137 @@
+"""Detectors, matching and robust homographies on real photographs under known homographies."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from shared.config import FeaturesConfig
+from shared.vision.features import Detector, to_gray
+from shared.vision.matching import match
+from shared.vision.pipeline import FeaturePipeline
+from shared.vision.robust import METHODS, estimate_homography
+
+
+def _known_homography(shape: tuple[int, int], angle_deg: float, scale: float) -> np.ndarray:
+    h, w = shape
+    A = cv2.getRotationMatrix2D((w / 2, h / 2), angle_deg, scale)
+    H = np.vstack([A, [0, 0, 1]])
+    H[2, :2] = [2e-5, -1e-5]  # a little perspective
+    return H
+
+
+def _corner_error(H_est: np.ndarray, H_true: np.ndarray, shape: tuple[int, int]) -> float:
+    h, w = shape
+    corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
+    a = cv2.perspectiveTransform(corners[None], H_est)[0]
+    b = cv2.perspectiveTransform(corners[None], H_true)[0]
+    return float(np.linalg.norm(a - b, axis=1).max())
+
+
+@pytest.mark.parametrize("name", ["sift", "orb"])
+def test_detector_is_deterministic_and_sorted(photos: dict, name: str) -> None:
+    det = Detector(name, 800)
+    a = det.detect_and_describe(photos["astronaut"])
+    b = det.detect_and_describe(photos["astronaut"])
+    assert 300 < len(a) <= 800
+    assert np.array_equal(a.xy, b.xy) and np.array_equal(a.descriptors, b.descriptors)
+    assert np.all(np.diff(a.response) <= 0)
+    assert a.binary == (name == "orb")
+
+
+def test_bad_images_raise_clear_errors() -> None:
+    with pytest.raises(ValueError, match="uint8"):
+        to_gray(np.zeros((64, 64), np.float64))
+    with pytest.raises(ValueError, match=r"\(H, W\) or \(H, W, 3\)"):
+        to_gray(np.zeros((64, 64, 4), np.uint8))
+    with pytest.raises(ValueError, match="too small"):
+        to_gray(np.zeros((8, 64), np.uint8))
+    with pytest.raises(ValueError, match="unknown detector"):
+        Detector("surf-ish")
+
+
+@pytest.mark.parametrize("photo", ["astronaut", "coffee", "camera"])
+@pytest.mark.parametrize("method", METHODS)
+def test_homography_recovered_on_real_photos(photos: dict, photo: str, method: str) -> None:
+    img = photos[photo]
+    H_true = _known_homography(img.shape, angle_deg=12.0, scale=0.85)
+    warped = cv2.warpPerspective(img, H_true, (img.shape[1], img.shape[0]))
+    warped = np.clip(warped.astype(np.float32) * 0.6, 0, 255).astype(np.uint8)  # 40 % darker
+    det = Detector("sift", 1500)
+    fa, fb = det.detect_and_describe(img), det.detect_and_describe(warped)
+    m = match(fa.descriptors, fb.descriptors, ratio=0.8)
+    assert len(m) > 100
+    assert np.all(np.diff(m.ratio) >= 0), "matches must be sorted best-first"
+    result = estimate_homography(fa.xy[m.idx_a], fb.xy[m.idx_b], method=method)
+    assert result.H is not None, result.stop_reason
+    assert _corner_error(result.H, H_true, img.shape) < 2.0
+    # Inliers really are consistent with the true homography.
+    src = fa.xy[m.idx_a][result.inliers].astype(np.float64)
+    dst = fb.xy[m.idx_b][result.inliers].astype(np.float64)
+    err = np.linalg.norm(cv2.perspectiveTransform(src[None], H_true)[0] - dst, axis=1)
+    assert np.mean(err < 3.0) > 0.97
+
+
+def test_injected_outliers_are_rejected() -> None:
+    rng = np.random.default_rng(11)
+    H = np.array([[0.9, 0.1, 20.0], [-0.05, 1.1, -10.0], [1e-4, 2e-5, 1.0]])
+    src = rng.uniform(0, 640, (400, 2))
+    dst = cv2.perspectiveTransform(src[None], H)[0] + rng.normal(0, 0.5, (400, 2))
+    outlier = rng.random(400) < 0.5
+    dst[outlier] = rng.uniform(0, 640, (int(outlier.sum()), 2))
+    result = estimate_homography(src, dst, method="opencv-prosac", threshold_px=3.0)
+    assert result.H is not None
+    precision = np.mean(~outlier[result.inliers])
+    recall = np.mean(result.inliers[~outlier])
+    assert precision > 0.98 and recall > 0.9
+
+
+@pytest.mark.parametrize(
+    ("src", "reason"),
+    [
+        (np.zeros((3, 2)), "3 correspondences"),
+        (np.array([[0, 0], [1, 1], [2, 2], [3, 3], [4, 4.0]]), "collinear"),
+        (np.array([[0, 0], [0, 0], [1, 0], [1, 0], [0, 1.0]]), "fewer than 4 distinct"),
+        (np.array([[0, 0], [np.nan, 0], [1, 0], [1, 1], [0, 1.0]]), "non-finite"),
+    ],
+)
+def test_degenerate_input_gives_no_model(src: np.ndarray, reason: str) -> None:
+    result = estimate_homography(src, src + 1.0)
+    assert result.H is None and reason in result.stop_reason
+    assert result.inliers.shape == (len(src),) and not result.inliers.any()
+
+
+def test_unknown_method_raises() -> None:
+    with pytest.raises(ValueError, match="unknown estimator"):
+        estimate_homography(np.zeros((4, 2)), np.zeros((4, 2)), method="prosac-9000")
+
+
+def test_matching_rejects_mismatched_descriptors() -> None:
+    with pytest.raises(ValueError, match="alike"):
+        match(np.zeros((3, 128), np.float32), np.zeros((3, 64), np.float32))
+    assert len(match(np.zeros((0, 128), np.float32), np.zeros((5, 128), np.float32))) == 0
+
+
+def test_mutual_matching_is_a_subset(photos: dict) -> None:
+    det = Detector("sift", 1000)
+    img = photos["coffee"]
+    warped = cv2.warpPerspective(img, _known_homography(img.shape, 5, 1.0), img.shape[::-1])
+    a, b = det.detect_and_describe(img), det.detect_and_describe(warped)
+    plain = match(a.descriptors, b.descriptors)
+    mutual = match(a.descriptors, b.descriptors, mutual=True)
+    pairs = set(zip(plain.idx_a.tolist(), plain.idx_b.tolist(), strict=True))
+    assert 0 < len(mutual) <= len(plain)
+    assert set(zip(mutual.idx_a.tolist(), mutual.idx_b.tolist(), strict=True)) <= pairs
+
+
+def test_pipeline_on_a_real_photo(photos: dict) -> None:
+    img = photos["astronaut"]
+    rgb = np.dstack([img] * 3)
+    H_true = _known_homography(img.shape, -8.0, 1.1)
+    current = cv2.warpPerspective(rgb, H_true, img.shape[::-1])
+    pipe = FeaturePipeline(FeaturesConfig(), rgb)
+    fm = pipe.process(current)
+    assert fm.H is not None and int(fm.inlier.sum()) > 100
+    assert _corner_error(fm.H, H_true, img.shape) < 2.0
+    assert set(fm.timings_ms) == {"detect", "match", "estimate"}
