@@ -70,7 +70,16 @@ def bench_realtime(scenario: str, seconds: float, robot: str, endpoint: str) -> 
     image_at: dict[int, float] = {}
     command_at: dict[int, float] = {}
     stages: dict[str, list[float]] = {}
-    lock = threading.Lock()
+    done = threading.Event()
+
+    def stamp(inbox: Any, arrivals: dict[int, float]) -> None:
+        # One thread per stream, stamping each message as it is handed over: a shared
+        # polling loop would add its own period to the measured latency.
+        while not done.is_set():
+            msg = inbox.get(timeout=0.1)
+            if msg is not None:
+                arrivals.setdefault(msg.seq, time.perf_counter())
+
     sup.start()
     try:
         keys = sup.bus.keys
@@ -78,22 +87,26 @@ def bench_realtime(scenario: str, seconds: float, robot: str, endpoint: str) -> 
         commands = sup.bus.subscribe({keys.command: Command}, depth=4096)
         matches = sup.bus.subscribe({keys.matches: Matches}, depth=4096)
         errors = sup.bus.subscribe({keys.servo_error: ServoError}, depth=4096)
+        threads = [
+            threading.Thread(target=stamp, args=(images, image_at), daemon=True),
+            threading.Thread(target=stamp, args=(commands, command_at), daemon=True),
+        ]
+        for t in threads:
+            t.start()
         end = time.monotonic() + seconds
         while time.monotonic() < end:
-            img = images.get(timeout=0.05)
-            now = time.perf_counter()
-            with lock:
-                if img is not None:
-                    image_at.setdefault(img.seq, now)
-                for c in commands.drain():
-                    command_at.setdefault(c.seq, time.perf_counter())
+            time.sleep(0.2)
             for m in matches.drain():
                 for k, v in m.timings_ms.items():
                     stages.setdefault(k, []).append(v)
             for e in errors.drain():
                 stages.setdefault("control", []).append(e.control_ms)
+        done.set()
+        for t in threads:
+            t.join(timeout=1.0)
         restarts = sup.restarts()
     finally:
+        done.set()
         sup.stop()
     latency = [(command_at[s] - image_at[s]) * 1e3 for s in command_at if s in image_at]
     stage = {k: _percentiles(v) for k, v in stages.items()}

@@ -62,8 +62,11 @@ class RobotConfig:
 @dataclass(frozen=True)
 class CameraConfig:
     """Pinhole intrinsics in pixels (principal point in the pixel-centre convention: the
-    image centre of a 640×480 camera is (319.5, 239.5)); ``height_m`` above the floor."""
+    image centre of a 640×480 camera is (319.5, 239.5)); ``height_m`` above the floor;
+    ``renderer``: ``auto`` (EGL when available, else the TinyRenderer), ``egl`` or ``tiny``
+    (see ``shared.sim.scene``)."""
 
+    renderer: Literal["auto", "egl", "tiny"] = "auto"
     width: int = 640
     height: int = 480
     fx: float = 600.0
@@ -88,8 +91,8 @@ class TargetConfig:
     assets, or a path relative to the scenario file."""
 
     texture: str = "astronaut.png"
-    width_m: float = 1.0
-    height_m: float = 1.0
+    width_m: float = 0.8
+    height_m: float = 0.8
     distance_m: float = 1.0
 
     def __post_init__(self) -> None:
@@ -113,10 +116,10 @@ class PoseConfig:
 
 @dataclass(frozen=True)
 class PerturbationConfig:
-    """Applied to every current image (never to the reference): ``illumination`` scales the
-    light (0.6 = the paper's 40 % drop), ``noise_sigma`` Gaussian noise in grey levels,
-    ``blur_sigma_px`` Gaussian blur, ``occlusions`` rectangles [u0, v0, u1, v1] as fractions of
-    the image width and height, filled with grey."""
+    """Applied to every current image (never to the reference): ``illumination`` scales every
+    pixel (0.6 = the paper's 40 % drop; above 1 saturates), ``noise_sigma`` Gaussian noise in
+    grey levels, ``blur_sigma_px`` Gaussian blur, ``occlusions`` rectangles [u0, v0, u1, v1] as
+    fractions of the image width and height, filled with grey."""
 
     illumination: float = 1.0
     noise_sigma: float = 0.0
@@ -148,7 +151,7 @@ class FeaturesConfig:
     threshold_px: float = 3.0
     confidence: float = 0.999
     max_iterations: int = 10000
-    max_features: int = 1500
+    max_features: int = 1000
     reference_image: str = ""
 
     def __post_init__(self) -> None:

@@ -9,18 +9,44 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.config import PerturbationConfig, load_scenario
+from shared.config import PerturbationConfig, Scenario, load_scenario
 from shared.sim.camera import intrinsic_matrix, perturb, project
 from shared.sim.kinematics import ground_to_camera
-from shared.sim.scene import Scene
+from shared.sim.scene import Scene, _load_egl
+
+
+def _egl_missing() -> str | None:
+    import pybullet
+
+    client = pybullet.connect(pybullet.DIRECT)
+    try:
+        return _load_egl(client)
+    finally:
+        pybullet.disconnect(client)
+
+
+EGL_MISSING = _egl_missing()
+RENDERERS = [
+    "tiny",
+    pytest.param("egl", marks=pytest.mark.skipif(bool(EGL_MISSING), reason=str(EGL_MISSING))),
+]
+
+
+def _with_renderer(sc: Scenario, renderer: str) -> Scenario:
+    return dataclasses.replace(sc, camera=dataclasses.replace(sc.camera, renderer=renderer))
+
+
+@pytest.fixture(params=RENDERERS)
+def renderer(request: pytest.FixtureRequest) -> str:
+    return str(request.param)
 
 
 @pytest.fixture
-def dark_target(tmp_path: Path):  # type: ignore[no-untyped-def]
-    """A small, uniformly dark target on the white background: easy to segment."""
+def dark_target(tmp_path: Path, renderer: str) -> Scenario:
+    """A small, uniformly dark target on a light background: easy to segment."""
     texture = tmp_path / "dark.png"
     cv2.imwrite(str(texture), np.full((64, 64, 3), 30, np.uint8))
-    sc = load_scenario("paper-exp1")
+    sc = _with_renderer(load_scenario("paper-exp1"), renderer)
     return dataclasses.replace(
         sc, target=dataclasses.replace(sc.target, texture=str(texture), width_m=0.6, height_m=0.45)
     )
@@ -42,6 +68,7 @@ def _polygon_centroid_area(p: np.ndarray) -> tuple[np.ndarray, float]:
 def test_render_matches_the_pinhole_projection(dark_target, pose: list[float]) -> None:  # type: ignore[no-untyped-def]
     pose_a = np.array(pose)
     with Scene(dark_target) as scene:
+        assert scene.renderer == dark_target.camera.renderer
         rgb, _ = scene.render(pose_a)
         corners = project(
             ground_to_camera(scene.target_corners_ground(), pose_a),
@@ -56,16 +83,24 @@ def test_render_matches_the_pinhole_projection(dark_target, pose: list[float]) -
     assert mask.sum() == pytest.approx(area, rel=0.01)
 
 
-def test_same_pose_same_bytes_and_illumination_scales(dark_target) -> None:  # type: ignore[no-untyped-def]
-    sc = load_scenario("paper-exp1")
+def test_same_pose_renders_the_same_bytes(renderer: str) -> None:
+    sc = _with_renderer(load_scenario("paper-exp1"), renderer)
     with Scene(sc) as scene:
         a, _ = scene.render(np.array([0.1, 0.1, 0.1]))
-        dim, _ = scene.render(np.array([0.1, 0.1, 0.1]), illumination=0.6)
-        b, _ = scene.render(np.array([0.1, 0.1, 0.1]))
-    assert np.array_equal(a, b)
-    target = np.any(a < 250, axis=2)  # the photo, not the white background
-    ratio = dim[target].astype(float).mean() / a[target].astype(float).mean()
-    assert ratio == pytest.approx(0.6, abs=0.03)
+        b, _ = scene.render(np.array([0.05, 0.0, 0.0]))
+        c, _ = scene.render(np.array([0.1, 0.1, 0.1]))
+    assert np.array_equal(a, c) and not np.array_equal(a, b)
+    assert a.shape == (480, 640, 3) and a.dtype == np.uint8
+
+
+def test_illumination_scales_and_saturates() -> None:
+    img = np.array([[[10, 100, 200]]], np.uint8).repeat(16, 0).repeat(16, 1)
+    rng = np.random.default_rng(0)
+    dim = perturb(img, PerturbationConfig(illumination=0.6), rng)
+    bright = perturb(img, PerturbationConfig(illumination=1.5), rng)
+    assert dim[0, 0].tolist() == [6, 60, 120]
+    assert bright[0, 0].tolist() == [15, 150, 255]
+    assert np.array_equal(perturb(img, PerturbationConfig(), rng), img)
 
 
 def test_perturbations_are_seeded() -> None:
@@ -79,3 +114,10 @@ def test_perturbations_are_seeded() -> None:
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     assert abs(a[:24, :32].mean() - 128) < 3  # the occluded quarter is grey
     assert 4.0 < a[30:, 40:].astype(float).std() < 6.0
+
+
+def test_auto_takes_egl_where_it_loads() -> None:
+    sc = load_scenario("paper-exp1")
+    assert sc.camera.renderer == "auto"
+    with Scene(sc) as scene:
+        assert scene.renderer == ("tiny" if EGL_MISSING else "egl")

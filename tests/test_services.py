@@ -14,7 +14,7 @@ import pytest
 from shared.bus import Bus
 from shared.config import load_scenario
 from shared.messages import Command, Image, Matches, ServoError, State, Status
-from shared.sim.camera import intrinsic_matrix, project
+from shared.sim.camera import intrinsic_matrix, perturb, project
 from shared.sim.kinematics import ground_to_camera, integrate_planar
 from shared.sim.scene import Scene
 from tests.conftest import wait_for
@@ -51,9 +51,11 @@ def test_camera_renders_each_state_and_serves_the_reference(hub: Bus, start_serv
     img = _get(images)
     assert img.seq == 5 and img.stamp == 0.5 and img.pixels.shape == (480, 640, 3)
     np.testing.assert_array_equal(img.pose, pose)
-    with Scene(load_scenario("paper-exp1")) as scene:
-        expected, _ = scene.render(pose, illumination=0.6)
-    np.testing.assert_array_equal(img.pixels, expected)  # no noise in paper-exp1
+    sc = load_scenario("paper-exp1")
+    with Scene(sc) as scene:
+        rendered, _ = scene.render(pose)
+    expected = perturb(rendered, sc.perturbations, np.random.default_rng([sc.seed, 5]))
+    np.testing.assert_array_equal(img.pixels, expected)
     ref = Image.decode(hub.query(hub.keys.reference, timeout=10.0))
     assert ref.seq == 0 and ref.pixels.mean() > img.pixels.mean()  # not darkened
     pub.put_bytes(b"\x93garbage")
@@ -67,7 +69,8 @@ def test_features_matches_a_rendered_view(hub: Bus, start_service, tmp_path: Pat
     sc = load_scenario("paper-exp1")
     with Scene(sc) as scene:
         ref, _ = scene.render(np.zeros(3))
-        cur, _ = scene.render(np.array([0.05, 0.05, 0.05]), illumination=0.6)
+        cur, _ = scene.render(np.array([0.05, 0.05, 0.05]))
+    cur = perturb(cur, sc.perturbations, np.random.default_rng(0))
     ref_file = tmp_path / "ref.png"
     cv2.imwrite(str(ref_file), cv2.cvtColor(ref, cv2.COLOR_RGB2BGR))
     out = hub.subscribe({hub.keys.matches: Matches}, depth=8)

@@ -24,6 +24,7 @@ def loop(svc: Service) -> None:
         pixels, ms = scene.render(desired)
         reference = Image(seq=0, stamp=0.0, pose=desired, pixels=pixels, render_ms=ms).encode()
         svc.bus.queryable(keys.reference, lambda: reference)
+        svc.log.info("rendering with the %s renderer", scene.renderer)
         states = svc.bus.subscribe({keys.state: State}, depth=1)
         image_pub = svc.bus.publisher(keys.image, latest=True)
         svc.ready()
@@ -31,7 +32,7 @@ def loop(svc: Service) -> None:
             state = states.get(timeout=POLL_S)
             if state is None:
                 continue
-            rgb, render_ms = scene.render(state.pose, sc.perturbations.illumination)
+            rgb, render_ms = scene.render(state.pose)
             rng = np.random.default_rng([sc.seed, state.seq])
             rgb = perturb(rgb, sc.perturbations, rng)
             image_pub.put(

@@ -30,21 +30,22 @@ def project(points_c: np.ndarray, K: np.ndarray) -> np.ndarray:
     )
 
 
-def gl_projection(cam: CameraConfig, near: float, far: float) -> np.ndarray:
-    """OpenGL projection matrix (4, 4, row-major) for pybullet's TinyRenderer, equivalent to K
-    for a width×height image.
+def gl_projection(
+    cam: CameraConfig, near: float, far: float, pixel_offset: tuple[float, float] = (0.0, 0.0)
+) -> np.ndarray:
+    """OpenGL projection matrix (4, 4, row-major) equivalent to K for a width×height image.
 
-    The GL camera looks down −z with y up. In exact GL conventions pixel u's centre is at NDC
-    2(u + 0.5)/W − 1 and row v's at 1 − 2(v + 0.5)/H. The TinyRenderer rasterises half a pixel
-    right and half a pixel up of that (measured: the centroid of a rendered quad sat at
-    (+0.5, −0.5) px from its pinhole projection), so the principal-point terms below absorb
-    that offset; ``tests/test_scene.py`` checks the result to a quarter of a pixel.
+    The GL camera looks down −z with y up; pixel u's centre is at NDC 2(u + 0.5)/W − 1 and row
+    v's at 1 − 2(v + 0.5)/H. ``pixel_offset`` (du, dv) is where a renderer draws a point
+    relative to that convention, in pixels; the matrix shifts the principal point to cancel it
+    (see ``shared.sim.scene.PIXEL_OFFSET``).
     """
     w, h = cam.width, cam.height
+    cx, cy = cam.cx - pixel_offset[0], cam.cy - pixel_offset[1]
     return np.array(
         [
-            [2 * cam.fx / w, 0.0, 1 - 2 * cam.cx / w, 0.0],
-            [0.0, 2 * cam.fy / h, (2 * cam.cy + 2) / h - 1, 0.0],
+            [2 * cam.fx / w, 0.0, 1 - (2 * cx + 1) / w, 0.0],
+            [0.0, 2 * cam.fy / h, (2 * cy + 1) / h - 1, 0.0],
             [0.0, 0.0, -(far + near) / (far - near), -2 * far * near / (far - near)],
             [0.0, 0.0, -1.0, 0.0],
         ]
@@ -52,9 +53,13 @@ def gl_projection(cam: CameraConfig, near: float, far: float) -> np.ndarray:
 
 
 def perturb(rgb: np.ndarray, pert: PerturbationConfig, rng: np.random.Generator) -> np.ndarray:
-    """Blur, occlusions and noise applied to a rendered (H, W, 3) uint8 image (illumination is
-    applied by the renderer's light). ``rng`` makes the noise; seed it per frame."""
+    """The scenario's perturbations applied to a rendered (H, W, 3) uint8 image, in the order a
+    camera would see them: illumination (every pixel scaled, saturating at 255, like a change of
+    light or exposure), blur, occluding patches, then sensor noise drawn from ``rng`` (seed it
+    per frame)."""
     img = rgb
+    if pert.illumination != 1.0:
+        img = np.clip(np.rint(img.astype(np.float32) * pert.illumination), 0, 255).astype(np.uint8)
     if pert.blur_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), pert.blur_sigma_px)
     if pert.occlusions:

@@ -1,17 +1,31 @@
-"""The pybullet world: a textured planar target, a robot body, and the robot's
-eye-in-hand camera rendered with the TinyRenderer (DIRECT mode, no display, deterministic).
+"""The pybullet world: a textured planar target, a robot body, and the robot's eye-in-hand
+camera (DIRECT mode: no display; the same pose renders the same bytes).
 
 World frame W (pybullet, z up): X_w = x_g, Y_w = z_g, Z_w = camera height − y_g, where g is the
 ground frame of ``shared.sim.kinematics``. The target stands ``distance_m`` ahead of the
-desired camera, facing it, its centre on the desired optical axis. There is no floor: the
-TinyRenderer's cost grows with the pixels it shades, and a floor visible below the target
-added about 11 ms to each 640×480 frame for no visual feature the servo uses.
+desired camera, facing it, its centre on the desired optical axis.
+
+Renderers (``camera.renderer``): ``egl`` is pybullet's OpenGL renderer through its EGL plugin
+(Mesa's llvmpipe on a machine without a GPU), about 17 ms a 640×480 frame here; ``tiny`` is
+the TinyRenderer, about 48 ms, whose cost grows with every pixel it shades (hence no floor);
+``auto`` takes ``egl`` when the plugin loads and ``tiny`` otherwise. Each renderer puts pixel
+centres slightly differently; ``PIXEL_OFFSET`` holds what ``tests/test_scene.py`` measured.
 """
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
+import importlib.util
+import logging
 import math
+import os
+import shutil
+import sys
+import tempfile
 import time
+from collections.abc import Iterator
+from pathlib import Path
 
 import numpy as np
 import pybullet
@@ -20,22 +34,100 @@ from shared.config import Scenario
 from shared.sim.camera import gl_projection
 
 NEAR_M, FAR_M = 0.05, 30.0
-# Light: a fixed direction, mostly ambient so that the target is evenly lit; illumination
-# scales all three coefficients, which darkens or brightens the image uniformly.
+# Light (used by the TinyRenderer; the EGL renderer lights the scene its own way): a fixed
+# direction, mostly ambient so that the target is evenly lit. Illumination changes are applied
+# to the image (``shared.sim.camera.perturb``), the same way for both renderers.
 LIGHT_DIRECTION = (0.4, -1.0, 1.2)
 AMBIENT, DIFFUSE, SPECULAR = 0.7, 0.4, 0.0
+# Where each renderer draws a point relative to the exact OpenGL pixel-centre convention
+# (pixels, +u right, +v down): the projection matrix compensates for it.
+PIXEL_OFFSET = {"tiny": (0.5, -0.5), "egl": (0.0, 0.0)}
+_RENDERER_ID = {"tiny": pybullet.ER_TINY_RENDERER, "egl": pybullet.ER_BULLET_HARDWARE_OPENGL}
+
+log = logging.getLogger("vservo.scene")
+
+
+_LIBC = ctypes.CDLL(None)
+
+
+@contextlib.contextmanager
+def _quiet_stdout(*fds: int) -> Iterator[None]:
+    """pybullet and its EGL plugin print build and GL details on the C stdout (and the device
+    choice on stderr) when they start, first render and stop: keep them out of the logs.
+    C stdio is flushed before the descriptors come back."""
+    fds = fds or (1,)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved = [os.dup(fd) for fd in fds]
+    try:
+        with open(os.devnull, "wb") as devnull:
+            for fd in fds:
+                os.dup2(devnull.fileno(), fd)
+        yield
+    finally:
+        _LIBC.fflush(None)
+        for fd, copy in zip(fds, saved, strict=True):
+            os.dup2(copy, fd)
+            os.close(copy)
+
+
+def _load_egl(client: int) -> str | None:
+    """Load pybullet's EGL plugin into ``client``; None on success, else why not."""
+    spec = importlib.util.find_spec("eglRenderer")
+    if spec is None or spec.origin is None:
+        return "pybullet's eglRenderer plugin is not installed"
+    with _quiet_stdout(1, 2):
+        plugin = pybullet.loadPlugin(spec.origin, "_eglRendererPlugin", physicsClientId=client)
+    return None if plugin >= 0 else "the EGL plugin did not load (no libEGL or no Mesa driver?)"
+
+
+_QUAD_OBJ = """# the target: a unit quad in the x–z plane, normal −y, texture v = 0 at the bottom
+v -0.5 0 -0.5
+v 0.5 0 -0.5
+v 0.5 0 0.5
+v -0.5 0 0.5
+vt 0 0
+vt 1 0
+vt 1 1
+vt 0 1
+vn 0 -1 0
+f 1/1/1 2/2/1 3/3/1
+f 1/1/1 3/3/1 4/4/1
+"""
 
 
 class Scene:
-    """One pybullet DIRECT client holding the scenario's world. Use as a context manager."""
+    """One pybullet DIRECT client holding the scenario's world. Use as a context manager.
+    ``renderer`` is the renderer in use: ``egl`` or ``tiny``."""
 
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
-        self._client = pybullet.connect(pybullet.DIRECT)
+        with _quiet_stdout():
+            self._client = pybullet.connect(pybullet.DIRECT)
         if self._client < 0:
             raise RuntimeError("pybullet could not start a DIRECT client")
-        self._projection = gl_projection(scenario.camera, NEAR_M, FAR_M).T.reshape(-1).tolist()
-        self._build()
+        self._tmp = Path(tempfile.mkdtemp(prefix="vservo-scene-"))
+        try:
+            self.renderer = self._choose_renderer(scenario.camera.renderer)
+            offset = PIXEL_OFFSET[self.renderer]
+            P = gl_projection(scenario.camera, NEAR_M, FAR_M, pixel_offset=offset)
+            self._projection = P.T.reshape(-1).tolist()  # pybullet takes column-major
+            with _quiet_stdout():
+                self._build()
+        except BaseException:
+            self.close()
+            raise
+
+    def _choose_renderer(self, wanted: str) -> str:
+        if wanted == "tiny":
+            return "tiny"
+        why = _load_egl(self._client)
+        if why is None:
+            return "egl"
+        if wanted == "egl":
+            raise RuntimeError(f"camera.renderer = 'egl' is not available: {why}")
+        log.warning("%s; rendering with the TinyRenderer instead", why)
+        return "tiny"
 
     def __enter__(self) -> Scene:
         return self
@@ -45,37 +137,34 @@ class Scene:
 
     def close(self) -> None:
         if self._client >= 0:
-            pybullet.disconnect(self._client)
+            with _quiet_stdout():
+                pybullet.disconnect(self._client)
             self._client = -1
+        shutil.rmtree(self._tmp, ignore_errors=True)
 
     def _build(self) -> None:
         sc, c = self.scenario, self._client
-        h = sc.camera.height_m
         t = sc.target
-        # Target quad in W, wound counter-clockwise as the camera sees it (else it is culled);
-        # texture v = 0 is the image's bottom row.
-        hw, hh, d = t.width_m / 2, t.height_m / 2, t.distance_m
-        vertices = [[-hw, d, h - hh], [hw, d, h - hh], [hw, d, h + hh], [-hw, d, h + hh]]
-        uvs = [[0, 0], [1, 0], [1, 1], [0, 1]]
-        normals = [[0, -1, 0]] * 4
+        # Both renderers take the quad from a mesh file (the EGL one only from a file). It is
+        # wound counter-clockwise as the camera sees it, else it would be culled.
+        obj = self._tmp / "target.obj"
+        obj.write_text(_QUAD_OBJ)
         quad = pybullet.createVisualShape(
             pybullet.GEOM_MESH,
-            vertices=vertices,
-            indices=[0, 1, 2, 0, 2, 3],
-            uvs=uvs,
-            normals=normals,
+            fileName=str(obj),
+            meshScale=[t.width_m, 1.0, t.height_m],
             physicsClientId=c,
         )
-        self.target_id = pybullet.createMultiBody(baseVisualShapeIndex=quad, physicsClientId=c)
+        self.target_id = pybullet.createMultiBody(
+            baseVisualShapeIndex=quad,
+            basePosition=[0.0, t.distance_m, sc.camera.height_m],
+            physicsClientId=c,
+        )
         texture = pybullet.loadTexture(str(sc.texture_path()), physicsClientId=c)
         if texture < 0:
             raise RuntimeError(f"pybullet could not load the texture {sc.texture_path()}")
         pybullet.changeVisualShape(
-            self.target_id,
-            -1,
-            textureUniqueId=texture,
-            rgbaColor=[1, 1, 1, 1],
-            physicsClientId=c,
+            self.target_id, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1], physicsClientId=c
         )
         # The robot: a body behind the camera, placed kinematically (never simulated).
         body = pybullet.createVisualShape(
@@ -96,9 +185,9 @@ class Scene:
             self.robot_id, pos, orn, physicsClientId=self._client
         )
 
-    def render(self, pose: np.ndarray, illumination: float = 1.0) -> tuple[np.ndarray, float]:
+    def render(self, pose: np.ndarray) -> tuple[np.ndarray, float]:
         """The camera image at ``pose`` (x_m, z_m, theta_rad): (H, W, 3) uint8 RGB, rows top
-        to bottom, and the time it took in ms. The same pose renders the same bytes."""
+        to bottom, and the time it took in ms."""
         started = time.perf_counter()
         self.place_robot(pose)
         cam = self.scenario.camera
@@ -107,22 +196,23 @@ class Scene:
         ahead = [x + math.sin(th), z + math.cos(th), cam.height_m]
         view = pybullet.computeViewMatrix(eye, ahead, [0, 0, 1], physicsClientId=self._client)
         # Every light parameter is passed every time: pybullet keeps them between calls.
-        _, _, rgba, _, _ = pybullet.getCameraImage(
-            cam.width,
-            cam.height,
-            viewMatrix=view,
-            projectionMatrix=self._projection,
-            renderer=pybullet.ER_TINY_RENDERER,
-            lightDirection=LIGHT_DIRECTION,
-            lightColor=[1, 1, 1],
-            lightDistance=10.0,
-            shadow=0,
-            lightAmbientCoeff=AMBIENT * illumination,
-            lightDiffuseCoeff=DIFFUSE * illumination,
-            lightSpecularCoeff=SPECULAR * illumination,
-            flags=pybullet.ER_NO_SEGMENTATION_MASK,
-            physicsClientId=self._client,
-        )
+        with _quiet_stdout():
+            _, _, rgba, _, _ = pybullet.getCameraImage(
+                cam.width,
+                cam.height,
+                viewMatrix=view,
+                projectionMatrix=self._projection,
+                renderer=_RENDERER_ID[self.renderer],
+                lightDirection=LIGHT_DIRECTION,
+                lightColor=[1, 1, 1],
+                lightDistance=10.0,
+                shadow=0,
+                lightAmbientCoeff=AMBIENT,
+                lightDiffuseCoeff=DIFFUSE,
+                lightSpecularCoeff=SPECULAR,
+                flags=pybullet.ER_NO_SEGMENTATION_MASK,
+                physicsClientId=self._client,
+            )
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)[:, :, :3]
         return np.ascontiguousarray(rgb), (time.perf_counter() - started) * 1e3
 
