@@ -54,19 +54,22 @@ def _percentiles(values: list[float]) -> dict[str, float | None]:
     }
 
 
-def bench_realtime(scenario: str, seconds: float, robot: str, endpoint: str) -> dict[str, Any]:
+def bench_realtime(
+    scenario: str, seconds: float, robot: str, endpoint: str, overrides: list[str]
+) -> dict[str, Any]:
     """Run the stack in real time for ``seconds`` and measure, in this process, when each
     frame's image and command arrive (one clock)."""
     sup = Supervisor(
         scenario,
         robot=robot,
         endpoint=endpoint,
-        overrides=['run.mode="realtime"'],
+        overrides=[*overrides, 'run.mode="realtime"'],
         service_args={"recorder": ["--output", str(Path("runs") / "bench-loop.rrd")]},
         log=lambda line: None,
     )
     Path("runs").mkdir(exist_ok=True)
-    Path("runs/bench-loop.rrd").unlink(missing_ok=True)
+    for old in Path("runs").glob("bench-loop*.rrd"):  # throwaway recordings of this bench
+        old.unlink()
     image_at: dict[int, float] = {}
     command_at: dict[int, float] = {}
     stages: dict[str, list[float]] = {}
@@ -129,6 +132,9 @@ def bench_realtime(scenario: str, seconds: float, robot: str, endpoint: str) -> 
 
 def cmd_loop(args: argparse.Namespace) -> int:
     print(f"lockstep: {args.scenario}, {args.iterations} iterations at most …", flush=True)
+    Path("runs").mkdir(exist_ok=True)
+    for old in Path("runs").glob("bench-lockstep*.rrd"):  # throwaway recordings of this bench
+        old.unlink()
     lock = run(
         RunOptions(
             scenario=args.scenario,
@@ -137,16 +143,17 @@ def cmd_loop(args: argparse.Namespace) -> int:
             robot=args.robot,
             endpoint=args.endpoint,
             # keep going past convergence: the rate is what is measured
-            overrides=["control.convergence_frames=100000"],
+            overrides=[*args.set, "control.convergence_frames=100000"],
             quiet_services=True,
         ),
         out=io.StringIO(),
     )
     print(f"real time: {args.scenario}, {args.seconds:.0f} s …", flush=True)
-    rt = bench_realtime(args.scenario, args.seconds, args.robot, args.endpoint)
+    rt = bench_realtime(args.scenario, args.seconds, args.robot, args.endpoint, args.set)
     result = {
         "benchmark": "loop",
         "scenario": args.scenario,
+        "overrides": args.set,
         "machine": machine(),
         "lockstep": {
             "iterations": lock.summary["iterations"],
@@ -188,6 +195,13 @@ def add_parser(sub: Any) -> None:
     loop.add_argument("--iterations", type=int, default=80)
     loop.add_argument("--seconds", type=float, default=20.0)
     loop.add_argument("--json", default=None)
+    loop.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help='scenario overrides for both runs, e.g. camera.renderer="tiny"',
+    )
     loop.add_argument("--robot", default="bench")
     loop.add_argument("--endpoint", default=os.environ.get("VSERVO_ENDPOINT", DEFAULT_ENDPOINT))
     loop.set_defaults(func=cmd_loop)

@@ -73,6 +73,8 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
     recording = (
         Path(opts.record) if opts.record else Path(opts.runs_dir) / f"{scenario.name}-{stamp}.rrd"
     )
+    if recording.exists():
+        raise RunFailed(f"{recording} exists already: choose another --record path")
     recording.parent.mkdir(parents=True, exist_ok=True)
     state_file = recording.with_suffix(".sim-state")
     state_file.unlink(missing_ok=True)
@@ -214,6 +216,8 @@ def format_summary(result: RunResult) -> str:
         "restarts      "
         + (", ".join(f"{k} {v}" for k, v in summary["restarts"].items() if v) or "none"),
         f"recording     {summary['recording']}",
-        f"view it with  rerun {summary['recording']}   (the viewer in the venv: .venv/bin/rerun)",
+        f"view it with  .venv/bin/rerun --bind 127.0.0.1 {summary['recording']}",
+        "              (add --web-viewer where there is no display, then open "
+        "http://127.0.0.1:9090)",
     ]
     return "\n".join(lines)

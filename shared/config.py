@@ -251,6 +251,17 @@ class Scenario:
     def texture_path(self) -> Path:
         return self.resolve(self.target.texture)
 
+    def check_files(self) -> None:
+        """Raise ``ConfigError`` if a file the scenario names does not exist."""
+        where = self.path or self.name
+        named = {
+            "target.texture": self.target.texture,
+            "features.reference_image": self.features.reference_image,
+        }
+        for field_name, value in named.items():
+            if value and not self.resolve(value).exists():
+                raise ConfigError(f"{where}: {field_name}: no file {self.resolve(value)}")
+
     def with_overrides(self, **sections: dict[str, Any]) -> Scenario:
         """A copy with fields replaced, e.g. ``with_overrides(run={"max_iterations": 5})``;
         validated like a file."""
@@ -265,7 +276,9 @@ class Scenario:
                 values[name] = _build(hints[name], merged, name)
             except _FieldError as exc:
                 raise ConfigError(f"{where}: {exc.path}: {exc.reason}") from None
-        return dataclasses.replace(self, **values)
+        changed = dataclasses.replace(self, **values)
+        changed.check_files()
+        return changed
 
 
 # ----------------------------------------------------------------------------- stack
@@ -378,13 +391,18 @@ def _build(cls: type[T], data: Any, path: str) -> T:
         f"{prefix}{unknown[0] if unknown else ''}",
         f"unknown field (known: {', '.join(sorted(names))})",
     )
+    required = [
+        f.name
+        for f in dataclasses.fields(cls)  # type: ignore[arg-type]
+        if f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING
+    ]
+    for name in required:
+        _require(name in data, f"{prefix}{name}", "required field is missing")
     kwargs = {k: _convert(hints[k], v, f"{prefix}{k}") for k, v in data.items()}
     try:
         return cls(**kwargs)
     except _FieldError as exc:
         raise _FieldError(f"{prefix}{exc.path}", exc.reason) from None
-    except TypeError as exc:  # a required field is missing
-        raise _FieldError(path or "(top level)", str(exc).split(") ", 1)[-1]) from None
 
 
 def _load(cls: type[T], path: Path) -> T:
@@ -421,8 +439,7 @@ def load_scenario(name_or_path: str) -> Scenario:
     if not path.exists() and path.parent == SCENARIO_DIR:
         raise ConfigError(f"{path}: no such scenario (known: {', '.join(scenario_names())})")
     scenario = _load(Scenario, path)
-    if not scenario.texture_path().exists():
-        raise ConfigError(f"{path}: target.texture: no file {scenario.texture_path()}")
+    scenario.check_files()
     return scenario
 
 

@@ -65,8 +65,13 @@ def _write(tmp_path: Path, text: str) -> Path:
         ),
         ('name = "x"\n[start]\ntheta_rad = nan\n', "start.theta_rad", "not finite"),
         ('name = "x"\ncontrol = 3\n', "control", "expected a table"),
-        ('description = "no name"\n', "(top level)", "name"),
+        ('description = "no name"\n', "name", "required field is missing"),
         ('name = "x"\n[target]\ntexture = "nope.png"\n', "target.texture", "no file"),
+        (
+            'name = "x"\n[features]\nreference_image = "none.png"\n',
+            "features.reference_image",
+            "no file",
+        ),
     ],
 )
 def test_bad_scenario_names_file_field_and_reason(

@@ -103,6 +103,29 @@ def test_run_with_a_bad_scenario_names_the_field(tmp_path: Path) -> None:
     assert f"{bad}: robot.model: 'tank' is not one of planar3, unicycle" in proc.stderr
     proc = _vservo("run", "--set", "control.gain=-1")
     assert proc.returncode == 2 and "control.gain: must be in (0, 20]" in proc.stderr
+    taken = tmp_path / "taken.rrd"
+    taken.write_bytes(b"")
+    proc = _vservo("run", "--record", str(taken))
+    assert proc.returncode == 3 and "exists already" in proc.stderr
+
+
+@pytest.mark.slow
+def test_up_exits_non_zero_when_a_service_keeps_failing(tmp_path: Path) -> None:
+    blocker = tmp_path / "not-a-dir"
+    blocker.write_text("")  # the recorder cannot create its folder: it crashes every time
+    proc = _vservo(
+        "up",
+        "--endpoint",
+        f"tcp/127.0.0.1:{free_port()}",
+        "--robot",
+        "failing",
+        "--record",
+        str(blocker / "run.rrd"),
+        timeout=180,
+    )
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    assert "recorder keeps failing" in proc.stderr
+    assert proc.stdout.count("restarting recorder") == 5
 
 
 def _status(endpoint: str, robot: str) -> dict | None:
@@ -240,3 +263,26 @@ def test_lockstep_robot_holds_still_while_the_controller_is_down(tmp_path: Path)
         assert sup.failure is None
     finally:
         sup.stop()
+
+
+@pytest.mark.slow
+def test_unicycle_robot_converges_on_depth_and_heading(tmp_path: Path) -> None:
+    out = tmp_path / "u.json"
+    proc = _vservo(
+        "run",
+        "--scenario",
+        "unicycle-approach",
+        "--json",
+        str(out),
+        "--record",
+        str(tmp_path / "u.rrd"),
+        "--endpoint",
+        f"tcp/127.0.0.1:{free_port()}",
+        "--robot",
+        "unicycle",
+    )
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    pe = json.loads(out.read_text())["final_pose_error"]
+    # Depth is corrected fully; a lateral offset and a heading that cancel in the image remain
+    # (the non-holonomic limit the README describes), within these bounds.
+    assert abs(pe["z_m"]) < 0.01 and abs(pe["x_m"]) < 0.02 and abs(pe["theta_rad"]) < 0.02
