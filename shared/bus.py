@@ -47,10 +47,11 @@ class BusConfig:
     listen: tuple[str, ...] = (EPHEMERAL_LOOPBACK,)
     connect: tuple[str, ...] = ()
     config_file: str | None = None
+    mode: str = "peer"
 
     def to_zenoh(self) -> zenoh.Config:
         conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
-        conf.insert_json5("mode", json.dumps("peer"))
+        conf.insert_json5("mode", json.dumps(self.mode))
         conf.insert_json5("scouting/multicast/enabled", "false")
         conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
@@ -257,8 +258,9 @@ class Bus:
                 names.add(Keys.service_of(str(reply.ok.key_expr)))
         return names
 
-    def watch_alive(self, on_change: Callable[[str, bool], None]) -> None:
-        """Call ``on_change(name, alive)`` for every token present now and every later change."""
+    def watch_alive(self, on_change: Callable[[str, bool], None]) -> Any:
+        """Call ``on_change(name, alive)`` for every token present now and every later change;
+        returns the liveliness subscriber (undeclared with the bus, or earlier by the caller)."""
 
         def changed(sample: zenoh.Sample) -> None:
             on_change(Keys.service_of(str(sample.key_expr)), sample.kind == zenoh.SampleKind.PUT)
@@ -267,9 +269,24 @@ class Bus:
             self.keys.alive_all, zenoh.handlers.Callback(changed, indirect=False), history=True
         )
         self._declared.append(sub)
+        return sub
 
-    def wait_alive(self, names: Iterable[str], timeout: float) -> set[str]:
-        """Wait until all ``names`` have liveliness tokens; return those still missing."""
+    def wait_alive(
+        self,
+        names: Iterable[str],
+        timeout: float,
+        stop: Callable[[], bool] = lambda: False,
+    ) -> set[str]:
+        """Wait until all ``names`` have liveliness tokens, at most ``timeout`` seconds or until
+        ``stop()``; return those still missing.
+
+        A service declares its token after its subscriptions, but right after this session
+        joined the network, seeing a token does not yet mean that a message published from
+        here reaches that service: peers link up directly through gossip, and until the
+        subscriber's declaration has come over that link, messages to it are lost (measured:
+        one trial in six lost the first messages to one service). The lockstep simulator
+        re-sends its state for exactly that reason.
+        """
         missing = set(names)
         cond = threading.Condition()
 
@@ -279,10 +296,19 @@ class Bus:
                     missing.discard(name)
                 cond.notify_all()
 
-        self.watch_alive(changed)
-        with cond:
-            cond.wait_for(lambda: not missing, timeout=timeout)
-            return set(missing)
+        sub = self.watch_alive(changed)
+        deadline = time.monotonic() + timeout
+        try:
+            with cond:
+                while missing and not stop():
+                    remaining = deadline - time.monotonic()
+                    if remaining <= 0:
+                        break
+                    cond.wait(min(remaining, 0.1))
+                return set(missing)
+        finally:
+            sub.undeclare()
+            self._declared.remove(sub)
 
     def queryable(self, key: str, answer: Callable[[], bytes]) -> None:
         """Answer every query on ``key`` with ``answer()`` (run on a Python thread)."""

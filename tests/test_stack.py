@@ -179,19 +179,20 @@ def test_up_status_bad_input_restart_and_clean_stop(tmp_path: Path) -> None:
             pubs = {
                 key: bus.publisher(key) for name in SERVICES for key in keys.subscribed_by(name)
             }
-            for pub in pubs.values():
-                assert pub.wait_for_subscribers(10.0)
+            assert not bus.wait_alive(SERVICES, 10.0)
             garbage = [
                 b"",
                 b"\xc1\xc1",
                 msgpack.packb({"schema": "vservo.state", "v": 99}),
                 msgpack.packb([1, 2, 3]),
             ]
-            for pub in pubs.values():
-                for payload in garbage:
-                    pub.put_bytes(payload)
 
             def counted() -> dict | None:
+                # Re-sent until counted: a session that has just joined can lose its first
+                # messages to a peer it is still linking up with (see Bus.wait_alive).
+                for pub in pubs.values():
+                    for payload in garbage:
+                        pub.put_bytes(payload)
                 s = _rows(_status(endpoint, robot))
                 ok = all(
                     s.get(name, {}).get("rejected", {}).get(key, 0) >= len(garbage)
@@ -201,7 +202,9 @@ def test_up_status_bad_input_restart_and_clean_stop(tmp_path: Path) -> None:
                 return s if ok else None
 
             rows = wait_for(counted, 30.0, interval=0.5)
-            assert rows, _rows(_status(endpoint, robot))
+            seen = {n: r["rejected"] for n, r in _rows(_status(endpoint, robot)).items()}
+            assert rows, f"rejected counts: {seen}"
+            assert all(r["state"] == "ready" and r["restarts"] == 0 for r in rows.values())
         human = _vservo("status", "--robot", robot, "--endpoint", endpoint)
         assert human.returncode == 0 and "controller" in human.stdout
         # A crashed service is restarted.

@@ -17,6 +17,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 
+from shared.keys import SERVICES
 from shared.messages import Command, State
 from shared.runtime import POLL_S, Service, service_main
 from shared.sim.robot import Robot
@@ -58,14 +59,14 @@ def loop(svc: Service) -> None:
     state_pub = svc.bus.publisher(keys.state)
     commands = svc.bus.subscribe({keys.command: Command}, depth=16)
     svc.ready()
-    # Do not tick into the void: wait (stoppably) until the camera's subscription is known.
-    deadline = time.monotonic() + 30.0
-    while not state_pub.wait_for_subscribers(timeout=POLL_S):
-        if svc.stopping:
-            return
-        if time.monotonic() > deadline:
-            svc.log.warning("nobody subscribes to %s yet; publishing anyway", keys.state)
-            break
+    # Do not tick into the void: wait (stoppably) until the services that consume the state
+    # are up. A state lost while this session links up with them is re-sent (resend_s).
+    consumers = [n for n in SERVICES if keys.state in keys.subscribed_by(n)]
+    missing = svc.bus.wait_alive(consumers, timeout=30.0, stop=lambda: svc.stopping)
+    if svc.stopping:
+        return
+    if missing:
+        svc.log.warning("%s not up yet; publishing anyway", ", ".join(sorted(missing)))
     applied = np.zeros(3)
 
     def publish() -> None:
