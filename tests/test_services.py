@@ -138,9 +138,16 @@ def test_controller_commands_toward_the_goal(hub: Bus, start_service) -> None:  
     assert ctl.stop() == 0
 
 
+def _stand_in_for_consumers(hub: Bus) -> None:
+    """The simulator waits for the services that consume its state: the test is them."""
+    for name in ("camera", "recorder"):
+        hub.declare_alive(name)
+
+
 def test_simulator_lockstep(hub: Bus, start_service) -> None:  # type: ignore[no-untyped-def]
     sc = load_scenario("paper-exp1")
     states = hub.subscribe({hub.keys.state: State}, depth=32)
+    _stand_in_for_consumers(hub)
     sim = start_service("simulator", "--set", "run.resend_s=0.3")
     s0 = _get(states)
     start = np.array([sc.start.x_m, sc.start.z_m, sc.start.theta_rad])
@@ -176,6 +183,7 @@ def test_simulator_lockstep(hub: Bus, start_service) -> None:  # type: ignore[no
 
 def test_simulator_realtime_holds_still_without_commands(hub: Bus, start_service) -> None:  # type: ignore[no-untyped-def]
     states = hub.subscribe({hub.keys.state: State}, depth=64)
+    _stand_in_for_consumers(hub)
     start_service("simulator", "--set", 'run.mode="realtime"', "--set", "run.rate_hz=50.0")
     first = _get(states)
     seen = wait_for(lambda: [s for s in states.drain() if s.seq >= first.seq + 10], 10.0)
