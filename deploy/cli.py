@@ -40,6 +40,9 @@ def cmd_run(args: argparse.Namespace) -> int:
     except (RunFailed, SupervisorError) as exc:
         print(f"vservo run: {exc}", file=sys.stderr)
         return 3
+    except KeyboardInterrupt:  # the stack was stopped on the way out (runner's finally)
+        print("\nvservo run: interrupted; the stack is stopped", file=sys.stderr)
+        return 130
     print(format_summary(result))
     _write_json(args.json, result.summary)
     if args.json:

@@ -311,7 +311,8 @@ class Bus:
             self._declared.remove(sub)
 
     def queryable(self, key: str, answer: Callable[[], bytes]) -> None:
-        """Answer every query on ``key`` with ``answer()`` (run on a Python thread)."""
+        """Answer every query on ``key`` with ``answer()``, run on Zenoh's thread: it must be
+        quick (return prepared bytes)."""
 
         def handle(query: zenoh.Query) -> None:
             try:
@@ -321,7 +322,9 @@ class Bus:
                 return
             query.reply(key, payload)
 
-        self._declared.append(self.session.declare_queryable(key, zenoh.handlers.Callback(handle)))
+        self._declared.append(
+            self.session.declare_queryable(key, zenoh.handlers.Callback(handle, indirect=False))
+        )
 
     def query(self, key: str, timeout: float) -> bytes | None:
         """The first successful reply to a query on ``key``, or None if none came in time."""

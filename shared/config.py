@@ -135,10 +135,6 @@ class PerturbationConfig:
             _require(ok, f"occlusions[{i}]", "must be [u0, v0, u1, v1] with 0 ≤ u0 < u1 ≤ 1")
 
 
-DETECTORS = ("sift", "orb")
-ESTIMATORS = ("opencv-prosac", "opencv-ransac", "opencv-magsac")
-
-
 @dataclass(frozen=True)
 class FeaturesConfig:
     """Detector, Lowe ratio, robust estimator and its reprojection threshold (pixels).

@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+import typing
 from pathlib import Path
 
 import pytest
 
-from shared.config import ConfigError, load_scenario, load_stack, scenario_names
+from shared.config import ConfigError, FeaturesConfig, load_scenario, load_stack, scenario_names
 from shared.runtime import parse_overrides
+from shared.vision.features import DETECTORS
+from shared.vision.robust import METHODS
 
 PAPER = ("paper-exp1", "table1-brightness", "table1-rotation", "table1-scale")
 
@@ -29,6 +32,12 @@ def test_paper_initial_errors() -> None:
     assert load_scenario("table1-brightness").start.x_m == pytest.approx(0.23)
     assert abs(load_scenario("table1-rotation").start.theta_rad) == pytest.approx(0.3)
     assert load_scenario("table1-scale").start.z_m == pytest.approx(-0.5)
+
+
+def test_config_choices_are_the_backends() -> None:
+    hints = typing.get_type_hints(FeaturesConfig)
+    assert set(typing.get_args(hints["detector"])) == set(DETECTORS)
+    assert set(typing.get_args(hints["estimator"])) == set(METHODS)
 
 
 def test_stack_file_loads() -> None:

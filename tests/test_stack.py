@@ -289,3 +289,45 @@ def test_unicycle_robot_converges_on_depth_and_heading(tmp_path: Path) -> None:
     # Depth is corrected fully; a lateral offset and a heading that cancel in the image remain
     # (the non-holonomic limit the README describes), within these bounds.
     assert abs(pe["z_m"]) < 0.01 and abs(pe["x_m"]) < 0.02 and abs(pe["theta_rad"]) < 0.02
+
+
+@pytest.mark.slow
+def test_services_stop_when_the_supervisor_is_killed(tmp_path: Path) -> None:
+    endpoint, robot = f"tcp/127.0.0.1:{free_port()}", "orphans"
+    up = subprocess.Popen(
+        [
+            *VSERVO,
+            "up",
+            "--endpoint",
+            endpoint,
+            "--robot",
+            robot,
+            "--record",
+            str(tmp_path / "o.rrd"),
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        stdin=subprocess.DEVNULL,
+    )
+    try:
+        status = wait_for(
+            lambda: (
+                (s := _status(endpoint, robot))
+                and all(r["state"] == "ready" for r in s["services"])
+                and s
+            ),
+            90.0,
+            interval=0.5,
+        )
+        assert status
+        pids = [r["pid"] for r in status["services"]]
+    finally:
+        up.kill()
+        up.wait(timeout=10)
+    for pid in pids:  # the parent-death signal ends every child
+        assert wait_for(lambda pid=pid: not Path(f"/proc/{pid}").exists(), 15.0), pid
+    # …and the recording they wrote stays readable.
+    from rerun.chunk import RrdReader
+
+    assert RrdReader(tmp_path / "o.rrd").stream().to_chunks()
