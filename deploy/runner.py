@@ -120,6 +120,7 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
     converged = False
     loop_started: float | None = None
     deadline = started + scenario.run.timeout_s
+    progressed = time.monotonic()
     max_it = scenario.run.max_iterations
     try:
         while True:
@@ -127,6 +128,12 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
                 raise RunFailed(supervisor.failure)
             if time.monotonic() > deadline:
                 raise RunFailed(f"no result within run.timeout_s = {scenario.run.timeout_s} s")
+            if time.monotonic() - progressed > scenario.run.stall_timeout_s:
+                raise RunFailed(
+                    f"the loop stalled: no new frame for {scenario.run.stall_timeout_s:.0f} s "
+                    f"after frame {last.seq if last else 'none'}; services:\n"
+                    + _table_text(supervisor.table())
+                )
             err = errors.get(timeout=0.5)
             for st in states.drain():
                 poses[st.seq] = st.pose
@@ -139,6 +146,7 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
                 continue  # a re-sent frame after a restart: already counted
             if loop_started is None:
                 loop_started = time.monotonic()
+            progressed = time.monotonic()
             last = err
             stage["control"].append(err.control_ms)
             if tty:
@@ -178,6 +186,14 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
     }
     rate = (iterations - 1) / loop_s if iterations > 1 and loop_s > 0 else None
     return RunResult(summary, scenario.run.mode, rate)
+
+
+def _table_text(rows: list[dict[str, Any]]) -> str:
+    return "\n".join(
+        f"  {r['name']:<11} pid {r['pid']}  {r['state']:<10} restarts {r['restarts']}  "
+        f"seq {r['seq']}  {r['counters']}"
+        for r in rows
+    )
 
 
 def _wait_for_recorder(supervisor: Supervisor, seq: int) -> None:

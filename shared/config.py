@@ -195,7 +195,8 @@ class RunConfig:
     """``lockstep``: the simulator advances one tick of ``dt_s`` when the command for the
     current frame arrives, re-sending the state every ``resend_s`` meanwhile (deterministic).
     ``realtime``: ticks at ``rate_hz`` with the latest command, zero velocity when it is older
-    than ``stale_command_s``."""
+    than ``stale_command_s``. ``vservo run`` gives up after ``timeout_s`` in all, or when no
+    new frame has come through the loop for ``stall_timeout_s``."""
 
     mode: Literal["lockstep", "realtime"] = "lockstep"
     max_iterations: int = 300
@@ -204,8 +205,10 @@ class RunConfig:
     stale_command_s: float = 0.5
     resend_s: float = 2.0
     timeout_s: float = 600.0
+    stall_timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
+        _require(self.stall_timeout_s > self.resend_s, "stall_timeout_s", "must exceed resend_s")
         _require(1 <= self.max_iterations <= 1_000_000, "max_iterations", "must be 1…1e6")
         _require(0 < self.dt_s <= 1, "dt_s", "must be in (0, 1] s")
         _require(0 < self.rate_hz <= 200, "rate_hz", "must be in (0, 200] Hz")

@@ -38,15 +38,23 @@ SUMMARY_FIELDS = {
 VSERVO = [sys.executable, "-m", "deploy.cli"]
 
 
-def _vservo(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [*VSERVO, *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        stdin=subprocess.DEVNULL,
-    )
+def _vservo(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
+    """Run the CLI; ``vservo run`` with the services' logs, which a failure then shows."""
+    verbose = ["--verbose"] if args[0] == "run" else []
+    try:
+        return subprocess.run(
+            [*VSERVO, *args, *verbose],
+            cwd=REPO,
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            stdin=subprocess.DEVNULL,
+        )
+    except subprocess.TimeoutExpired as exc:
+        out = exc.stdout.decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")
+        raise AssertionError(
+            f"vservo {' '.join(args)} still running after {timeout} s:\n{out}"
+        ) from None
 
 
 def _run(tmp_path: Path, tag: str) -> dict:
@@ -331,3 +339,47 @@ def test_services_stop_when_the_supervisor_is_killed(tmp_path: Path) -> None:
     from rerun.chunk import RrdReader
 
     assert RrdReader(tmp_path / "o.rrd").stream().to_chunks()
+
+
+@pytest.mark.slow
+def test_run_reports_a_stalled_loop_with_the_services_table(tmp_path: Path) -> None:
+    endpoint, robot = f"tcp/127.0.0.1:{free_port()}", "stall"
+    run = subprocess.Popen(
+        [
+            *VSERVO,
+            "run",
+            "--endpoint",
+            endpoint,
+            "--robot",
+            robot,
+            "--record",
+            str(tmp_path / "s.rrd"),
+            "--set",
+            "run.stall_timeout_s=5.0",
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        stdin=subprocess.DEVNULL,
+    )
+    try:
+        status = wait_for(
+            lambda: (
+                (s := _status(endpoint, robot))
+                and all(r["state"] == "ready" for r in s["services"])
+                and s
+            ),
+            90.0,
+            interval=0.3,
+        )
+        assert status
+        features = _rows(status)["features"]["pid"]
+        os.kill(features, signal.SIGSTOP)  # hung, not dead: no restart, the loop stops
+        out, err = run.communicate(timeout=120)
+    finally:
+        if run.poll() is None:
+            run.kill()
+    assert run.returncode == 3, out + err
+    assert "the loop stalled: no new frame for 5 s" in err
+    assert "features" in err and "controller" in err
