@@ -83,13 +83,14 @@ def bench_realtime(
             if msg is not None:
                 arrivals.setdefault(msg.seq, time.perf_counter())
 
-    sup.start()
+    sup.open()
     try:
         keys = sup.bus.keys
         images = sup.bus.subscribe({keys.image: Image}, depth=4096)
         commands = sup.bus.subscribe({keys.command: Command}, depth=4096)
         matches = sup.bus.subscribe({keys.matches: Matches}, depth=4096)
         errors = sup.bus.subscribe({keys.servo_error: ServoError}, depth=4096)
+        sup.start()
         threads = [
             threading.Thread(target=stamp, args=(images, image_at), daemon=True),
             threading.Thread(target=stamp, args=(commands, command_at), daemon=True),

@@ -101,19 +101,17 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
     started = time.monotonic()
     bus = supervisor.bus
     try:
-        supervisor.start()
-    except SupervisorError as exc:
-        raise RunFailed(str(exc)) from None
-    try:
-        keys = bus.keys
+        supervisor.open()
+        keys = bus.keys  # subscribed before any service starts: no frame is missed
         errors = bus.subscribe({keys.servo_error: ServoError}, depth=4096)
         matches = bus.subscribe({keys.matches: Matches}, depth=4096)
         states = bus.subscribe({keys.state: State}, depth=4096)
-    except Exception:
+        supervisor.start()
+    except SupervisorError as exc:
+        raise RunFailed(str(exc)) from None
+    except BaseException:
         supervisor.stop()
         raise
-    # Subscribed after the simulator started: frame 0 may already be past. Lockstep cannot
-    # advance without us noticing (every frame produces a servo error), so count from seq.
     poses: dict[int, Any] = {}
     stage: dict[str, list[float]] = defaultdict(list)
     last: ServoError | None = None

@@ -117,9 +117,11 @@ class Supervisor:
         self._monitor: threading.Thread | None = None
 
     # ------------------------------------------------------------------ lifecycle
-    def start(self) -> None:
-        """Open the bus and start every stage, waiting for its tokens; raise
-        ``SupervisorError`` (after stopping what started) if a stage does not come up."""
+    def open(self) -> None:
+        """Join the bus as its listening hub, with the status queryable and the monitor; the
+        caller may subscribe on ``self.bus`` before ``start`` so that it misses no frame."""
+        if self._monitor is not None:
+            return
         try:
             self.bus.open()
         except Exception as exc:
@@ -133,6 +135,11 @@ class Supervisor:
         self.bus.queryable(self.bus.keys.supervisor, self._answer_status)
         self._monitor = threading.Thread(target=self._watch, name="monitor", daemon=True)
         self._monitor.start()
+
+    def start(self) -> None:
+        """``open`` if needed, then start every stage, waiting for its tokens; raise
+        ``SupervisorError`` (after stopping what started) if a stage does not come up."""
+        self.open()
         try:
             for stage in self.stack.stages:
                 with self._cond:
