@@ -145,38 +145,37 @@ def _rows(status: dict | None) -> dict:
     return {row["name"]: row for row in (status or {}).get("services", [])}
 
 
+def _start(*args: str, output: int = subprocess.PIPE) -> subprocess.Popen[str]:
+    """``vservo ARGS`` in the background, its output on a pipe (or ``output``)."""
+    err = subprocess.STDOUT if output == subprocess.PIPE and args[0] == "up" else output
+    return subprocess.Popen(
+        [*VSERVO, *args], cwd=REPO, stdout=output, stderr=err, text=True, stdin=subprocess.DEVNULL
+    )
+
+
+def _wait_ready(endpoint: str, robot: str) -> dict | None:
+    """The supervisor's status once every service is ready, or None after 90 s."""
+    return wait_for(
+        lambda: (
+            (s := _status(endpoint, robot))
+            and all(r["state"] == "ready" for r in s["services"])
+            and s
+        ),
+        90.0,
+        interval=0.3,
+    )
+
+
 @pytest.mark.slow
 def test_up_status_bad_input_restart_and_clean_stop(tmp_path: Path) -> None:
     endpoint, robot = f"tcp/127.0.0.1:{free_port()}", "uptest"
-    up = subprocess.Popen(
-        [
-            *VSERVO,
-            "up",
-            "--endpoint",
-            endpoint,
-            "--robot",
-            robot,
-            "--record",
-            str(tmp_path / "up.rrd"),
-        ],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-        stdin=subprocess.DEVNULL,
+    up = _start(
+        "up", "--endpoint", endpoint, "--robot", robot, "--record", str(tmp_path / "up.rrd")
     )
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(up.stdout or []), daemon=True).start()
     try:
-        ready = wait_for(
-            lambda: (
-                (s := _status(endpoint, robot))
-                and all(r["state"] == "ready" for r in s["services"])
-                and s
-            ),
-            90.0,
-            interval=0.5,
-        )
+        ready = _wait_ready(endpoint, robot)
         assert ready, "".join(lines)
         rows = _rows(ready)
         assert set(rows) == set(SERVICES)
@@ -302,32 +301,18 @@ def test_unicycle_robot_converges_on_depth_and_heading(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_services_stop_when_the_supervisor_is_killed(tmp_path: Path) -> None:
     endpoint, robot = f"tcp/127.0.0.1:{free_port()}", "orphans"
-    up = subprocess.Popen(
-        [
-            *VSERVO,
-            "up",
-            "--endpoint",
-            endpoint,
-            "--robot",
-            robot,
-            "--record",
-            str(tmp_path / "o.rrd"),
-        ],
-        cwd=REPO,
-        stdout=subprocess.DEVNULL,
-        stderr=subprocess.DEVNULL,
-        stdin=subprocess.DEVNULL,
+    up = _start(
+        "up",
+        "--endpoint",
+        endpoint,
+        "--robot",
+        robot,
+        "--record",
+        str(tmp_path / "o.rrd"),
+        output=subprocess.DEVNULL,
     )
     try:
-        status = wait_for(
-            lambda: (
-                (s := _status(endpoint, robot))
-                and all(r["state"] == "ready" for r in s["services"])
-                and s
-            ),
-            90.0,
-            interval=0.5,
-        )
+        status = _wait_ready(endpoint, robot)
         assert status
         pids = [r["pid"] for r in status["services"]]
     finally:
@@ -344,35 +329,19 @@ def test_services_stop_when_the_supervisor_is_killed(tmp_path: Path) -> None:
 @pytest.mark.slow
 def test_run_reports_a_stalled_loop_with_the_services_table(tmp_path: Path) -> None:
     endpoint, robot = f"tcp/127.0.0.1:{free_port()}", "stall"
-    run = subprocess.Popen(
-        [
-            *VSERVO,
-            "run",
-            "--endpoint",
-            endpoint,
-            "--robot",
-            robot,
-            "--record",
-            str(tmp_path / "s.rrd"),
-            "--set",
-            "run.stall_timeout_s=5.0",
-        ],
-        cwd=REPO,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        stdin=subprocess.DEVNULL,
+    run = _start(
+        "run",
+        "--endpoint",
+        endpoint,
+        "--robot",
+        robot,
+        "--record",
+        str(tmp_path / "s.rrd"),
+        "--set",
+        "run.stall_timeout_s=5.0",
     )
     try:
-        status = wait_for(
-            lambda: (
-                (s := _status(endpoint, robot))
-                and all(r["state"] == "ready" for r in s["services"])
-                and s
-            ),
-            90.0,
-            interval=0.3,
-        )
+        status = _wait_ready(endpoint, robot)
         assert status
         features = _rows(status)["features"]["pid"]
         os.kill(features, signal.SIGSTOP)  # hung, not dead: no restart, the loop stops
