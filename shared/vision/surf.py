@@ -1,0 +1,396 @@
+"""SURF (Bay, Ess, Tuytelaars, Van Gool, CVIU 2008), written for vservo — spec: surf.md.
+
+Pure numpy. Images are 2-D, uint8 or float in [0, 1]; pixel coordinates x right, y down,
+origin at the centre of the top-left pixel. Everything works on the integral image of the
+image scaled to [0, 1] (spec §1); a box that reaches past the border reads zeros there (the
+integral image is padded by repeating its last row and column, which is the same thing).
+
+Choices where the paper leaves room (spec §2–4), each stated where it is made:
+- detections are kept only where the largest filter of their octave fits inside the image;
+- the quadratic refinement moves to the neighbouring sample when an offset exceeds 0.5 and
+  fits again, three times at most, as the reference does;
+- Haar responses are box sums at positions rounded to the nearest pixel, of even side
+  2·round(s) (descriptor) and 2·round(2s) (orientation);
+- the orientation window slides in 42 steps of 2π/42 rad (≈ 0.15 rad).
+
+Status: this is the straightforward numpy path (detection ≈ 35 ms, description of 800 points
+≈ 280 ms on a 640×480 photo here); the features service does not use it yet.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+HESSIAN_WEIGHT = 0.9  # the paper's Dxy weight in det(H) (spec §2)
+ORIENTATION_STEPS = 42  # sliding-window positions, 2π/42 ≈ 0.15 rad apart (spec §3)
+
+
+@dataclass(frozen=True)
+class SurfParams:
+    """``threshold``: det of the Hessian, image in [0, 1], responses divided by the filter
+    area (the paper's units). ``initial_step``: sampling step of octave 1 (doubled per
+    octave). ``max_features``: keep the strongest N."""
+
+    threshold: float = 2e-4
+    n_octaves: int = 4
+    n_scales: int = 4
+    initial_step: int = 2
+    upright: bool = False
+    extended: bool = False
+    max_features: int | None = None
+
+    def __post_init__(self) -> None:
+        if not (self.threshold >= 0 and math.isfinite(self.threshold)):
+            raise ValueError(f"threshold must be a finite number ≥ 0, got {self.threshold}")
+        if not 1 <= self.n_octaves <= 6:
+            raise ValueError(f"n_octaves must be 1…6, got {self.n_octaves}")
+        if not 3 <= self.n_scales <= 8:
+            raise ValueError(
+                f"n_scales must be 3…8 (two for the 3×3×3 search), got {self.n_scales}"
+            )
+        if self.initial_step not in (1, 2):
+            raise ValueError(f"initial_step must be 1 or 2, got {self.initial_step}")
+        if self.max_features is not None and self.max_features < 1:
+            raise ValueError(f"max_features must be ≥ 1 or None, got {self.max_features}")
+
+
+@dataclass(frozen=True)
+class SurfKeypoints:
+    """``xy`` (N, 2) float32 pixels; ``scale`` (N,) float32, s = 1.2·L/9; ``response`` (N,)
+    float32 det of the Hessian; ``laplacian`` (N,) int8, ±1; rows strongest first."""
+
+    xy: np.ndarray
+    scale: np.ndarray
+    response: np.ndarray
+    laplacian: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.xy.shape[0])
+
+
+@dataclass(frozen=True)
+class SurfFeatures(SurfKeypoints):
+    """Keypoints plus ``angle`` (N,) float32 radians (0 when upright; measured from the x axis
+    toward y, i.e. clockwise on screen) and ``descriptors`` (N, 64 or 128) float32, unit L2."""
+
+    angle: np.ndarray
+    descriptors: np.ndarray
+
+
+def _image(gray: np.ndarray) -> np.ndarray:
+    """Validate and scale to float64 in [0, 1]."""
+    a = np.asarray(gray)
+    if a.ndim != 2:
+        raise ValueError(f"SURF needs a 2-D grey image, got shape {a.shape}")
+    if min(a.shape) < 32:
+        raise ValueError(f"image {a.shape[1]}x{a.shape[0]} is too small for SURF (32x32 at least)")
+    if a.dtype == np.uint8:
+        return a.astype(np.float64) / 255.0
+    if a.dtype.kind != "f":
+        raise ValueError(f"expected uint8 or float in [0, 1], got {a.dtype}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError("image contains NaN or Inf")
+    if a.min() < 0 or a.max() > 1:
+        raise ValueError(f"float image must lie in [0, 1], got [{a.min():.3g}, {a.max():.3g}]")
+    return a.astype(np.float64)
+
+
+class _Integral:
+    """Integral image ii[y, x] = Σ I[r < y, c < x] (spec §1), padded by ``pad`` on every side
+    so that any box within ``pad`` of the image is a constant-time look-up."""
+
+    def __init__(self, img: np.ndarray, pad: int) -> None:
+        ii = np.zeros((img.shape[0] + 1, img.shape[1] + 1))
+        ii[1:, 1:] = img.cumsum(0).cumsum(1)
+        self.h, self.w = img.shape
+        self.pad = pad
+        self.ii = np.pad(ii, pad, mode="edge")
+
+    def grid(self, dr: int, dc: int, step: int, ny: int, nx: int) -> np.ndarray:
+        """ii at (y + dr, x + dc) for the sample grid y = 0, step, …; x likewise: (ny, nx)."""
+        r0, c0 = self.pad + dr, self.pad + dc
+        return self.ii[r0 : r0 + step * ny : step, c0 : c0 + step * nx : step]
+
+    def box_grid(
+        self, r0: int, c0: int, r1: int, c1: int, step: int, ny: int, nx: int
+    ) -> np.ndarray:
+        """Σ I over rows [y + r0, y + r1), cols [x + c0, x + c1) at every grid sample."""
+        g = self.grid
+        return (
+            g(r1, c1, step, ny, nx)
+            - g(r0, c1, step, ny, nx)
+            - g(r1, c0, step, ny, nx)
+            + g(r0, c0, step, ny, nx)
+        )
+
+    def box_at(self, y0: np.ndarray, x0: np.ndarray, y1: np.ndarray, x1: np.ndarray) -> np.ndarray:
+        """Σ I over rows [y0, y1), cols [x0, x1) (integer arrays, any shape), zero outside."""
+        hp, wp = self.ii.shape
+
+        def at(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+            return self.ii[np.clip(y + self.pad, 0, hp - 1), np.clip(x + self.pad, 0, wp - 1)]
+
+        return at(y1, x1) - at(y0, x1) - at(y1, x0) + at(y0, x0)
+
+
+def filter_sides(n_octaves: int, n_scales: int) -> list[list[int]]:
+    """Filter sides L per octave: 9, 15, 21, 27 | 15, 27, 39, 51 | … (spec §2)."""
+    return [[3 * (2**o * k + 1) for k in range(1, n_scales + 1)] for o in range(1, n_octaves + 1)]
+
+
+def _hessian_grid(
+    ii: _Integral, L: int, step: int, ny: int, nx: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """det and Laplacian sign of the box-filter Hessian of side L on the sample grid."""
+    lobe = L // 3
+    half = (L - 1) // 2
+    mid = (lobe - 1) // 2
+    box = ii.box_grid
+    # Dyy: (2l−1)-wide, L-tall box minus three times its middle lobe (weights +1, −2, +1).
+    dyy = box(-half, -(lobe - 1), half + 1, lobe, step, ny, nx) - 3 * box(
+        -mid, -(lobe - 1), mid + 1, lobe, step, ny, nx
+    )
+    dxx = box(-(lobe - 1), -half, lobe, half + 1, step, ny, nx) - 3 * box(
+        -(lobe - 1), -mid, lobe, mid + 1, step, ny, nx
+    )
+    # Dxy: four l×l lobes around a one-pixel zero cross; top-left and bottom-right +1.
+    dxy = (
+        box(-lobe, -lobe, 0, 0, step, ny, nx)
+        + box(1, 1, lobe + 1, lobe + 1, step, ny, nx)
+        - box(-lobe, 1, 0, lobe + 1, step, ny, nx)
+        - box(1, -lobe, lobe + 1, 0, step, ny, nx)
+    )
+    area = float(L * L)
+    dxx, dyy, dxy = dxx / area, dyy / area, dxy / area
+    det = dxx * dyy - (HESSIAN_WEIGHT * dxy) ** 2
+    return det, np.where(dxx + dyy >= 0, 1, -1).astype(np.int8)
+
+
+def _local_maxima(stack: np.ndarray, threshold: float) -> np.ndarray:
+    """Indices (k, y, x) of samples of the inner layers above ``threshold`` and ≥ all 26
+    neighbours in their 3×3×3 block (spec §2); ``stack`` is (layers, ny, nx)."""
+    n, ny, nx = stack.shape
+    padded = np.pad(stack, ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
+    planar = np.full((n, ny, nx), -np.inf)
+    for dy in (0, 1, 2):
+        for dx in (0, 1, 2):
+            np.maximum(planar, padded[:, dy : dy + ny, dx : dx + nx], out=planar)
+    neighbourhood = np.maximum(np.maximum(planar[:-2], planar[1:-1]), planar[2:])
+    inner = stack[1:-1]
+    k, y, x = np.nonzero((inner > threshold) & (inner >= neighbourhood))
+    return np.column_stack([k + 1, y, x])
+
+
+def _fit(
+    stack: np.ndarray, k: np.ndarray, y: np.ndarray, x: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """One Newton step of the 3-D quadratic fit at interior samples (k, y, x): offsets (N, 3)
+    in (layer, y, x) samples (inf where H is singular) and the interpolated response (N,)."""
+
+    def v(dk: int, dy: int, dx: int) -> np.ndarray:
+        return stack[k + dk, y + dy, x + dx]
+
+    c = v(0, 0, 0)
+    grad = 0.5 * np.column_stack(
+        [v(1, 0, 0) - v(-1, 0, 0), v(0, 1, 0) - v(0, -1, 0), v(0, 0, 1) - v(0, 0, -1)]
+    )
+    h = np.empty((len(c), 3, 3))
+    h[:, 0, 0] = v(1, 0, 0) + v(-1, 0, 0) - 2 * c
+    h[:, 1, 1] = v(0, 1, 0) + v(0, -1, 0) - 2 * c
+    h[:, 2, 2] = v(0, 0, 1) + v(0, 0, -1) - 2 * c
+    h[:, 0, 1] = h[:, 1, 0] = 0.25 * (v(1, 1, 0) - v(1, -1, 0) - v(-1, 1, 0) + v(-1, -1, 0))
+    h[:, 0, 2] = h[:, 2, 0] = 0.25 * (v(1, 0, 1) - v(1, 0, -1) - v(-1, 0, 1) + v(-1, 0, -1))
+    h[:, 1, 2] = h[:, 2, 1] = 0.25 * (v(0, 1, 1) - v(0, 1, -1) - v(0, -1, 1) + v(0, -1, -1))
+    solvable = np.abs(np.linalg.det(h)) > 1e-30
+    offset = np.full_like(grad, np.inf)
+    if solvable.any():
+        offset[solvable] = -np.linalg.solve(h[solvable], grad[solvable][:, :, None])[:, :, 0]
+    value = c + 0.5 * np.einsum("ij,ij->i", grad, np.where(np.isfinite(offset), offset, 0.0))
+    return offset, value
+
+
+def _refine(
+    stack: np.ndarray, idx: np.ndarray, iterations: int = 3
+) -> tuple[np.ndarray, np.ndarray]:
+    """Sub-sample position of each candidate (spec §2): fit the quadratic; where an offset
+    exceeds 0.5 sample, move to that neighbour and fit again, as the reference does (a peak
+    half-way between two samples otherwise loses both), at most ``iterations`` times.
+    Returns (k, y, x, dk, dy, dx) rows (N, 6) and the interpolated responses (N,), one row
+    per distinct sample."""
+    n, ny, nx = stack.shape
+    k, y, x = idx[:, 0].copy(), idx[:, 1].copy(), idx[:, 2].copy()
+    done_rows, done_values = [], []
+    for _ in range(iterations):
+        inside = (k >= 1) & (k <= n - 2) & (y > 0) & (y < ny - 1) & (x > 0) & (x < nx - 1)
+        k, y, x = k[inside], y[inside], x[inside]
+        if len(k) == 0:
+            break
+        offset, value = _fit(stack, k, y, x)
+        ok = np.all(np.abs(offset) <= 0.5, axis=1)
+        done_rows.append(np.column_stack([k[ok], y[ok], x[ok], offset[ok]]))
+        done_values.append(value[ok])
+        move = ~ok & np.all(np.isfinite(offset), axis=1)
+        off = offset[move]
+        step = np.where(np.abs(off) > 0.5, np.sign(off), 0).astype(int)  # toward the peak
+        k, y, x = k[move] + step[:, 0], y[move] + step[:, 1], x[move] + step[:, 2]
+    if not done_rows:
+        return np.zeros((0, 6)), np.zeros(0)
+    rows, values = np.concatenate(done_rows), np.concatenate(done_values)
+    _, first = np.unique(rows[:, :3].astype(int), axis=0, return_index=True)
+    return rows[first], values[first]
+
+
+def detect(gray: np.ndarray, params: SurfParams = SurfParams()) -> SurfKeypoints:
+    """Fast-Hessian interest points (spec §2), strongest first."""
+    img = _image(gray)
+    h, w = img.shape
+    sides = filter_sides(params.n_octaves, params.n_scales)
+    ii = _Integral(img, pad=max(max(o) for o in sides) // 2 + 2)
+    xs, ys, ss, rs, ls = [], [], [], [], []
+    for o, layer_sides in enumerate(sides):
+        step = params.initial_step * 2**o
+        ny, nx = (h + step - 1) // step, (w + step - 1) // step
+        maps = [_hessian_grid(ii, L, step, ny, nx) for L in layer_sides]
+        stack = np.stack([m[0] for m in maps])
+        signs = np.stack([m[1] for m in maps])
+        cand = _local_maxima(stack, params.threshold)
+        if len(cand) == 0:
+            continue
+        fit, value = _refine(stack, cand)
+        if len(fit) == 0:
+            continue
+        k = fit[:, 0].astype(int)
+        yi, xi = fit[:, 1].astype(int), fit[:, 2].astype(int)
+        spacing = layer_sides[1] - layer_sides[0]
+        L = np.asarray(layer_sides)[k] + fit[:, 3] * spacing
+        px = (xi + fit[:, 5]) * step
+        py = (yi + fit[:, 4]) * step
+        # Keep only points whose largest filter of the octave fits inside the image.
+        margin = (layer_sides[-1] - 1) / 2
+        keep = (px >= margin) & (px <= w - 1 - margin) & (py >= margin) & (py <= h - 1 - margin)
+        xs.append(px[keep])
+        ys.append(py[keep])
+        ss.append(1.2 * L[keep] / 9.0)
+        rs.append(value[keep])
+        ls.append(signs[k[keep], yi[keep], xi[keep]])
+    if not xs:
+        z = np.zeros(0, np.float32)
+        return SurfKeypoints(np.zeros((0, 2), np.float32), z, z.copy(), np.zeros(0, np.int8))
+    xy = np.column_stack([np.concatenate(xs), np.concatenate(ys)]).astype(np.float32)
+    scale = np.concatenate(ss).astype(np.float32)
+    response = np.concatenate(rs).astype(np.float32)
+    lap = np.concatenate(ls).astype(np.int8)
+    order = np.lexsort((xy[:, 0], xy[:, 1], -response))  # strongest first, ties by position
+    if params.max_features is not None:
+        order = order[: params.max_features]
+    return SurfKeypoints(xy[order], scale[order], response[order], lap[order])
+
+
+def _haar(
+    ii: _Integral, x: np.ndarray, y: np.ndarray, size: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Haar wavelet responses (dx, dy) of even side ``size`` centred at rounded (x, y)."""
+    cx, cy = np.rint(x).astype(np.int64), np.rint(y).astype(np.int64)
+    half = size // 2
+    top, bottom, left, right = cy - half, cy + half, cx - half, cx + half
+    box = ii.box_at
+    dx = box(top, cx, bottom, right) - box(top, left, bottom, cx)
+    dy = box(cy, left, bottom, right) - box(top, left, cy, right)
+    return dx, dy
+
+
+def _orientation(ii: _Integral, kp: SurfKeypoints) -> np.ndarray:
+    """Dominant orientation per point (spec §3): Haar responses of side 4s at the 109 samples
+    with i² + j² < 36 (spacing s), Gaussian σ = 2s as the paper says, summed in a sliding π/3
+    window; the angle of the longest sum."""
+    i, j = np.meshgrid(np.arange(-6, 7), np.arange(-6, 7))
+    inside = i**2 + j**2 < 36
+    i, j = i[inside].astype(np.float64), j[inside].astype(np.float64)
+    s = kp.scale.astype(np.float64)[:, None]
+    x = kp.xy[:, 0:1].astype(np.float64) + i * s
+    y = kp.xy[:, 1:2].astype(np.float64) + j * s
+    size = np.broadcast_to(2 * np.maximum(1, np.rint(2 * s)).astype(np.int64), x.shape)
+    dx, dy = _haar(ii, x, y, size)
+    weight = np.exp(-(i**2 + j**2) / (2 * 2.0**2))  # σ = 2s in units of s
+    dx, dy = dx * weight, dy * weight
+    ang = np.arctan2(dy, dx)
+    starts = np.arange(ORIENTATION_STEPS) * (2 * np.pi / ORIENTATION_STEPS)
+    rel = np.mod(ang[:, None, :] - starts[None, :, None], 2 * np.pi)
+    in_window = rel < np.pi / 3
+    sx = np.einsum("nkm,nm->nk", in_window, dx)
+    sy = np.einsum("nkm,nm->nk", in_window, dy)
+    best = np.argmax(sx**2 + sy**2, axis=1)
+    rows = np.arange(len(best))
+    return np.arctan2(sy[rows, best], sx[rows, best]).astype(np.float32)
+
+
+def _descriptors(
+    ii: _Integral, xy: np.ndarray, scale: np.ndarray, angle: np.ndarray, extended: bool
+) -> np.ndarray:
+    """The 4×4×(Σdx, Σdy, Σ|dx|, Σ|dy|) descriptor (spec §4): a 20s window rotated by the
+    angle, 20×20 samples at spacing s, Haar side 2s, Gaussian σ = 3.3s, responses rotated
+    into the point's frame; SURF-128 splits the sums by the sign of the other response."""
+    n = len(xy)
+    grid = np.arange(20) - 9.5  # sample centres in units of s
+    u, v = np.meshgrid(grid, grid)  # u along the orientation, v across
+    u, v = u.ravel(), v.ravel()
+    s = scale.astype(np.float64)[:, None]
+    c, sn = np.cos(angle.astype(np.float64))[:, None], np.sin(angle.astype(np.float64))[:, None]
+    x = xy[:, 0:1].astype(np.float64) + s * (u * c - v * sn)
+    y = xy[:, 1:2].astype(np.float64) + s * (u * sn + v * c)
+    size = np.broadcast_to(2 * np.maximum(1, np.rint(s)).astype(np.int64), x.shape)
+    dx, dy = _haar(ii, x, y, size)
+    rx = dx * c + dy * sn  # along the orientation
+    ry = -dx * sn + dy * c  # across it
+    weight = np.exp(-(u**2 + v**2) / (2 * 3.3**2))
+    rx, ry = rx * weight, ry * weight
+    cell = np.floor((v + 10) / 5).astype(int) * 4 + np.floor((u + 10) / 5).astype(int)
+    onehot = np.zeros((400, 16))
+    onehot[np.arange(400), cell] = 1.0
+    if extended:
+        parts = [
+            rx * (ry >= 0),
+            rx * (ry < 0),
+            np.abs(rx) * (ry >= 0),
+            np.abs(rx) * (ry < 0),
+            ry * (rx >= 0),
+            ry * (rx < 0),
+            np.abs(ry) * (rx >= 0),
+            np.abs(ry) * (rx < 0),
+        ]
+    else:
+        parts = [rx, ry, np.abs(rx), np.abs(ry)]
+    sums = np.stack([p @ onehot for p in parts], axis=2)  # (n, 16 cells, 4 or 8)
+    desc = sums.reshape(n, -1)
+    norm = np.linalg.norm(desc, axis=1, keepdims=True)
+    return (desc / np.where(norm > 0, norm, 1.0)).astype(np.float32)
+
+
+def describe(
+    gray: np.ndarray, keypoints: SurfKeypoints, params: SurfParams = SurfParams()
+) -> SurfFeatures:
+    """Orientation (unless upright) and descriptors of ``keypoints`` (spec §3–4)."""
+    img = _image(gray)
+    ii = _Integral(img, pad=2)
+    if len(keypoints) == 0:
+        angle = np.zeros(0, np.float32)
+    elif params.upright:
+        angle = np.zeros(len(keypoints), np.float32)
+    else:
+        angle = _orientation(ii, keypoints)
+    desc = (
+        _descriptors(ii, keypoints.xy, keypoints.scale, angle, params.extended)
+        if len(keypoints)
+        else np.zeros((0, 128 if params.extended else 64), np.float32)
+    )
+    return SurfFeatures(
+        keypoints.xy, keypoints.scale, keypoints.response, keypoints.laplacian, angle, desc
+    )
+
+
+def detect_and_describe(gray: np.ndarray, params: SurfParams = SurfParams()) -> SurfFeatures:
+    """``describe(gray, detect(gray, params), params)``."""
+    return describe(gray, detect(gray, params), params)

@@ -1,0 +1,125 @@
+"""SURF of our own: the invariants of spec §6 on real photographs, and bad input."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from shared.vision.surf import SurfKeypoints, SurfParams, describe, detect, detect_and_describe
+
+
+@pytest.fixture(scope="module")
+def photo() -> np.ndarray:
+    import skimage.data
+    from skimage.color import rgb2gray
+
+    grey = (rgb2gray(skimage.data.astronaut()) * 255).round().astype(np.uint8)
+    # Sides 16k + 1: every octave's sampling grid (steps 2…16) maps onto itself under rot90.
+    return np.ascontiguousarray(grey[:497, :369])
+
+
+def test_detections_are_sorted_normalised_and_many(photo: np.ndarray) -> None:
+    f = detect_and_describe(photo)
+    assert 200 < len(f) < 3000
+    assert np.all(np.diff(f.response) <= 0)
+    assert set(np.unique(f.laplacian)) <= {-1, 1}
+    np.testing.assert_allclose(np.linalg.norm(f.descriptors, axis=1), 1.0, atol=1e-5)
+    assert f.descriptors.shape[1] == 64 and f.xy.dtype == np.float32
+    capped = detect(photo, SurfParams(max_features=100))
+    np.testing.assert_array_equal(capped.xy, f.xy[:100])
+    assert detect_and_describe(photo, SurfParams(extended=True)).descriptors.shape[1] == 128
+
+
+def test_detections_follow_a_90_degree_rotation(photo: np.ndarray) -> None:
+    """Box filters are symmetric under 90° rotations: np.rot90 maps (x, y) to (y, W−1−x)."""
+    h, w = photo.shape
+    a = detect(photo, SurfParams(max_features=300))
+    b = detect(np.rot90(photo), SurfParams(max_features=400))
+    mapped = np.column_stack([a.xy[:, 1], w - 1 - a.xy[:, 0]])
+    dist = np.linalg.norm(mapped[:, None, :] - b.xy[None, :, :], axis=2)
+    nearest = dist.argmin(axis=1)
+    hit = dist[np.arange(len(a)), nearest] < 0.5
+    assert hit.mean() > 0.95
+    np.testing.assert_allclose(b.scale[nearest[hit]], a.scale[hit], rtol=1e-4)
+
+
+def test_descriptors_ignore_brightness_and_contrast(photo: np.ndarray) -> None:
+    img = photo.astype(np.float64) / 255.0 * 0.6 + 0.1  # stays inside [0, 1]
+    kp = detect(photo, SurfParams(max_features=200))
+    h, w = photo.shape
+    reach = 15 * kp.scale  # the descriptor's rotated 20s window and the 6s + 2s orientation disc
+    away = (
+        (kp.xy[:, 0] > reach)
+        & (kp.xy[:, 0] < w - 1 - reach)
+        & (kp.xy[:, 1] > reach)
+        & (kp.xy[:, 1] < h - 1 - reach)
+    )
+    kp = SurfKeypoints(kp.xy[away], kp.scale[away], kp.response[away], kp.laplacian[away])
+    assert len(kp) > 50
+    base = describe(photo, kp)
+    changed = describe(img, kp)
+    # Haar responses scale with contrast and ignore an offset, up to the integral image's
+    # rounding: that can flip an orientation whose two best windows tie (1 point in 144 here).
+    same = np.abs(changed.angle - base.angle) < 1e-4
+    assert same.mean() > 0.97
+    np.testing.assert_allclose(changed.descriptors[same], base.descriptors[same], atol=1e-4)
+    upright = SurfParams(upright=True)
+    np.testing.assert_allclose(
+        describe(img, kp, upright).descriptors, describe(photo, kp, upright).descriptors, atol=1e-4
+    )
+
+
+@pytest.mark.parametrize("sigma", [3.5, 6.0, 10.0])
+def test_a_blob_is_found_at_its_centre_and_a_scale_proportional_to_its_size(sigma: float) -> None:
+    """A bright Gaussian blob of σ0 is found at its centre, with s = 1.2·L/9 ≈ 0.72·σ0 here
+    (measured: 0.724, 0.704, 0.743 for σ0 = 3.5, 6, 10); the detected scale is covariant with
+    the blob's. Blobs with σ0 < 2.8 peak below the smallest searched filter (L = 15). The
+    centre sits on a sample of every octave's grid (160 = 10·16): a peak exactly half-way
+    between samples in x, y and scale is lost, here as in the reference implementations (the
+    quadratic fit lands more than one sample away)."""
+    y, x = np.mgrid[0:321, 0:321]
+    blob = 0.2 + 0.6 * np.exp(-((x - 160.0) ** 2 + (y - 160.0) ** 2) / (2 * sigma**2))
+    kp = detect(blob, SurfParams(threshold=1e-5))
+    assert len(kp) >= 1
+    assert np.linalg.norm(kp.xy[0] - [160, 160]) < 0.5
+    assert kp.scale[0] / sigma == pytest.approx(0.72, rel=0.1)
+    assert kp.laplacian[0] == -1  # a bright blob: negative trace of the Hessian
+
+
+def test_matching_survives_rotation_on_a_real_photo(photo: np.ndarray) -> None:
+    h, w = photo.shape
+    H = np.vstack([cv2.getRotationMatrix2D((w / 2, h / 2), 30, 1.0), [0, 0, 1]])
+    warped = cv2.warpPerspective(photo, H, (w, h))
+    a = detect_and_describe(photo, SurfParams(max_features=600))
+    b = detect_and_describe(warped, SurfParams(max_features=600))
+    pairs = cv2.BFMatcher().knnMatch(a.descriptors, b.descriptors, k=2)
+    good = [m for m, n in pairs if m.distance < 0.8 * n.distance]
+    src = a.xy[[m.queryIdx for m in good]].astype(np.float64)
+    dst = b.xy[[m.trainIdx for m in good]].astype(np.float64)
+    correct = np.linalg.norm(cv2.perspectiveTransform(src[None], H)[0] - dst, axis=1) < 3
+    assert len(good) > 100 and correct.mean() > 0.7
+    upright = detect_and_describe(photo, SurfParams(upright=True, max_features=50))
+    assert not upright.angle.any()
+
+
+@pytest.mark.parametrize(
+    ("image", "message"),
+    [
+        (np.zeros((64, 64, 3), np.uint8), "2-D grey image"),
+        (np.zeros((16, 64), np.uint8), "too small"),
+        (np.zeros((64, 64), np.int32), "uint8 or float"),
+        (np.full((64, 64), np.nan), "NaN"),
+        (np.full((64, 64), 2.0), r"\[0, 1\]"),
+    ],
+)
+def test_bad_input_raises_value_error(image: np.ndarray, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        detect_and_describe(image)
+
+
+def test_bad_params_raise() -> None:
+    with pytest.raises(ValueError, match="n_scales"):
+        SurfParams(n_scales=2)
+    with pytest.raises(ValueError, match="threshold"):
+        SurfParams(threshold=float("nan"))
