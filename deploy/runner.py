@@ -11,13 +11,12 @@ import math
 import statistics
 import sys
 import time
-import uuid
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from deploy.supervisor import Supervisor, SupervisorError
+from deploy.supervisor import Supervisor, SupervisorError, recording_args
 from shared.bus import DEFAULT_ENDPOINT
 from shared.config import load_scenario
 from shared.messages import Matches, ServoError, State
@@ -91,10 +90,7 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
         robot=opts.robot,
         endpoint=opts.endpoint,
         overrides=overrides,
-        service_args={
-            "recorder": ["--output", str(recording), "--recording-id", str(uuid.uuid4())],
-            "simulator": ["--state-file", str(state_file)],
-        },
+        service_args=recording_args(recording),
         zenoh_config=opts.zenoh_config,
         log=log,
     )

@@ -19,6 +19,7 @@ import subprocess
 import sys
 import threading
 import time
+import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -332,6 +333,16 @@ class Supervisor:
             return {c.name: c.restarts for c in self.children.values()}
 
 
+def recording_args(recording: Path) -> dict[str, list[str]]:
+    """The services' arguments that tie a run to its recording: the recorder's file and a
+    recording id kept across its restarts (so segments merge), and the simulator's state file
+    beside it (so a restarted simulator resumes)."""
+    return {
+        "recorder": ["--output", str(recording), "--recording-id", str(uuid.uuid4())],
+        "simulator": ["--state-file", str(recording.with_suffix(".sim-state"))],
+    }
+
+
 def query_status(robot: str, endpoint: str, timeout: float = 3.0) -> dict[str, Any] | None:
     """Ask a running supervisor for its table over Zenoh; None if none answered."""
     with Bus(BusConfig(robot=robot, connect=(endpoint,))) as bus:
@@ -349,10 +360,7 @@ def run_foreground(args: argparse.Namespace) -> int:
     stamp = time.strftime("%Y%m%d-%H%M%S")
     name = Path(args.scenario).stem
     recording = Path(args.record) if args.record else run_dir / f"{name}-{stamp}.rrd"
-    service_args = {
-        "recorder": ["--output", str(recording)],
-        "simulator": ["--state-file", str(recording.with_suffix(".sim-state"))],
-    }
+    service_args = recording_args(recording)
     supervisor = Supervisor(
         args.scenario,
         robot=args.robot,

@@ -249,15 +249,6 @@ class Bus:
         """Declare this process's liveliness token ``vservo/<robot>/alive/<name>``."""
         self._declared.append(self.session.liveliness().declare_token(self.keys.alive(name)))
 
-    def alive(self, timeout: float = 1.0) -> set[str]:
-        """Names whose liveliness tokens are present now."""
-        replies = self.session.liveliness().get(self.keys.alive_all, timeout=timeout)
-        names = set()
-        for reply in replies:
-            if reply.ok is not None:
-                names.add(Keys.service_of(str(reply.ok.key_expr)))
-        return names
-
     def watch_alive(self, on_change: Callable[[str, bool], None]) -> Any:
         """Call ``on_change(name, alive)`` for every token present now and every later change;
         returns the liveliness subscriber (undeclared with the bus, or earlier by the caller)."""

@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import tomllib
-import types
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -374,8 +373,6 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
         _, vt = typing.get_args(tp)
         _require(isinstance(value, dict), path, "expected a table")
         return {k: _convert(vt, v, f"{path}.{k}") for k, v in value.items()}
-    if origin in (types.UnionType, typing.Union):
-        raise TypeError(f"unsupported config type {tp!r}")
     raise TypeError(f"unsupported config type {tp!r}")
 
 
