@@ -1,5 +1,6 @@
 """``vservo bench …``: benchmarks that print a table and save their numbers as JSON.
 
+``features`` (``deploy/bench_vision.py``): detector quality and speed on real photographs.
 ``loop``: per-stage latency (render, detect, match, estimate, control, transport) and
 image→command latency (median, p99) in real-time mode, and lockstep iterations per second.
 """
@@ -206,3 +207,7 @@ def add_parser(sub: Any) -> None:
     loop.add_argument("--robot", default="bench")
     loop.add_argument("--endpoint", default=os.environ.get("VSERVO_ENDPOINT", DEFAULT_ENDPOINT))
     loop.set_defaults(func=cmd_loop)
+
+    from deploy import bench_vision  # imports this module's machine()
+
+    bench_vision.add_parsers(bsub)

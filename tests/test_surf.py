@@ -6,7 +6,15 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.vision.surf import SurfKeypoints, SurfParams, describe, detect, detect_and_describe
+from shared.vision.evaluation import score_pair
+from shared.vision.surf import (
+    SurfKeypoints,
+    SurfParams,
+    describe,
+    detect,
+    detect_and_describe,
+    warm_up,
+)
 
 
 @pytest.fixture(scope="module")
@@ -123,3 +131,64 @@ def test_bad_params_raise() -> None:
         SurfParams(n_scales=2)
     with pytest.raises(ValueError, match="threshold"):
         SurfParams(threshold=float("nan"))
+
+
+@pytest.mark.parametrize(
+    "params",
+    [SurfParams(), SurfParams(extended=True), SurfParams(upright=True, initial_step=1)],
+    ids=["default", "extended", "upright-step1"],
+)
+@pytest.mark.parametrize("angle", [0.0, 30.0])
+def test_numba_path_agrees_with_numpy_path(
+    photo: np.ndarray, params: SurfParams, angle: float
+) -> None:
+    h, w = photo.shape
+    img = cv2.warpAffine(photo, cv2.getRotationMatrix2D((w / 2, h / 2), angle, 1.0), (w, h))
+    fast = detect_and_describe(img, params, engine="numba")
+    ref = detect_and_describe(img, params, engine="numpy")
+    assert len(fast) == len(ref) > 100
+    np.testing.assert_allclose(fast.xy, ref.xy, atol=1e-4)
+    np.testing.assert_allclose(fast.scale, ref.scale, rtol=1e-5)
+    np.testing.assert_allclose(fast.response, ref.response, rtol=1e-5)
+    np.testing.assert_array_equal(fast.laplacian, ref.laplacian)
+    # Both sum the same samples in the same order; allow a rare tie between two windows.
+    same = np.abs(fast.angle - ref.angle) < 1e-5
+    assert same.mean() > 0.99
+    np.testing.assert_allclose(fast.descriptors[same], ref.descriptors[same], atol=1e-5)
+
+
+def test_warm_up_makes_the_kernels_ready() -> None:
+    assert warm_up() >= 0.0
+    with pytest.raises(ValueError, match="unknown SURF engine"):
+        detect(np.zeros((64, 64), np.uint8), engine="cuda")  # type: ignore[arg-type]
+
+
+# Floors for the mean over astronaut and camera at 640×480 (the benchmark's warps), about
+# 15 % under what `vservo bench features --photos astronaut camera --detectors surf`
+# measured: (repeatability, matching score). Every pair must also give its homography.
+QUALITY_FLOORS = {
+    "rotation": (0.51, 0.40),
+    "scale": (0.50, 0.43),
+    "perspective": (0.47, 0.38),
+    "illumination": (0.75, 0.70),
+    "blur": (0.60, 0.39),
+    "noise": (0.55, 0.45),
+}
+
+
+def test_repeatability_and_matching_score_on_real_photos_stay_above_floors() -> None:
+    from deploy.bench_vision import detectors, photo_pairs
+
+    extract = detectors()["surf"]
+    by_family: dict[str, list] = {}
+    for p in photo_pairs(seed=0, names=("astronaut", "camera")):
+        xa, da = extract(p.a)
+        xb, db = extract(p.b)
+        s = score_pair(xa, da, xb, db, p.H, p.a.shape, p.b.shape)
+        assert s.homography_ok, (p.source, p.family, p.name, s)
+        by_family.setdefault(p.family, []).append((s.repeatability, s.matching_score))
+    assert set(by_family) == set(QUALITY_FLOORS)
+    for family, (rep_floor, score_floor) in QUALITY_FLOORS.items():
+        rep, score = np.mean(by_family[family], axis=0)
+        assert rep >= rep_floor, (family, rep)
+        assert score >= score_floor, (family, score)

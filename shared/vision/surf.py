@@ -1,31 +1,69 @@
 """SURF (Bay, Ess, Tuytelaars, Van Gool, CVIU 2008), written for vservo — spec: surf.md.
 
-Pure numpy. Images are 2-D, uint8 or float in [0, 1]; pixel coordinates x right, y down,
-origin at the centre of the top-left pixel. Everything works on the integral image of the
-image scaled to [0, 1] (spec §1); a box that reaches past the border reads zeros there (the
-integral image is padded by repeating its last row and column, which is the same thing).
+Images are 2-D, uint8 or float in [0, 1]; pixel coordinates x right, y down, origin at the
+centre of the top-left pixel, each pixel a unit square around its centre. Everything works
+on the integral image of the image scaled to [0, 1] (spec §1); a box that reaches past the
+border reads zeros there (the integral image is padded by repeating its last row and column,
+and look-ups beyond the padding are clamped, which is the same thing).
 
-Choices where the paper leaves room (spec §2–4), each stated where it is made:
+Choices where the paper leaves room (spec §2–4). Numbers are matching scores from
+``vservo bench features`` (5 photos × 20 warps, docs/benchmarks.md):
 - detections are kept only where the largest filter of their octave fits inside the image;
 - the quadratic refinement moves to the neighbouring sample when an offset exceeds 0.5 and
   fits again, three times at most, as the reference does;
-- Haar responses are box sums at positions rounded to the nearest pixel, of even side
-  2·round(s) (descriptor) and 2·round(2s) (orientation);
-- the orientation window slides in 42 steps of 2π/42 rad (≈ 0.15 rad).
+- sampling step 2 in the first octave, the paper's: step 1 (OpenCV's) scored 0.546 against
+  0.545 at 1.4× the time;
+- Haar responses are box sums at the exact, unrounded sample position and side (2s in the
+  descriptor, 4s for the orientation), read from the integral image by bilinear
+  interpolation, which is exact for a piecewise-constant image. Rounding positions to the
+  nearest pixel and sides to even integers, as the reference does, scored 0.503 instead of
+  0.545 (rotation 0.395 instead of 0.455): on a rotated grid of spacing s ≥ 2 px the
+  rounding error is a third of the spacing;
+- orientation: the paper's Gaussian σ = 2s (0.545; 2.5s as in implementations 0.543, 1.5s
+  0.542); the π/3 window slides over 42 angle bins (≈ 0.15 rad; 84 bins gave 0.547).
 
-Status: this is the straightforward numpy path (detection ≈ 35 ms, description of 800 points
-≈ 280 ms on a 640×480 photo here); the features service does not use it yet.
+Two implementations of the hot loops: ``engine="numba"`` (the default, compiled kernels in
+``_surf_jit.py``, cached on disk; call ``warm_up()`` once per process) and ``engine="numpy"``,
+the straightforward vectorised path they are tested against. Everything else (validation,
+refinement, ordering) is shared.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 import numpy as np
 
+from shared.vision import _surf_jit
+
 HESSIAN_WEIGHT = 0.9  # the paper's Dxy weight in det(H) (spec §2)
-ORIENTATION_STEPS = 42  # sliding-window positions, 2π/42 ≈ 0.15 rad apart (spec §3)
+ORIENTATION_BINS = 42  # the sliding window's positions, 2π/42 ≈ 0.15 rad apart (spec §3)
+WINDOW_BINS = 7  # the window, π/3, in bins
+ORIENTATION_SIGMA = 2.0  # Gaussian σ of the orientation samples, in units of s (spec §3)
+DESCRIPTOR_SIGMA = 3.3  # Gaussian σ of the descriptor samples, in units of s (spec §4)
+ENGINES = ("numba", "numpy")
+Engine = Literal["numba", "numpy"]
+
+
+def _orientation_samples() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The 109 sample offsets (i, j), i² + j² < 36, in units of s, and their weights."""
+    i, j = np.meshgrid(np.arange(-6, 7), np.arange(-6, 7))
+    inside = i**2 + j**2 < 36
+    i, j = i[inside].astype(np.float64), j[inside].astype(np.float64)
+    return i, j, np.exp(-(i**2 + j**2) / (2 * ORIENTATION_SIGMA**2))
+
+
+def _descriptor_samples() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The 20×20 sample centres (u along the orientation, v across) in units of s, their
+    weights and the 4×4 sub-square (0…15, row-major in v, u) each falls in."""
+    grid = np.arange(20) - 9.5
+    u, v = np.meshgrid(grid, grid)
+    u, v = u.ravel(), v.ravel()
+    weight = np.exp(-(u**2 + v**2) / (2 * DESCRIPTOR_SIGMA**2))
+    cell = np.floor((v + 10) / 5).astype(np.int64) * 4 + np.floor((u + 10) / 5).astype(np.int64)
+    return u, v, weight, cell
 
 
 @dataclass(frozen=True)
@@ -126,14 +164,21 @@ class _Integral:
             + g(r0, c0, step, ny, nx)
         )
 
-    def box_at(self, y0: np.ndarray, x0: np.ndarray, y1: np.ndarray, x1: np.ndarray) -> np.ndarray:
-        """Σ I over rows [y0, y1), cols [x0, x1) (integer arrays, any shape), zero outside."""
+    def at(self, y: np.ndarray, x: np.ndarray) -> np.ndarray:
+        """Σ I over the continuous region above-left of image points (y, x) (any shape),
+        pixels being unit squares centred on integer coordinates: bilinear interpolation of
+        the integral image, exact for a piecewise-constant image; clamped outside, which
+        reads zeros beyond the image."""
         hp, wp = self.ii.shape
-
-        def at(y: np.ndarray, x: np.ndarray) -> np.ndarray:
-            return self.ii[np.clip(y + self.pad, 0, hp - 1), np.clip(x + self.pad, 0, wp - 1)]
-
-        return at(y1, x1) - at(y0, x1) - at(y1, x0) + at(y0, x0)
+        r = np.clip(y + 0.5 + self.pad, 0.0, hp - 1.0)
+        c = np.clip(x + 0.5 + self.pad, 0.0, wp - 1.0)
+        r0 = np.minimum(r.astype(np.int64), hp - 2)
+        c0 = np.minimum(c.astype(np.int64), wp - 2)
+        a, b = r - r0, c - c0
+        ii = self.ii
+        top = ii[r0, c0] + b * (ii[r0, c0 + 1] - ii[r0, c0])
+        bottom = ii[r0 + 1, c0] + b * (ii[r0 + 1, c0 + 1] - ii[r0 + 1, c0])
+        return top + a * (bottom - top)
 
 
 def filter_sides(n_octaves: int, n_scales: int) -> list[list[int]]:
@@ -243,20 +288,51 @@ def _refine(
     return rows[first], values[first]
 
 
-def detect(gray: np.ndarray, params: SurfParams = SurfParams()) -> SurfKeypoints:
+def _check_engine(engine: str) -> None:
+    if engine not in ENGINES:
+        raise ValueError(f"unknown SURF engine {engine!r} (available: {', '.join(ENGINES)})")
+
+
+def _octave(
+    ii: _Integral, sides: list[int], step: int, ny: int, nx: int, engine: Engine
+) -> tuple[np.ndarray, np.ndarray]:
+    """det maps (layers, ny, nx) float64 and Laplacian signs (layers, ny, nx) int8."""
+    if engine == "numpy":
+        maps = [_hessian_grid(ii, L, step, ny, nx) for L in sides]
+        return np.stack([m[0] for m in maps]), np.stack([m[1] for m in maps])
+    stack = np.empty((len(sides), ny, nx))
+    signs = np.empty((len(sides), ny, nx), np.int8)
+    for k, L in enumerate(sides):
+        _surf_jit.hessian_layer(ii.ii, ii.pad, L, step, HESSIAN_WEIGHT, stack[k], signs[k])
+    return stack, signs
+
+
+def detect(
+    gray: np.ndarray, params: SurfParams = SurfParams(), *, engine: Engine = "numba"
+) -> SurfKeypoints:
     """Fast-Hessian interest points (spec §2), strongest first."""
-    img = _image(gray)
-    h, w = img.shape
+    _check_engine(engine)
+    return _detect(_integral(_image(gray), params), params, engine)
+
+
+def _integral(img: np.ndarray, params: SurfParams) -> _Integral:
+    """Integral image padded so that every filter of every octave is a plain look-up."""
     sides = filter_sides(params.n_octaves, params.n_scales)
-    ii = _Integral(img, pad=max(max(o) for o in sides) // 2 + 2)
+    return _Integral(img, pad=max(max(o) for o in sides) // 2 + 2)
+
+
+def _detect(ii: _Integral, params: SurfParams, engine: Engine) -> SurfKeypoints:
+    h, w = ii.h, ii.w
+    sides = filter_sides(params.n_octaves, params.n_scales)
     xs, ys, ss, rs, ls = [], [], [], [], []
     for o, layer_sides in enumerate(sides):
         step = params.initial_step * 2**o
         ny, nx = (h + step - 1) // step, (w + step - 1) // step
-        maps = [_hessian_grid(ii, L, step, ny, nx) for L in layer_sides]
-        stack = np.stack([m[0] for m in maps])
-        signs = np.stack([m[1] for m in maps])
-        cand = _local_maxima(stack, params.threshold)
+        stack, signs = _octave(ii, layer_sides, step, ny, nx, engine)
+        if engine == "numpy":
+            cand = _local_maxima(stack, params.threshold)
+        else:
+            cand = _surf_jit.local_maxima(stack, float(params.threshold))
         if len(cand) == 0:
             continue
         fit, value = _refine(stack, cand)
@@ -292,38 +368,47 @@ def detect(gray: np.ndarray, params: SurfParams = SurfParams()) -> SurfKeypoints
 def _haar(
     ii: _Integral, x: np.ndarray, y: np.ndarray, size: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Haar wavelet responses (dx, dy) of even side ``size`` centred at rounded (x, y)."""
-    cx, cy = np.rint(x).astype(np.int64), np.rint(y).astype(np.int64)
-    half = size // 2
-    top, bottom, left, right = cy - half, cy + half, cx - half, cx + half
-    box = ii.box_at
-    dx = box(top, cx, bottom, right) - box(top, left, bottom, cx)
-    dy = box(cy, left, bottom, right) - box(top, left, cy, right)
-    return dx, dy
+    """Haar wavelet responses (dx, dy) of side ``size`` (pixels, not rounded) centred exactly
+    at (x, y): right minus left half, bottom minus top half."""
+    h = 0.5 * size
+    t, b, left, right = y - h, y + h, x - h, x + h
+    at = ii.at
+    a_tl, a_tc, a_tr = at(t, left), at(t, x), at(t, right)
+    a_ml, a_mr = at(y, left), at(y, right)
+    a_bl, a_bc, a_br = at(b, left), at(b, x), at(b, right)
+    right_half = a_br - a_tr - a_bc + a_tc
+    left_half = a_bc - a_tc - a_bl + a_tl
+    bottom_half = a_br - a_mr - a_bl + a_ml
+    top_half = a_mr - a_tr - a_ml + a_tl
+    return right_half - left_half, bottom_half - top_half
 
 
 def _orientation(ii: _Integral, kp: SurfKeypoints) -> np.ndarray:
     """Dominant orientation per point (spec §3): Haar responses of side 4s at the 109 samples
     with i² + j² < 36 (spacing s), Gaussian σ = 2s as the paper says, summed in a sliding π/3
-    window; the angle of the longest sum."""
-    i, j = np.meshgrid(np.arange(-6, 7), np.arange(-6, 7))
-    inside = i**2 + j**2 < 36
-    i, j = i[inside].astype(np.float64), j[inside].astype(np.float64)
+    window; the angle of the longest sum. The window slides over 42 angle bins of 2π/42 and
+    spans 7 of them (π/3 exactly), so each sample is binned once."""
+    i, j, weight = _orientation_samples()
     s = kp.scale.astype(np.float64)[:, None]
     x = kp.xy[:, 0:1].astype(np.float64) + i * s
     y = kp.xy[:, 1:2].astype(np.float64) + j * s
-    size = np.broadcast_to(2 * np.maximum(1, np.rint(2 * s)).astype(np.int64), x.shape)
-    dx, dy = _haar(ii, x, y, size)
-    weight = np.exp(-(i**2 + j**2) / (2 * 2.0**2))  # σ = 2s in units of s
+    dx, dy = _haar(ii, x, y, 4.0 * s)
     dx, dy = dx * weight, dy * weight
     ang = np.arctan2(dy, dx)
-    starts = np.arange(ORIENTATION_STEPS) * (2 * np.pi / ORIENTATION_STEPS)
-    rel = np.mod(ang[:, None, :] - starts[None, :, None], 2 * np.pi)
-    in_window = rel < np.pi / 3
-    sx = np.einsum("nkm,nm->nk", in_window, dx)
-    sy = np.einsum("nkm,nm->nk", in_window, dy)
+    ang = np.where(ang < 0, ang + 2 * np.pi, ang)  # [0, 2π)
+    bins = np.minimum((ang / (2 * np.pi) * ORIENTATION_BINS).astype(np.int64), ORIENTATION_BINS - 1)
+    n = len(kp)
+    bin_x = np.zeros((n, ORIENTATION_BINS))
+    bin_y = np.zeros((n, ORIENTATION_BINS))
+    rows = np.repeat(np.arange(n), dx.shape[1])
+    np.add.at(bin_x, (rows, bins.ravel()), dx.ravel())
+    np.add.at(bin_y, (rows, bins.ravel()), dy.ravel())
+    sx, sy = bin_x.copy(), bin_y.copy()
+    for d in range(1, WINDOW_BINS):
+        sx += np.roll(bin_x, -d, axis=1)
+        sy += np.roll(bin_y, -d, axis=1)
     best = np.argmax(sx**2 + sy**2, axis=1)
-    rows = np.arange(len(best))
+    rows = np.arange(n)
     return np.arctan2(sy[rows, best], sx[rows, best]).astype(np.float32)
 
 
@@ -334,20 +419,15 @@ def _descriptors(
     angle, 20×20 samples at spacing s, Haar side 2s, Gaussian σ = 3.3s, responses rotated
     into the point's frame; SURF-128 splits the sums by the sign of the other response."""
     n = len(xy)
-    grid = np.arange(20) - 9.5  # sample centres in units of s
-    u, v = np.meshgrid(grid, grid)  # u along the orientation, v across
-    u, v = u.ravel(), v.ravel()
+    u, v, weight, cell = _descriptor_samples()
     s = scale.astype(np.float64)[:, None]
     c, sn = np.cos(angle.astype(np.float64))[:, None], np.sin(angle.astype(np.float64))[:, None]
     x = xy[:, 0:1].astype(np.float64) + s * (u * c - v * sn)
     y = xy[:, 1:2].astype(np.float64) + s * (u * sn + v * c)
-    size = np.broadcast_to(2 * np.maximum(1, np.rint(s)).astype(np.int64), x.shape)
-    dx, dy = _haar(ii, x, y, size)
+    dx, dy = _haar(ii, x, y, np.broadcast_to(2.0 * s, x.shape))
     rx = dx * c + dy * sn  # along the orientation
     ry = -dx * sn + dy * c  # across it
-    weight = np.exp(-(u**2 + v**2) / (2 * 3.3**2))
     rx, ry = rx * weight, ry * weight
-    cell = np.floor((v + 10) / 5).astype(int) * 4 + np.floor((u + 10) / 5).astype(int)
     onehot = np.zeros((400, 16))
     onehot[np.arange(400), cell] = 1.0
     if extended:
@@ -370,27 +450,79 @@ def _descriptors(
 
 
 def describe(
-    gray: np.ndarray, keypoints: SurfKeypoints, params: SurfParams = SurfParams()
+    gray: np.ndarray,
+    keypoints: SurfKeypoints,
+    params: SurfParams = SurfParams(),
+    *,
+    engine: Engine = "numba",
 ) -> SurfFeatures:
     """Orientation (unless upright) and descriptors of ``keypoints`` (spec §3–4)."""
-    img = _image(gray)
-    ii = _Integral(img, pad=2)
-    if len(keypoints) == 0:
-        angle = np.zeros(0, np.float32)
-    elif params.upright:
-        angle = np.zeros(len(keypoints), np.float32)
+    _check_engine(engine)
+    return _describe(_Integral(_image(gray), pad=2), keypoints, params, engine)
+
+
+def _describe(
+    ii: _Integral, keypoints: SurfKeypoints, params: SurfParams, engine: Engine
+) -> SurfFeatures:
+    n = len(keypoints)
+    width = 128 if params.extended else 64
+    if engine == "numba":
+        angle = np.zeros(n, np.float32)
+        desc = np.zeros((n, width), np.float32)
+        if n:
+            oi, oj, ow = _orientation_samples()
+            du, dv, dw, dc = _descriptor_samples()
+            _surf_jit.describe(
+                ii.ii,
+                ii.pad,
+                np.ascontiguousarray(keypoints.xy, np.float32),
+                np.ascontiguousarray(keypoints.scale, np.float32),
+                params.upright,
+                params.extended,
+                oi,
+                oj,
+                ow,
+                ORIENTATION_BINS,
+                WINDOW_BINS,
+                du,
+                dv,
+                dw,
+                dc,
+                angle,
+                desc,
+            )
     else:
-        angle = _orientation(ii, keypoints)
-    desc = (
-        _descriptors(ii, keypoints.xy, keypoints.scale, angle, params.extended)
-        if len(keypoints)
-        else np.zeros((0, 128 if params.extended else 64), np.float32)
-    )
+        if n == 0 or params.upright:
+            angle = np.zeros(n, np.float32)
+        else:
+            angle = _orientation(ii, keypoints)
+        desc = (
+            _descriptors(ii, keypoints.xy, keypoints.scale, angle, params.extended)
+            if n
+            else np.zeros((0, width), np.float32)
+        )
     return SurfFeatures(
         keypoints.xy, keypoints.scale, keypoints.response, keypoints.laplacian, angle, desc
     )
 
 
-def detect_and_describe(gray: np.ndarray, params: SurfParams = SurfParams()) -> SurfFeatures:
-    """``describe(gray, detect(gray, params), params)``."""
-    return describe(gray, detect(gray, params), params)
+def detect_and_describe(
+    gray: np.ndarray, params: SurfParams = SurfParams(), *, engine: Engine = "numba"
+) -> SurfFeatures:
+    """``describe(gray, detect(gray, params), params)``, on one integral image."""
+    _check_engine(engine)
+    ii = _integral(_image(gray), params)
+    return _describe(ii, _detect(ii, params, engine), params, engine)
+
+
+def warm_up() -> float:
+    """Load (or, the first time on a machine, compile and cache) the numba kernels by running
+    them once on a small synthetic image; returns the seconds it took. Services call it at
+    start so that no frame pays for it."""
+    import time
+
+    t0 = time.perf_counter()
+    y, x = np.mgrid[0:96, 0:96]
+    blob = 0.2 + 0.6 * np.exp(-((x - 48.0) ** 2 + (y - 48.0) ** 2) / (2 * 4.0**2))
+    detect_and_describe(blob, SurfParams(threshold=1e-6, n_octaves=1))
+    return time.perf_counter() - t0

@@ -1,0 +1,206 @@
+"""Detector and descriptor quality under a known homography (the measures of
+Mikolajczyk & Schmid, in the simple position-only form stated below).
+
+For an image pair (A, B) with B = warp(A, H), H mapping A pixels to B pixels (3, 3):
+- *common points*: A's keypoints whose H-image lies inside B, and B's keypoints whose
+  H⁻¹-image lies inside A; ``n_common`` = the smaller of the two counts;
+- *repeatability*: one-to-one pairs (greedy, closest first) of common A and B keypoints with
+  ‖H(a) − b‖ < ``tolerance_px`` (in B's pixels), divided by ``n_common``;
+- *matches*: ratio-test nearest neighbours A → B (``shared.vision.matching.match``);
+  *correct* when ‖H(a) − b‖ < ``tolerance_px``; *matching score* = correct / ``n_common``;
+  *precision* = correct / matches;
+- *homography success*: a robust homography from the matches (best first) maps A's four image
+  corners within ``corner_error_px`` (mean) of where H puts them.
+
+Pure functions; pixels x right, y down, origin at the centre of the top-left pixel.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from shared.vision.matching import match
+from shared.vision.robust import estimate_homography
+
+TOLERANCE_PX = 3.0
+CORNER_ERROR_PX = 5.0
+
+
+@dataclass(frozen=True)
+class Warp:
+    """One synthetic test pair: ``image`` is the source warped by ``H`` (3, 3, source pixels
+    to ``image`` pixels) and then changed photometrically; ``family`` groups the cases."""
+
+    family: str
+    name: str
+    H: np.ndarray
+    image: np.ndarray
+
+
+def _about_centre(w: int, h: int, angle_deg: float = 0.0, scale: float = 1.0) -> np.ndarray:
+    a = cv2.getRotationMatrix2D(((w - 1) / 2, (h - 1) / 2), angle_deg, scale)
+    return np.vstack([a, [0.0, 0.0, 1.0]])
+
+
+def _perspective(w: int, h: int, squeeze: float) -> np.ndarray:
+    """A view from the side: the right edge shrinks by ``squeeze`` of the height."""
+    src = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float32)
+    d = squeeze * h
+    dst = np.array(
+        [[0.05 * w, 0], [0.9 * w, d], [0.9 * w, h - 1 - d], [0.05 * w, h - 1]], np.float32
+    )
+    return cv2.getPerspectiveTransform(src, dst).astype(np.float64)
+
+
+def synthetic_warps(image: np.ndarray, seed: int = 0) -> list[Warp]:
+    """The benchmark's test pairs for a (H, W) uint8 grey image: rotation 10–90°, scale
+    0.5–2, two perspective views, illumination ×0.4–×1.6, Gaussian blur σ 1–3 px, Gaussian
+    noise σ 5–20 grey levels (seeded). Geometric warps use bilinear interpolation and leave
+    black outside the source."""
+    h, w = image.shape
+    rng = np.random.default_rng(seed)
+    eye = np.eye(3)
+    out: list[Warp] = []
+
+    def geometric(family: str, name: str, H: np.ndarray) -> None:
+        warped = cv2.warpPerspective(image, H, (w, h), flags=cv2.INTER_LINEAR)
+        out.append(Warp(family, name, H, warped))
+
+    for deg in (10, 30, 60, 90):
+        geometric("rotation", f"{deg}°", _about_centre(w, h, angle_deg=deg))
+    for s in (0.5, 0.7, 1.4, 2.0):
+        geometric("scale", f"×{s:g}", _about_centre(w, h, scale=s))
+    for squeeze in (0.1, 0.2):
+        geometric("perspective", f"squeeze {squeeze:g}", _perspective(w, h, squeeze))
+    for gain in (0.4, 0.7, 1.3, 1.6):
+        lit = np.clip(image.astype(np.float64) * gain, 0, 255).round().astype(np.uint8)
+        out.append(Warp("illumination", f"×{gain:g}", eye, lit))
+    for sigma in (1.0, 2.0, 3.0):
+        out.append(Warp("blur", f"σ {sigma:g}", eye, cv2.GaussianBlur(image, (0, 0), sigma)))
+    for sigma in (5.0, 10.0, 20.0):
+        noisy = image.astype(np.float64) + rng.normal(0.0, sigma, image.shape)
+        out.append(
+            Warp("noise", f"σ {sigma:g}", eye, np.clip(noisy, 0, 255).round().astype(np.uint8))
+        )
+    return out
+
+
+def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """(N, 2) points through the homography H (3, 3); rows at infinity become NaN."""
+    if len(xy) == 0:
+        return np.zeros((0, 2))
+    p = np.column_stack([xy.astype(np.float64), np.ones(len(xy))]) @ H.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        q = p[:, :2] / p[:, 2:3]
+    q[~np.isfinite(q).all(axis=1)] = np.nan
+    return q
+
+
+def _inside(xy: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    h, w = shape[:2]
+    with np.errstate(invalid="ignore"):
+        return (xy[:, 0] >= 0) & (xy[:, 0] <= w - 1) & (xy[:, 1] >= 0) & (xy[:, 1] <= h - 1)
+
+
+@dataclass(frozen=True)
+class PairScore:
+    """Measures of one image pair (definitions in the module docstring)."""
+
+    n_a: int
+    n_b: int
+    n_common: int
+    repeated: int
+    matches: int
+    correct: int
+    corner_error_px: float  # inf when no homography was found
+
+    @property
+    def repeatability(self) -> float:
+        return self.repeated / self.n_common if self.n_common else 0.0
+
+    @property
+    def matching_score(self) -> float:
+        return self.correct / self.n_common if self.n_common else 0.0
+
+    @property
+    def precision(self) -> float:
+        return self.correct / self.matches if self.matches else 0.0
+
+    @property
+    def homography_ok(self) -> bool:
+        return self.corner_error_px < CORNER_ERROR_PX
+
+
+def _one_to_one(dist: np.ndarray, tolerance: float) -> int:
+    """Greedy closest-first one-to-one pairing count of a (Na, Nb) distance matrix."""
+    ia, ib = np.nonzero(dist < tolerance)
+    if len(ia) == 0:
+        return 0
+    order = np.argsort(dist[ia, ib], kind="stable")
+    used_a: set[int] = set()
+    used_b: set[int] = set()
+    for k in order:
+        a, b = int(ia[k]), int(ib[k])
+        if a not in used_a and b not in used_b:
+            used_a.add(a)
+            used_b.add(b)
+    return len(used_a)
+
+
+def score_pair(
+    xy_a: np.ndarray,
+    desc_a: np.ndarray,
+    xy_b: np.ndarray,
+    desc_b: np.ndarray,
+    H: np.ndarray,
+    shape_a: tuple[int, ...],
+    shape_b: tuple[int, ...],
+    *,
+    ratio: float = 0.8,
+    tolerance_px: float = TOLERANCE_PX,
+    estimator: str = "opencv-prosac",
+) -> PairScore:
+    """Score keypoints ``xy_a`` (Na, 2) / descriptors ``desc_a`` of image A against those of
+    B, for the true homography ``H`` (3, 3) from A to B pixels."""
+    H = np.asarray(H, np.float64)
+    Hinv = np.linalg.inv(H)
+    a_in_b = _apply(H, xy_a)
+    common_a = _inside(a_in_b, shape_b)
+    common_b = _inside(_apply(Hinv, xy_b), shape_a)
+    n_common = int(min(common_a.sum(), common_b.sum()))
+    pa, pb = a_in_b[common_a], xy_b[common_b].astype(np.float64)
+    repeated = 0
+    if len(pa) and len(pb):
+        dist = np.linalg.norm(pa[:, None, :] - pb[None, :, :], axis=2)
+        repeated = _one_to_one(dist, tolerance_px)
+    m = match(desc_a, desc_b, ratio=ratio)
+    correct = 0
+    corner = math.inf
+    if len(m):
+        err = np.linalg.norm(a_in_b[m.idx_a] - xy_b[m.idx_b], axis=1)
+        correct = int(np.sum(err < tolerance_px))
+        result = estimate_homography(
+            xy_a[m.idx_a].astype(np.float64),
+            xy_b[m.idx_b].astype(np.float64),
+            method=estimator,
+            threshold_px=tolerance_px,
+        )
+        if result.H is not None:
+            h, w = shape_a[:2]
+            corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
+            diff = _apply(result.H, corners) - _apply(H, corners)
+            e = float(np.mean(np.linalg.norm(diff, axis=1)))
+            corner = e if math.isfinite(e) else math.inf
+    return PairScore(
+        n_a=len(xy_a),
+        n_b=len(xy_b),
+        n_common=n_common,
+        repeated=repeated,
+        matches=len(m),
+        correct=correct,
+        corner_error_px=corner,
+    )

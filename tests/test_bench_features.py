@@ -1,0 +1,57 @@
+"""``vservo bench features`` end to end, as a user runs it, on a photo and on a folder laid
+out like the Oxford sequences."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def _vservo(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-m", "deploy.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+
+
+def _oxford_folder(root: Path, image: np.ndarray) -> None:
+    seq = root / "camera-seq"
+    seq.mkdir(parents=True)
+    cv2.imwrite(str(seq / "img1.png"), image)
+    h, w = image.shape
+    for k, (deg, s) in enumerate([(8.0, 0.9), (20.0, 1.2)], start=2):
+        H = np.vstack([cv2.getRotationMatrix2D((w / 2, h / 2), deg, s), [0, 0, 1]])
+        cv2.imwrite(str(seq / f"img{k}.png"), cv2.warpPerspective(image, H, (w, h)))
+        np.savetxt(seq / f"H1to{k}p", H)
+
+
+def test_bench_features_prints_a_table_and_writes_json(tmp_path: Path, photos: dict) -> None:
+    _oxford_folder(tmp_path / "data", photos["camera"])
+    out = tmp_path / "features.json"
+    r = _vservo(
+        "bench", "features", "--photos", "camera", "--detectors", "surf", "orb",
+        "--repeats", "1", "--data", str(tmp_path / "data"), "--json", str(out),
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "matching score by family" in r.stdout and "surf" in r.stdout
+    result = json.loads(out.read_text())
+    assert set(result["sets"]) == {"photos", "data"}
+    photo = result["sets"]["photos"]
+    assert set(photo) == {"surf", "orb"} and photo["surf"]["pairs"]
+    assert len(photo["surf"]["pairs"]) == 20 and photo["surf"]["ms_per_image"] > 0
+    data = result["sets"]["data"]["surf"]
+    assert data["homography_ok"] == 2 and data["matching_score"] > 0.3
+
+
+def test_bench_features_rejects_bad_arguments(tmp_path: Path) -> None:
+    r = _vservo("bench", "features", "--data", str(tmp_path / "missing"))
+    assert r.returncode != 0 and "not a directory" in r.stderr
+    r = _vservo("bench", "features", "--detectors", "surf", "brisk")
+    assert r.returncode != 0 and "unknown detector" in r.stderr
