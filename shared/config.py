@@ -140,7 +140,7 @@ class FeaturesConfig:
     ``reference_image``: optional image file for the desired view (relative to the scenario
     file); empty means the camera renders it at the desired pose."""
 
-    detector: Literal["sift", "orb"] = "sift"
+    detector: Literal["surf", "sift", "orb"] = "surf"
     estimator: Literal["opencv-prosac", "opencv-ransac", "opencv-magsac"] = "opencv-prosac"
     ratio: float = 0.8
     threshold_px: float = 3.0

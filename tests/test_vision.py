@@ -29,7 +29,7 @@ def _corner_error(H_est: np.ndarray, H_true: np.ndarray, shape: tuple[int, int])
     return float(np.linalg.norm(a - b, axis=1).max())
 
 
-@pytest.mark.parametrize("name", ["sift", "orb"])
+@pytest.mark.parametrize("name", ["surf", "sift", "orb"])
 def test_detector_is_deterministic_and_sorted(photos: dict, name: str) -> None:
     det = Detector(name, 800)
     a = det.detect_and_describe(photos["astronaut"])
@@ -38,6 +38,7 @@ def test_detector_is_deterministic_and_sorted(photos: dict, name: str) -> None:
     assert np.array_equal(a.xy, b.xy) and np.array_equal(a.descriptors, b.descriptors)
     assert np.all(np.diff(a.response) <= 0)
     assert a.binary == (name == "orb")
+    assert (a.laplacian is not None) == (name == "surf")
 
 
 def test_bad_images_raise_clear_errors() -> None:

@@ -1,6 +1,7 @@
 """Feature detectors behind one interface.
 
-``sift`` and ``orb`` are OpenCV's. Keypoints come back in a canonical order (strongest first,
+``surf`` is our own (``shared/vision/surf.py``, the paper's detector); ``sift`` and ``orb``
+are OpenCV's. Keypoints come back in a canonical order (strongest first,
 ties broken by position) so that results never depend on how many threads OpenCV used.
 Pixel coordinates: x right, y down, origin at the centre of the top-left pixel.
 """
@@ -12,17 +13,21 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-DETECTORS = ("sift", "orb")
+from shared.vision import surf
+
+DETECTORS = ("surf", "sift", "orb")
 
 
 @dataclass(frozen=True)
 class Features:
-    """``xy`` (N, 2) float32 pixels; ``descriptors`` (N, D) float32 (SIFT) or uint8 (ORB,
-    binary); ``response`` (N,) float32; rows strongest first."""
+    """``xy`` (N, 2) float32 pixels; ``descriptors`` (N, D) float32 (SURF 64, SIFT 128) or
+    uint8 (ORB, binary); ``response`` (N,) float32; ``laplacian`` (N,) int8 ±1 sign of the
+    Laplacian (SURF only, else None); rows strongest first."""
 
     xy: np.ndarray
     descriptors: np.ndarray
     response: np.ndarray
+    laplacian: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.xy.shape[0])
@@ -49,12 +54,15 @@ def to_gray(image: np.ndarray) -> np.ndarray:
 
 
 class Detector:
-    """Detect and describe with an OpenCV backend (``sift`` or ``orb``), at most
-    ``max_features`` keypoints."""
+    """Detect and describe with ``surf`` (ours), ``sift`` or ``orb`` (OpenCV), at most
+    ``max_features`` keypoints, the strongest."""
 
     def __init__(self, name: str, max_features: int = 1500) -> None:
-        self._impl: cv2.Feature2D
-        if name == "sift":
+        self._impl: cv2.Feature2D | None = None
+        if name == "surf":
+            self._surf = surf.SurfParams(max_features=max_features)
+            surf.warm_up()  # load the compiled kernels now, not on the first frame
+        elif name == "sift":
             self._impl = cv2.SIFT.create(nfeatures=max_features)
         elif name == "orb":
             self._impl = cv2.ORB.create(nfeatures=max_features)
@@ -64,6 +72,9 @@ class Detector:
 
     def detect_and_describe(self, image: np.ndarray) -> Features:
         gray = to_gray(image)
+        if self._impl is None:
+            f = surf.detect_and_describe(gray, self._surf)  # already in canonical order
+            return Features(f.xy, f.descriptors, f.response, f.laplacian)
         keypoints, descriptors = self._impl.detectAndCompute(gray, None)
         n = len(keypoints)
         if n == 0 or descriptors is None:
