@@ -116,6 +116,9 @@ def test_matching_survives_rotation_on_a_real_photo(photo: np.ndarray) -> None:
     [
         (np.zeros((64, 64, 3), np.uint8), "2-D grey image"),
         (np.zeros((16, 64), np.uint8), "too small"),
+        (np.zeros((0, 0), np.uint8), "too small"),
+        (np.zeros(64, np.uint8), "2-D grey image"),
+        (np.zeros((64, 64), bool), "uint8 or float"),
         (np.zeros((64, 64), np.int32), "uint8 or float"),
         (np.full((64, 64), np.nan), "NaN"),
         (np.full((64, 64), 2.0), r"\[0, 1\]"),
