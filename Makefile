@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
-	$(BIN)/python -c "from shared.vision import surf; surf.warm_up()"  # compile SURF once
+	$(BIN)/python -c "from shared.vision import robust, surf; surf.warm_up(); robust.warm_up()"  # compile the kernels once
 	touch $(STAMP)
 
 setup: $(STAMP)

@@ -1,8 +1,11 @@
-"""``vservo bench features``: our SURF against OpenCV's detectors on real photographs under
-known homographies (and on Oxford-style sequences with ``--data``).
+"""Vision benchmarks, one process, one thread, measures from ``shared.vision.evaluation``:
 
-Every detector keeps its 1000 strongest points on the same images, in one process, one
-thread; the measures are those of ``shared.vision.evaluation``.
+- ``features``: our SURF against OpenCV's detectors on real photographs under known
+  homographies (and on Oxford-style sequences with ``--data``), 1000 strongest points each;
+- ``robust``: every homography estimator on the same seeded synthetic scenes (inlier ratio,
+  ordering quality, N): success, time, hypotheses, inlier precision and recall;
+- ``matching``: the paper's Figure 6 — SIFT/SURF × RANSAC/PROSAC on real photographs under
+  viewpoint, scale, illumination and rotation changes.
 """
 
 from __future__ import annotations
@@ -19,8 +22,16 @@ import cv2
 import numpy as np
 
 from deploy.bench import machine
-from shared.vision import surf
-from shared.vision.evaluation import PairScore, score_pair, synthetic_warps
+from shared.vision import robust, surf
+from shared.vision.evaluation import (
+    ORDERS,
+    PairScore,
+    corner_error,
+    homography_scene,
+    score_pair,
+    synthetic_warps,
+)
+from shared.vision.matching import match
 
 N_FEATURES = 1000
 PHOTO_SIZE = (640, 480)  # (width, height) the photos are resized to
@@ -263,6 +274,299 @@ def cmd_features(args: argparse.Namespace) -> int:
     return 0
 
 
+ROBUST_RATIOS = (0.9, 0.5, 0.3, 0.15)
+ROBUST_SIZES = (500, 50)
+SUCCESS_CORNER_PX = 2.0  # a synthetic scene is solved when the corners are this close
+
+
+def _stat(values: list[float], q: float) -> float | None:
+    return float(np.percentile(values, q)) if values else None
+
+
+def bench_robust(
+    trials: int, seed: int, methods: tuple[str, ...], sizes: tuple[int, ...]
+) -> list[dict[str, Any]]:
+    """One row per (N, order, w, method); every method sees the same scenes."""
+    rows = []
+    for n in sizes:
+        for oi, order in enumerate(ORDERS):
+            for wi, w in enumerate(ROBUST_RATIOS):
+                scenes = [
+                    homography_scene(n, w, np.random.default_rng([seed, n, oi, wi, t]), order=order)
+                    for t in range(trials)
+                ]
+                for method in methods:
+                    ok, times, hyps, prec, rec = 0, [], [], [], []
+                    for t, sc in enumerate(scenes):
+                        r = robust.estimate_homography(
+                            sc.src,
+                            sc.dst,
+                            method=method,
+                            threshold_px=3.0,
+                            confidence=0.995,
+                            max_iterations=10000,
+                            rng=t,
+                        )
+                        ok += corner_error(r.H, sc.H) < SUCCESS_CORNER_PX
+                        times.append(r.time_s * 1e3)
+                        if r.iterations is not None:
+                            hyps.append(r.iterations)
+                        kept = r.inliers
+                        prec.append(float(sc.inlier[kept].mean()) if kept.any() else 0.0)
+                        rec.append(float(kept[sc.inlier].mean()) if sc.inlier.any() else 0.0)
+                    rows.append(
+                        {
+                            "n": n,
+                            "order": order,
+                            "inlier_ratio": w,
+                            "method": method,
+                            "success": ok / trials,
+                            "ms_median": _stat(times, 50),
+                            "ms_p90": _stat(times, 90),
+                            "hypotheses_median": _stat(hyps, 50),
+                            "precision": float(np.mean(prec)),
+                            "recall": float(np.mean(rec)),
+                        }
+                    )
+                print(f"  N={n} {order:<11} w={w:<5} done", flush=True)
+    return rows
+
+
+def _robust_targets(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """The issue's targets on N = 500, sorted: success ≥ USAC_PROSAC's, median time ≤ 2× its,
+    hypotheses ≤ 1/10 of own RANSAC's at w ≤ 0.3."""
+    cell = {(r["n"], r["order"], r["inlier_ratio"], r["method"]): r for r in rows}
+    out = []
+    for w in ROBUST_RATIOS:
+        own = cell.get((500, "sorted", w, "prosac"))
+        cv = cell.get((500, "sorted", w, "opencv-prosac"))
+        ran = cell.get((500, "sorted", w, "ransac"))
+        if not (own and cv and ran):
+            continue
+        hyp_ratio = (
+            own["hypotheses_median"] / ran["hypotheses_median"]
+            if own["hypotheses_median"] is not None and ran["hypotheses_median"]
+            else None
+        )
+        out.append(
+            {
+                "inlier_ratio": w,
+                "success_own": own["success"],
+                "success_opencv": cv["success"],
+                "time_ratio": own["ms_median"] / cv["ms_median"],
+                "hypotheses_ratio_vs_ransac": hyp_ratio,
+                "met": own["success"] >= cv["success"]
+                and own["ms_median"] <= 2 * cv["ms_median"]
+                and (w > 0.3 or (hyp_ratio is not None and hyp_ratio <= 0.1)),
+            }
+        )
+    return {"per_ratio": out, "all_met": bool(out) and all(o["met"] for o in out)}
+
+
+def cmd_robust(args: argparse.Namespace) -> int:
+    cv2.setNumThreads(1)
+    methods = tuple(args.methods or robust.METHODS)
+    unknown = sorted(set(methods) - set(robust.METHODS))
+    if unknown:
+        raise SystemExit(f"unknown method(s) {unknown} (available: {', '.join(robust.METHODS)})")
+    robust.warm_up()
+    print(f"{args.trials} scenes per cell, methods: {', '.join(methods)}", flush=True)
+    rows = bench_robust(args.trials, args.seed, methods, tuple(args.sizes))
+    print(f"\nsuccess % (corners within {SUCCESS_CORNER_PX:g} px) / median ms / median hypotheses")
+    print(f"{'N':>4} {'order':<12}{'w':>5}" + "".join(f"{m:>22}" for m in methods))
+    cells = {(r["n"], r["order"], r["inlier_ratio"], r["method"]): r for r in rows}
+    for n in args.sizes:
+        for order in ORDERS:
+            for w in ROBUST_RATIOS:
+                line = f"{n:>4} {order:<12}{w:>5}"
+                for m in methods:
+                    r = cells[(n, order, w, m)]
+                    hyp = "-" if r["hypotheses_median"] is None else f"{r['hypotheses_median']:.0f}"
+                    line += f"{100 * r['success']:>8.0f} {r['ms_median']:>7.2f} {hyp:>5}"
+                print(line)
+    targets = _robust_targets(rows)
+    if targets["per_ratio"]:
+        print("\ntargets (N = 500, sorted): own prosac vs opencv-prosac, hypotheses vs own ransac")
+        for t in targets["per_ratio"]:
+            hr = t["hypotheses_ratio_vs_ransac"]
+            print(
+                f"  w={t['inlier_ratio']:<5} success {100 * t['success_own']:.0f} % vs "
+                f"{100 * t['success_opencv']:.0f} %, time ×{t['time_ratio']:.2f}, "
+                f"hypotheses ×{'-' if hr is None else f'{hr:.3f}'}  "
+                f"{'met' if t['met'] else 'NOT met'}"
+            )
+    out = {
+        "benchmark": "robust",
+        "machine": machine(),
+        "trials": args.trials,
+        "seed": args.seed,
+        "threshold_px": 3.0,
+        "confidence": 0.995,
+        "max_iterations": 10000,
+        "success_corner_px": SUCCESS_CORNER_PX,
+        "rows": rows,
+        "targets": targets,
+    }
+    _write_json(args.json, out)
+    return 0
+
+
+MATCHING_FAMILIES = {
+    "perspective": "viewpoint",
+    "scale": "scale",
+    "illumination": "illumination",
+    "rotation": "rotation",
+}
+# The paper's Figure 6, as its text reports it (matching efficiency, %).
+PAPER_FIGURE_6 = {
+    ("surf", "prosac", "scale"): 84,
+    ("surf", "prosac", "illumination"): 97,
+    ("sift", "ransac", "rotation"): 86,
+    ("sift", "prosac", "rotation"): 86,
+    ("sift", "ransac", "scale"): 93,
+    ("sift", "prosac", "scale"): 93,
+}
+
+
+def bench_matching(pairs: list[Pair], seed: int) -> list[dict[str, Any]]:
+    """Per (detector, estimator, family): H success, inlier precision and recall, times."""
+    sift = _opencv(lambda: cv2.SIFT.create(nfeatures=N_FEATURES))
+    extract: dict[str, Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, Any]]] = {
+        "sift": lambda gray: (*sift(gray), None),
+        "surf": _surf_with_laplacian(),
+    }
+    rows: list[dict[str, Any]] = []
+    for det, fn in extract.items():
+        feats = {}
+        for p in pairs:
+            if id(p.a) not in feats:
+                feats[id(p.a)] = fn(p.a)
+        per: dict[tuple[str, str], dict[str, list[float]]] = {}
+        for k, p in enumerate(pairs):
+            fa = feats[id(p.a)]
+            t0 = time.perf_counter()
+            fb = fn(p.b)
+            m = match(fa[1], fb[1], ratio=0.8, laplacian_a=fa[2], laplacian_b=fb[2])
+            t_match = time.perf_counter() - t0
+            src = fa[0][m.idx_a].astype(np.float64)
+            dst = fb[0][m.idx_b].astype(np.float64)
+            truth = np.linalg.norm(_through(p.H, src) - dst, axis=1) < 3.0 if len(m) else None
+            for est in ("ransac", "prosac"):
+                r = robust.estimate_homography(
+                    src, dst, method=est, threshold_px=3.0, confidence=0.99, rng=seed + k
+                )
+                d = per.setdefault(
+                    (est, p.family),
+                    {"ok": [], "prec": [], "rec": [], "eff": [], "ms": [], "ms_all": [], "hyp": []},
+                )
+                d["ok"].append(corner_error(r.H, p.H, p.a.shape[1], p.a.shape[0]) < 5.0)
+                if truth is not None and r.inliers.any():
+                    d["prec"].append(float(truth[r.inliers].mean()))
+                    d["rec"].append(float(r.inliers[truth].mean()) if truth.any() else 0.0)
+                    d["eff"].append(float((truth & r.inliers).sum() / len(m)))
+                else:
+                    d["prec"].append(0.0)
+                    d["rec"].append(0.0)
+                    d["eff"].append(0.0)
+                d["ms"].append(r.time_s * 1e3)
+                d["ms_all"].append((t_match + r.time_s) * 1e3)
+                d["hyp"].append(float(r.iterations or 0))
+        for (est, family), d in per.items():
+            if family not in MATCHING_FAMILIES:
+                continue
+            label = MATCHING_FAMILIES[family]
+            rows.append(
+                {
+                    "detector": det,
+                    "estimator": est,
+                    "change": label,
+                    "pairs": len(d["ok"]),
+                    "homography_success": float(np.mean(d["ok"])),
+                    "inlier_precision": float(np.mean(d["prec"])),
+                    "inlier_recall": float(np.mean(d["rec"])),
+                    "efficiency": float(np.mean(d["eff"])),
+                    "estimate_ms_median": float(np.median(d["ms"])),
+                    "total_ms_median": float(np.median(d["ms_all"])),
+                    "hypotheses_median": float(np.median(d["hyp"])),
+                    "paper_percent": PAPER_FIGURE_6.get((det, est, label)),
+                }
+            )
+    return rows
+
+
+def _through(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    p = np.column_stack([xy, np.ones(len(xy))]) @ np.asarray(H, np.float64).T
+    return p[:, :2] / p[:, 2:3]
+
+
+def _surf_with_laplacian() -> Callable[[np.ndarray], tuple[np.ndarray, np.ndarray, Any]]:
+    params = surf.SurfParams(threshold=SURF_THRESHOLD, max_features=N_FEATURES)
+
+    def run(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray, Any]:
+        f = surf.detect_and_describe(gray, params)
+        return f.xy, f.descriptors, f.laplacian
+
+    return run
+
+
+def cmd_matching(args: argparse.Namespace) -> int:
+    cv2.setNumThreads(1)
+    surf.warm_up()
+    robust.warm_up()
+    sets = {
+        "photos": [
+            p for p in photo_pairs(args.seed, tuple(args.photos)) if p.family in MATCHING_FAMILIES
+        ]
+    }
+    if args.data:
+        sets["data"] = oxford_pairs(Path(args.data))
+    out: dict[str, Any] = {
+        "benchmark": "matching",
+        "machine": machine(),
+        "seed": args.seed,
+        "sets": {},
+    }
+    for label, pairs in sets.items():
+        print(f"{label}: {len(pairs)} pairs …", flush=True)
+        rows = bench_matching(pairs, args.seed)
+        out["sets"][label] = rows
+        print(
+            f"\n{label}: homography recovered (mean corner error < 5 px) / matching efficiency"
+            " (correct inliers kept per putative match)"
+        )
+        changes = sorted({r["change"] for r in rows})
+        print(f"{'method':<14}" + "".join(f"{c:>20}" for c in changes) + f"{'estimate ms':>13}")
+        for det in ("sift", "surf"):
+            for est in ("ransac", "prosac"):
+                sel = [r for r in rows if r["detector"] == det and r["estimator"] == est]
+                by = {r["change"]: r for r in sel}
+                line = f"{det + '+' + est:<14}"
+                for c in changes:
+                    r = by.get(c)
+                    paper = (
+                        ""
+                        if r is None or r["paper_percent"] is None
+                        else f" [{r['paper_percent']}]"
+                    )
+                    if r is None:
+                        line += f"{'':>20}"
+                    else:
+                        ok, eff = 100 * r["homography_success"], 100 * r["efficiency"]
+                        line += f"{ok:>7.0f}% {eff:>5.1f}%{paper:>5}"
+                ms = np.median([r["estimate_ms_median"] for r in sel]) if sel else float("nan")
+                print(line + f"{ms:>13.2f}")
+        print("[n]: the paper's Figure 6 figure for that cell, %")
+    _write_json(args.json, out)
+    return 0
+
+
+def _write_json(path: str | None, data: dict[str, Any]) -> None:
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(data, indent=2) + "\n")
+        print(f"\nwrote {path}")
+
+
 def add_parsers(bsub: Any) -> None:
     p = bsub.add_parser("features", help="SURF vs OpenCV detectors under known homographies")
     p.add_argument("--data", default=None, help="folder of Oxford-style sequences")
@@ -272,3 +576,18 @@ def add_parsers(bsub: Any) -> None:
     p.add_argument("--detectors", nargs="+", default=None, metavar="NAME")
     p.add_argument("--photos", nargs="+", default=list(PHOTOS), metavar="NAME")
     p.set_defaults(func=cmd_features)
+
+    r = bsub.add_parser("robust", help="homography estimators on seeded synthetic scenes")
+    r.add_argument("--trials", type=int, default=100, help="scenes per (N, order, w) cell")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--methods", nargs="+", default=None, metavar="NAME")
+    r.add_argument("--sizes", nargs="+", type=int, default=list(ROBUST_SIZES), metavar="N")
+    r.add_argument("--json", default=None)
+    r.set_defaults(func=cmd_robust)
+
+    m = bsub.add_parser("matching", help="the paper's Figure 6: SIFT/SURF × RANSAC/PROSAC")
+    m.add_argument("--data", default=None, help="folder of Oxford-style sequences")
+    m.add_argument("--photos", nargs="+", default=list(PHOTOS), metavar="NAME")
+    m.add_argument("--seed", type=int, default=0)
+    m.add_argument("--json", default=None)
+    m.set_defaults(func=cmd_matching)

@@ -55,3 +55,39 @@ def test_bench_features_rejects_bad_arguments(tmp_path: Path) -> None:
     assert r.returncode != 0 and "not a directory" in r.stderr
     r = _vservo("bench", "features", "--detectors", "surf", "brisk")
     assert r.returncode != 0 and "unknown detector" in r.stderr
+
+
+def test_bench_robust_compares_every_method_on_the_same_scenes(tmp_path: Path) -> None:
+    out = tmp_path / "robust.json"
+    r = _vservo(
+        "bench", "robust", "--trials", "4", "--sizes", "60",
+        "--methods", "prosac", "ransac", "opencv-prosac", "--json", str(out),
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr
+    assert "success %" in r.stdout
+    rows = json.loads(out.read_text())["rows"]
+    assert len(rows) == 3 * 4 * 3  # orders × inlier ratios × methods
+    sorted_easy = [x for x in rows if x["order"] == "sorted" and x["inlier_ratio"] == 0.9]
+    assert all(x["success"] == 1.0 for x in sorted_easy)
+    assert all(x["hypotheses_median"] is None for x in rows if x["method"] == "opencv-prosac")
+
+
+def test_bench_matching_reproduces_figure_6_layout(tmp_path: Path) -> None:
+    out = tmp_path / "matching.json"
+    r = _vservo("bench", "matching", "--photos", "camera", "--json", str(out))
+    assert r.returncode == 0, r.stderr
+    rows = json.loads(out.read_text())["sets"]["photos"]
+    combos = {(x["detector"], x["estimator"]) for x in rows}
+    assert combos == {
+        ("sift", "ransac"),
+        ("sift", "prosac"),
+        ("surf", "ransac"),
+        ("surf", "prosac"),
+    }
+    assert {x["change"] for x in rows} == {"viewpoint", "scale", "illumination", "rotation"}
+    assert all(0.0 <= x["efficiency"] <= 1.0 for x in rows)
+    surf_light = next(
+        x for x in rows if x["detector"] == "surf" and x["estimator"] == "prosac"
+        and x["change"] == "illumination"
+    )  # fmt: skip
+    assert surf_light["homography_success"] == 1.0 and surf_light["paper_percent"] == 97

@@ -204,3 +204,77 @@ def score_pair(
         correct=correct,
         corner_error_px=corner,
     )
+
+
+ORDERS = ("sorted", "random", "worst-first")
+
+
+@dataclass(frozen=True)
+class HomographyScene:
+    """Synthetic correspondences for the estimators: ``src``, ``dst`` (N, 2) pixels in a
+    640×480 view, listed in the scene's ``order`` of a SURF-like ratio ``score`` (N,);
+    ``inlier`` (N,) bool ground truth; ``H`` (3, 3) true homography src → dst."""
+
+    src: np.ndarray
+    dst: np.ndarray
+    score: np.ndarray
+    inlier: np.ndarray
+    H: np.ndarray
+
+
+def random_homography(rng: np.random.Generator, w: int = 640, h: int = 480) -> np.ndarray:
+    """A plausible view change about the image centre: rotation ±30°, scale 0.7–1.3, shift
+    ±40 px, perspective up to 5e-4 /px."""
+    a = cv2.getRotationMatrix2D(
+        ((w - 1) / 2, (h - 1) / 2), rng.uniform(-30, 30), rng.uniform(0.7, 1.3)
+    )
+    H = np.vstack([a, [0.0, 0.0, 1.0]])
+    H[:2, 2] += rng.uniform(-40, 40, 2)
+    P = np.eye(3)
+    P[2, :2] = rng.uniform(-5e-4, 5e-4, 2)
+    c = np.array([[1, 0, -(w - 1) / 2], [0, 1, -(h - 1) / 2], [0, 0, 1]])
+    return np.linalg.inv(c) @ P @ c @ H
+
+
+def homography_scene(
+    n: int,
+    inlier_ratio: float,
+    rng: np.random.Generator,
+    *,
+    order: str = "sorted",
+    noise_px: float = 1.0,
+) -> HomographyScene:
+    """N matches, a share ``inlier_ratio`` of them consistent with a random H up to Gaussian
+    ``noise_px``, the rest uniform in the view. Scores mimic SURF's ratio test: inliers
+    ~ N(0.5, 0.15), outliers ~ N(0.72, 0.06), both clipped to [0.05, 0.8), so that sorting by
+    score puts most inliers first, with overlap. ``order``: ``sorted`` (ascending score, as
+    the matcher delivers), ``random``, or ``worst-first`` (adversarial)."""
+    if order not in ORDERS:
+        raise ValueError(f"unknown order {order!r} (available: {', '.join(ORDERS)})")
+    w, h = 640, 480
+    H = random_homography(rng, w, h)
+    k = int(round(n * inlier_ratio))
+    inlier = np.zeros(n, dtype=bool)
+    inlier[:k] = True
+    src = rng.uniform([0, 0], [w - 1, h - 1], (n, 2))
+    dst = _apply(H, src) + rng.normal(0.0, noise_px, (n, 2))
+    dst[k:] = rng.uniform([0, 0], [w - 1, h - 1], (n - k, 2))
+    score = np.where(inlier, rng.normal(0.5, 0.15, n), rng.normal(0.72, 0.06, n))
+    score = np.clip(score, 0.05, 0.7999)
+    if order == "sorted":
+        idx = np.argsort(score, kind="stable")
+    elif order == "worst-first":
+        idx = np.argsort(-score, kind="stable")
+    else:
+        idx = rng.permutation(n)
+    return HomographyScene(src[idx], dst[idx], score[idx], inlier[idx], H)
+
+
+def corner_error(H_est: np.ndarray | None, H_true: np.ndarray, w: int = 640, h: int = 480) -> float:
+    """Mean distance (px) between the view's four corners mapped by the two homographies;
+    inf without an estimate."""
+    if H_est is None:
+        return math.inf
+    corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
+    e = float(np.mean(np.linalg.norm(_apply(H_est, corners) - _apply(H_true, corners), axis=1)))
+    return e if math.isfinite(e) else math.inf
