@@ -141,7 +141,9 @@ class FeaturesConfig:
     file); empty means the camera renders it at the desired pose."""
 
     detector: Literal["surf", "sift", "orb"] = "surf"
-    estimator: Literal["opencv-prosac", "opencv-ransac", "opencv-magsac"] = "opencv-prosac"
+    estimator: Literal["prosac", "ransac", "opencv-prosac", "opencv-ransac", "opencv-magsac"] = (
+        "prosac"
+    )
     ratio: float = 0.8
     threshold_px: float = 3.0
     confidence: float = 0.999

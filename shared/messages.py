@@ -228,7 +228,10 @@ class Matches(Message):
     ``score``: (N,) float32 Lowe ratio (lower is better). ``inlier``: (N,) bool, kept by the
     robust estimator. ``homography``: (3, 3) float64 mapping desired to current pixels, or None.
     ``keypoints_xy``: (M, 2) float32 all keypoints detected in the current image.
-    ``timings_ms``: per-stage wall time (detect, match, estimate).
+    ``timings_ms``: per-stage wall time (detect, match, estimate). ``stop_reason``: why the
+    estimator stopped (or why there is no model). ``estimator_stats``: its telemetry —
+    ``inliers`` always; ``hypotheses`` (samples drawn), ``models_verified``, ``n_star`` and
+    ``i_min`` (PROSAC) where the estimator reports them (ours do, OpenCV's do not).
     """
 
     SCHEMA: ClassVar[str] = "vservo.matches"
@@ -242,6 +245,8 @@ class Matches(Message):
     detector: str = ""
     estimator: str = ""
     timings_ms: dict[str, float] = field(default_factory=dict)
+    stop_reason: str = ""
+    estimator_stats: dict[str, float] = field(default_factory=dict)
 
     def validate(self) -> None:
         super().validate()

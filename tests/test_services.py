@@ -79,7 +79,9 @@ def test_features_matches_a_rendered_view(hub: Bus, start_service, tmp_path: Pat
     assert pub.wait_for_subscribers(10.0)
     pub.put(Image(seq=3, stamp=0.3, pose=np.zeros(3), pixels=cur, render_ms=1.0))
     m = _get(out, 30.0)
-    assert m.seq == 3 and m.detector == "surf" and m.estimator == "opencv-prosac"
+    assert m.seq == 3 and m.detector == "surf" and m.estimator == "prosac"
+    assert m.stop_reason == "maximality" and m.estimator_stats["inliers"] == int(m.inlier.sum())
+    assert m.estimator_stats["hypotheses"] >= 1
     assert m.homography is not None and int(m.inlier.sum()) > 100
     assert np.all(np.diff(m.score) >= 0)
     assert {"render", "detect", "match", "estimate"} <= set(m.timings_ms)

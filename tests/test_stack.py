@@ -88,7 +88,7 @@ def test_run_converges_and_lockstep_runs_repeat_exactly(tmp_path: Path) -> None:
     assert abs(pe["x_m"]) < 0.005 and abs(pe["z_m"]) < 0.005 and abs(pe["theta_rad"]) < 0.005
     assert a["restarts"] == dict.fromkeys(SERVICES, 0)
     assert {"render", "detect", "match", "estimate", "control"} <= set(a["stage_ms"])
-    assert (a["detector"], a["estimator"]) == ("surf", "opencv-prosac")
+    assert (a["detector"], a["estimator"]) == ("surf", "prosac")
     # Determinism: everything but the recording path and the timings is identical.
     for key in SUMMARY_FIELDS - {"recording", "wall_s", "stage_ms"}:
         assert a[key] == b[key], key

@@ -126,6 +126,45 @@ def test_mutual_matching_is_a_subset(photos: dict) -> None:
     assert set(zip(mutual.idx_a.tolist(), mutual.idx_b.tolist(), strict=True)) <= pairs
 
 
+def test_laplacian_sign_keeps_opposite_blobs_apart() -> None:
+    # a0's nearest neighbour is b0, but b0 has the other sign: with the signs a0 must match
+    # b1 (the nearest of its own sign) and the ratio is computed among same-sign rows only.
+    a = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0]], np.float32)
+    b = np.array([[1.0, 0.05, 0.0], [0.9, 0.3, 0.0], [0.0, 1.0, 0.1], [0.0, 0.0, 1.0]], np.float32)
+    plain = match(a, b, ratio=1.0)
+    assert dict(zip(plain.idx_a.tolist(), plain.idx_b.tolist(), strict=True))[0] == 0
+    lap_a, lap_b = np.array([1, -1], np.int8), np.array([-1, 1, -1, 1], np.int8)
+    signed = match(a, b, ratio=1.0, laplacian_a=lap_a, laplacian_b=lap_b)
+    pairs = dict(zip(signed.idx_a.tolist(), signed.idx_b.tolist(), strict=True))
+    assert pairs[0] == 1 and pairs[1] == 2
+    assert np.all(lap_a[signed.idx_a] == lap_b[signed.idx_b])
+    assert np.all(np.diff(signed.ratio) >= 0)
+    with pytest.raises(ValueError, match="both"):
+        match(a, b, laplacian_a=lap_a)
+    with pytest.raises(ValueError, match="-1 and \\+1"):
+        match(a, b, laplacian_a=np.array([0, 1]), laplacian_b=lap_b)
+    with pytest.raises(ValueError, match="NaN"):
+        match(np.full((2, 3), np.nan, np.float32), b)
+
+
+def test_surf_matches_with_laplacian_are_mostly_right(photos: dict) -> None:
+    det = Detector("surf", 800)
+    img = photos["astronaut"]
+    H = _known_homography(img.shape, 20, 0.9)
+    warped = cv2.warpPerspective(img, H, img.shape[::-1])
+    a, b = det.detect_and_describe(img), det.detect_and_describe(warped)
+    m = match(a.descriptors, b.descriptors, laplacian_a=a.laplacian, laplacian_b=b.laplacian)
+    mapped = cv2.perspectiveTransform(a.xy[m.idx_a][None].astype(np.float64), H)[0]
+    correct = np.linalg.norm(mapped - b.xy[m.idx_b], axis=1) < 3
+    assert len(m) > 150 and correct.mean() > 0.75
+    plain = match(a.descriptors, b.descriptors)
+    mapped = cv2.perspectiveTransform(a.xy[plain.idx_a][None].astype(np.float64), H)[0]
+    plain_correct = np.linalg.norm(mapped - b.xy[plain.idx_b], axis=1) < 3
+    assert correct.sum() >= plain_correct.sum()  # the sign only removes wrong candidates
+    # Sorted best-first, the top of the list is cleaner than the rest: what PROSAC relies on.
+    assert correct[:50].mean() >= correct.mean()
+
+
 def test_pipeline_on_a_real_photo(photos: dict) -> None:
     img = photos["astronaut"]
     rgb = np.dstack([img] * 3)
@@ -136,3 +175,6 @@ def test_pipeline_on_a_real_photo(photos: dict) -> None:
     assert fm.H is not None and int(fm.inlier.sum()) > 100
     assert _corner_error(fm.H, H_true, img.shape) < 2.0
     assert set(fm.timings_ms) == {"detect", "match", "estimate"}
+    assert fm.stop_reason == "maximality"  # the default estimator is our PROSAC
+    assert fm.estimator_stats["inliers"] == int(fm.inlier.sum())
+    assert {"hypotheses", "models_verified", "n_star", "i_min"} <= set(fm.estimator_stats)

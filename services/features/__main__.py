@@ -67,6 +67,8 @@ def loop(svc: Service) -> None:
                 detector=sc.features.detector,
                 estimator=sc.features.estimator,
                 timings_ms={"render": image.render_ms, **fm.timings_ms},
+                stop_reason=fm.stop_reason,
+                estimator_stats=fm.estimator_stats,
             )
         )
         svc.seq = image.seq

@@ -9,9 +9,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.config import FeaturesConfig
+from shared.vision import robust
 from shared.vision.features import Detector, Features
 from shared.vision.matching import match
-from shared.vision.robust import estimate_homography
+from shared.vision.robust import HomographyResult, estimate_homography
 
 
 @dataclass(frozen=True)
@@ -19,7 +20,8 @@ class FrameMatches:
     """Correspondences of one frame, best first: ``desired_xy``/``current_xy`` (N, 2) float32
     pixels, ``score`` (N,) ratio, ``inlier`` (N,) bool, ``H`` (3, 3) desired → current or None,
     ``keypoints_xy`` (M, 2) current keypoints, ``timings_ms`` detect/match/estimate,
-    ``stop_reason`` of the estimator."""
+    ``stop_reason`` and ``estimator_stats`` (telemetry, see ``messages.Matches``) of the
+    estimator."""
 
     desired_xy: np.ndarray
     current_xy: np.ndarray
@@ -29,6 +31,7 @@ class FrameMatches:
     keypoints_xy: np.ndarray
     timings_ms: dict[str, float]
     stop_reason: str
+    estimator_stats: dict[str, float]
 
 
 class FeaturePipeline:
@@ -36,6 +39,7 @@ class FeaturePipeline:
 
     def __init__(self, config: FeaturesConfig, reference_image: np.ndarray) -> None:
         self.config = config
+        robust.warm_up()  # load the estimator kernels now, not on the first frame
         self.detector = Detector(config.detector, config.max_features)
         self.reference: Features = self.detector.detect_and_describe(reference_image)
 
@@ -44,7 +48,13 @@ class FeaturePipeline:
         t0 = time.perf_counter()
         current = self.detector.detect_and_describe(image)
         t1 = time.perf_counter()
-        m = match(self.reference.descriptors, current.descriptors, ratio=cfg.ratio)
+        m = match(
+            self.reference.descriptors,
+            current.descriptors,
+            ratio=cfg.ratio,
+            laplacian_a=self.reference.laplacian if current.laplacian is not None else None,
+            laplacian_b=current.laplacian if self.reference.laplacian is not None else None,
+        )
         desired_xy = self.reference.xy[m.idx_a]
         current_xy = current.xy[m.idx_b]
         t2 = time.perf_counter()
@@ -70,4 +80,18 @@ class FeaturePipeline:
                 "estimate": (t3 - t2) * 1e3,
             },
             stop_reason=result.stop_reason,
+            estimator_stats=_stats(result),
         )
+
+
+def _stats(result: HomographyResult) -> dict[str, float]:
+    stats = {"inliers": float(result.n_inliers)}
+    for name, value in (
+        ("hypotheses", result.iterations),
+        ("models_verified", result.models_verified),
+        ("n_star", result.n_star),
+        ("i_min", result.i_min),
+    ):
+        if value is not None:
+            stats[name] = float(value)
+    return stats
