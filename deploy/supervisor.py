@@ -30,7 +30,7 @@ import msgpack
 from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig
 from shared.config import StackConfig, load_scenario, load_stack
 from shared.messages import Status
-from shared.runtime import parse_overrides
+from shared.runtime import SignalLatch, parse_overrides
 
 STOP_TIMEOUT_S = 10.0
 _PR_SET_PDEATHSIG = 1
@@ -370,12 +370,11 @@ def run_foreground(args: argparse.Namespace) -> int:
         zenoh_config=args.zenoh_config,
     )
 
-    def on_signal(signum: int, _frame: object) -> None:
+    def on_signal(signum: int) -> None:
         supervisor.log(f"[supervisor] {signal.Signals(signum).name}: stopping the stack")
         supervisor._stop.set()
 
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
+    SignalLatch(on_signal).install()
     try:
         supervisor.start()
     except SupervisorError as exc:

@@ -25,6 +25,7 @@ from shared.config import ConfigError, Scenario, load_scenario
 from shared.messages import Status
 
 POLL_S = 0.2
+SIGNAL_POLL_S = 0.05  # how soon the watcher turns a received signal into the stop event
 HEARTBEAT_S = 1.0
 EXIT_CRASH, EXIT_CONFIG = 1, 2
 
@@ -87,6 +88,33 @@ def setup_logging(name: str) -> logging.Logger:
     return logging.getLogger(f"vservo.{name}")
 
 
+class SignalLatch:
+    """SIGINT/SIGTERM → ``on_signal(signum)`` called once, from a watcher thread.
+
+    A signal handler must take no lock, because the code it interrupts may hold it:
+    ``Event.set()`` and logging both lock, and a second SIGTERM arriving inside the first
+    handler's ``Event.set()`` once deadlocked a service for good. The handler here only
+    writes an attribute; ``received`` is readable at any time."""
+
+    def __init__(self, on_signal: Callable[[int], None]) -> None:
+        self.received: int | None = None
+        self._on_signal = on_signal
+
+    def _handler(self, signum: int, _frame: object) -> None:
+        if self.received is None:
+            self.received = signum
+
+    def _watch(self) -> None:
+        while self.received is None:
+            time.sleep(SIGNAL_POLL_S)
+        self._on_signal(self.received)
+
+    def install(self) -> None:
+        signal.signal(signal.SIGTERM, self._handler)
+        signal.signal(signal.SIGINT, self._handler)
+        threading.Thread(target=self._watch, name="signals", daemon=True).start()
+
+
 class Service:
     """One service process. ``counters`` are reported in the heartbeat; ``seq`` is the last
     tick handled."""
@@ -113,19 +141,20 @@ class Service:
         self.args = parser.parse_args(argv)
         self.log = setup_logging(name)
         self.stop_event = threading.Event()
+        self._signals = SignalLatch(self._on_signal)
         self.counters: collections.Counter[str] = collections.Counter()
         self.seq = 0
         self.state = "starting"
         self.scenario: Scenario | None = None
         self.bus = Bus(bus_config_from(self.args))
 
-    @property
-    def stopping(self) -> bool:
-        return self.stop_event.is_set()
-
-    def _on_signal(self, signum: int, _frame: object) -> None:
+    def _on_signal(self, signum: int) -> None:
         self.log.info("received %s, stopping", signal.Signals(signum).name)
         self.stop_event.set()
+
+    @property
+    def stopping(self) -> bool:
+        return self._signals.received is not None or self.stop_event.is_set()
 
     def ready(self) -> None:
         """Declare the liveliness token: the supervisor starts the next service on it."""
@@ -156,8 +185,7 @@ class Service:
     def run(self, loop: Callable[[Service], None]) -> int:
         """Load the scenario, open the bus, run ``loop(self)`` until it returns or a signal
         asks to stop; return the process exit code."""
-        signal.signal(signal.SIGTERM, self._on_signal)
-        signal.signal(signal.SIGINT, self._on_signal)
+        self._signals.install()
         try:
             scenario = load_scenario(self.args.scenario)
             overrides = parse_overrides(self.args.set)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 from pathlib import Path
@@ -284,3 +285,25 @@ def test_every_service_stops_on_sigterm(hub: Bus, start_service, name: str, read
     assert svc.stop(timeout=10.0) == 0
     assert time.monotonic() - started < 10.0
     assert "stopped" in svc.output()
+
+
+@pytest.mark.parametrize("name", ["controller", "camera"])
+def test_a_burst_of_signals_still_stops_a_service_cleanly(
+    hub: Bus, start_service, name: str
+) -> None:  # type: ignore[no-untyped-def]
+    """Signals arriving inside the handling of an earlier one (the supervisor's SIGTERM, the
+    parent-death SIGTERM, a Ctrl-C) once deadlocked a service on a lock taken in the
+    handler; the handler now takes none."""
+    svc = start_service(name)
+    end = time.monotonic() + 1.0
+    k = 0
+    while time.monotonic() < end and svc.proc.poll() is None:
+        k += 1
+        try:
+            os.kill(svc.proc.pid, signal.SIGTERM if k % 2 else signal.SIGINT)
+        except ProcessLookupError:
+            break
+    # It must end, not hang; the exit code is the last signal's when one lands after the
+    # interpreter has begun shutting down (default handlers are back by then).
+    svc.proc.wait(timeout=15.0)
+    assert "stopped" in svc.output(), svc.output()
