@@ -40,6 +40,7 @@ class RunOptions:
     overrides: list[str] = field(default_factory=list)
     zenoh_config: str | None = None
     quiet_services: bool = False
+    view: bool = False
 
 
 class RunFailed(RuntimeError):
@@ -85,12 +86,19 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
         out.write(("\n" if tty else "") + line + "\n")
         out.flush()
 
+    service_args = recording_args(recording)
+    if opts.view:
+        from deploy.view import start_live_viewer
+
+        _, viewer_url, where = start_live_viewer()
+        service_args["recorder"] += ["--viewer", viewer_url]
+        out.write(where + "\n")
     supervisor = Supervisor(
         opts.scenario,
         robot=opts.robot,
         endpoint=opts.endpoint,
         overrides=overrides,
-        service_args=recording_args(recording),
+        service_args=service_args,
         zenoh_config=opts.zenoh_config,
         log=log,
     )
@@ -155,6 +163,9 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
             if err.seq + 1 >= max_it:
                 break
         loop_s = time.monotonic() - loop_started if loop_started else math.nan
+        # Hold the robot: without the simulator no new frame starts, so the recording ends
+        # where the run did (a frame already on its way may still arrive).
+        supervisor.stop_service("simulator")
         _wait_for_recorder(supervisor, last.seq)
     finally:
         supervisor.stop()

@@ -195,6 +195,23 @@ class Supervisor:
                 child.state = "stopped"
         self.bus.close()
 
+    def stop_service(self, name: str) -> None:
+        """Stop one service for good (SIGTERM, then SIGKILL after ``STOP_TIMEOUT_S``) without
+        a restart: the runner holds the simulator still once the run is over."""
+        with self._cond:
+            child = self.children[name]
+            child.state = "stopped"  # the monitor leaves stopped children alone
+            child.restart_at = None
+        if child.proc is None or child.proc.poll() is not None:
+            return
+        child.proc.send_signal(signal.SIGTERM)
+        try:
+            child.proc.wait(timeout=STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            child.proc.kill()
+            child.proc.wait(timeout=5.0)
+        child.exit_code = child.proc.returncode
+
     def wait(self, stop_when: Callable[[], bool] = lambda: False) -> None:
         """Block until a signal, a service failing for good, or ``stop_when()``."""
         while not self._stop.is_set() and not self.failure and not stop_when():
@@ -361,6 +378,12 @@ def run_foreground(args: argparse.Namespace) -> int:
     name = Path(args.scenario).stem
     recording = Path(args.record) if args.record else run_dir / f"{name}-{stamp}.rrd"
     service_args = recording_args(recording)
+    if args.view:
+        from deploy.view import start_live_viewer
+
+        _, viewer_url, where = start_live_viewer()
+        service_args["recorder"] += ["--viewer", viewer_url]
+        print(f"[supervisor] {where}", flush=True)
     supervisor = Supervisor(
         args.scenario,
         robot=args.robot,
@@ -406,6 +429,9 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
     parser.add_argument("--record", default=None, help="recording path (.rrd)")
     parser.add_argument("--runs-dir", default="runs", help="where recordings go (default runs/)")
+    parser.add_argument(
+        "--view", action="store_true", help="also stream live to a rerun viewer (web if no display)"
+    )
 
 
 if __name__ == "__main__":

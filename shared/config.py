@@ -10,6 +10,7 @@ never silently falls back to a default.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import tomllib
 import typing
@@ -219,6 +220,19 @@ class RunConfig:
 
 
 @dataclass(frozen=True)
+class RecordingConfig:
+    """How the recorder stores camera images: ``raw`` (lossless, largest, the default),
+    ``png`` (lossless, compressed) or ``jpeg`` at ``jpeg_quality`` (lossy: for long runs;
+    replay ``--check`` tolerances do not hold on JPEG frames)."""
+
+    images: Literal["raw", "png", "jpeg"] = "raw"
+    jpeg_quality: int = 90
+
+    def __post_init__(self) -> None:
+        _require(1 <= self.jpeg_quality <= 100, "jpeg_quality", "must be 1…100")
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A whole servoing scenario. ``path`` is the file it came from (set by the loader)."""
 
@@ -233,6 +247,7 @@ class Scenario:
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     run: RunConfig = field(default_factory=RunConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
     path: str = ""
 
     def __post_init__(self) -> None:
@@ -318,7 +333,7 @@ class StackConfig:
     path: str = ""
 
     def __post_init__(self) -> None:
-        from shared.keys import SERVICES
+        from shared.keys import ALL_SERVICES as SERVICES
 
         names = self.order
         for name in names:
@@ -417,6 +432,51 @@ def _load(cls: type[T], path: Path) -> T:
     except _FieldError as exc:
         raise ConfigError(f"{path}: {exc.path}: {exc.reason}") from None
     return dataclasses.replace(obj, path=str(path))  # type: ignore[type-var]
+
+
+def _toml_value(value: Any) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | float):
+        return repr(value)
+    if isinstance(value, str):
+        return json.dumps(value, ensure_ascii=False)  # a JSON string is a TOML basic string
+    if isinstance(value, list | tuple):
+        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
+    raise TypeError(f"cannot write {value!r} as TOML")
+
+
+def to_toml(obj: Any) -> str:
+    """A config dataclass (``Scenario``, …) as TOML that loads back to an equal object
+    (``path`` is left out): what a recording keeps of the scenario it ran."""
+    top, sections = [], []
+    for f in dataclasses.fields(obj):
+        if f.name == "path":
+            continue
+        value = getattr(obj, f.name)
+        if dataclasses.is_dataclass(value):
+            lines = [f"[{f.name}]"]
+            for g in dataclasses.fields(value):
+                v = getattr(value, g.name)
+                if isinstance(v, dict):
+                    raise TypeError(f"{f.name}.{g.name}: nested tables are not written")
+                lines.append(f"{g.name} = {_toml_value(v)}")
+            sections.append("\n".join(lines))
+        else:
+            top.append(f"{f.name} = {_toml_value(value)}")
+    return "\n".join(top) + "\n\n" + "\n\n".join(sections) + "\n"
+
+
+def scenario_from_toml(text: str, where: str = "(recorded scenario)") -> Scenario:
+    """Parse and validate scenario TOML text; raise ``ConfigError`` naming ``where``."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: not valid TOML ({exc})") from None
+    try:
+        return _build(Scenario, data, "")
+    except _FieldError as exc:
+        raise ConfigError(f"{where}: {exc.path}: {exc.reason}") from None
 
 
 def scenario_path(name_or_path: str) -> Path:

@@ -247,7 +247,7 @@ def test_recorder_writes_a_readable_recording(hub: Bus, start_service, tmp_path:
     rows: dict[str, int] = {}
     for c in chunks:
         rows[str(c.entity_path)] = rows.get(str(c.entity_path), 0) + c.num_rows
-    for entity in ("/camera/image", "/servo/error_norm", "/command/vx_mps", "/pose_error/x_m"):
+    for entity in ("/camera/image", "/servo/error_norm", "/command/vx_mps", "/pose/x_m"):
         assert rows.get(entity) == 5, (entity, rows)
 
 

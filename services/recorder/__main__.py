@@ -10,16 +10,24 @@ import time
 import uuid
 from pathlib import Path
 
-from shared.messages import Command, Image, Matches, ServoError, State
+from shared.messages import Command, Image, Matches, ServoError, State, Status
 from shared.recording import RunRecording
 from shared.runtime import POLL_S, Service, service_main
+from shared.vision.features import Detector
 
 FLUSH_S = 1.0
+REFERENCE_RETRY_S = 2.0
 
 
 def _arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--output", required=True, help="the .rrd file to write")
     parser.add_argument("--recording-id", default=None, help="rerun recording id (default: new)")
+    parser.add_argument(
+        "--viewer",
+        default=None,
+        metavar="URL",
+        help="also stream to a rerun viewer (rerun+http://127.0.0.1:9876/proxy)",
+    )
 
 
 def segment_path(path: Path) -> Path:
@@ -32,12 +40,26 @@ def segment_path(path: Path) -> Path:
     return candidate
 
 
+def _log_reference(svc: Service, recording: RunRecording) -> bool:
+    payload = svc.bus.query(svc.bus.keys.reference, timeout=0.5)
+    if payload is None:
+        return False
+    sc = svc.require_scenario()
+    ref = Image.decode(payload)
+    # The reference features as the features service computes them (once, static).
+    features = Detector(sc.features.detector, sc.features.max_features)
+    recording.log_reference(ref, features.detect_and_describe(ref.pixels).xy)
+    return True
+
+
 def loop(svc: Service) -> None:
     sc = svc.require_scenario()
     keys = svc.bus.keys
     path = segment_path(Path(svc.args.output))
     path.parent.mkdir(parents=True, exist_ok=True)
-    recording = RunRecording(path, svc.args.recording_id or str(uuid.uuid4()), sc.name)
+    recording = RunRecording(
+        path, svc.args.recording_id or str(uuid.uuid4()), sc, viewer_url=svc.args.viewer
+    )
     svc.log.info("recording to %s", path)
     inbox = svc.bus.subscribe(
         {
@@ -46,16 +68,20 @@ def loop(svc: Service) -> None:
             keys.matches: Matches,
             keys.servo_error: ServoError,
             keys.command: Command,
+            keys.status_all: Status,
         },
         depth=512,
     )
     svc.ready()
-    reference = svc.bus.query(keys.reference, timeout=5.0)
-    if reference is not None:
-        recording.log_reference(Image.decode(reference))
+    have_reference = False
+    next_ask = 0.0
     last_flush = time.monotonic()
     try:
         while not svc.stopping:
+            if not have_reference and time.monotonic() >= next_ask:
+                # The camera may still be starting: ask again every REFERENCE_RETRY_S.
+                have_reference = _log_reference(svc, recording)
+                next_ask = time.monotonic() + REFERENCE_RETRY_S
             msg = inbox.get(timeout=POLL_S)
             if msg is not None:
                 recording.log(msg)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from shared.config import CameraConfig, PerturbationConfig
+from shared.config import CameraConfig, PerturbationConfig, TargetConfig
 
 
 def intrinsic_matrix(cam: CameraConfig) -> np.ndarray:
@@ -71,3 +71,18 @@ def perturb(rgb: np.ndarray, pert: PerturbationConfig, rng: np.random.Generator)
         noisy = img.astype(np.float32) + rng.normal(0.0, pert.noise_sigma, img.shape)
         img = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
     return np.ascontiguousarray(img)
+
+
+def target_corners(target: TargetConfig) -> np.ndarray:
+    """The target's corners (4, 3) in metres in the ground frame, which is the desired
+    camera's frame (x right, y down, z forward): top-left, top-right, bottom-right,
+    bottom-left as the desired camera sees them."""
+    hw, hh = target.width_m / 2, target.height_m / 2
+    return np.array(
+        [
+            [-hw, -hh, target.distance_m],
+            [hw, -hh, target.distance_m],
+            [hw, hh, target.distance_m],
+            [-hw, hh, target.distance_m],
+        ]
+    )

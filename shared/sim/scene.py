@@ -31,7 +31,7 @@ import numpy as np
 import pybullet
 
 from shared.config import Scenario
-from shared.sim.camera import gl_projection
+from shared.sim.camera import gl_projection, target_corners
 
 NEAR_M, FAR_M = 0.05, 30.0
 # Light (used by the TinyRenderer; the EGL renderer lights the scene its own way): a fixed
@@ -217,15 +217,5 @@ class Scene:
         return np.ascontiguousarray(rgb), (time.perf_counter() - started) * 1e3
 
     def target_corners_ground(self) -> np.ndarray:
-        """The target's corners (4, 3) in the ground frame: top-left, top-right, bottom-right,
-        bottom-left as the desired camera sees them."""
-        t = self.scenario.target
-        hw, hh = t.width_m / 2, t.height_m / 2
-        return np.array(
-            [
-                [-hw, -hh, t.distance_m],
-                [hw, -hh, t.distance_m],
-                [hw, hh, t.distance_m],
-                [-hw, hh, t.distance_m],
-            ]
-        )
+        """The target's corners (4, 3) in the ground frame (``camera.target_corners``)."""
+        return target_corners(self.scenario.target)
