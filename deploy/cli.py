@@ -1,4 +1,5 @@
-"""The ``vservo`` command: ``run``, ``up``, ``status``, ``bench``."""
+"""The ``vservo`` command: ``run``, ``up``, ``status``, ``replay``, ``view``, ``report``,
+``bench``."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from deploy import bench
+from deploy import bench, replay, report, view
 from deploy.runner import RunFailed, RunOptions, format_summary, run
 from deploy.supervisor import SupervisorError, add_up_arguments, query_status, run_foreground
 from shared.bus import DEFAULT_ENDPOINT
@@ -34,6 +35,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         overrides=args.set,
         zenoh_config=args.zenoh_config,
         quiet_services=not args.verbose,
+        view=args.view,
     )
     try:
         result = run(opts)
@@ -104,6 +106,9 @@ def main(argv: list[str] | None = None) -> int:
         help="override a scenario field, e.g. --set control.gain=0.5",
     )
     p.add_argument("--verbose", action="store_true", help="show the services' logs")
+    p.add_argument(
+        "--view", action="store_true", help="also stream live to a rerun viewer (web if no display)"
+    )
     p.set_defaults(func=cmd_run)
 
     p = sub.add_parser("up", help="run the stack in the foreground until Ctrl-C")
@@ -118,6 +123,9 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=cmd_status)
 
     bench.add_parser(sub)
+    replay.add_parser(sub, robot_default, endpoint_default)
+    view.add_parser(sub)
+    report.add_parser(sub)
 
     args = parser.parse_args(argv)
     try:

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 ROOT = "vservo"
 SERVICES = ("simulator", "camera", "features", "controller", "recorder")
+# replay stands in for the simulator and the camera when a recording is fed back.
+ALL_SERVICES = (*SERVICES, "replay")
 _CHUNK = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
@@ -96,6 +98,7 @@ class Keys:
             "features": (self.image,),
             "controller": (self.matches,),
             "recorder": (self.state, self.image, self.matches, self.servo_error, self.command),
+            "replay": (self.command,),
         }[service]
 
     @staticmethod

@@ -1,0 +1,168 @@
+"""``vservo report RUN.rrd [RUN2.rrd …] [--out DIR]``: plots in the style of the paper's
+Figures 7–8 and a markdown summary, from recordings; several runs overlay for comparison.
+
+Files written in DIR:
+- ``positioning_errors.png``: ΔTx, ΔTz (cm) and Δθy (rad) against the iteration (Fig. 7);
+- ``velocities.png``: the commanded velocity components against the iteration (Fig. 8);
+- ``feature_error.png``: mean feature error (px, log scale) against the iteration;
+- ``summary.md``: one table row per run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from shared.config import ConfigError, scenario_from_toml
+from shared.recording import RecordedRun, RecordingError, read_run
+
+
+def _plot(runs: dict[str, RecordedRun], out: Path) -> list[Path]:
+    import matplotlib
+
+    matplotlib.use("Agg")  # files only, no display
+    import matplotlib.pyplot as plt
+
+    written = []
+    panels = [
+        ("pose/x_m", "ΔTx (cm)", 100.0),
+        ("pose/z_m", "ΔTz (cm)", 100.0),
+        ("pose/theta_rad", "Δθy (rad)", 1.0),
+    ]
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    for ax, (name, label, scale) in zip(axes, panels, strict=True):
+        for run_name, run in runs.items():
+            f, v = run.signal(name)
+            ax.plot(f, v * scale, label=run_name)
+        ax.set_ylabel(label)
+        ax.axhline(0.0, color="grey", linewidth=0.5)
+        ax.grid(alpha=0.3)
+    axes[0].set_title("Positioning errors")
+    axes[-1].set_xlabel("iteration")
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    written.append(out / "positioning_errors.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+
+    components = sorted({n for r in runs.values() for n in r.series if n.startswith("command/")})
+    fig, axes = plt.subplots(max(1, len(components)), 1, figsize=(7, 7), sharex=True, squeeze=False)
+    for ax, name in zip(axes[:, 0], components, strict=False):
+        for run_name, run in runs.items():
+            f, v = run.signal(name)
+            ax.plot(f, v, label=run_name)
+        unit = "rad/s" if name.endswith("rps") else "m/s"
+        ax.set_ylabel(f"{name.split('/', 1)[1].split('_')[0]} ({unit})")
+        ax.axhline(0.0, color="grey", linewidth=0.5)
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_title("Velocities")
+    axes[-1, 0].set_xlabel("iteration")
+    axes[0, 0].legend(fontsize=8)
+    fig.tight_layout()
+    written.append(out / "velocities.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    for run_name, run in runs.items():
+        f, v = run.signal("servo/mean_px")
+        ax.semilogy(f, np.maximum(v, 1e-3), label=run_name)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("mean feature error (px)")
+    ax.set_title("Feature error")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    written.append(out / "feature_error.png")
+    fig.savefig(written[-1], dpi=110)
+    plt.close(fig)
+    return written
+
+
+def _row(name: str, run: RecordedRun) -> dict[str, Any]:
+    scenario = None
+    threshold = None
+    if run.scenario_toml:
+        try:
+            sc = scenario_from_toml(run.scenario_toml)
+            scenario, threshold = sc.name, sc.control.convergence_px
+        except ConfigError:
+            scenario = "(unreadable scenario)"
+    f, err = run.signal("servo/mean_px")
+    final = {k: run.signal(f"pose/{k}")[1] for k in ("x_m", "z_m", "theta_rad")}
+    hyp = run.signal("estimator/hypotheses")[1]
+    inl = run.signal("estimator/inliers")[1]
+    converged_at = None
+    if threshold is not None and len(err):
+        below = np.flatnonzero(err < threshold)
+        converged_at = int(f[below[0]]) if len(below) else None
+    return {
+        "run": name,
+        "scenario": scenario,
+        "frames": len(run.frames),
+        "first_below_threshold": converged_at,
+        "final_feature_error_px": float(err[-1]) if len(err) else None,
+        "final_pose_error": {k: float(v[-1]) if len(v) else None for k, v in final.items()},
+        "median_hypotheses": float(np.median(hyp)) if len(hyp) else None,
+        "median_inliers": float(np.median(inl)) if len(inl) else None,
+        "truncated": [str(p) for p in run.truncated],
+    }
+
+
+def _fmt(v: float | None, spec: str) -> str:
+    return "–" if v is None else format(v, spec)
+
+
+def cmd_report(args: argparse.Namespace) -> int:
+    runs: dict[str, RecordedRun] = {}
+    for p in args.recordings:
+        label, k = Path(p).stem, 2
+        while label in runs:  # two runs of the same file name: keep both
+            label, k = f"{Path(p).stem} ({k})", k + 1
+        try:
+            runs[label] = read_run(p)
+        except RecordingError as exc:
+            print(f"vservo report: {exc}", file=sys.stderr)
+            return 2
+    out = Path(args.out or Path("runs") / f"report-{Path(args.recordings[0]).stem}")
+    out.mkdir(parents=True, exist_ok=True)
+    pictures = _plot(runs, out)
+    rows = [_row(n, r) for n, r in runs.items()]
+    lines = [
+        "# vservo report",
+        "",
+        "| run | scenario | frames | first frame under the threshold | final feature error (px) "
+        "| final ΔTx (cm) | ΔTz (cm) | Δθy (rad) | median hypotheses | median inliers |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+    ]
+    for r in rows:
+        pe = r["final_pose_error"]
+        lines.append(
+            f"| {r['run']} | {r['scenario']} | {r['frames']} "
+            f"| {_fmt(r['first_below_threshold'], 'd')} "
+            f"| {_fmt(r['final_feature_error_px'], '.3f')} "
+            f"| {_fmt(None if pe['x_m'] is None else pe['x_m'] * 100, '+.2f')} "
+            f"| {_fmt(None if pe['z_m'] is None else pe['z_m'] * 100, '+.2f')} "
+            f"| {_fmt(pe['theta_rad'], '+.4f')} | {_fmt(r['median_hypotheses'], '.0f')} "
+            f"| {_fmt(r['median_inliers'], '.0f')} |"
+        )
+    for r in rows:
+        if r["truncated"]:
+            lines.append(
+                f"\n{r['run']}: cut short ({', '.join(r['truncated'])}); read up to the cut."
+            )
+    lines += [""] + [f"![{p.stem}]({p.name})" for p in pictures] + [""]
+    (out / "summary.md").write_text("\n".join(lines), encoding="utf-8")
+    print(f"report in {out}/: summary.md, " + ", ".join(p.name for p in pictures))
+    return 0
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("report", help="plots (paper Figs. 7–8) and a summary of recordings")
+    p.add_argument("recordings", nargs="+", help=".rrd files; several overlay")
+    p.add_argument("--out", default=None, help="output folder (default runs/report-<name>)")
+    p.set_defaults(func=cmd_report)

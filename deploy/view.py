@@ -1,0 +1,146 @@
+"""``vservo view RUN.rrd [--web]`` and the live viewer behind ``vservo run|up --view``.
+
+The viewer is the ``rerun`` executable of the environment. Its servers bind to 127.0.0.1
+only, and rerun's usage analytics are switched off (``rerun analytics disable``, a setting
+of the user's rerun configuration) before any viewer starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import shutil
+import subprocess
+import sys
+import time
+import urllib.parse
+from pathlib import Path
+from typing import Any
+
+from shared.recording import RecordingError, rrd_version, segments
+
+DEFAULT_WEB_PORT = 9090
+DEFAULT_GRPC_PORT = 9876
+
+
+def rerun_executable() -> str:
+    """The ``rerun`` beside this Python (the venv's), else the one on PATH."""
+    beside = Path(sys.executable).with_name("rerun")
+    if beside.exists():
+        return str(beside)
+    found = shutil.which("rerun")
+    if not found:
+        raise SystemExit("vservo: the rerun viewer is not installed (pip install rerun-sdk)")
+    return found
+
+
+def disable_analytics(rerun: str) -> None:
+    subprocess.run(
+        [rerun, "analytics", "disable"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        timeout=30,
+        check=False,
+    )
+
+
+def web_url(web_port: int, grpc_port: int) -> str:
+    """The page of the web viewer, pointed at the gRPC server that holds the data."""
+    source = f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+    return f"http://127.0.0.1:{web_port}/?url={urllib.parse.quote(source, safe='')}"
+
+
+def grpc_url(grpc_port: int) -> str:
+    """Where a recorder streams to a viewer started by ``start_viewer``."""
+    return f"rerun+http://127.0.0.1:{grpc_port}/proxy"
+
+
+def viewer_command(files: list[Path], *, web: bool, web_port: int, grpc_port: int) -> list[str]:
+    rerun = rerun_executable()
+    cmd = [rerun, "--bind", "127.0.0.1", "--port", str(grpc_port)]
+    if web:
+        cmd += ["--serve-web", "--web-viewer-port", str(web_port)]
+    return cmd + [str(f) for f in files]
+
+
+def start_viewer(
+    files: list[Path],
+    *,
+    web: bool,
+    web_port: int = DEFAULT_WEB_PORT,
+    grpc_port: int = DEFAULT_GRPC_PORT,
+) -> subprocess.Popen[bytes]:
+    """Start a viewer (native, or web server with ``web``) on ``files``, or empty to
+    receive a live stream at ``grpc_url(grpc_port)``."""
+    disable_analytics(rerun_executable())
+    if not web and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        raise SystemExit("vservo: no display for the native viewer; use --web")
+    return subprocess.Popen(
+        viewer_command(files, web=web, web_port=web_port, grpc_port=grpc_port),
+        stdin=subprocess.DEVNULL,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,  # its own log lines would interleave with ours
+    )
+
+
+def cmd_view(args: argparse.Namespace) -> int:
+    path = Path(args.recording)
+    try:
+        rrd_version(path)
+    except RecordingError as exc:
+        print(f"vservo view: {exc}", file=sys.stderr)
+        return 2
+    files = [p for p in segments(path) if p.exists()]
+    proc = start_viewer(files, web=args.web, web_port=args.web_port, grpc_port=args.port)
+    if args.web:
+        print(f"web viewer: {web_url(args.web_port, args.port)}  (Ctrl-C stops it)", flush=True)
+    try:
+        return proc.wait()
+    except KeyboardInterrupt:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+        return 130
+
+
+def wait_listening(port: int, timeout: float = 20.0) -> bool:
+    """True once something accepts TCP connections on 127.0.0.1:``port``."""
+    import socket
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        with socket.socket() as s:
+            s.settimeout(0.5)
+            if s.connect_ex(("127.0.0.1", port)) == 0:
+                return True
+        time.sleep(0.1)
+    return False
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("view", help="open a recording in rerun's viewer (or its web viewer)")
+    p.add_argument("recording", help="the .rrd file (later .partN.rrd segments are included)")
+    p.add_argument("--web", action="store_true", help="serve the web viewer and print its URL")
+    p.add_argument("--web-port", type=int, default=DEFAULT_WEB_PORT)
+    p.add_argument("--port", type=int, default=DEFAULT_GRPC_PORT, help="the viewer's gRPC port")
+    p.set_defaults(func=cmd_view)
+
+
+def start_live_viewer(web: bool | None = None) -> tuple[subprocess.Popen[bytes], str, str]:
+    """A viewer waiting for a live stream: native where there is a display, else the web
+    viewer. Returns (process, the recorder's ``--viewer`` URL, a line telling the user where
+    to look). The viewer outlives the run; the user closes it."""
+    if web is None:
+        web = not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
+    proc = start_viewer([], web=web)
+    if not wait_listening(DEFAULT_GRPC_PORT):
+        proc.terminate()
+        raise SystemExit(f"vservo: the viewer did not listen on port {DEFAULT_GRPC_PORT}")
+    where = (
+        f"live web viewer: {web_url(DEFAULT_WEB_PORT, DEFAULT_GRPC_PORT)} (pid {proc.pid})"
+        if web
+        else f"live viewer open (pid {proc.pid})"
+    )
+    return proc, grpc_url(DEFAULT_GRPC_PORT), where

@@ -1,0 +1,224 @@
+"""Recordings read back, replayed through today's pipeline, reported; the golden run in
+tests/data/ guards behaviour (regenerate it with the command in tests/data/README.md)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared.config import scenario_from_toml
+from shared.recording import RecordingError, read_run
+from tests.conftest import free_port, wait_for
+
+REPO = Path(__file__).resolve().parents[1]
+GOLDEN = REPO / "tests" / "data" / "golden.rrd"
+GOLDEN_SCENARIO = REPO / "tests" / "data" / "golden.toml"
+
+
+def _vservo(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "deploy.cli", *args],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        stdin=subprocess.DEVNULL,
+    )
+
+
+def _endpoint() -> list[str]:
+    return ["--endpoint", f"tcp/127.0.0.1:{free_port()}", "--robot", f"rec{os.getpid()}"]
+
+
+def test_the_golden_recording_reads_back_whole() -> None:
+    run = read_run(GOLDEN)
+    assert run.frames == list(range(16)) and not run.truncated
+    assert run.reference is not None and run.reference.shape == (240, 320, 3)
+    assert all(img.shape == (240, 320, 3) and img.dtype == np.uint8 for img in run.images.values())
+    assert run.scenario_toml is not None
+    assert scenario_from_toml(run.scenario_toml).name == "golden-paper-exp1"
+    for name in ("command/vx_mps", "pose/x_m", "servo/mean_px", "estimator/hypotheses"):
+        frames, values = run.signal(name)
+        assert len(frames) >= 15 and np.all(np.isfinite(values)), name
+    # The run was heading home: the lateral error shrank from the start's 11 cm.
+    x = run.signal("pose/x_m")[1]
+    assert x[0] == pytest.approx(0.11) and 0 < x[-1] < 0.05
+
+
+def test_cut_short_corrupt_foreign_and_missing_files(tmp_path: Path) -> None:
+    data = GOLDEN.read_bytes()
+    cut = tmp_path / "cut.rrd"
+    cut.write_bytes(data[: len(data) // 2])
+    run = read_run(cut)
+    assert run.truncated == [cut] and 0 < len(run.frames) < 16
+    junk = tmp_path / "junk.rrd"
+    junk.write_bytes(b"not a recording at all")
+    with pytest.raises(RecordingError, match="not a rerun recording"):
+        read_run(junk)
+    with pytest.raises(RecordingError, match="no such file"):
+        read_run(tmp_path / "missing.rrd")
+    old = tmp_path / "old.rrd"
+    old.write_bytes(data[:5] + bytes([40]) + data[6:])  # header says rerun 0.40
+    with pytest.raises(RecordingError, match=r"written by rerun 0\.40"):
+        read_run(old)
+    garbled = tmp_path / "garbled.rrd"
+    garbled.write_bytes(data[:12] + bytes(len(data) - 12))
+    with pytest.raises(RecordingError, match="corrupt|no frames"):
+        read_run(garbled)
+
+
+def test_replay_check_reproduces_the_golden_run(tmp_path: Path) -> None:
+    out = tmp_path / "check.json"
+    again = tmp_path / "again.rrd"
+    r = _vservo(
+        "replay", str(GOLDEN), "--check", "--json", str(out), "--record", str(again), *_endpoint()
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    result = json.loads(out.read_text())
+    assert result["within_tolerance"] and result["recomputed"] == 16 and not result["missing"]
+    assert set(result["signals"]) >= {"command/vx_mps", "servo/mean_px", "servo/error_norm"}
+    # Record → replay gives the same commands back.
+    r = _vservo("replay", str(again), "--check", *_endpoint())
+    assert r.returncode == 0, r.stdout + r.stderr
+    a, b = read_run(GOLDEN), read_run(again)
+    for name in ("command/vx_mps", "command/vz_mps", "command/wy_rps", "servo/mean_px"):
+        fa, va = a.signal(name)
+        fb, vb = b.signal(name)
+        common = np.intersect1d(fa, fb)
+        assert len(common) >= 15
+        np.testing.assert_array_equal(va[np.isin(fa, common)], vb[np.isin(fb, common)])
+
+
+def test_replay_check_fails_when_the_recorded_commands_are_not_the_pipelines(
+    tmp_path: Path,
+) -> None:
+    """The golden run rewritten with every recorded command doubled: --check must fail, name
+    the signals and exit 1 — the check can fail."""
+    import rerun as rr
+
+    golden = read_run(GOLDEN)
+    tampered = tmp_path / "tampered.rrd"
+    rec = rr.RecordingStream("vservo", recording_id="tampered")
+    rec.save(str(tampered))
+    rec.log("scenario", rr.TextDocument(golden.scenario_toml or ""), static=True)
+    rec.log("reference/image", rr.Image(golden.reference), static=True)
+    for f in golden.frames:
+        rec.set_time("frame", sequence=f)
+        rec.set_time("sim_time", duration=golden.stamps[f])
+        rec.log("camera/image", rr.Image(golden.images[f]))
+        for name, values in golden.series.items():
+            if f in values:
+                scale = 2.0 if name.startswith("command/") else 1.0
+                rec.log(name, rr.Scalars(values[f] * scale))
+    rec.flush(timeout_sec=10.0)
+    rec.disconnect()
+    out = tmp_path / "check.json"
+    r = _vservo("replay", str(tampered), "--check", "--json", str(out), *_endpoint())
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "OUT OF TOLERANCE" in r.stdout and "check: FAILED" in r.stdout
+    signals = json.loads(out.read_text())["signals"]
+    assert not signals["command/vx_mps"]["ok"] and signals["servo/mean_px"]["ok"]
+
+
+def test_lockstep_runs_are_bit_for_bit_repeatable(tmp_path: Path) -> None:
+    runs = []
+    for k in range(2):
+        rec = tmp_path / f"run{k}.rrd"
+        r = _vservo(
+            "run", "--scenario", str(GOLDEN_SCENARIO), "--max-iterations", "6",
+            "--record", str(rec), *_endpoint(),
+        )  # fmt: skip
+        assert rec.exists(), r.stdout + r.stderr
+        runs.append(read_run(rec))
+    a, b = runs
+    common = sorted(set(a.frames) & set(b.frames))
+    assert len(common) >= 6
+    for f in common:
+        assert np.array_equal(a.images[f], b.images[f]), f
+    for name in a.series:
+        if name.startswith("timing/"):
+            continue  # wall-clock times differ by nature
+        fa, va = a.signal(name)
+        fb, vb = b.signal(name)
+        keep_a, keep_b = np.isin(fa, common), np.isin(fb, common)
+        np.testing.assert_array_equal(va[keep_a], vb[keep_b], err_msg=name)
+
+
+def test_report_draws_the_paper_figures_and_a_summary(tmp_path: Path) -> None:
+    out = tmp_path / "report"
+    r = _vservo("report", str(GOLDEN), str(GOLDEN), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    for name in ("positioning_errors.png", "velocities.png", "feature_error.png"):
+        png = (out / name).read_bytes()
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+    summary = (out / "summary.md").read_text()
+    assert (
+        "golden-paper-exp1" in summary and "| golden |" in summary and "| golden (2) |" in summary
+    )
+    bad = _vservo("report", str(tmp_path / "nope.rrd"))
+    assert bad.returncode == 2 and "no such file" in bad.stderr
+
+
+@pytest.mark.slow
+def test_a_killed_recorder_loses_at_most_its_last_second_and_continues(tmp_path: Path) -> None:
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    robot = "killrec"
+    rec = tmp_path / "k.rrd"
+    scenario = tmp_path / "long.toml"
+    scenario.write_text(
+        GOLDEN_SCENARIO.read_text().replace("max_iterations = 15", "max_iterations = 1000")
+    )
+    up = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "up", "--scenario", str(scenario), "--endpoint",
+         endpoint, "--robot", robot, "--record", str(rec)],
+        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+
+    def status() -> dict | None:
+        s = _vservo("status", "--json", "--endpoint", endpoint, "--robot", robot, timeout=30)
+        return json.loads(s.stdout) if s.returncode == 0 else None
+
+    try:
+        rows = wait_for(
+            lambda: (s := status()) and {r["name"]: r for r in s["services"]}, 90.0, interval=0.5
+        )
+        assert rows, "the stack did not come up"
+        assert wait_for(
+            lambda: (
+                (s := status())
+                and any(r["name"] == "recorder" and (r["seq"] or 0) >= 10 for r in s["services"])
+            ),
+            90.0,
+        )
+        recorder = next(r for r in status()["services"] if r["name"] == "recorder")  # type: ignore[index]
+        seen = recorder["seq"]
+        time.sleep(1.5)  # at least one flush after `seen`
+        os.kill(recorder["pid"], signal.SIGKILL)
+        assert wait_for(
+            lambda: (
+                (s := status())
+                and any(
+                    r["name"] == "recorder" and r["restarts"] == 1 and r["state"] == "ready"
+                    for r in s["services"]
+                )
+            ),
+            60.0,
+        )
+        time.sleep(2.0)
+    finally:
+        up.send_signal(signal.SIGINT)
+        up.wait(timeout=60)
+    part = tmp_path / "k.part1.rrd"
+    assert rec.exists() and part.exists()
+    run = read_run(rec)
+    assert run.paths == [rec, part]
+    assert set(range(seen + 1)) <= set(run.frames)  # everything up to the kill, flushed
+    assert max(run.frames) > seen + 1  # and the new segment carries on

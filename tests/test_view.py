@@ -1,0 +1,90 @@
+"""``vservo view --web`` in a real browser: Debian's Chromium, driven by Playwright through
+its executable path (no browser download), loads the web viewer on the golden recording; the
+test polls until the camera image and the feature-error plot are drawn."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from deploy.view import wait_listening
+from tests.conftest import free_port
+
+REPO = Path(__file__).resolve().parents[1]
+GOLDEN = REPO / "tests" / "data" / "golden.rrd"
+CHROMIUM = shutil.which("chromium") or shutil.which("chromium-browser")
+
+
+def _orange(img: np.ndarray) -> int:
+    """Pixels of the astronaut's orange suit (BGR in, hue 3–18 of OpenCV's 0–180, saturated;
+    the target outline is yellow, hue ≈ 25, and stays out)."""
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+    hue, sat, val = hsv[..., 0], hsv[..., 1], hsv[..., 2]
+    return int(np.count_nonzero((hue >= 3) & (hue <= 18) & (sat > 110) & (val > 70)))
+
+
+def _coloured(img: np.ndarray) -> int:
+    """Saturated pixels: plot lines and legend swatches on the white panel."""
+    hsv = cv2.cvtColor(img, cv2.COLOR_BGR2HSV)
+    return int(np.count_nonzero((hsv[..., 1] > 90) & (hsv[..., 2] > 60)))
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    CHROMIUM is None, reason="no Chromium on this machine (Debian package chromium)"
+)
+def test_web_viewer_draws_the_camera_image_and_the_error_plot(tmp_path: Path) -> None:
+    from playwright.sync_api import sync_playwright
+
+    web_port, grpc_port = free_port(), free_port()
+    viewer = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "view", str(GOLDEN), "--web",
+         "--web-port", str(web_port), "--port", str(grpc_port)],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    try:
+        assert viewer.stdout is not None
+        line = viewer.stdout.readline()
+        assert line.startswith("web viewer: http://127.0.0.1:"), line
+        url = line.split()[2]
+        assert wait_listening(web_port, 30.0) and wait_listening(grpc_port, 30.0)
+        with sync_playwright() as p:
+            browser = p.chromium.launch(
+                executable_path=CHROMIUM,
+                headless=True,
+                args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"],
+            )
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(url)
+            deadline = time.monotonic() + 120.0
+            camera = plot = 0
+            shot = np.zeros((1, 1, 3), np.uint8)
+            while time.monotonic() < deadline:
+                png = page.screenshot()
+                shot = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+                h, w = shot.shape[:2]
+                # The default blueprint: camera top-left of the viewport, the feature-error
+                # plot top of the right column.
+                camera = _orange(shot[int(0.06 * h) : int(0.5 * h), int(0.15 * w) : int(0.52 * w)])
+                plot = _coloured(shot[int(0.07 * h) : int(0.22 * h), int(0.53 * w) : int(0.77 * w)])
+                if camera > 3000 and plot > 150:
+                    break
+                time.sleep(2.0)
+            browser.close()
+        cv2.imwrite(str(tmp_path / "viewer.png"), shot)
+        assert camera > 3000, f"camera image not drawn ({camera} orange px), see {tmp_path}"
+        assert plot > 150, f"error plot not drawn ({plot} coloured px), see {tmp_path}"
+    finally:
+        viewer.terminate()
+        try:
+            viewer.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            viewer.kill()
