@@ -237,8 +237,7 @@ def format_summary(result: RunResult) -> str:
         "restarts      "
         + (", ".join(f"{k} {v}" for k, v in summary["restarts"].items() if v) or "none"),
         f"recording     {summary['recording']}",
-        f"view it with  .venv/bin/rerun --bind 127.0.0.1 {summary['recording']}",
-        "              (add --web-viewer where there is no display, then open "
-        "http://127.0.0.1:9090)",
+        f"view it with  .venv/bin/vservo view {summary['recording']}",
+        "              (add --web where there is no display: it prints the URL to open)",
     ]
     return "\n".join(lines)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -24,14 +25,30 @@ DEFAULT_GRPC_PORT = 9876
 
 
 def rerun_executable() -> str:
-    """The ``rerun`` beside this Python (the venv's), else the one on PATH."""
-    beside = Path(sys.executable).with_name("rerun")
-    if beside.exists():
-        return str(beside)
+    """The viewer binary shipped with rerun-sdk (``rerun_cli/rerun``), run directly rather
+    than through its Python wrapper so that stopping it stops the viewer; else ``rerun`` on
+    PATH."""
+    try:
+        import rerun_cli
+
+        binary = Path(rerun_cli.__file__).parent / "rerun"
+        if binary.exists():
+            return str(binary)
+    except ImportError:
+        pass
     found = shutil.which("rerun")
     if not found:
         raise SystemExit("vservo: the rerun viewer is not installed (pip install rerun-sdk)")
     return found
+
+
+def _die_with_parent() -> None:  # runs in the child between fork and exec
+    import ctypes
+
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
 
 
 def disable_analytics(rerun: str) -> None:
@@ -69,9 +86,11 @@ def start_viewer(
     web: bool,
     web_port: int = DEFAULT_WEB_PORT,
     grpc_port: int = DEFAULT_GRPC_PORT,
+    outlive: bool = False,
 ) -> subprocess.Popen[bytes]:
     """Start a viewer (native, or web server with ``web``) on ``files``, or empty to
-    receive a live stream at ``grpc_url(grpc_port)``."""
+    receive a live stream at ``grpc_url(grpc_port)``. It dies with this process unless
+    ``outlive``."""
     disable_analytics(rerun_executable())
     if not web and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise SystemExit("vservo: no display for the native viewer; use --web")
@@ -80,6 +99,8 @@ def start_viewer(
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,  # its own log lines would interleave with ours
+        preexec_fn=None if outlive else _die_with_parent,
+        start_new_session=outlive,  # a live viewer stays when the run ends or is interrupted
     )
 
 
@@ -92,6 +113,11 @@ def cmd_view(args: argparse.Namespace) -> int:
         return 2
     files = [p for p in segments(path) if p.exists()]
     proc = start_viewer(files, web=args.web, web_port=args.web_port, grpc_port=args.port)
+
+    def stop(_signum: int, _frame: object) -> None:
+        raise KeyboardInterrupt  # handled below: no lock is taken here
+
+    signal.signal(signal.SIGTERM, stop)
     if args.web:
         print(f"web viewer: {web_url(args.web_port, args.port)}  (Ctrl-C stops it)", flush=True)
     try:
@@ -134,7 +160,7 @@ def start_live_viewer(web: bool | None = None) -> tuple[subprocess.Popen[bytes],
     to look). The viewer outlives the run; the user closes it."""
     if web is None:
         web = not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-    proc = start_viewer([], web=web)
+    proc = start_viewer([], web=web, outlive=True)
     if not wait_listening(DEFAULT_GRPC_PORT):
         proc.terminate()
         raise SystemExit(f"vservo: the viewer did not listen on port {DEFAULT_GRPC_PORT}")

@@ -88,3 +88,47 @@ def test_web_viewer_draws_the_camera_image_and_the_error_plot(tmp_path: Path) ->
             viewer.wait(timeout=15)
         except subprocess.TimeoutExpired:
             viewer.kill()
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(
+    CHROMIUM is None, reason="no Chromium on this machine (Debian package chromium)"
+)
+def test_run_view_streams_live_to_the_web_viewer(tmp_path: Path) -> None:
+    import os
+    import signal
+
+    from playwright.sync_api import sync_playwright
+
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    run = subprocess.run(
+        [sys.executable, "-m", "deploy.cli", "run", "--view", "--scenario",
+         str(REPO / "tests" / "data" / "golden.toml"), "--max-iterations", "5",
+         "--record", str(tmp_path / "live.rrd"), "--endpoint", f"tcp/127.0.0.1:{free_port()}"],
+        cwd=REPO, capture_output=True, text=True, timeout=240, env=env, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    first = run.stdout.splitlines()[0] if run.stdout else ""
+    assert first.startswith("live web viewer: http://127.0.0.1:"), run.stdout + run.stderr
+    url = first.split()[3]
+    pid = int(first.rsplit("pid ", 1)[1].rstrip(")"))
+    try:
+        assert (tmp_path / "live.rrd").exists()  # the file is written as well
+        with sync_playwright() as p:
+            browser = p.chromium.launch(
+                executable_path=CHROMIUM,
+                headless=True,
+                args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"],
+            )
+            page = browser.new_page(viewport={"width": 1280, "height": 800})
+            page.goto(url)
+            camera = 0
+            deadline = time.monotonic() + 120.0
+            while time.monotonic() < deadline and camera <= 3000:
+                shot = cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_COLOR)
+                h, w = shot.shape[:2]
+                camera = _orange(shot[int(0.06 * h) : int(0.5 * h), int(0.15 * w) : int(0.52 * w)])
+                time.sleep(2.0)
+            browser.close()
+        assert camera > 3000, f"the streamed camera image was not drawn ({camera} orange px)"
+    finally:
+        os.kill(pid, signal.SIGTERM)  # the live viewer outlives the run by design
