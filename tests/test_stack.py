@@ -73,7 +73,7 @@ def _run(tmp_path: Path, tag: str) -> dict:
         f"e2e{tag}",
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    assert "converged     yes" in proc.stdout and "rerun " in proc.stdout
+    assert "converged     yes" in proc.stdout and "vservo view " in proc.stdout
     return json.loads(out.read_text())
 
 
