@@ -169,7 +169,13 @@ class ControlConfig:
     ``gain_mode`` ``adaptive``: λ(‖e‖) = (λ0 − λ∞)·exp(−λ'0·‖e‖/(λ0 − λ∞)) + λ∞ with
     λ0 = ``gain_zero``, λ∞ = ``gain``, λ'0 = ``gain_slope``. ``max_condition``: above this
     condition number of L̂ the pseudo-inverse is damped. Converged when the mean feature error
-    stays below ``convergence_px`` for ``convergence_frames`` frames."""
+    stays below ``convergence_px`` for ``convergence_frames`` frames.
+    ``features``: ``inliers`` stacks the inlier matches (the paper's); ``transferred`` uses a
+    fixed ``grid``×``grid`` set of points on the target in the desired image, mapped into the
+    current image by the estimated homography (the same features every frame).
+    ``weighting``: ``huber`` or ``tukey`` weights each inlier feature by its transfer residual
+    under the homography (robust scale: 1.4826 × median residual), ``none`` the paper's;
+    it applies to ``inliers`` only (transferred points have no residual)."""
 
     gain: float = 1.0
     gain_mode: Literal["constant", "adaptive"] = "constant"
@@ -181,9 +187,13 @@ class ControlConfig:
     min_features: int = 6
     convergence_px: float = 0.5
     convergence_frames: int = 3
+    features: Literal["inliers", "transferred"] = "inliers"
+    grid: int = 5
+    weighting: Literal["none", "huber", "tukey"] = "none"
 
     def __post_init__(self) -> None:
         _require(0 < self.gain <= 20, "gain", "must be in (0, 20]")
+        _require(2 <= self.grid <= 20, "grid", "must be 2…20 points a side")
         _require(self.gain_zero >= self.gain, "gain_zero", "λ0 must be ≥ gain (λ∞)")
         _require(self.gain_slope > 0, "gain_slope", "must be > 0")
         _require(self.max_condition > 1, "max_condition", "must be > 1")

@@ -154,3 +154,54 @@ def test_convergence_needs_consecutive_frames() -> None:
         False,
         True,
     ]
+
+
+def test_m_estimator_weights_downweight_outlying_residuals() -> None:
+    from shared.control.law import m_estimator_weights
+
+    r = np.array([0.3, 0.5, 0.4, 0.6, 0.5, 12.0])
+    assert np.array_equal(m_estimator_weights(r, "none"), np.ones(6))
+    h = m_estimator_weights(r, "huber")
+    assert np.all(h[:5] == 1.0) and 0 < h[5] < 0.2
+    t = m_estimator_weights(r, "tukey")
+    assert np.all(t[:5] > 0.9) and t[5] == 0.0
+    with pytest.raises(ValueError, match="weighting"):
+        m_estimator_weights(r, "cauchy")
+
+
+def test_a_zero_weight_feature_does_not_move_the_command() -> None:
+    from shared.control.law import LawSettings, compute_command
+
+    g = np.random.default_rng(4)
+    s_star = g.uniform(-0.3, 0.3, (8, 2))
+    s = s_star + np.array([0.02, -0.01])
+    bad = s.copy()
+    bad[7] += [0.5, 0.5]  # a surviving mismatch
+    z = np.full(8, 1.0)
+    settings = LawSettings(limits=(10.0, 10.0, 10.0))
+    clean = compute_command(s[:7], s_star[:7], z[:7], z[:7], settings)
+    dragged = compute_command(bad, s_star, z, z, settings)
+    weights = np.array([1.0] * 7 + [0.0])
+    robust = compute_command(bad, s_star, z, z, settings, weights)
+    np.testing.assert_allclose(robust.values, clean.values, atol=1e-12)
+    assert np.linalg.norm(dragged.values - clean.values) > 1e-3
+    with pytest.raises(ValueError, match="weights"):
+        compute_command(bad, s_star, z, z, settings, np.ones(3))
+
+
+def test_transferred_features_follow_the_homography_not_the_matches() -> None:
+    import dataclasses
+
+    from shared.config import load_scenario
+    from shared.control.servo import ServoController
+
+    sc = load_scenario("paper-exp1")
+    sc = dataclasses.replace(sc, control=dataclasses.replace(sc.control, features="transferred"))
+    servo = ServoController(sc)
+    H = np.array([[1.0, 0.0, 10.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])  # 10 px to the right
+    g = np.random.default_rng(1)
+    des = g.uniform(100, 500, (40, 2)).astype(np.float32)
+    cur = des + g.normal(0, 30, (40, 2)).astype(np.float32)  # matches that disagree with H
+    out = servo.step(des, cur, np.ones(40, bool), H)
+    assert out.status == "ok" and out.n_features == len(servo.grid_xy) == 25
+    assert out.mean_px == pytest.approx(10.0)

@@ -125,18 +125,43 @@ class CommandResult:
     notes: list[str] = field(default_factory=list)
 
 
+HUBER_K = 1.345  # the usual 95 %-efficiency tuning constants, in units of the robust scale
+TUKEY_C = 4.685
+MIN_SCALE_PX = 0.5  # the robust scale never goes below half a pixel (noise floor)
+
+
+def m_estimator_weights(residual_px: np.ndarray, kind: str) -> np.ndarray:
+    """Weights (N,) in [0, 1] of features with transfer residuals ``residual_px`` (N,) ≥ 0:
+    scale σ = max(1.4826 · median residual, ``MIN_SCALE_PX``); Huber w = min(1, kσ/r),
+    Tukey w = (1 − (r/cσ)²)² for r < cσ, else 0 (spec ibvs.md, "which features enter e")."""
+    r = np.abs(np.asarray(residual_px, dtype=np.float64))
+    if kind == "none" or len(r) == 0:
+        return np.ones(len(r))
+    sigma = max(1.4826 * float(np.median(r)), MIN_SCALE_PX)
+    if kind == "huber":
+        with np.errstate(divide="ignore"):
+            return np.where(r <= HUBER_K * sigma, 1.0, HUBER_K * sigma / np.maximum(r, 1e-12))
+    if kind == "tukey":
+        u = r / (TUKEY_C * sigma)
+        return np.where(u < 1.0, (1.0 - u**2) ** 2, 0.0)
+    raise ValueError(f"unknown weighting {kind!r} (none, huber, tukey)")
+
+
 def compute_command(
     s: np.ndarray,
     s_star: np.ndarray,
     z: np.ndarray,
     z_star: np.ndarray,
     settings: LawSettings,
+    weights: np.ndarray | None = None,
 ) -> CommandResult:
-    """V = −λ·L̂⁺·e for N matched points (eqs. 5–6).
+    """V = −λ·L̂⁺·e for N matched points (eqs. 5–6), or V = −λ·(W·L̂)⁺·W·e with per-feature
+    ``weights`` (N,) (the M-estimator option; W repeats each weight for x and y).
 
     ``s``, ``s_star``: (N, 2) current and desired normalised coordinates; ``z``, ``z_star``:
     (N,) current and desired depths (m). L̂ is the planar interaction matrix (2N, 3) at the
     current points, the desired points, or their mean; for the unicycle it is L̂·J (2N, 2).
+    The returned ``error`` is the unweighted e.
     """
     s = np.asarray(s, dtype=np.float64)
     s_star = np.asarray(s_star, dtype=np.float64)
@@ -151,13 +176,19 @@ def compute_command(
         L = 0.5 * (planar3_interaction(s, z) + planar3_interaction(s_star, z_star))
     J = unicycle_jacobian(settings.camera_offset_m) if settings.model == "unicycle" else np.eye(3)
     LJ = L @ J
+    e_used = e
+    if weights is not None:
+        w2 = np.repeat(np.asarray(weights, dtype=np.float64), 2)
+        if w2.shape != e.shape or not np.all(np.isfinite(w2)) or np.any(w2 < 0):
+            raise ValueError(f"weights must be (N,) finite and ≥ 0, got {np.shape(weights)}")
+        LJ, e_used = LJ * w2[:, None], e * w2
     pinv, cond = damped_pinv(LJ, settings.max_condition)
     e_norm = float(np.linalg.norm(e))
     if settings.gain_mode == "adaptive":
         lam = adaptive_gain(e_norm, settings.gain_zero, settings.gain, settings.gain_slope)
     else:
         lam = settings.gain
-    values = -lam * (pinv @ e)
+    values = -lam * (pinv @ e_used)
     notes = [] if cond <= settings.max_condition else [f"damped (condition {cond:.3g})"]
     # Saturate in the camera-twist space so the robot's limits hold, keeping the direction.
     _, scale = saturate(J @ values, np.asarray(settings.limits))

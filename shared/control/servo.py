@@ -20,9 +20,10 @@ from shared.control.law import (
     compute_command,
     depths_from_homography,
     euclidean_homography,
+    m_estimator_weights,
     plane_depths,
 )
-from shared.sim.camera import intrinsic_matrix, normalise
+from shared.sim.camera import intrinsic_matrix, normalise, project, target_corners
 
 # The target plane in the desired camera frame: n*ᵀX = d*, n* along the optical axis.
 DESIRED_NORMAL = np.array([0.0, 0.0, 1.0])
@@ -66,6 +67,17 @@ class ServoController:
             limits=(r.max_linear_mps, r.max_linear_mps, r.max_angular_rps),
         )
         self.monitor = ConvergenceMonitor(c.convergence_px, c.convergence_frames)
+        self.grid_xy = self._target_grid(scenario, c.grid)
+
+    def _target_grid(self, scenario: Scenario, n: int) -> np.ndarray:
+        """``features = "transferred"``: n×n points (n², 2) on the target in the desired image,
+        inset by a tenth of its size from the edges."""
+        corners = project(target_corners(scenario.target), self.K)  # TL, TR, BR, BL
+        u = np.linspace(0.1, 0.9, n)
+        a, b = np.meshgrid(u, u)
+        a, b = a.ravel()[:, None], b.ravel()[:, None]
+        tl, tr, br, bl = corners
+        return (1 - a) * (1 - b) * tl + a * (1 - b) * tr + a * b * br + (1 - a) * b * bl
 
     def zero(self) -> np.ndarray:
         return np.zeros(3 if self.model == "planar3" else 2)
@@ -87,8 +99,20 @@ class ServoController:
         n = int(np.count_nonzero(inlier))
         if H is None or n < self.control.min_features:
             return self._lost(f"{n} inliers (need {self.control.min_features})", started)
-        des = np.asarray(desired_xy, np.float64)[inlier]
-        cur = np.asarray(current_xy, np.float64)[inlier]
+        weights = None
+        if self.control.features == "transferred":
+            des = self.grid_xy
+            p = np.column_stack([des, np.ones(len(des))]) @ np.asarray(H, np.float64).T
+            if not np.all(np.abs(p[:, 2]) > 1e-9):
+                return self._lost("the homography sends the target to infinity", started)
+            cur = p[:, :2] / p[:, 2:3]
+        else:
+            des = np.asarray(desired_xy, np.float64)[inlier]
+            cur = np.asarray(current_xy, np.float64)[inlier]
+            if self.control.weighting != "none":
+                p = np.column_stack([des, np.ones(len(des))]) @ np.asarray(H, np.float64).T
+                residual = np.linalg.norm(p[:, :2] / p[:, 2:3] - cur, axis=1)
+                weights = m_estimator_weights(residual, self.control.weighting)
         s_star, s = normalise(des, self.K), normalise(cur, self.K)
         z_star = plane_depths(s_star, DESIRED_NORMAL, self.distance)
         if self.control.depth == "homography":
@@ -100,7 +124,7 @@ class ServoController:
             z = z_star
         if not (np.all(np.isfinite(z)) and np.all(z > 0)):
             return self._lost("a feature's depth is not positive", started)
-        result = compute_command(s, s_star, z, z_star, self.settings)
+        result = compute_command(s, s_star, z, z_star, self.settings, weights)
         mean_px = float(np.mean(np.linalg.norm(cur - des, axis=1)))
         converged = self.monitor.update(mean_px)
         ms = (time.perf_counter() - started) * 1e3
@@ -108,7 +132,7 @@ class ServoController:
             result.values,
             result.error,
             mean_px,
-            n,
+            len(des),
             "ok",
             "; ".join(result.notes),
             converged,
