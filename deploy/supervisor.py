@@ -12,7 +12,6 @@ in order.
 from __future__ import annotations
 
 import argparse
-import ctypes
 import os
 import signal
 import subprocess
@@ -33,19 +32,6 @@ from shared.messages import Status
 from shared.runtime import SignalLatch, parse_overrides
 
 STOP_TIMEOUT_S = 10.0
-_PR_SET_PDEATHSIG = 1
-
-
-def _child_setup(nice: int) -> Callable[[], None]:
-    def setup() -> None:  # runs in the child between fork and exec
-        try:
-            ctypes.CDLL("libc.so.6", use_errno=True).prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
-        except OSError:
-            pass
-        if nice:
-            os.nice(nice)
-
-    return setup
 
 
 class SupervisorError(RuntimeError):
@@ -229,8 +215,17 @@ class Supervisor:
             bufsize=1,
             env=env,
             start_new_session=True,
-            preexec_fn=_child_setup(self.stack.policy(child.name).nice),
+            # No preexec_fn: Python code between fork and exec in this multi-threaded process
+            # can hang the child on a lock another thread held at the fork (a benchmark hung
+            # so in its 38th spawn). Each service asks for its parent-death signal itself
+            # (shared.runtime.die_with_parent); the niceness is set from here.
         )
+        nice = self.stack.policy(child.name).nice
+        if nice:
+            try:
+                os.setpriority(os.PRIO_PROCESS, child.proc.pid, nice)
+            except OSError as exc:
+                self.log(f"[supervisor] cannot renice {child.name}: {exc}")
         child.state = "starting"
         child.restart_at = None
         threading.Thread(

@@ -42,15 +42,6 @@ def rerun_executable() -> str:
     return found
 
 
-def _die_with_parent() -> None:  # runs in the child between fork and exec
-    import ctypes
-
-    try:
-        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
-    except OSError:
-        pass
-
-
 def disable_analytics(rerun: str) -> None:
     subprocess.run(
         [rerun, "analytics", "disable"],
@@ -89,8 +80,9 @@ def start_viewer(
     outlive: bool = False,
 ) -> subprocess.Popen[bytes]:
     """Start a viewer (native, or web server with ``web``) on ``files``, or empty to
-    receive a live stream at ``grpc_url(grpc_port)``. It dies with this process unless
-    ``outlive``."""
+    receive a live stream at ``grpc_url(grpc_port)``. ``outlive``: in a session of its own,
+    so that it stays when the run ends or is interrupted; otherwise ``vservo view`` stops it
+    when it is stopped (Ctrl-C or SIGTERM)."""
     disable_analytics(rerun_executable())
     if not web and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
         raise SystemExit("vservo: no display for the native viewer; use --web")
@@ -99,7 +91,6 @@ def start_viewer(
         stdin=subprocess.DEVNULL,
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,  # its own log lines would interleave with ours
-        preexec_fn=None if outlive else _die_with_parent,
         start_new_session=outlive,  # a live viewer stays when the run ends or is interrupted
     )
 

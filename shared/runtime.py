@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import ctypes
 import logging
 import os
 import signal
@@ -86,6 +87,23 @@ def setup_logging(name: str) -> logging.Logger:
         stream=sys.stderr,
     )
     return logging.getLogger(f"vservo.{name}")
+
+
+_PR_SET_PDEATHSIG = 1
+
+
+def die_with_parent() -> None:
+    """Ask the kernel for SIGTERM when the parent process (the supervisor) dies, and stop
+    at once if it is already gone. Done by the service itself at start: setting it from the
+    supervisor between fork and exec could hang the child (see deploy/supervisor.py)."""
+    parent = os.getppid()
+    try:
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(_PR_SET_PDEATHSIG, signal.SIGTERM)
+    except (OSError, AttributeError):
+        return
+    if os.getppid() != parent:  # the parent died before the request took effect
+        os.kill(os.getpid(), signal.SIGTERM)
 
 
 class SignalLatch:
@@ -186,6 +204,7 @@ class Service:
         """Load the scenario, open the bus, run ``loop(self)`` until it returns or a signal
         asks to stop; return the process exit code."""
         self._signals.install()
+        die_with_parent()
         try:
             scenario = load_scenario(self.args.scenario)
             overrides = parse_overrides(self.args.set)
