@@ -74,6 +74,9 @@ def _run(tmp_path: Path, tag: str) -> dict:
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "converged     yes" in proc.stdout and "vservo view " in proc.stdout
+    # No process of a healthy run sends a message another one rejects (a recorder once
+    # published status with seq −1 until its first frame).
+    assert "malformed" not in proc.stdout + proc.stderr, proc.stdout + proc.stderr
     return json.loads(out.read_text())
 
 

@@ -86,7 +86,7 @@ def loop(svc: Service) -> None:
             if msg is not None:
                 recording.log(msg)
                 svc.counters["recorded"] += 1
-                svc.seq = recording.last_seq
+                svc.seq = max(recording.last_seq, 0)  # -1 until a frame: not a valid seq
             if time.monotonic() - last_flush >= FLUSH_S:
                 recording.flush()
                 last_flush = time.monotonic()
