@@ -43,6 +43,14 @@ def machine() -> dict[str, Any]:
     }
 
 
+def write_json(path: str | None, data: dict[str, Any]) -> None:
+    """Save a benchmark's numbers at ``--json PATH`` (if given) and say where."""
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(data, indent=2) + "\n")
+        print(f"\nwrote {path}")
+
+
 def _percentiles(values: list[float]) -> dict[str, float | None]:
     if not values:
         return {"median": None, "p90": None, "p99": None, "n": 0}
@@ -182,10 +190,7 @@ def cmd_loop(args: argparse.Namespace) -> int:
         f"lockstep iterations/s: {lock.iterations_per_s or float('nan'):.2f}   "
         f"(real time: {rt['frames']} frames, {rt['commands']} commands)"
     )
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
-        print(f"wrote {args.json}")
+    write_json(args.json, result)
     return 0
 
 
@@ -208,6 +213,8 @@ def add_parser(sub: Any) -> None:
     loop.add_argument("--endpoint", default=os.environ.get("VSERVO_ENDPOINT", DEFAULT_ENDPOINT))
     loop.set_defaults(func=cmd_loop)
 
-    from deploy import bench_vision  # imports this module's machine()
+    from deploy import bench_servo, bench_vision, campaign  # they import machine() from here
 
     bench_vision.add_parsers(bsub)
+    bench_servo.add_parsers(bsub)
+    campaign.add_parsers(bsub)

@@ -21,7 +21,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from deploy.bench import machine
+from deploy.bench import machine, write_json
 from shared.vision import robust, surf
 from shared.vision.evaluation import (
     ORDERS,
@@ -407,7 +407,7 @@ def cmd_robust(args: argparse.Namespace) -> int:
         "rows": rows,
         "targets": targets,
     }
-    _write_json(args.json, out)
+    write_json(args.json, out)
     return 0
 
 
@@ -556,15 +556,8 @@ def cmd_matching(args: argparse.Namespace) -> int:
                 ms = np.median([r["estimate_ms_median"] for r in sel]) if sel else float("nan")
                 print(line + f"{ms:>13.2f}")
         print("[n]: the paper's Figure 6 figure for that cell, %")
-    _write_json(args.json, out)
+    write_json(args.json, out)
     return 0
-
-
-def _write_json(path: str | None, data: dict[str, Any]) -> None:
-    if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(data, indent=2) + "\n")
-        print(f"\nwrote {path}")
 
 
 def add_parsers(bsub: Any) -> None:

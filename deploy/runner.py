@@ -16,12 +16,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+import cv2
+import numpy as np
+
 from deploy.supervisor import Supervisor, SupervisorError, recording_args
 from shared.bus import DEFAULT_ENDPOINT
 from shared.config import load_scenario
-from shared.messages import Matches, ServoError, State
+from shared.messages import Command, Matches, ServoError, State
 from shared.runtime import parse_overrides
-from shared.sim.kinematics import pose_error
+from shared.sim.camera import intrinsic_matrix, project, target_corners
+from shared.sim.kinematics import ground_to_camera, pose_error
 
 RECORDER_CATCH_UP_S = 15.0
 
@@ -59,6 +63,8 @@ class RunResult:
     summary: dict[str, Any]
     mode: str
     iterations_per_s: float | None
+    mismatches: int = 0  # kept inliers off the true homography (see ``count_mismatches``)
+    max_velocity: tuple[float, ...] = ()  # largest |component| commanded, per component
 
 
 def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
@@ -110,6 +116,7 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
         errors = bus.subscribe({keys.servo_error: ServoError}, depth=4096)
         matches = bus.subscribe({keys.matches: Matches}, depth=4096)
         states = bus.subscribe({keys.state: State}, depth=4096)
+        commands = bus.subscribe({keys.command: Command}, depth=4096)
         supervisor.start()
     except SupervisorError as exc:
         raise RunFailed(str(exc)) from None
@@ -117,9 +124,11 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
         supervisor.stop()
         raise
     poses: dict[int, Any] = {}
+    kept_matches: list[Matches] = []
     stage: dict[str, list[float]] = defaultdict(list)
     last: ServoError | None = None
     converged = False
+    peak: list[float] = []
     loop_started: float | None = None
     deadline = started + scenario.run.timeout_s
     progressed = time.monotonic()
@@ -142,6 +151,7 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
             for m in matches.drain():
                 for name, ms in m.timings_ms.items():
                     stage[name].append(ms)
+                kept_matches.append(m)
             if err is None:
                 continue
             if last is not None and err.seq <= last.seq:
@@ -151,6 +161,9 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
             progressed = time.monotonic()
             last = err
             stage["control"].append(err.control_ms)
+            for cmd in commands.drain():
+                vals = np.abs(np.asarray(cmd.values, dtype=np.float64))
+                peak = list(np.maximum(peak, vals)) if peak else list(vals)
             if tty:
                 out.write(
                     f"\r  iteration {err.seq + 1:5d}   feature error {err.mean_px:8.2f} px"
@@ -190,7 +203,28 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
         "wall_s": time.monotonic() - started,
     }
     rate = (iterations - 1) / loop_s if iterations > 1 and loop_s > 0 else None
-    return RunResult(summary, scenario.run.mode, rate)
+    mismatches = sum(count_mismatches(m, poses.get(m.seq), scenario) for m in kept_matches)
+    return RunResult(summary, scenario.run.mode, rate, mismatches, tuple(peak))
+
+
+MISMATCH_PX = 5.0  # a kept inlier this far from where the true homography puts it
+
+
+def count_mismatches(m: Matches, pose: Any, scenario: Any) -> int:
+    """Inliers of ``m`` that disagree with the ground truth: the true homography of the target
+    plane from the desired view to the view at the simulator's ``pose`` (x, z, θ) maps the
+    desired point more than ``MISMATCH_PX`` from its match."""
+    if pose is None or not len(m.inlier) or not m.inlier.any():
+        return 0
+    K = intrinsic_matrix(scenario.camera)
+    corners = target_corners(scenario.target)
+    desired = project(corners, K).astype(np.float32)
+    current = project(ground_to_camera(corners, np.asarray(pose, dtype=np.float64)), K)
+    H = cv2.getPerspectiveTransform(desired, current.astype(np.float32))
+    des = m.desired_xy[m.inlier].astype(np.float64)
+    p = np.column_stack([des, np.ones(len(des))]) @ H.T
+    err = np.linalg.norm(p[:, :2] / p[:, 2:3] - m.current_xy[m.inlier], axis=1)
+    return int(np.count_nonzero(err > MISMATCH_PX))
 
 
 def _table_text(rows: list[dict[str, Any]]) -> str:

@@ -1,0 +1,141 @@
+"""``vservo bench servo``: the paper's experiments, every detector × estimator, in lockstep.
+
+One ``vservo run`` per combination (its own Zenoh port and robot namespace), the paper's
+numbers beside ours. "Mismatches": kept inliers more than ``runner.MISMATCH_PX`` from where
+the true homography (from the simulator's pose) puts them, summed over the run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import math
+import socket
+import tempfile
+from pathlib import Path
+from typing import Any
+
+from deploy.bench import machine, write_json
+from deploy.runner import RunFailed, RunOptions, run
+from deploy.supervisor import SupervisorError
+from shared.config import load_scenario
+
+PAPER_SCENARIOS = ("paper-exp1", "table1-brightness", "table1-rotation", "table1-scale")
+# The paper's iteration counts (Section 4 and Table 1), SURF + PROSAC unless noted.
+PAPER_ITERATIONS = {
+    ("paper-exp1", "prosac"): 70,
+    ("paper-exp1", "ransac"): 400,
+    ("table1-brightness", "prosac"): 80,
+    ("table1-rotation", "prosac"): 700,
+    ("table1-scale", "prosac"): 350,
+}
+DETECTORS = ("surf", "sift")
+ESTIMATORS = ("prosac", "ransac", "opencv-prosac", "opencv-ransac", "opencv-magsac")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def run_combination(scenario: str, detector: str, estimator: str, folder: Path) -> dict[str, Any]:
+    """One lockstep run; the row of the JSON table."""
+    opts = RunOptions(
+        scenario=scenario,
+        record=str(folder / f"{Path(scenario).stem}-{detector}-{estimator}.rrd"),
+        robot=f"bench-{detector}-{estimator}".replace("_", "-"),
+        endpoint=f"tcp/127.0.0.1:{_free_port()}",
+        overrides=[f'features.detector="{detector}"', f'features.estimator="{estimator}"'],
+        quiet_services=True,
+    )
+    row: dict[str, Any] = {
+        "scenario": Path(scenario).stem,
+        "detector": detector,
+        "estimator": estimator,
+    }
+    try:
+        result = run(opts, out=io.StringIO())
+    except (RunFailed, SupervisorError) as exc:
+        return {**row, "converged": False, "iterations": None, "final_feature_error_px": None,
+                "final_pose_error": None, "mismatches": None, "ms_per_iteration": None,
+                "error": str(exc)}  # fmt: skip
+    s = result.summary
+    rate = result.iterations_per_s
+    return {
+        **row,
+        "converged": s["converged"],
+        "iterations": s["iterations"],
+        "final_feature_error_px": s["final_feature_error_px"],
+        "final_pose_error": s["final_pose_error"],
+        "mismatches": result.mismatches,
+        "ms_per_iteration": 1e3 / rate if rate else None,
+        "max_velocity": [float(v) for v in result.max_velocity],
+    }
+
+
+def _fmt(v: Any, spec: str) -> str:
+    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
+
+
+def cmd_servo(args: argparse.Namespace) -> int:
+    scenarios = PAPER_SCENARIOS if args.scenarios == "paper" else tuple(args.scenarios.split(","))
+    for name in scenarios:
+        load_scenario(name)  # a bad name fails before anything runs (ConfigError → exit 2)
+    detectors = tuple(args.detectors)
+    estimators = tuple(args.estimators)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="vservo-bench-servo-") as tmp:
+        for sc in scenarios:
+            for det in detectors:
+                for est in estimators:
+                    row = run_combination(sc, det, est, Path(tmp))
+                    rows.append(row)
+                    print(
+                        f"  {row['scenario']:<18} {det:<5} {est:<14} "
+                        f"{'converged' if row['converged'] else 'NOT converged':<14} "
+                        f"{_fmt(row['iterations'], 'd')} iterations",
+                        flush=True,
+                    )
+    sc0 = load_scenario(scenarios[0])
+    c, rb = sc0.control, sc0.robot
+    print(
+        f"\nλ = {c.gain:g} ({c.gain_mode}), |v| ≤ {rb.max_linear_mps} m/s, "
+        f"|ω| ≤ {rb.max_angular_rps} rad/s, {sc0.run.dt_s} s per tick, converged under "
+        f"{c.convergence_px} px for {c.convergence_frames} frames"
+    )
+    print(
+        f"{'scenario':<18}{'detector':<9}{'estimator':<15}{'conv.':<6}{'iter.':>6}{'paper':>7}"
+        f"{'feat. px':>9}{'ΔTx cm':>8}{'ΔTz cm':>8}{'Δθ rad':>9}{'mism.':>7}{'ms/it':>7}"
+    )
+    for r in rows:
+        pe = r["final_pose_error"] or {}
+        paper = (
+            PAPER_ITERATIONS.get((r["scenario"], r["estimator"]))
+            if r["detector"] == "surf"
+            else None
+        )
+        print(
+            f"{r['scenario']:<18}{r['detector']:<9}{r['estimator']:<15}"
+            f"{'yes' if r['converged'] else 'no':<6}{_fmt(r['iterations'], 'd'):>6}"
+            f"{_fmt(paper, 'd'):>7}{_fmt(r['final_feature_error_px'], '.2f'):>9}"
+            f"{_fmt(pe.get('x_m', None) and pe['x_m'] * 100, '+.2f'):>8}"
+            f"{_fmt(pe.get('z_m', None) and pe['z_m'] * 100, '+.2f'):>8}"
+            f"{_fmt(pe.get('theta_rad'), '+.4f'):>9}{_fmt(r['mismatches'], 'd'):>7}"
+            f"{_fmt(r['ms_per_iteration'], '.1f'):>7}"
+        )
+    paper = {f"{k[0]}/{k[1]}": v for k, v in PAPER_ITERATIONS.items()}
+    out = {"benchmark": "servo", "machine": machine(), "rows": rows, "paper_iterations": paper}
+    write_json(args.json, out)
+    return 0
+
+
+def add_parsers(bsub: Any) -> None:
+    p = bsub.add_parser("servo", help="the paper's scenarios for every detector × estimator")
+    p.add_argument("--scenarios", default="paper", help="'paper' or NAME,NAME,… (or TOML paths)")
+    p.add_argument(
+        "--detectors", nargs="+", default=list(DETECTORS), choices=("surf", "sift", "orb")
+    )
+    p.add_argument("--estimators", nargs="+", default=list(ESTIMATORS), choices=ESTIMATORS)
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_servo)

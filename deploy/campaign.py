@@ -1,0 +1,245 @@
+"""``vservo bench campaign``: Monte Carlo over initial poses and perturbations, per
+controller configuration.
+
+Trial k draws, from ``numpy.random.default_rng([seed, k])``: the start (lateral ±25 cm,
+depth −50…+20 cm, heading ±0.3 rad — the paper's ranges), illumination ×0.5–×1.5, with
+probability ½ an occlusion of up to 30 % of the target, camera noise σ 0–4 grey levels, blur
+σ 0–1.5 px, and a target texture among real photographs (the packaged astronaut and four
+scikit-image photos). Every configuration runs the same trials, each a lockstep
+``vservo run`` in its own Zenoh namespace and port, ``--workers`` at a time.
+
+Failure causes: ``lost`` (the target was lost on the last frame), ``not-converged`` (the
+iteration limit came first), ``stack`` (the stack failed or stalled).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import io
+import math
+import socket
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deploy.bench import machine, write_json
+from shared.config import load_scenario, to_toml
+
+BASE_SCENARIO = "paper-exp1"
+PHOTOS = ("coffee", "chelsea", "rocket", "camera")
+# Controller choices of spec ibvs.md, as scenario overrides. "default" is the product's.
+CONFIGURATIONS: dict[str, list[str]] = {
+    "default": [],
+    "transferred": ['control.features="transferred"'],
+    "huber": ['control.weighting="huber"'],
+    "tukey": ['control.weighting="tukey"'],
+    "L-current": ['control.interaction="current"'],
+    "L-mean": ['control.interaction="mean"'],
+    "adaptive-gain": ['control.gain_mode="adaptive"'],
+    "unicycle": ['robot.model="unicycle"', "robot.camera_offset_m=0.2"],
+}
+
+
+def textures(folder: Path) -> list[str]:
+    """Absolute paths of the campaign's target textures (written once into ``folder``)."""
+    import cv2
+
+    out = ["astronaut.png"]
+    try:
+        import skimage.data
+    except ImportError:
+        print("scikit-image missing: the campaign uses the astronaut texture only", file=sys.stderr)
+        return out
+    for name in PHOTOS:
+        path = folder / f"{name}.png"
+        if not path.exists():
+            img = getattr(skimage.data, name)()
+            if img.ndim == 2:
+                img = np.dstack([img] * 3)
+            cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+        out.append(str(path.resolve()))  # absolute: the trial files live elsewhere
+    return out
+
+
+def trial_scenario(seed: int, k: int, texture_list: list[str], max_iterations: int) -> str:
+    """Scenario TOML of trial k (the same for every configuration)."""
+    g = np.random.default_rng([seed, k])
+    sc = load_scenario(BASE_SCENARIO)
+    x, z, th = g.uniform(-0.25, 0.25), g.uniform(-0.5, 0.2), g.uniform(-0.3, 0.3)
+    occlusions: tuple[tuple[float, float, float, float], ...] = ()
+    if g.random() < 0.5:
+        # The desired view of the target spans about u, v ∈ [0.125, 0.875]: a rectangle of up
+        # to 30 % of that area, somewhere inside it.
+        area = g.uniform(0.05, 0.3) * 0.75 * 0.75
+        aspect = g.uniform(0.5, 2.0)
+        w, h = min(0.75, math.sqrt(area * aspect)), min(0.75, math.sqrt(area / aspect))
+        u0, v0 = g.uniform(0.125, 0.875 - w), g.uniform(0.125, 0.875 - h)
+        occlusions = ((float(u0), float(v0), float(u0 + w), float(v0 + h)),)
+    import dataclasses
+
+    sc = dataclasses.replace(
+        sc,
+        name=f"campaign-{seed}-{k}",
+        seed=int(seed * 1000 + k),
+        start=dataclasses.replace(sc.start, x_m=float(x), z_m=float(z), theta_rad=float(th)),
+        target=dataclasses.replace(
+            sc.target, texture=texture_list[int(g.integers(len(texture_list)))]
+        ),
+        perturbations=dataclasses.replace(
+            sc.perturbations,
+            illumination=float(g.uniform(0.5, 1.5)),
+            noise_sigma=float(g.uniform(0.0, 4.0)),
+            blur_sigma_px=float(g.uniform(0.0, 1.5)),
+            occlusions=occlusions,
+        ),
+        run=dataclasses.replace(sc.run, max_iterations=max_iterations),
+        recording=dataclasses.replace(sc.recording, images="jpeg", jpeg_quality=80),
+    )
+    return to_toml(sc)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def run_trial(job: dict[str, Any]) -> dict[str, Any]:
+    """One trial of one configuration (runs in a worker process)."""
+    from deploy.runner import RunFailed, RunOptions, run
+    from deploy.supervisor import SupervisorError
+    from shared.config import ConfigError
+
+    folder = Path(job["folder"])
+    scenario = folder / f"trial-{job['trial']}.toml"
+    record = folder / f"trial-{job['trial']}-{job['config']}.rrd"
+    opts = RunOptions(
+        scenario=str(scenario),
+        record=str(record),
+        robot=f"camp{job['trial']}x{job['config_index']}",
+        endpoint=f"tcp/127.0.0.1:{_free_port()}",
+        overrides=job["overrides"],
+        quiet_services=True,
+    )
+    row: dict[str, Any] = {"trial": job["trial"], "config": job["config"], "recording": str(record)}
+    try:
+        r = run(opts, out=io.StringIO())
+    except (RunFailed, SupervisorError, ConfigError) as exc:
+        return {**row, "converged": False, "cause": "stack", "iterations": None, "error": str(exc)}
+    s = r.summary
+    cause = None
+    if not s["converged"]:
+        cause = "lost" if s["final_feature_error_px"] is None else "not-converged"
+    return {
+        **row,
+        "converged": s["converged"],
+        "cause": cause,
+        "iterations": s["iterations"],
+        "final_feature_error_px": s["final_feature_error_px"],
+        "final_pose_error": s["final_pose_error"],
+        "mismatches": r.mismatches,
+    }
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    ok = [r for r in rows if r["converged"]]
+    its = np.array([r["iterations"] for r in ok], dtype=float)
+    causes: dict[str, int] = {}
+    for r in rows:
+        if not r["converged"]:
+            causes[r["cause"]] = causes.get(r["cause"], 0) + 1
+    return {
+        "success_rate": len(ok) / len(rows) if rows else 0.0,
+        "iterations": {
+            "median": float(np.median(its)) if len(its) else None,
+            "p90": float(np.percentile(its, 90)) if len(its) else None,
+            "max": float(its.max()) if len(its) else None,
+        },
+        "failures": causes,
+        "trials": sorted(rows, key=lambda r: r["trial"]),
+    }
+
+
+def _progress(done: int, total: int, tty: bool) -> None:
+    if tty:
+        filled = int(30 * done / total)
+        sys.stdout.write(f"\r  [{'#' * filled}{'.' * (30 - filled)}] {done}/{total}")
+        sys.stdout.flush()
+    elif done == total or done % max(1, total // 10) == 0:
+        print(f"  {done}/{total} runs", flush=True)
+
+
+def cmd_campaign(args: argparse.Namespace) -> int:
+    names = args.configs.split(",") if args.configs else list(CONFIGURATIONS)
+    unknown = sorted(set(names) - set(CONFIGURATIONS))
+    if unknown:
+        raise SystemExit(f"unknown configuration(s) {unknown} (known: {', '.join(CONFIGURATIONS)})")
+    out_dir = Path(args.out or Path("runs") / f"campaign-{args.seed}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    tex = textures(out_dir)
+    for k in range(args.trials):
+        (out_dir / f"trial-{k}.toml").write_text(
+            trial_scenario(args.seed, k, tex, args.max_iterations), encoding="utf-8"
+        )
+    jobs = [
+        {"folder": str(out_dir), "trial": k, "config": name, "config_index": i,
+         "overrides": CONFIGURATIONS[name]}
+        for i, name in enumerate(names)
+        for k in range(args.trials)
+    ]  # fmt: skip
+    print(
+        f"campaign: {args.trials} trials × {len(names)} configurations, seed {args.seed}, "
+        f"{args.workers} worker(s); scenarios and recordings in {out_dir}",
+        flush=True,
+    )
+    rows: list[dict[str, Any]] = []
+    tty = sys.stdout.isatty()
+    with cf.ProcessPoolExecutor(max_workers=args.workers) as pool:
+        futures = [pool.submit(run_trial, j) for j in jobs]
+        for fut in cf.as_completed(futures):
+            rows.append(fut.result())
+            _progress(len(rows), len(jobs), tty)
+    if tty:
+        print()
+    if args.keep == "failures":
+        for r in rows:
+            if r["converged"]:
+                Path(r["recording"]).unlink(missing_ok=True)
+                r["recording"] = None
+    configs = {n: summarise([r for r in rows if r["config"] == n]) for n in names}
+    print(f"\n{'configuration':<15}{'success':>9}{'median it.':>12}{'p90 it.':>9}  failures")
+    for n, c in configs.items():
+        it = c["iterations"]
+        fails = ", ".join(f"{k} {v}" for k, v in sorted(c["failures"].items())) or "none"
+        med = "–" if it["median"] is None else f"{it['median']:.0f}"
+        p90 = "–" if it["p90"] is None else f"{it['p90']:.0f}"
+        print(f"{n:<15}{100 * c['success_rate']:>8.1f}%{med:>12}{p90:>9}  {fails}")
+    result = {
+        "benchmark": "campaign",
+        "machine": machine(),
+        "trials": args.trials,
+        "seed": args.seed,
+        "success_rate": configs[names[0]]["success_rate"],
+        "configurations": configs,
+    }
+    write_json(args.json, result)
+    return 0
+
+
+def add_parsers(bsub: Any) -> None:
+    p = bsub.add_parser(
+        "campaign", help="Monte Carlo over poses and perturbations, per configuration"
+    )
+    p.add_argument("--trials", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=1)
+    p.add_argument("--configs", default=None, help=f"comma list of {', '.join(CONFIGURATIONS)}")
+    p.add_argument("--max-iterations", type=int, default=300)
+    p.add_argument("--keep", choices=("failures", "all"), default="failures",
+                   help="which recordings to keep (JPEG frames)")  # fmt: skip
+    p.add_argument("--out", default=None, help="folder for trial scenarios and recordings")
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_campaign)

@@ -1,0 +1,86 @@
+"""``vservo bench servo`` and ``vservo bench campaign`` end to end on small sizes, and the
+campaign's trial generator."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+from deploy.campaign import trial_scenario
+from shared.config import scenario_from_toml
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _vservo(*args: str, timeout: float = 600.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "deploy.cli", *args],
+        cwd=REPO, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+
+
+def test_trials_are_seeded_and_inside_the_papers_ranges() -> None:
+    textures = ["astronaut.png"]
+    assert trial_scenario(7, 3, textures, 300) == trial_scenario(7, 3, textures, 300)
+    assert trial_scenario(7, 3, textures, 300) != trial_scenario(7, 4, textures, 300)
+    occluded = 0
+    for k in range(60):
+        sc = scenario_from_toml(trial_scenario(1, k, textures, 300))
+        assert abs(sc.start.x_m) <= 0.25 and -0.5 <= sc.start.z_m <= 0.2
+        assert abs(sc.start.theta_rad) <= 0.3
+        assert 0.5 <= sc.perturbations.illumination <= 1.5
+        for u0, v0, u1, v1 in sc.perturbations.occlusions:
+            occluded += 1
+            assert (u1 - u0) * (v1 - v0) <= 0.3 * 0.75 * 0.75 + 1e-9
+        assert sc.recording.images == "jpeg"
+    assert 15 < occluded < 45  # about half the trials
+
+
+@pytest.mark.slow
+def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> None:
+    out = tmp_path / "campaign.json"
+    r = _vservo(
+        "bench", "campaign", "--trials", "2", "--seed", "5", "--workers", "2",
+        "--configs", "default,tukey", "--max-iterations", "120", "--out", str(tmp_path / "c"),
+        "--json", str(out),
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    result = json.loads(out.read_text())
+    assert result["trials"] == 2 and result["seed"] == 5
+    assert set(result["configurations"]) == {"default", "tukey"}
+    default = result["configurations"]["default"]
+    assert len(default["trials"]) == 2 and 0.0 <= result["success_rate"] <= 1.0
+    assert result["success_rate"] == default["success_rate"]
+    for row in default["trials"]:
+        assert row["converged"] or row["cause"] in ("lost", "not-converged", "stack")
+    toml = tomllib.loads((tmp_path / "c" / "trial-0.toml").read_text())
+    assert toml["name"] == "campaign-5-0"
+
+
+@pytest.mark.slow
+def test_bench_servo_prints_the_table_with_the_papers_numbers(tmp_path: Path) -> None:
+    out = tmp_path / "servo.json"
+    r = _vservo(
+        "bench", "servo", "--scenarios", "paper-exp1", "--detectors", "surf",
+        "--estimators", "prosac", "ransac", "--json", str(out),
+    )  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    rows = json.loads(out.read_text())["rows"]
+    assert [(x["detector"], x["estimator"]) for x in rows] == [
+        ("surf", "prosac"),
+        ("surf", "ransac"),
+    ]
+    keys = {
+        "scenario", "detector", "estimator", "converged", "iterations",
+        "final_feature_error_px", "final_pose_error", "mismatches", "ms_per_iteration",
+    }  # fmt: skip
+    for x in rows:
+        assert keys <= set(x) and x["converged"] and x["mismatches"] == 0
+    assert "λ = 1" in r.stdout and "70" in r.stdout  # the paper's count beside ours
+    bad = _vservo("bench", "servo", "--scenarios", "no-such-scenario")
+    assert bad.returncode == 2 and "no such scenario" in bad.stderr
