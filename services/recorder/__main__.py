@@ -16,7 +16,7 @@ from shared.runtime import POLL_S, Service, service_main
 from shared.vision.features import Detector
 
 FLUSH_S = 1.0
-REFERENCE_RETRY_S = 2.0
+REFERENCE_RETRY_S = 1.0
 
 
 def _arguments(parser: argparse.ArgumentParser) -> None:
@@ -90,6 +90,8 @@ def loop(svc: Service) -> None:
             if time.monotonic() - last_flush >= FLUSH_S:
                 recording.flush()
                 last_flush = time.monotonic()
+        if not have_reference:  # a short run may end before the next retry: ask once more
+            have_reference = _log_reference(svc, recording)
         for msg in inbox.drain():  # whatever arrived before the stop
             recording.log(msg)
             svc.counters["recorded"] += 1
