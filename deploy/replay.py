@@ -134,36 +134,35 @@ def replay(args: argparse.Namespace) -> int:
             sup.start()
             last_new = time.monotonic()
             done_frames: set[int] = set()
-            while True:
+
+            def take() -> bool:
+                """Record what arrived; True if a frame got its first command."""
+                fresh = False
                 for msg in inbox.drain():
                     if isinstance(msg, Command):
                         for n, v in zip(COMMAND_NAMES[msg.model], msg.values, strict=True):
                             computed.setdefault(f"command/{n}", {})[msg.seq] = float(v)
-                        if msg.seq not in done_frames:
-                            done_frames.add(msg.seq)
-                            last_new = time.monotonic()
+                        fresh |= msg.seq not in done_frames
+                        done_frames.add(msg.seq)
                     elif isinstance(msg, ServoError):
                         computed.setdefault("servo/mean_px", {})[msg.seq] = msg.mean_px
                         computed.setdefault("servo/error_norm", {})[msg.seq] = msg.error_norm
+                return fresh
+
+            while True:
+                if take():
+                    last_new = time.monotonic()
                 if sup.failure:
                     raise SupervisorError(sup.failure)
                 if done_frames >= set(frames):
                     time.sleep(0.3)  # the last servo error may trail its command
-                    for msg in inbox.drain():
-                        if isinstance(msg, ServoError):
-                            computed.setdefault("servo/mean_px", {})[msg.seq] = msg.mean_px
-                            computed.setdefault("servo/error_norm", {})[msg.seq] = msg.error_norm
+                    take()
                     break
                 replay_row = next((r for r in sup.table() if r["name"] == "replay"), None)
                 finished = bool(replay_row and replay_row.get("counters", {}).get("done"))
                 if mode == "realtime" and finished:
-                    time.sleep(1.0)
-                    continue_drain = inbox.drain()
-                    for msg in continue_drain:
-                        if isinstance(msg, Command):
-                            for n, v in zip(COMMAND_NAMES[msg.model], msg.values, strict=True):
-                                computed.setdefault(f"command/{n}", {})[msg.seq] = float(v)
-                            done_frames.add(msg.seq)
+                    time.sleep(1.0)  # the pipeline's last frames are still on their way
+                    take()
                     break
                 if time.monotonic() - last_new > STALL_S:
                     raise SupervisorError(
