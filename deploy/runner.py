@@ -12,6 +12,7 @@ import statistics
 import sys
 import time
 from collections import defaultdict
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
@@ -45,6 +46,9 @@ class RunOptions:
     zenoh_config: str | None = None
     quiet_services: bool = False
     view: bool = False
+    # Called with each new frame's number and the supervisor, on the runner's thread (fault
+    # injection in deploy/faults.py); it must return quickly.
+    on_frame: Callable[[int, Supervisor], None] | None = None
 
 
 class RunFailed(RuntimeError):
@@ -160,6 +164,8 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
                 loop_started = time.monotonic()
             progressed = time.monotonic()
             last = err
+            if opts.on_frame is not None:
+                opts.on_frame(err.seq, supervisor)
             stage["control"].append(err.control_ms)
             for cmd in commands.drain():
                 vals = np.abs(np.asarray(cmd.values, dtype=np.float64))

@@ -1,0 +1,231 @@
+"""``vservo bench faults``: SIGKILL one service in the middle of a run and watch the robot.
+
+Each case is a ``vservo run`` of a scenario (lockstep or real time) during which the named
+service is killed once the loop has reached ``kill_frame``. The supervisor restarts it; this
+module watches the simulator's states on the bus, stamped on arrival with this process's
+monotonic clock, and measures:
+
+- ``downtime_s``: from the kill until the restarted service has declared its liveliness token;
+- ``zero_velocity_after_s`` (real time): from the kill until the first state whose applied
+  twist is exactly zero — the simulator's stale-command timeout at work (for a killed
+  simulator: until its successor publishes, holding still);
+- ``moved_while_down_m``: how far the robot went between that first zero-twist state (lockstep:
+  the kill) and the service being back; ``ticks_while_down`` likewise in simulator ticks.
+  Lockstep time only advances with commands, so a lockstep robot holds still by construction
+  (at most the one tick already in flight at the kill).
+
+The recorder is not in the control loop: killing it must not disturb the run at all; the
+recording continues in ``<name>.part1.rrd`` (``shared.recording.read_run`` joins the parts).
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import os
+import signal
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from deploy.bench import write_json
+from deploy.runner import RunOptions, run
+from deploy.supervisor import Supervisor
+from shared.keys import SERVICES
+from shared.messages import State
+
+IN_LOOP = ("camera", "features", "controller", "simulator")  # the recorder only listens
+
+
+@dataclass
+class _Watch:
+    """Kills ``service`` at ``kill_frame`` and keeps every state seen afterwards."""
+
+    service: str
+    kill_frame: int
+    killed_at: float | None = None
+    killed_pid: int | None = None
+    kill_seq: int | None = None
+    ready_at: float | None = None
+    states: list[tuple[float, State]] = field(default_factory=list)
+    _stop: threading.Event = field(default_factory=threading.Event)
+    _thread: threading.Thread | None = None
+
+    def on_frame(self, seq: int, sup: Supervisor) -> None:
+        if self._thread is None:
+            inbox = sup.bus.subscribe({sup.bus.keys.state: State}, depth=4096)
+            self._thread = threading.Thread(
+                target=self._collect, args=(inbox, sup), daemon=True, name="fault-watch"
+            )
+            self._thread.start()
+        if self.killed_at is None and seq >= self.kill_frame:
+            pid = sup.children[self.service].pid
+            if pid is None:
+                return
+            self.kill_seq = seq
+            self.killed_pid = pid
+            self.killed_at = time.monotonic()
+            os.kill(pid, signal.SIGKILL)
+
+    def _collect(self, inbox: Any, sup: Supervisor) -> None:
+        while not self._stop.is_set():
+            st = inbox.get(timeout=0.05)
+            now = time.monotonic()
+            if st is not None:
+                self.states.append((now, st))
+            if self.killed_at is not None and self.ready_at is None:
+                row = next(r for r in sup.table() if r["name"] == self.service)
+                if row["restarts"] >= 1 and row["state"] == "ready":
+                    self.ready_at = now
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+
+
+def _path_length(poses: list[np.ndarray]) -> float:
+    """Distance travelled in the ground plane (m) along consecutive poses (x, z, θ)."""
+    if len(poses) < 2:
+        return 0.0
+    xy = np.array([p[:2] for p in poses])
+    return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum())
+
+
+def measure(w: _Watch, mode: str) -> dict[str, Any]:
+    """The numbers of one case from what the watch saw (see the module docstring); the
+    hold-still numbers only for services in the loop."""
+    out: dict[str, Any] = {
+        "killed": w.killed_at is not None,
+        "downtime_s": None,
+        "zero_velocity_after_s": None,
+        "moved_while_down_m": None,
+        "ticks_while_down": None,
+        "held_still": None,
+    }
+    if w.killed_at is None:
+        return out
+    t_kill = w.killed_at
+    t_back = w.ready_at if w.ready_at is not None else float("inf")
+    if w.ready_at is not None:
+        out["downtime_s"] = w.ready_at - t_kill
+    after = [(t, s) for t, s in w.states if t > t_kill]
+    down = [(t, s) for t, s in after if t <= t_back]
+    seq_at_kill = max((s.seq for t, s in w.states if t <= t_kill), default=None)
+    if down and seq_at_kill is not None:
+        out["ticks_while_down"] = max(s.seq for _, s in down) - seq_at_kill
+    if w.service not in IN_LOOP:
+        return out
+    if mode == "realtime":
+        zero = next((t for t, s in after if not np.any(s.twist)), None)
+        if zero is not None:
+            out["zero_velocity_after_s"] = zero - t_kill
+            still = [s for t, s in down if t >= zero]
+            out["moved_while_down_m"] = _path_length([s.pose for s in still])
+            out["held_still"] = zero < t_back and all(not np.any(s.twist) for s in still)
+    else:
+        before = [s for t, s in w.states if t <= t_kill]
+        poses = ([before[-1].pose] if before else []) + [s.pose for _, s in down]
+        out["moved_while_down_m"] = _path_length(poses)
+        # At most the tick already in flight when the kill came.
+        out["held_still"] = (out["ticks_while_down"] or 0) <= 1
+    return out
+
+
+def run_with_kill(
+    service: str,
+    mode: str,
+    *,
+    folder: Path,
+    kill_frame: int = 15,
+    scenario: str = "paper-exp1",
+    endpoint: str | None = None,
+    robot: str | None = None,
+) -> dict[str, Any]:
+    """One case: a run of ``scenario`` in ``mode`` with ``service`` SIGKILLed at
+    ``kill_frame``; returns the run's summary fields and ``measure``'s numbers."""
+    if service not in SERVICES:
+        raise ValueError(f"unknown service {service!r} (known: {', '.join(SERVICES)})")
+    if mode not in ("lockstep", "realtime"):
+        raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
+    from deploy.campaign import _free_port
+
+    folder.mkdir(parents=True, exist_ok=True)
+    record = folder / f"{service}-{mode}.rrd"
+    for old in folder.glob(f"{service}-{mode}*.rrd"):
+        old.unlink()
+    watch = _Watch(service, kill_frame)
+    opts = RunOptions(
+        scenario=scenario,
+        realtime=mode == "realtime",
+        record=str(record),
+        robot=robot or f"fault{service}{mode}",
+        endpoint=endpoint or f"tcp/127.0.0.1:{_free_port()}",
+        quiet_services=True,
+        on_frame=watch.on_frame,
+    )
+    log = io.StringIO()
+    try:
+        result = run(opts, out=log)
+    finally:
+        watch.close()
+    s = result.summary
+    return {
+        "service": service,
+        "mode": mode,
+        "kill_frame": watch.kill_seq,
+        "converged": s["converged"],
+        "iterations": s["iterations"],
+        "final_feature_error_px": s["final_feature_error_px"],
+        "restarts": s["restarts"],
+        "recording": str(record),
+        **measure(watch, mode),
+        "log": log.getvalue(),
+    }
+
+
+def _fmt(v: Any, spec: str) -> str:
+    return "–" if v is None else format(v, spec)
+
+
+def cmd_faults(args: argparse.Namespace) -> int:
+    services = args.services.split(",") if args.services else list(SERVICES)
+    modes = args.modes.split(",")
+    rows = []
+    print(f"{'service':<11}{'mode':<10}{'conv.':>6}{'iter.':>6}{'restarts':>9}"
+          f"{'down s':>8}{'zero-v s':>10}{'ticks':>7}{'moved mm':>10}")  # fmt: skip
+    for service in services:
+        for mode in modes:
+            r = run_with_kill(
+                service, mode, folder=Path(args.out), kill_frame=args.kill_frame,
+                scenario=args.scenario,
+            )  # fmt: skip
+            r.pop("log")
+            rows.append(r)
+            moved = None if r["moved_while_down_m"] is None else 1e3 * r["moved_while_down_m"]
+            print(
+                f"{service:<11}{mode:<10}{'yes' if r['converged'] else 'NO':>6}"
+                f"{r['iterations']:>6}{r['restarts'][service]:>9}"
+                f"{_fmt(r['downtime_s'], '.2f'):>8}{_fmt(r['zero_velocity_after_s'], '.2f'):>10}"
+                f"{_fmt(r['ticks_while_down'], 'd'):>7}{_fmt(moved, '.1f'):>10}",
+                flush=True,
+            )
+    from deploy.bench import machine
+
+    write_json(args.json, {"benchmark": "faults", "machine": machine(), "rows": rows})
+    return 0 if all(r["converged"] for r in rows) else 1
+
+
+def add_parsers(bsub: Any) -> None:
+    p = bsub.add_parser("faults", help="SIGKILL each service mid-run: restart, hold, converge")
+    p.add_argument("--services", default=None, help=f"comma list of {', '.join(SERVICES)}")
+    p.add_argument("--modes", default="lockstep,realtime")
+    p.add_argument("--kill-frame", type=int, default=15)
+    p.add_argument("--scenario", default="paper-exp1")
+    p.add_argument("--out", default="runs/faults", help="folder for the recordings")
+    p.add_argument("--json", default=None)
+    p.set_defaults(func=cmd_faults)

@@ -1,0 +1,67 @@
+"""Faults: every service SIGKILLed in the middle of a run, in lockstep and in real time — the
+supervisor restarts it, the robot holds still meanwhile, the run converges and counts the
+restart; a recorder killed mid-run leaves a recording in parts that report and replay read.
+Each case is one ``vservo bench faults`` (deploy/faults.py) with real processes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from shared.keys import SERVICES
+from shared.recording import read_run
+from tests.conftest import REPO, free_port
+
+IN_LOOP = ("camera", "features", "controller", "simulator")
+
+
+def _vservo(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "deploy.cli", *args],
+        cwd=REPO, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("mode", ["lockstep", "realtime"])
+@pytest.mark.parametrize("service", SERVICES)
+def test_a_service_killed_mid_run_is_restarted_and_the_run_converges(
+    service: str, mode: str, tmp_path: Path
+) -> None:
+    out = tmp_path / "faults.json"
+    r = _vservo(
+        "bench", "faults", "--services", service, "--modes", mode, "--kill-frame", "15",
+        "--out", str(tmp_path), "--json", str(out),
+    )  # fmt: skip
+    told = r.stdout + r.stderr
+    assert r.returncode == 0, told
+    (row,) = json.loads(out.read_text())["rows"]
+    print(told)  # the measured times, shown by pytest -s / on failure
+    assert row["killed"] and row["kill_frame"] >= 15, told
+    assert row["converged"], told
+    assert row["restarts"] == {n: int(n == service) for n in SERVICES}, told
+    assert row["downtime_s"] is not None, "the supervisor never reported it ready again"
+    if service in IN_LOOP:
+        # Lockstep: at most the tick in flight at the kill; real time: zero twist from the
+        # stale-command timeout on, before the service was back, and not a millimetre moved.
+        assert row["held_still"], told
+        if mode == "realtime":
+            assert row["zero_velocity_after_s"] is not None
+            assert row["moved_while_down_m"] == 0.0
+    else:
+        # The recorder is not in the loop: killed, the run goes on, the recording in parts.
+        rec = Path(row["recording"])
+        run = read_run(rec)
+        assert run.paths[0] == rec and len(run.paths) >= 2, run.paths
+        assert 0 in run.frames and max(run.frames) >= row["iterations"] - 2
+        rep = _vservo("report", str(rec), "--out", str(tmp_path / "report"))
+        assert rep.returncode == 0, rep.stdout + rep.stderr
+        if mode == "lockstep":
+            # Every recorded frame, in both parts, is recomputed to the same command.
+            chk = _vservo("replay", str(rec), "--check", "--endpoint",
+                          f"tcp/127.0.0.1:{free_port()}", "--robot", f"rp{mode}")  # fmt: skip
+            assert chk.returncode == 0, chk.stdout + chk.stderr
