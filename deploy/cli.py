@@ -53,7 +53,11 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 
 def cmd_status(args: argparse.Namespace) -> int:
-    answer = query_status(args.robot, args.endpoint, timeout=args.timeout)
+    try:
+        answer = query_status(args.robot, args.endpoint, timeout=args.timeout)
+    except SupervisorError as exc:
+        print(f"vservo status: {exc}", file=sys.stderr)
+        return 1
     if answer is None:
         print(
             f"vservo status: no supervisor answered for robot {args.robot!r} on {args.endpoint}",

@@ -361,7 +361,12 @@ def query_status(robot: str, endpoint: str, timeout: float = 3.0) -> dict[str, A
         payload = bus.query(bus.keys.supervisor, timeout=timeout)
     if payload is None:
         return None
-    answer: dict[str, Any] = msgpack.unpackb(payload, raw=False)
+    try:
+        answer = msgpack.unpackb(payload, raw=False)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise SupervisorError(f"the status answer is not msgpack ({exc})") from None
+    if not isinstance(answer, dict) or not isinstance(answer.get("services"), list):
+        raise SupervisorError("the status answer is not a supervisor's table")
     return answer
 
 

@@ -382,8 +382,12 @@ def _convert(tp: Any, value: Any, path: str) -> Any:
     if tp is float:
         ok = isinstance(value, int | float) and not isinstance(value, bool)
         _require(ok, path, f"expected a number, got {value!r}")
-        _require(math.isfinite(value), path, f"{value} is not finite")
-        return float(value)
+        try:
+            number = float(value)
+        except OverflowError:  # an integer literal beyond any float
+            raise _FieldError(path, "is out of range for a number") from None
+        _require(math.isfinite(number), path, f"{value} is not finite")
+        return number
     if tp is str:
         _require(isinstance(value, str), path, f"expected a string, got {value!r}")
         return value

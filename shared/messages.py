@@ -62,6 +62,9 @@ def _decode_array(
             f"{where}: {len(data) if isinstance(data, bytes) else 'no'} data bytes "
             f"for shape {got} of {dtype.name}"
         )
+    if dtype.kind == "b" and data.translate(None, b"\x00\x01"):
+        # numpy would take any byte as a bool, keeping the byte: 2 is True yet sums as 2.
+        raise MessageError(f"{where}: a bool array holds bytes other than 0 and 1")
     a = np.frombuffer(data, dtype=dtype.newbyteorder("<")).reshape(got).astype(dtype, copy=False)
     if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
         raise MessageError(f"{where}: contains NaN or Inf")

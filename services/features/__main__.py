@@ -8,7 +8,7 @@ import time
 
 import cv2
 
-from shared.messages import Image, Matches
+from shared.messages import Image, Matches, MessageError
 from shared.runtime import POLL_S, Service, service_main
 from shared.vision.pipeline import FeaturePipeline
 
@@ -28,8 +28,13 @@ def _reference(svc: Service) -> Image | None:
     deadline = time.monotonic() + REFERENCE_TIMEOUT_S
     while not svc.stopping and time.monotonic() < deadline:
         payload = svc.bus.query(svc.bus.keys.reference, timeout=2.0)
-        if payload is not None:
+        if payload is None:
+            continue
+        try:
             return Image.decode(payload)
+        except MessageError as exc:  # a bad answer: ask again until the deadline
+            svc.counters["bad_reference"] += 1
+            svc.log.warning("ignored a malformed reference image: %s", exc)
     return None
 
 

@@ -10,7 +10,7 @@ import time
 import uuid
 from pathlib import Path
 
-from shared.messages import Command, Image, Matches, ServoError, State, Status
+from shared.messages import Command, Image, Matches, MessageError, ServoError, State, Status
 from shared.recording import RunRecording
 from shared.runtime import POLL_S, Service, service_main
 from shared.vision.features import Detector
@@ -45,7 +45,12 @@ def _log_reference(svc: Service, recording: RunRecording) -> bool:
     if payload is None:
         return False
     sc = svc.require_scenario()
-    ref = Image.decode(payload)
+    try:
+        ref = Image.decode(payload)
+    except MessageError as exc:  # a bad answer: asked again later
+        svc.counters["bad_reference"] += 1
+        svc.log.warning("ignored a malformed reference image: %s", exc)
+        return False
     # The reference features as the features service computes them (once, static).
     features = Detector(sc.features.detector, sc.features.max_features)
     recording.log_reference(ref, features.detect_and_describe(ref.pixels).xy)

@@ -1,0 +1,325 @@
+"""Property-based tests (hypothesis, derandomised: the same examples on every run) for every
+message decoder and every config loader: whatever the input, the answer is a valid object or
+the module's own error (``MessageError``, ``ConfigError``) — never another exception, never a
+silently wrong value."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from shared.config import (
+    ConfigError,
+    Scenario,
+    StackConfig,
+    load_scenario,
+    load_stack,
+    scenario_from_toml,
+    to_toml,
+)
+from shared.messages import (
+    Command,
+    Image,
+    Matches,
+    Message,
+    MessageError,
+    ServoError,
+    State,
+    Status,
+)
+from shared.runtime import parse_overrides
+
+PROPS = settings(
+    derandomize=True,
+    max_examples=300,
+    deadline=None,
+    database=None,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
+)
+
+# One valid example of every message that crosses the bus.
+VALID: dict[type[Message], Message] = {
+    State: State(seq=3, stamp=0.3, pose=np.array([0.1, -0.2, 0.05]), twist=np.zeros(3)),
+    Image: Image(seq=1, stamp=0.1, pose=np.zeros(3), pixels=np.zeros((8, 9, 3), np.uint8)),
+    Matches: Matches(
+        seq=2,
+        stamp=0.2,
+        desired_xy=np.ones((4, 2), np.float32),
+        current_xy=np.ones((4, 2), np.float32),
+        score=np.full(4, 0.5, np.float32),
+        inlier=np.array([True, False, True, True]),
+        homography=np.eye(3),
+        keypoints_xy=np.zeros((5, 2), np.float32),
+        timings_ms={"detect": 1.0},
+        estimator_stats={"inliers": 3.0},
+    ),
+    ServoError: ServoError(seq=2, stamp=0.2, error=np.zeros(8), mean_px=1.5),
+    Command: Command(seq=2, stamp=0.2, model="planar3", values=np.array([0.1, 0.0, -0.2])),
+    Status: Status(seq=0, stamp=1.0, service="camera", pid=12, counters={"published": 3}),
+}
+TYPES = list(VALID)
+
+# Anything msgpack can carry: the values a forger could put in a field.
+_leaves = [
+    st.none(),
+    st.booleans(),
+    st.integers(min_value=-(2**63), max_value=2**64 - 1),
+    st.floats(allow_nan=True, allow_infinity=True),
+    st.text(max_size=20),
+    st.binary(max_size=64),
+]
+# Each kind of value equally often (a plain one_of/recursive draws the rare kinds rarely).
+packable = st.sampled_from(
+    [
+        *_leaves,
+        st.recursive(
+            st.one_of(_leaves),
+            lambda inner: (
+                st.lists(inner, max_size=4)
+                | st.dictionaries(st.text(max_size=8), inner, max_size=4)
+            ),
+            max_leaves=12,
+        ),
+    ]
+).flatmap(lambda strategy: strategy)
+
+
+def _body(msg: Message) -> dict[str, Any]:
+    return msgpack.unpackb(msg.encode(), raw=False)
+
+
+def _decodes_or_refuses(cls: type[Message], payload: bytes) -> Message | None:
+    try:
+        msg = cls.decode(payload)
+    except MessageError:
+        return None
+    assert isinstance(msg, cls)
+    # What was accepted is a valid message: it survives a round trip unchanged.
+    again = cls.decode(msg.encode())
+    assert _body(again) == _body(msg)
+    return msg
+
+
+@PROPS
+@given(cls=st.sampled_from(TYPES), payload=st.binary(max_size=512))
+def test_any_bytes_decode_to_a_message_or_a_message_error(
+    cls: type[Message], payload: bytes
+) -> None:
+    _decodes_or_refuses(cls, payload)
+
+
+@PROPS
+@given(cls=st.sampled_from(TYPES), cut=st.integers(min_value=0))
+def test_a_truncated_message_is_refused(cls: type[Message], cut: int) -> None:
+    full = VALID[cls].encode()
+    assert _decodes_or_refuses(cls, full[: cut % len(full)]) is None
+
+
+@PROPS
+@given(cls=st.sampled_from(TYPES), data=st.data())
+def test_a_message_with_one_field_forged_is_refused_or_still_valid(
+    cls: type[Message], data: st.DataObject
+) -> None:
+    body = _body(VALID[cls])
+    name = data.draw(st.sampled_from(sorted(body)))
+    how = data.draw(st.sampled_from(["replace", "remove", "array-part"]))
+    if how == "remove":
+        del body[name]
+        assert _decodes_or_refuses(cls, msgpack.packb(body)) is None
+        return
+    if how == "array-part" and isinstance(body[name], dict) and "data" in body[name]:
+        part = data.draw(st.sampled_from(["dtype", "shape", "data"]))
+        body[name] = {**body[name], part: data.draw(packable)}
+    else:
+        body[name] = data.draw(packable)
+    msg = _decodes_or_refuses(cls, msgpack.packb(body))
+    if msg is not None:  # what got through carries no non-finite number
+        for v in _body(msg).values():
+            if isinstance(v, float):
+                assert math.isfinite(v)
+
+
+@PROPS
+@given(
+    n=st.integers(min_value=0, max_value=50),
+    values=st.lists(st.floats(allow_nan=False, allow_infinity=False, width=32), min_size=2),
+    data=st.data(),
+)
+def test_matches_arrays_keep_their_values_or_are_refused(
+    n: int, values: list[float], data: st.DataObject
+) -> None:
+    xy = np.resize(np.asarray(values, np.float32), (n, 2))
+    rows = data.draw(st.sampled_from([n, n, n, n + 1, max(0, n - 1)]))
+    inlier_bytes = data.draw(
+        st.binary(min_size=rows, max_size=rows)
+        | st.lists(st.sampled_from([0, 1]), min_size=rows, max_size=rows).map(bytes)
+    )
+    body = _body(VALID[Matches])
+    body["desired_xy"] = {"dtype": "float32", "shape": [n, 2], "data": xy.tobytes()}
+    body["current_xy"] = body["desired_xy"]
+    body["score"] = {"dtype": "float32", "shape": [n], "data": xy[:, 0].copy().tobytes()}
+    body["inlier"] = {"dtype": "bool", "shape": [rows], "data": inlier_bytes}
+    msg = _decodes_or_refuses(Matches, msgpack.packb(body))
+    if msg is None:
+        # Refused only for a reason: a row count that disagrees or a byte that is no bool.
+        assert rows != n or any(b > 1 for b in inlier_bytes)
+        return
+    assert isinstance(msg, Matches)
+    np.testing.assert_array_equal(msg.desired_xy, xy)
+    assert msg.inlier.tolist() == [b == 1 for b in inlier_bytes]
+
+
+@PROPS
+@given(
+    size=st.lists(st.integers(min_value=0, max_value=2**40), min_size=0, max_size=4),
+    data_len=st.integers(min_value=0, max_value=256),
+)
+def test_absurd_image_sizes_are_refused_without_allocating(size: list[int], data_len: int) -> None:
+    body = _body(VALID[Image])
+    body["pixels"] = {"dtype": "uint8", "shape": size, "data": b"\0" * data_len}
+    msg = _decodes_or_refuses(Image, msgpack.packb(body))
+    if msg is not None:
+        assert isinstance(msg, Image)
+        h, w, c = msg.pixels.shape
+        assert 8 <= h <= 8192 and 8 <= w <= 8192 and c == 3 and h * w * c == data_len
+
+
+# ------------------------------------------------------------------ config loaders
+def _toml(value: Any) -> str:
+    """A TOML literal of ``value``, whatever it is (for writing forged scenario files)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        return (
+            "nan"
+            if math.isnan(value)
+            else ("inf" if value > 0 else "-inf")
+            if math.isinf(value)
+            else repr(value)
+        )
+    if isinstance(value, str):
+        return json.dumps(value)
+    if isinstance(value, list):
+        return "[" + ", ".join(_toml(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{json.dumps(k)} = {_toml(v)}" for k, v in value.items()) + "}"
+    raise TypeError(value)
+
+
+_toml_leaves = [
+    st.booleans(),
+    st.integers(min_value=-(2**63), max_value=2**63 - 1),
+    # Beyond 64 bits TOML forbids them, yet Python's parser hands them over (and float()
+    # of 10**400 overflows).
+    st.integers(min_value=10**300, max_value=10**400),
+    st.floats(),
+    st.text(max_size=20),
+]
+# Each kind of value equally often (a plain one_of/recursive draws the rare kinds rarely).
+tomlable = st.sampled_from(
+    [
+        *_toml_leaves,
+        st.recursive(
+            st.one_of(_toml_leaves),
+            lambda inner: (
+                st.lists(inner, max_size=3)
+                | st.dictionaries(st.text(max_size=6), inner, max_size=3)
+            ),
+            max_leaves=8,
+        ),
+    ]
+).flatmap(lambda strategy: strategy)
+BASE = load_scenario("paper-exp1")
+BASE_SECTIONS = {
+    line.strip("[]"): None for line in to_toml(BASE).splitlines() if line.startswith("[")
+}
+
+
+def _loads_or_refuses(text: str) -> Scenario | None:
+    try:
+        sc = scenario_from_toml(text, "forged.toml")
+    except ConfigError as exc:
+        assert str(exc).startswith("forged.toml"), exc
+        return None
+    assert isinstance(sc, Scenario)
+    assert scenario_from_toml(to_toml(sc)) == sc  # what loads, writes back the same
+    return sc
+
+
+@PROPS
+@given(text=st.text(max_size=300))
+def test_any_text_is_a_scenario_or_a_config_error(text: str) -> None:
+    _loads_or_refuses(text)
+
+
+@PROPS
+@given(
+    section=st.sampled_from(sorted(BASE_SECTIONS)),
+    data=st.data(),
+    value=tomlable,
+)
+def test_a_scenario_with_one_field_forged_is_refused_or_valid(
+    section: str, data: st.DataObject, value: Any
+) -> None:
+    lines = to_toml(BASE).splitlines()
+    start = lines.index(f"[{section}]")
+    fields = []
+    for i in range(start + 1, len(lines)):
+        if not lines[i] or lines[i].startswith("["):
+            break
+        fields.append(i)
+    choice = data.draw(st.sampled_from([*fields, None]))
+    if choice is None:  # a field nobody knows
+        lines.insert(
+            start + 1,
+            f"{data.draw(st.from_regex(r'[a-z_]{1,10}', fullmatch=True))} = {_toml(value)}",
+        )
+    else:
+        name = lines[choice].split(" = ", 1)[0]
+        lines[choice] = f"{name} = {_toml(value)}"
+    sc = _loads_or_refuses("\n".join(lines) + "\n")
+    if sc is not None:
+        for sect in BASE_SECTIONS:
+            for v in vars(getattr(sc, sect)).values():
+                if isinstance(v, float):
+                    assert math.isfinite(v)
+
+
+@PROPS
+@given(items=st.lists(st.text(max_size=40), max_size=4))
+def test_overrides_apply_or_raise_a_config_error(items: list[str]) -> None:
+    try:
+        BASE.with_overrides(**parse_overrides(items))
+    except ConfigError:
+        pass
+
+
+@PROPS
+@given(text=st.text(max_size=300))
+def test_any_stack_file_is_a_stack_or_a_config_error(text: str, tmp_path: Path) -> None:
+    path = tmp_path / "stack.toml"
+    path.write_text(text, encoding="utf-8")
+    try:
+        stack = load_stack(path)
+    except ConfigError as exc:
+        assert str(path) in str(exc)
+        return
+    assert isinstance(stack, StackConfig)
+
+
+@pytest.mark.parametrize("raw", [b"\xff\xfe\x00", b"[stages\n"])
+def test_unreadable_stack_files_name_themselves(raw: bytes, tmp_path: Path) -> None:
+    path = tmp_path / "stack.toml"
+    path.write_bytes(raw)
+    with pytest.raises(ConfigError, match="stack.toml"):
+        load_stack(path)
