@@ -1,0 +1,198 @@
+"""Fuzzing over Zenoh: a session joins a running ``vservo run`` and publishes thousands of
+malformed messages on every key a service subscribes to — random bytes, truncated msgpack,
+unknown schema or version, wrong shapes, NaN/Inf, absurd sizes. No service may crash or
+restart, each must count exactly what it refused (as ``vservo status`` shows), and the run
+must still converge."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import threading
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import msgpack
+import numpy as np
+import pytest
+
+from deploy.supervisor import query_status
+from shared.bus import Bus, BusConfig
+from shared.keys import SERVICES, Keys
+from shared.messages import (
+    MAX_PAYLOAD_BYTES,
+    Command,
+    Image,
+    Matches,
+    Message,
+    ServoError,
+    State,
+    Status,
+)
+from tests.conftest import REPO, free_port, wait_for
+
+PER_KEY = 1000  # malformed messages on each key
+KINDS = ("random-bytes", "truncated", "schema", "version", "shape", "nan-inf", "absurd-size")
+VALID: dict[type[Message], Message] = {
+    State: State(seq=3, stamp=0.3, pose=np.zeros(3), twist=np.zeros(3)),
+    Image: Image(seq=1, stamp=0.1, pose=np.zeros(3), pixels=np.zeros((16, 16, 3), np.uint8)),
+    Matches: Matches(
+        seq=2,
+        stamp=0.2,
+        desired_xy=np.ones((4, 2), np.float32),
+        current_xy=np.ones((4, 2), np.float32),
+        score=np.zeros(4, np.float32),
+        inlier=np.ones(4, bool),
+        homography=np.eye(3),
+        keypoints_xy=np.zeros((4, 2), np.float32),
+    ),  # fmt: skip
+    ServoError: ServoError(seq=2, stamp=0.2, error=np.zeros(8)),
+    Command: Command(seq=2, stamp=0.2, model="planar3", values=np.zeros(3)),
+    Status: Status(seq=0, stamp=1.0, service="camera", pid=1),
+}
+
+
+def malformed(cls: type[Message], kind: str, rng: np.random.Generator) -> bytes:
+    """One payload of ``kind`` that no decoder of ``cls`` may accept."""
+    good = VALID[cls].encode()
+    body: dict[str, Any] = msgpack.unpackb(good, raw=False)
+    arrays = [k for k, v in body.items() if isinstance(v, dict) and "shape" in v]
+    if kind == "random-bytes":
+        return rng.bytes(int(rng.integers(0, 300)))
+    if kind == "truncated":
+        return good[: int(rng.integers(0, len(good)))]
+    if kind == "schema":
+        body["schema"] = rng.choice(
+            ["vservo.nope", "", "vservo.state" if cls is not State else "x"]
+        )
+    elif kind == "version":
+        body["v"] = int(rng.choice([0, 2, 99, -1]))
+    elif kind == "shape" and arrays:
+        name = str(rng.choice(arrays))
+        body[name] = {**body[name], "shape": [*body[name]["shape"], 1, 2]}
+    elif kind == "shape":  # Status has no arrays: a counter that is no integer
+        body["counters"] = {"published": "many"}
+    elif kind == "nan-inf":
+        body["stamp"] = float(rng.choice([np.nan, np.inf, -np.inf]))
+    elif kind == "absurd-size" and arrays:
+        name = str(rng.choice(arrays))
+        body[name] = {**body[name], "shape": [2**31] * len(body[name]["shape"])}
+    else:  # absurd-size without arrays: a 10 kB name
+        body["service"] = "x" * 10_000
+    return msgpack.packb(body, use_bin_type=True)
+
+
+def _vservo(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "deploy.cli", *args],
+        cwd=REPO, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+
+
+def _rejected(endpoint: str, robot: str) -> dict[str, dict[str, int]] | None:
+    s = query_status(robot, endpoint, timeout=3.0)
+    return {r["name"]: r["rejected"] for r in s["services"]} if s else None
+
+
+def test_every_malformed_message_is_refused_and_counted_during_a_run(tmp_path: Path) -> None:
+    for cls in VALID:  # the generator itself: every kind refused by the decoder
+        for kind in KINDS:
+            with pytest.raises(ValueError):
+                cls.decode(malformed(cls, kind, np.random.default_rng(0)))
+    endpoint, robot = f"tcp/127.0.0.1:{free_port()}", "fuzzed"
+    keys = Keys(robot)
+    out = tmp_path / "run.json"
+    run = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "run", "--endpoint", endpoint, "--robot", robot,
+         "--record", str(tmp_path / "run.rrd"), "--json", str(out), "--max-iterations", "2000",
+         "--set", "control.gain=0.25"],  # a slow approach: the fuzzing happens mid-run
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    lines: list[str] = []
+    reader = threading.Thread(target=lambda: lines.extend(run.stdout or []), daemon=True)
+    reader.start()
+    # key published on → (message class, {service: key its counter is under})
+    targets: dict[str, tuple[type[Message], dict[str, str]]] = {
+        keys.state: (State, {"camera": keys.state, "recorder": keys.state}),
+        keys.image: (Image, {"features": keys.image, "recorder": keys.image}),
+        keys.matches: (Matches, {"controller": keys.matches, "recorder": keys.matches}),
+        keys.servo_error: (ServoError, {"recorder": keys.servo_error}),
+        keys.command: (Command, {"simulator": keys.command, "recorder": keys.command}),
+        keys.status("fuzzer"): (Status, {"recorder": keys.status_all}),
+    }
+    try:
+        assert wait_for(
+            lambda: (
+                (s := query_status(robot, endpoint, timeout=2.0))
+                and all(r["state"] == "ready" for r in s["services"])
+            ),
+            120.0,
+            interval=0.5,
+        ), "".join(lines)
+        with Bus(BusConfig(robot=robot, connect=(endpoint,))) as bus:
+            pubs = {key: bus.publisher(key) for key in targets}  # all BLOCK: none dropped
+            probe = b"\xc1"  # never valid msgpack
+
+            def linked() -> dict[str, dict[str, int]] | None:
+                # A session that has just joined loses messages to a peer it is still
+                # linking up with (see Bus.wait_alive): probe until every counter moved.
+                for pub in pubs.values():
+                    pub.put_bytes(probe)
+                seen = _rejected(endpoint, robot) or {}
+                ok = all(
+                    seen.get(svc, {}).get(counted, 0) > 0
+                    for _, where in targets.values()
+                    for svc, counted in where.items()
+                )
+                return seen if ok else None
+
+            assert wait_for(linked, 30.0, interval=0.5), "".join(lines)
+            # Status is published every second: wait for two equal readings as the base.
+            before = wait_for(
+                lambda: (a := _rejected(endpoint, robot)) == _rejected(endpoint, robot) and a,
+                10.0,
+                interval=1.2,
+            )
+            assert before
+            rng = np.random.default_rng(7)
+            sent: Counter[str] = Counter()
+            for key, (cls, _) in targets.items():
+                for k in range(PER_KEY):
+                    pubs[key].put_bytes(malformed(cls, KINDS[k % len(KINDS)], rng))
+                    sent[key] += 1
+                pubs[key].put_bytes(b"\0" * (MAX_PAYLOAD_BYTES + 1))  # too large to decode
+                sent[key] += 1
+            expected = {
+                (svc, counted): before.get(svc, {}).get(counted, 0) + sent[key]
+                for key, (_, where) in targets.items()
+                for svc, counted in where.items()
+            }
+
+            def counted() -> dict[str, dict[str, int]] | None:
+                seen = _rejected(endpoint, robot) or {}
+                done = all(seen.get(s, {}).get(c, 0) >= n for (s, c), n in expected.items())
+                return seen if done else None
+
+            after = wait_for(counted, 60.0, interval=1.0)
+            got = _rejected(endpoint, robot)
+            assert after, f"expected {expected}, counted {got}"
+            for (svc, key), n in expected.items():
+                assert after[svc][key] == n, (svc, key, after[svc][key], n)
+        human = _vservo("status", "--robot", robot, "--endpoint", endpoint)
+        assert human.returncode == 0, human.stderr
+        ctl = next(line for line in human.stdout.splitlines() if line.startswith("controller"))
+        assert f"matches {expected[('controller', keys.matches)]}" in ctl, human.stdout
+        code = run.wait(timeout=300)
+    finally:
+        if run.poll() is None:
+            run.kill()
+            run.wait()
+    reader.join(timeout=5)
+    told = "".join(lines)
+    assert code == 0, told
+    summary = json.loads(out.read_text())
+    assert summary["converged"], told
+    assert summary["restarts"] == {n: 0 for n in SERVICES}, told
