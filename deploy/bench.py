@@ -213,9 +213,10 @@ def add_parser(sub: Any) -> None:
     loop.add_argument("--endpoint", default=os.environ.get("VSERVO_ENDPOINT", DEFAULT_ENDPOINT))
     loop.set_defaults(func=cmd_loop)
 
-    from deploy import bench_servo, bench_vision, campaign, faults  # they import from here
+    from deploy import bench_servo, bench_vision, campaign, faults, soak  # they import from here
 
     bench_vision.add_parsers(bsub)
     bench_servo.add_parsers(bsub)
     campaign.add_parsers(bsub)
     faults.add_parsers(bsub)
+    soak.add_parsers(bsub)

@@ -129,6 +129,15 @@ class Inbox(Generic[M]):
         with self._cond:
             return dict(self.rejected)
 
+    def queued(self) -> int:
+        """Messages waiting to be taken now (at most ``depth``)."""
+        with self._cond:
+            return len(self._items)
+
+    def overflow_total(self) -> int:
+        with self._cond:
+            return sum(self.overflow.values())
+
 
 class Publisher:
     """Publishes messages on one key. ``latest=True`` (images): congestion control DROP, so a
@@ -244,6 +253,14 @@ class Bus:
         for inbox in self._inboxes:
             total.update(inbox.rejected_total())
         return dict(total)
+
+    def inbox_stats(self) -> dict[str, int]:
+        """Over all inboxes: ``inbox_queued`` messages waiting now, ``inbox_dropped`` so far
+        because the consumer was behind (for a latest-wins inbox: frames skipped)."""
+        return {
+            "inbox_queued": sum(i.queued() for i in self._inboxes),
+            "inbox_dropped": sum(i.overflow_total() for i in self._inboxes),
+        }
 
     def declare_alive(self, name: str) -> None:
         """Declare this process's liveliness token ``vservo/<robot>/alive/<name>``."""

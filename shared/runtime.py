@@ -134,8 +134,8 @@ class SignalLatch:
 
 
 class Service:
-    """One service process. ``counters`` are reported in the heartbeat; ``seq`` is the last
-    tick handled."""
+    """One service process. ``counters`` are reported in the heartbeat, with the bus's
+    ``inbox_queued``/``inbox_dropped``; ``seq`` is the last tick handled."""
 
     def __init__(
         self,
@@ -188,7 +188,7 @@ class Service:
             service=self.name,
             pid=os.getpid(),
             state=self.state,
-            counters=dict(self.counters),
+            counters={**self.counters, **self.bus.inbox_stats()},
             rejected=self.bus.rejected(),
         )
         self._status_pub.put(status)
