@@ -12,7 +12,13 @@ from typing import Any
 
 from deploy import bench, replay, report, view
 from deploy.runner import RunFailed, RunOptions, format_summary, run
-from deploy.supervisor import SupervisorError, add_up_arguments, query_status, run_foreground
+from deploy.supervisor import (
+    SupervisorError,
+    add_profile_argument,
+    add_up_arguments,
+    query_status,
+    run_foreground,
+)
 from shared.bus import DEFAULT_ENDPOINT
 from shared.config import ConfigError, scenario_names
 
@@ -33,7 +39,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         robot=args.robot,
         endpoint=args.endpoint,
         overrides=args.set,
-        zenoh_config=args.zenoh_config,
+        profile=args.profile,
         quiet_services=not args.verbose,
         view=args.view,
     )
@@ -54,7 +60,7 @@ def cmd_run(args: argparse.Namespace) -> int:
 
 def cmd_status(args: argparse.Namespace) -> int:
     try:
-        answer = query_status(args.robot, args.endpoint, timeout=args.timeout)
+        answer = query_status(args.robot, args.endpoint, args.timeout, args.profile)
     except SupervisorError as exc:
         print(f"vservo status: {exc}", file=sys.stderr)
         return 1
@@ -101,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--runs-dir", default="runs")
     p.add_argument("--robot", default=robot_default)
     p.add_argument("--endpoint", default=endpoint_default)
-    p.add_argument("--zenoh-config", default=None)
+    add_profile_argument(p)
     p.add_argument(
         "--set",
         action="append",
@@ -124,6 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--endpoint", default=endpoint_default)
     p.add_argument("--json", action="store_true")
     p.add_argument("--timeout", type=float, default=3.0)
+    add_profile_argument(p)
     p.set_defaults(func=cmd_status)
 
     bench.add_parser(sub)

@@ -43,7 +43,7 @@ class RunOptions:
     robot: str = "robot0"
     endpoint: str = DEFAULT_ENDPOINT
     overrides: list[str] = field(default_factory=list)
-    zenoh_config: str | None = None
+    profile: str | None = None
     quiet_services: bool = False
     view: bool = False
     # Called with each new frame's number and the supervisor, on the runner's thread (fault
@@ -109,7 +109,7 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
         endpoint=opts.endpoint,
         overrides=overrides,
         service_args=service_args,
-        zenoh_config=opts.zenoh_config,
+        profile=opts.profile,
         log=log,
     )
     started = time.monotonic()

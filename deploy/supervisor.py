@@ -26,8 +26,8 @@ from typing import Any
 
 import msgpack
 
-from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig
-from shared.config import StackConfig, load_scenario, load_stack
+from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
+from shared.config import ConfigError, StackConfig, load_scenario, load_stack
 from shared.messages import Status
 from shared.runtime import SignalLatch, parse_overrides
 
@@ -36,6 +36,19 @@ STOP_TIMEOUT_S = 10.0
 
 class SupervisorError(RuntimeError):
     """The stack could not be started or a service keeps failing."""
+
+
+def profile_files(profile: str | None) -> tuple[str | None, str | None]:
+    """``(hub.json5, service.json5)`` of a profile folder (``(None, None)`` without one);
+    ``ConfigError`` if either is missing."""
+    if profile is None:
+        return None, None
+    folder = Path(profile)
+    files = (folder / "hub.json5", folder / "service.json5")
+    for f in files:
+        if not f.is_file():
+            raise ConfigError(f"{folder}: not a Zenoh profile (no {f.name}; see deploy/zenoh/)")
+    return str(files[0]), str(files[1])
 
 
 @dataclass
@@ -61,7 +74,10 @@ class Supervisor:
 
     ``scenario``: name or path; ``overrides``: ``section.field=value`` strings passed to every
     service; ``service_args``: extra arguments per service (e.g. the recorder's output).
-    ``log``: where prefixed log lines go.
+    ``log``: where prefixed log lines go. The supervisor's session hosts the network on
+    ``endpoint``, or with ``join`` connects to a network hosted elsewhere (another host's
+    supervisor); its services connect to the same place. ``profile``: a folder with
+    ``hub.json5`` and ``service.json5`` (see ``deploy/zenoh/``).
     """
 
     def __init__(
@@ -70,26 +86,32 @@ class Supervisor:
         *,
         robot: str = "robot0",
         endpoint: str = DEFAULT_ENDPOINT,
+        join: str | None = None,
         stack: StackConfig | None = None,
         overrides: Sequence[str] = (),
         service_args: dict[str, list[str]] | None = None,
-        zenoh_config: str | None = None,
+        profile: str | None = None,
         log: Callable[[str], None] = print,
     ) -> None:
         self.scenario = scenario
         load_scenario(scenario).with_overrides(**parse_overrides(overrides))  # fail fast
         self.robot = robot
-        self.endpoint = endpoint
+        self.endpoint = join or endpoint
         self.stack = stack or load_stack()
         self.log = log
-        self.bus = Bus(
-            BusConfig(robot=robot, listen=(endpoint,), connect=(), config_file=zenoh_config)
-        )
-        common = ["--scenario", scenario, "--robot", robot, "--connect", endpoint]
+        hub_file, service_file = profile_files(profile)
+        if join:
+            conf = BusConfig(robot=robot, connect=(join,), config_file=service_file,
+                             name="supervisor")  # fmt: skip
+        else:
+            conf = BusConfig(robot=robot, listen=(endpoint,), connect=(), config_file=hub_file,
+                             name="supervisor")  # fmt: skip
+        self.bus = Bus(conf)
+        common = ["--scenario", scenario, "--robot", robot, "--connect", self.endpoint]
         for item in overrides:
             common += ["--set", item]
-        if zenoh_config:
-            common += ["--zenoh-config", zenoh_config]
+        if service_file:
+            common += ["--zenoh-config", service_file]
         extra = service_args or {}
         self.children = {
             name: Child(
@@ -111,8 +133,8 @@ class Supervisor:
             return
         try:
             self.bus.open()
-        except Exception as exc:
-            raise SupervisorError(f"cannot listen on {self.endpoint}: {exc}") from None
+        except BusError as exc:
+            raise SupervisorError(f"on {self.endpoint}: {exc}") from None
         self.bus.declare_alive("supervisor")
         self.bus.watch_alive(self._on_alive)
         status_inbox = self.bus.subscribe({self.bus.keys.status_all: Status}, depth=256)
@@ -355,19 +377,34 @@ def recording_args(recording: Path) -> dict[str, list[str]]:
     }
 
 
-def query_status(robot: str, endpoint: str, timeout: float = 3.0) -> dict[str, Any] | None:
-    """Ask a running supervisor for its table over Zenoh; None if none answered."""
-    with Bus(BusConfig(robot=robot, connect=(endpoint,))) as bus:
-        payload = bus.query(bus.keys.supervisor, timeout=timeout)
-    if payload is None:
-        return None
+def query_status(
+    robot: str, endpoint: str, timeout: float = 3.0, profile: str | None = None
+) -> dict[str, Any] | None:
+    """Ask the running supervisors for their tables over Zenoh (several when the stack is
+    spread over hosts: their rows are merged); None if none answered."""
+    _, service_file = profile_files(profile)
+    conf = BusConfig(robot=robot, connect=(endpoint,), config_file=service_file)
     try:
-        answer = msgpack.unpackb(payload, raw=False)
-    except Exception as exc:  # msgpack raises several unrelated types
-        raise SupervisorError(f"the status answer is not msgpack ({exc})") from None
-    if not isinstance(answer, dict) or not isinstance(answer.get("services"), list):
-        raise SupervisorError("the status answer is not a supervisor's table")
-    return answer
+        with Bus(conf) as bus:
+            payloads = bus.query_all(bus.keys.supervisor, timeout=timeout)
+    except BusError as exc:
+        raise SupervisorError(str(exc)) from None
+    if not payloads:
+        return None
+    merged: dict[str, Any] | None = None
+    for payload in payloads:
+        try:
+            answer = msgpack.unpackb(payload, raw=False)
+        except Exception as exc:  # msgpack raises several unrelated types
+            raise SupervisorError(f"the status answer is not msgpack ({exc})") from None
+        if not isinstance(answer, dict) or not isinstance(answer.get("services"), list):
+            raise SupervisorError("the status answer is not a supervisor's table")
+        if merged is None:
+            merged = answer
+        else:
+            merged["services"] = merged["services"] + answer["services"]
+            merged["failure"] = merged.get("failure") or answer.get("failure")
+    return merged
 
 
 def run_foreground(args: argparse.Namespace) -> int:
@@ -388,9 +425,11 @@ def run_foreground(args: argparse.Namespace) -> int:
         args.scenario,
         robot=args.robot,
         endpoint=args.endpoint,
+        join=args.connect,
+        stack=load_stack(args.stack) if args.stack else None,
         overrides=args.set,
         service_args=service_args,
-        zenoh_config=args.zenoh_config,
+        profile=args.profile,
     )
 
     def on_signal(signum: int) -> None:
@@ -403,9 +442,11 @@ def run_foreground(args: argparse.Namespace) -> int:
     except SupervisorError as exc:
         print(f"vservo up: {exc}", file=sys.stderr)
         return 1
+    where = f"joined {args.connect}" if args.connect else f"on {args.endpoint}"
+    names = ", ".join(supervisor.stack.order)
+    recorded = f"; recording to {recording}" if "recorder" in supervisor.stack.order else ""
     print(
-        f"[supervisor] stack up on {args.endpoint} (robot {args.robot}); recording to "
-        f"{recording}; Ctrl-C stops it",
+        f"[supervisor] {names} up {where} (robot {args.robot}){recorded}; Ctrl-C stops it",
         flush=True,
     )
     supervisor.wait()
@@ -417,6 +458,16 @@ def run_foreground(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_profile_argument(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--profile",
+        default=os.environ.get("VSERVO_PROFILE"),
+        metavar="DIR",
+        help="Zenoh profile folder with hub.json5 and service.json5, e.g. deploy/zenoh/multihost "
+        "(default: loopback peers)",
+    )
+
+
 def add_up_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="paper-exp1", help="scenario name or TOML file")
     parser.add_argument("--robot", default=os.environ.get("VSERVO_ROBOT", "robot0"))
@@ -425,7 +476,16 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
         default=os.environ.get("VSERVO_ENDPOINT", DEFAULT_ENDPOINT),
         help=f"Zenoh endpoint the stack listens on (default {DEFAULT_ENDPOINT})",
     )
-    parser.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
+    parser.add_argument(
+        "--connect",
+        default=None,
+        metavar="ENDPOINT",
+        help="join the network another host's supervisor hosts there, instead of hosting it",
+    )
+    add_profile_argument(parser)
+    parser.add_argument(
+        "--stack", default=None, help="stack file: which services run here (default all)"
+    )
     parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
     parser.add_argument("--record", default=None, help="recording path (.rrd)")
     parser.add_argument("--runs-dir", default="runs", help="where recordings go (default runs/)")

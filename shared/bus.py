@@ -1,9 +1,12 @@
 """The message bus: the only module that imports zenoh.
 
-Topology: one process (the supervisor, or a test) listens on the stack's endpoint, by default
+Topology, by default: one process (the supervisor, or a test) listens on the stack's endpoint,
 ``tcp/127.0.0.1:7447``; every service connects to it and listens on an ephemeral loopback port
 of its own, and Zenoh's gossip introduces the peers to each other. Multicast scouting is off and
-nothing listens beyond 127.0.0.1 unless a configuration says so.
+nothing listens beyond 127.0.0.1. A profile (``deploy/zenoh/<name>/``: ``hub.json5`` for the
+process that hosts the network, ``service.json5`` for all others) replaces that with a Zenoh
+router in the hosting process and every other session a client of it — the topology for
+several hosts and the only one that enforces access control (``deploy/zenoh/README.md``).
 
 Receiving: a subscription delivers decoded messages into an ``Inbox``, a bounded thread-safe
 queue filled directly on Zenoh's network thread. ``depth=1`` is latest-wins (images); larger
@@ -20,6 +23,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Generic, TypeVar
 
 import zenoh
@@ -34,28 +38,70 @@ log = logging.getLogger("vservo.bus")
 M = TypeVar("M", bound=Message)
 
 
+class BusError(RuntimeError):
+    """A Zenoh configuration file that cannot be read or that Zenoh refuses, or a session
+    that cannot open (Zenoh's own message, as it is)."""
+
+
+def load_zenoh_file(path: str | Path, name: str) -> zenoh.Config:
+    """A Zenoh JSON5 file with ``${DIR}`` replaced by the file's folder (absolute) and
+    ``${NAME}`` by this process's identity (its service name, ``supervisor`` or
+    ``operator``): one file serves every service of a profile, each with its own
+    certificate and login. Raises ``BusError``."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise BusError(f"{p}: cannot read ({exc})") from None
+    text = text.replace("${DIR}", str(p.resolve().parent)).replace("${NAME}", name)
+    try:
+        return zenoh.Config.from_json5(text)
+    except Exception as exc:  # zenoh raises its own ZError
+        raise BusError(f"{p}: {exc}") from None
+
+
 @dataclass(frozen=True)
 class BusConfig:
     """How a process joins the bus.
 
     ``listen``/``connect``: Zenoh endpoints such as ``tcp/127.0.0.1:7447``. ``robot``: the
     namespace chunk of ``vservo/<robot>/…``. ``config_file``: an optional Zenoh JSON5 file
-    (multi-host or secure profiles) applied first; ``listen``/``connect`` then override it.
+    (a profile's ``hub.json5`` or ``service.json5``, see ``deploy/zenoh/``) applied first;
+    ``listen``/``connect`` given here then replace the file's. ``listen=None``: the file's,
+    or without a file an ephemeral loopback port (a peer that others can link up with).
+    ``name``: this process's identity, ``${NAME}`` in the file. Multicast scouting is always
+    off: vservo sessions find each other through the endpoints they are given.
     """
 
     robot: str = "robot0"
-    listen: tuple[str, ...] = (EPHEMERAL_LOOPBACK,)
+    listen: tuple[str, ...] | None = None
     connect: tuple[str, ...] = ()
     config_file: str | None = None
-    mode: str = "peer"
+    name: str = "operator"
 
     def to_zenoh(self) -> zenoh.Config:
-        conf = zenoh.Config.from_file(self.config_file) if self.config_file else zenoh.Config()
-        conf.insert_json5("mode", json.dumps(self.mode))
+        if self.config_file:
+            conf = load_zenoh_file(self.config_file, self.name)
+        else:
+            conf = zenoh.Config()
+            conf.insert_json5("mode", json.dumps("peer"))
         conf.insert_json5("scouting/multicast/enabled", "false")
-        conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
-        conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        listen = self.listen
+        if listen is None and not self.config_file:
+            listen = (EPHEMERAL_LOOPBACK,)
+        if listen is not None:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if self.connect or not self.config_file:
+            conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         return conf
+
+    @property
+    def mode(self) -> str:
+        """``peer``, ``client`` or ``router`` (from the file; peer without one)."""
+        if not self.config_file:
+            return "peer"
+        raw = json.loads(load_zenoh_file(self.config_file, self.name).get_json("mode") or "null")
+        return raw if isinstance(raw, str) else "peer"
 
 
 class _RateLimitedLog:
@@ -208,7 +254,16 @@ class Bus:
         self.close()
 
     def open(self) -> None:
-        self._session = zenoh.open(self.config.to_zenoh())
+        """Open the session; ``BusError`` with Zenoh's message when it refuses the
+        configuration or cannot listen or connect as asked. Opening an open bus does
+        nothing."""
+        if self._session is not None:
+            return
+        conf = self.config.to_zenoh()
+        try:
+            self._session = zenoh.open(conf)
+        except Exception as exc:  # zenoh raises its own ZError
+            raise BusError(f"cannot open the Zenoh session: {exc}") from None
 
     def close(self) -> None:
         for entity in reversed(self._declared):
@@ -333,6 +388,18 @@ class Bus:
         self._declared.append(
             self.session.declare_queryable(key, zenoh.handlers.Callback(handle, indirect=False))
         )
+
+    def query_all(self, key: str, timeout: float) -> list[bytes]:
+        """Every successful reply to a query on ``key`` within ``timeout`` seconds."""
+        out = []
+        # No consolidation: repliers on the same key (one supervisor per host) all count.
+        replies = self.session.get(
+            key, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
+        )
+        for reply in replies:
+            if reply.ok is not None:
+                out.append(reply.ok.payload.to_bytes())
+        return out
 
     def query(self, key: str, timeout: float) -> bytes | None:
         """The first successful reply to a query on ``key``, or None if none came in time."""

@@ -21,7 +21,7 @@ import tomllib
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from shared.bus import DEFAULT_ENDPOINT, EPHEMERAL_LOOPBACK, Bus, BusConfig
+from shared.bus import DEFAULT_ENDPOINT, EPHEMERAL_LOOPBACK, Bus, BusConfig, BusError
 from shared.config import ConfigError, Scenario, load_scenario
 from shared.messages import Status
 
@@ -63,20 +63,30 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         "--listen",
         action="append",
         default=[],
-        help=f"Zenoh endpoint to listen on (repeatable; default {EPHEMERAL_LOOPBACK})",
+        help=f"Zenoh endpoint to listen on (repeatable; default {EPHEMERAL_LOOPBACK}, or as "
+        "the --zenoh-config file says)",
     )
-    parser.add_argument("--zenoh-config", default=None, help="Zenoh JSON5 configuration file")
+    parser.add_argument(
+        "--zenoh-config",
+        default=None,
+        help="Zenoh JSON5 file, e.g. a profile's service.json5 (deploy/zenoh/)",
+    )
 
 
-def bus_config_from(args: argparse.Namespace, *, default_connect: bool = True) -> BusConfig:
+def bus_config_from(
+    args: argparse.Namespace, name: str, *, default_connect: bool = True
+) -> BusConfig:
+    """The bus of a process started with ``add_bus_arguments``; ``name`` is its identity
+    (``${NAME}`` in a profile file)."""
     connect = tuple(args.connect) or (
         (os.environ.get("VSERVO_ENDPOINT", DEFAULT_ENDPOINT),) if default_connect else ()
     )
     return BusConfig(
         robot=args.robot,
-        listen=tuple(args.listen) or (EPHEMERAL_LOOPBACK,),
+        listen=tuple(args.listen) or None,
         connect=connect,
         config_file=args.zenoh_config,
+        name=name,
     )
 
 
@@ -164,7 +174,7 @@ class Service:
         self.seq = 0
         self.state = "starting"
         self.scenario: Scenario | None = None
-        self.bus = Bus(bus_config_from(self.args))
+        self.bus = Bus(bus_config_from(self.args, name))
 
     def _on_signal(self, signum: int) -> None:
         self.log.info("received %s, stopping", signal.Signals(signum).name)
@@ -210,6 +220,11 @@ class Service:
             overrides = parse_overrides(self.args.set)
             self.scenario = scenario.with_overrides(**overrides) if overrides else scenario
         except ConfigError as exc:
+            self.log.error("%s", exc)
+            return EXIT_CONFIG
+        try:
+            self.bus.open()
+        except BusError as exc:
             self.log.error("%s", exc)
             return EXIT_CONFIG
         try:

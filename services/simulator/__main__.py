@@ -3,7 +3,9 @@
 Lockstep: publish state(k), wait for command(k), apply it for ``dt_s`` and publish state(k+1);
 while waiting, re-send state(k) every ``resend_s`` so that a restarted downstream service picks
 the run up again, and the robot holds still. Real time: tick at ``rate_hz`` with the latest
-command, zero velocity once it is older than ``stale_command_s``. With ``--state-file`` the
+command, zero velocity once it is older than ``stale_command_s`` — its age counted from the
+tick of the frame it was computed from, so a command delayed on the network never drives the
+robot late; a command for a frame not yet rendered is refused. With ``--state-file`` the
 state survives a restart of this process (written atomically every tick).
 """
 
@@ -106,15 +108,23 @@ def loop(svc: Service) -> None:
             publish()
             last_sent = time.monotonic()
         return
-    # Real time: fixed-rate ticks with the latest command, zero once it is stale.
+    # Real time: fixed-rate ticks with the latest command, zero once it is stale. A command's
+    # age counts from the tick of the frame it was computed from, not from its arrival: after
+    # a network outage, commands queued on the way arrive late and must not drive the robot.
     latest: tuple[float, np.ndarray] | None = None
     next_tick = time.monotonic() + dt
     while not svc.stopping:
         cmd = commands.get(timeout=max(0.0, min(POLL_S, next_tick - time.monotonic())))
-        if cmd is not None:
-            twist = twist_of(cmd)
+        if cmd is not None and cmd.seq > seq:
+            svc.counters["refused"] += 1
+            svc.log.warning("refused command %d: from a frame not rendered yet (%d)", cmd.seq, seq)
+        elif cmd is not None:
+            age = (seq - cmd.seq) * dt
+            twist = twist_of(cmd) if age <= sc.run.stale_command_s else None
+            if age > sc.run.stale_command_s:
+                svc.counters["stale_commands"] += 1
             if twist is not None:
-                latest = (time.monotonic(), twist)
+                latest = (time.monotonic() - age, twist)
         if time.monotonic() < next_tick:
             continue
         next_tick += dt
