@@ -19,6 +19,7 @@ from __future__ import annotations
 import collections
 import json
 import logging
+import re
 import threading
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -46,14 +47,25 @@ class BusError(RuntimeError):
 def load_zenoh_file(path: str | Path, name: str) -> zenoh.Config:
     """A Zenoh JSON5 file with ``${DIR}`` replaced by the file's folder (absolute) and
     ``${NAME}`` by this process's identity (its service name, ``supervisor`` or
-    ``operator``): one file serves every service of a profile, each with its own
-    certificate and login. Raises ``BusError``."""
+    ``operator``), then ``${FILE:relative/path}`` by that file's contents (a password):
+    one file serves every service of a profile, each with its own certificate and login.
+    Raises ``BusError``."""
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise BusError(f"{p}: cannot read ({exc})") from None
-    text = text.replace("${DIR}", str(p.resolve().parent)).replace("${NAME}", name)
+    folder = p.resolve().parent
+    text = text.replace("${DIR}", str(folder)).replace("${NAME}", name)
+
+    def contents(match: re.Match[str]) -> str:
+        secret = folder / match.group(1)
+        try:
+            return json.dumps(secret.read_text(encoding="utf-8").strip())[1:-1]
+        except OSError as exc:
+            raise BusError(f"{p}: needs {secret} ({exc.strerror})") from None
+
+    text = re.sub(r"\$\{FILE:([^}]+)\}", contents, text)
     try:
         return zenoh.Config.from_json5(text)
     except Exception as exc:  # zenoh raises its own ZError

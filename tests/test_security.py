@@ -1,0 +1,146 @@
+"""The secure profile (deploy/zenoh/secure): TLS with client certificates, user/password login
+and access control on the hub. Credentials are made for the test by the profile's own
+``make-certs.sh`` in a copy of the profile, so a developer's certificates are never touched.
+
+- Without valid credentials — no certificate, a certificate of another CA, a wrong password —
+  a session cannot join, and a peer that keeps trying receives nothing.
+- With a valid login but another identity than the controller's, velocity commands do not
+  reach the robot; the same forged commands under the controller's identity do (which shows
+  that the identity, not the method, is what is refused).
+"""
+
+from __future__ import annotations
+
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from shared.bus import Bus, BusConfig, BusError
+from shared.messages import Command, State
+from tests.conftest import REPO, free_port, wait_for
+
+SECURE = REPO / "deploy" / "zenoh" / "secure"
+
+
+def _make_profile(folder: Path) -> Path:
+    folder.mkdir(parents=True)
+    for name in ("hub.json5", "service.json5", "make-certs.sh"):
+        shutil.copy2(SECURE / name, folder / name)
+    r = subprocess.run(["sh", str(folder / "make-certs.sh")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    return folder
+
+
+@pytest.fixture(scope="module")
+def profile(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    if shutil.which("openssl") is None:
+        pytest.skip("openssl is not installed (the secure profile's credentials are made with it)")
+    return _make_profile(tmp_path_factory.mktemp("secure") / "secure")
+
+
+@pytest.fixture(scope="module")
+def robot_host(profile: Path, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A secure lockstep stack without features and controller: the simulator waits for
+    commands that only a forger could send. Yields the hub's endpoint."""
+    endpoint = f"tls/127.0.0.1:{free_port()}"
+    rec = tmp_path_factory.mktemp("rec") / "secure.rrd"
+    up = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "up", "--profile", str(profile), "--endpoint",
+         endpoint, "--robot", "secure", "--stack", "deploy/stacks/robot-host.toml",
+         "--record", str(rec), "--set", "run.resend_s=0.5"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(up.stdout or []), daemon=True).start()
+    try:
+        assert wait_for(lambda: any("up on" in line for line in lines), 120.0), "".join(lines)
+        yield endpoint
+    finally:
+        up.send_signal(signal.SIGINT)
+        assert up.wait(timeout=60) == 0, "".join(lines)
+
+
+def _client(profile: Path, endpoint: str, name: str, service_file: Path | None = None) -> Bus:
+    file = service_file or profile / "service.json5"
+    bus = Bus(BusConfig(robot="secure", connect=(endpoint,), config_file=str(file), name=name))
+    bus.open()
+    return bus
+
+
+def _states_seen(bus: Bus, seconds: float) -> list[State]:
+    inbox = bus.subscribe({bus.keys.state: State}, depth=10_000)
+    time.sleep(seconds)
+    return inbox.drain()
+
+
+def test_without_valid_credentials_nothing_joins(
+    profile: Path, robot_host: str, tmp_path: Path
+) -> None:
+    with _client(profile, robot_host, "operator") as ok:  # the control: a valid login sees data
+        assert wait_for(lambda: _states_seen(ok, 0.5), 30.0)
+    text = (profile / "service.json5").read_text()
+    no_cert = tmp_path / "no-cert.json5"
+    no_cert.write_text(
+        "\n".join(
+            line for line in text.splitlines() if "connect_" not in line and "mtls" not in line
+        )
+    )
+    rogue = _make_profile(tmp_path / "rogue")  # certificates of another CA, same names
+    wrong_password = tmp_path / "wrong.json5"
+    wrong_password.write_text(text.replace("${FILE:certs/${NAME}.password}", "guessed"))
+    (tmp_path / "certs").symlink_to(profile / "certs")  # the real certificates, wrong password
+    attempts = {
+        "no client certificate": (profile, no_cert),
+        "a certificate of another CA": (rogue, rogue / "service.json5"),
+        "a wrong password": (profile, wrong_password),
+    }
+    for what, (prof, file) in attempts.items():
+        with pytest.raises(BusError):
+            _client(prof, robot_host, "operator", file).close()
+            pytest.fail(f"a session with {what} joined")
+    # A peer that keeps retrying in the background instead of failing: it receives nothing.
+    peer = tmp_path / "peer.json5"
+    peer.write_text(no_cert.read_text().replace('mode: "client"', 'mode: "peer"'))
+    with Bus(BusConfig(robot="secure", connect=(robot_host,), config_file=str(peer))) as spy:
+        assert _states_seen(spy, 3.0) == []
+
+
+def _forge(profile: Path, endpoint: str, identity: str, seconds: float) -> list[State]:
+    """Publish, as ``identity``, a command for every state seen; return the states seen."""
+    with _client(profile, endpoint, identity) as bus:
+        states = bus.subscribe({bus.keys.state: State}, depth=10_000)
+        pub = bus.publisher(bus.keys.command)
+        seen: list[State] = []
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            st = states.get(0.1)
+            if st is None:
+                continue
+            seen.append(st)
+            pub.put(
+                Command(
+                    seq=st.seq, stamp=st.stamp, model="planar3", values=np.array([0.1, 0.0, 0.0])
+                )
+            )
+        return seen
+
+
+def test_only_the_controller_identity_moves_the_robot(profile: Path, robot_host: str) -> None:
+    for identity in ("operator", "camera", "simulator"):
+        seen = _forge(profile, robot_host, identity, 3.0)
+        assert seen, f"{identity} saw no state (the stack should be live)"
+        assert len({s.seq for s in seen}) == 1, (
+            f"{identity} moved the robot: {[s.seq for s in seen]}"
+        )
+    seen = _forge(profile, robot_host, "controller", 3.0)
+    assert len({s.seq for s in seen}) >= 3, [s.seq for s in seen]
+    assert seen[-1].pose[0] > seen[0].pose[0]  # it did drive sideways
