@@ -194,7 +194,13 @@ def test_simulator_realtime_holds_still_without_commands(hub: Bus, start_service
     np.testing.assert_array_equal(seen[-1].pose, first.pose)
     pub = hub.publisher(hub.keys.command)
     assert pub.wait_for_subscribers(10.0)
-    pub.put(Command(seq=0, stamp=0.0, model="planar3", values=np.array([0.0, 0.1, 0.0])))
+    # A command computed from a frame 1 s back (50 ticks) is stale on arrival: refused.
+    now = max(s.seq for s in seen + states.drain())
+    pub.put(Command(seq=now - 50, stamp=0.0, model="planar3", values=np.array([0.0, 0.1, 0.0])))
+    time.sleep(0.3)
+    assert not [s for s in states.drain() if s.twist.any()], "a stale command was applied"
+    now = wait_for(lambda: states.drain() or None, 5.0)[-1].seq  # the newest tick
+    pub.put(Command(seq=now, stamp=0.0, model="planar3", values=np.array([0.0, 0.1, 0.0])))
     moved = wait_for(lambda: [s for s in states.drain() if s.twist[1] > 0], 5.0)
     assert moved, "a fresh command is applied"
     # …and once it is older than stale_command_s (0.5 s) the robot stops.
