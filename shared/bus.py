@@ -139,15 +139,25 @@ class _RateLimitedLog:
 class Inbox(Generic[M]):
     """A bounded queue of decoded messages from one or more keys.
 
-    ``depth`` 1 keeps only the latest message. ``received``/``rejected``/``overflow`` count
-    per key: decoded, malformed, and dropped because the consumer was behind.
+    ``depth`` 1 keeps only the latest message. ``max_bytes`` also bounds the payload bytes
+    held (large messages — images — would otherwise make a deep FIFO hold hundreds of MB);
+    the oldest messages go first. ``received``/``rejected``/``overflow`` count per key:
+    decoded, malformed, and dropped (under the dropped message's key) because the consumer
+    was behind.
     """
 
-    def __init__(self, decoders: Mapping[str, type[M]], depth: int) -> None:
+    def __init__(
+        self, decoders: Mapping[str, type[M]], depth: int, max_bytes: int | None = None
+    ) -> None:
         if depth < 1:
             raise ValueError("inbox depth must be at least 1")
+        if max_bytes is not None and max_bytes < 1:
+            raise ValueError("inbox max_bytes must be at least 1")
         self._decoders = dict(decoders)
-        self._items: collections.deque[M] = collections.deque(maxlen=depth)
+        self._depth = depth
+        self._max_bytes = max_bytes
+        self._items: collections.deque[tuple[str, M, int]] = collections.deque()
+        self._bytes = 0
         self._cond = threading.Condition()
         self.received: collections.Counter[str] = collections.Counter()
         self.rejected: collections.Counter[str] = collections.Counter()
@@ -162,10 +172,17 @@ class Inbox(Generic[M]):
                 self.rejected[key] += 1
             self._log.warning(f"dropped malformed message on {key}: {exc}")
             return
+        size = len(payload)
         with self._cond:
-            if len(self._items) == self._items.maxlen:
-                self.overflow[key] += 1
-            self._items.append(msg)
+            while self._items and (
+                len(self._items) >= self._depth
+                or (self._max_bytes is not None and self._bytes + size > self._max_bytes)
+            ):
+                old_key, _, old_size = self._items.popleft()
+                self._bytes -= old_size
+                self.overflow[old_key] += 1
+            self._items.append((key, msg, size))
+            self._bytes += size
             self.received[key] += 1
             self._cond.notify_all()
 
@@ -174,13 +191,16 @@ class Inbox(Generic[M]):
         with self._cond:
             if not self._cond.wait_for(lambda: bool(self._items), timeout=timeout):
                 return None
-            return self._items.popleft()
+            _, msg, size = self._items.popleft()
+            self._bytes -= size
+            return msg
 
     def drain(self) -> list[M]:
         """Everything queued now, oldest first, without waiting."""
         with self._cond:
-            items = list(self._items)
+            items = [msg for _, msg, _ in self._items]
             self._items.clear()
+            self._bytes = 0
             return items
 
     def rejected_total(self) -> dict[str, int]:
@@ -188,7 +208,7 @@ class Inbox(Generic[M]):
             return dict(self.rejected)
 
     def queued(self) -> int:
-        """Messages waiting to be taken now (at most ``depth``)."""
+        """Messages waiting to be taken now (at most ``depth``, ``max_bytes`` in all)."""
         with self._cond:
             return len(self._items)
 
@@ -299,9 +319,11 @@ class Bus:
         self._declared.append(pub._pub)
         return pub
 
-    def subscribe(self, decoders: Mapping[str, type[M]], *, depth: int) -> Inbox[M]:
+    def subscribe(
+        self, decoders: Mapping[str, type[M]], *, depth: int, max_bytes: int | None = None
+    ) -> Inbox[M]:
         """One inbox fed by every key in ``decoders`` ({key: message class})."""
-        inbox: Inbox[M] = Inbox(decoders, depth)
+        inbox: Inbox[M] = Inbox(decoders, depth, max_bytes)
         for key, msg_type in decoders.items():
 
             def deliver(sample: zenoh.Sample, key: str = key, msg_type: type[M] = msg_type) -> None:
@@ -405,9 +427,7 @@ class Bus:
         """Every successful reply to a query on ``key`` within ``timeout`` seconds."""
         out = []
         # No consolidation: repliers on the same key (one supervisor per host) all count.
-        replies = self.session.get(
-            key, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE
-        )
+        replies = self.session.get(key, timeout=timeout, consolidation=zenoh.ConsolidationMode.NONE)
         for reply in replies:
             if reply.ok is not None:
                 out.append(reply.ok.payload.to_bytes())

@@ -16,6 +16,9 @@ from shared.runtime import POLL_S, Service, service_main
 from shared.vision.features import Detector
 
 FLUSH_S = 1.0
+# What a recorder that falls behind may hold: about 70 raw 640×480 frames with their messages.
+# Beyond it the oldest are dropped and counted (inbox_dropped in vservo status).
+INBOX_BYTES = 64 * 1024 * 1024
 REFERENCE_RETRY_S = 1.0
 
 
@@ -76,6 +79,7 @@ def loop(svc: Service) -> None:
             keys.status_all: Status,
         },
         depth=512,
+        max_bytes=INBOX_BYTES,
     )
     svc.ready()
     have_reference = False

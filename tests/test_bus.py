@@ -1,0 +1,92 @@
+"""The bus's pieces that need no network: inbox bounds (depth, bytes, what is counted) and
+Zenoh profile files (substitutions, errors)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deploy.supervisor import profile_files
+from shared.bus import BusConfig, BusError, Inbox, load_zenoh_file
+from shared.config import ConfigError
+from shared.messages import Image, State
+
+
+def _state(k: int) -> bytes:
+    return State(seq=k, stamp=0.1 * k, pose=np.zeros(3), twist=np.zeros(3)).encode()
+
+
+def _image(k: int, side: int = 64) -> bytes:
+    px = np.zeros((side, side, 3), np.uint8)
+    return Image(seq=k, stamp=0.1 * k, pose=np.zeros(3), pixels=px).encode()
+
+
+def test_a_depth_one_inbox_keeps_the_latest_and_counts_the_rest() -> None:
+    inbox: Inbox[State] = Inbox({"s": State}, depth=1)
+    for k in range(5):
+        inbox._deliver("s", State, _state(k))
+    assert inbox.queued() == 1 and inbox.overflow_total() == 4
+    msg = inbox.get(0.0)
+    assert msg is not None and msg.seq == 4 and inbox.get(0.0) is None
+
+
+def test_a_byte_bound_drops_the_oldest_under_their_own_key() -> None:
+    size = len(_image(0))
+    inbox = Inbox({"img": Image, "s": State}, depth=100, max_bytes=3 * size)
+    inbox._deliver("s", State, _state(0))
+    for k in range(1, 6):
+        inbox._deliver("img", Image, _image(k))
+    kept = inbox.drain()
+    assert [m.seq for m in kept] == [3, 4, 5]  # three images fit; the state went first
+    assert inbox.overflow == {"s": 1, "img": 2}
+    # One message larger than the bound is still delivered, alone.
+    small = Inbox({"img": Image}, depth=10, max_bytes=10)
+    small._deliver("img", Image, _image(1))
+    small._deliver("img", Image, _image(2))
+    assert [m.seq for m in small.drain()] == [2]
+
+
+def test_malformed_payloads_are_counted_not_queued() -> None:
+    inbox: Inbox[State] = Inbox({"s": State}, depth=4)
+    inbox._deliver("s", State, b"\xc1")
+    assert inbox.queued() == 0 and inbox.rejected_total() == {"s": 1}
+
+
+def test_profile_files_substitute_folder_identity_and_secrets(tmp_path: Path) -> None:
+    (tmp_path / "certs").mkdir()
+    (tmp_path / "certs" / "camera.password").write_text('s3cr"et\n')
+    f = tmp_path / "service.json5"
+    f.write_text(
+        '{ mode: "client", transport: { auth: { usrpwd: { user: "${NAME}",'
+        ' password: "${FILE:certs/${NAME}.password}" } }, link: { tls: {'
+        ' root_ca_certificate: "${DIR}/certs/ca.pem" } } } }'
+    )
+    conf = load_zenoh_file(f, "camera")
+    assert json.loads(conf.get_json("transport/auth/usrpwd/user")) == "camera"
+    assert json.loads(conf.get_json("transport/auth/usrpwd/password")) == 's3cr"et'
+    assert json.loads(conf.get_json("transport/link/tls/root_ca_certificate")) == str(
+        tmp_path.resolve() / "certs" / "ca.pem"
+    )
+    assert BusConfig(config_file=str(f), name="camera").mode == "client"
+    with pytest.raises(BusError, match="needs .*features.password"):
+        load_zenoh_file(f, "features")
+    bad = tmp_path / "bad.json5"
+    bad.write_text("{ mode: ")
+    with pytest.raises(BusError, match="bad.json5"):
+        load_zenoh_file(bad, "camera")
+    with pytest.raises(BusError, match="cannot read"):
+        load_zenoh_file(tmp_path / "missing.json5", "camera")
+
+
+def test_a_profile_folder_needs_both_files(tmp_path: Path) -> None:
+    assert profile_files(None) == (None, None)
+    (tmp_path / "hub.json5").write_text("{}")
+    with pytest.raises(ConfigError, match="no service.json5"):
+        profile_files(str(tmp_path))
+    repo = Path(__file__).resolve().parents[1] / "deploy" / "zenoh"
+    for name in ("multihost", "secure"):
+        hub, service = profile_files(str(repo / name))
+        assert hub and service
