@@ -47,7 +47,7 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
     r = _vservo(
         "bench", "campaign", "--trials", "2", "--seed", "5", "--workers", "2",
         "--configs", "default,tukey", "--max-iterations", "120", "--out", str(tmp_path / "c"),
-        "--json", str(out),
+        "--keep", "all", "--json", str(out),
     )  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
     result = json.loads(out.read_text())
@@ -60,6 +60,15 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
         assert row["converged"] or row["cause"] in ("lost", "not-converged", "stack")
     toml = tomllib.loads((tmp_path / "c" / "trial-0.toml").read_text())
     assert toml["name"] == "campaign-5-0"
+    # The campaign's recordings overlay in one report, a row and a curve per run.
+    recordings = sorted(str(p) for p in (tmp_path / "c").glob("trial-*.rrd"))
+    assert len(recordings) == 4
+    rep = _vservo("report", *recordings, "--out", str(tmp_path / "report"))
+    assert rep.returncode == 0, rep.stdout + rep.stderr
+    summary = (tmp_path / "report" / "summary.md").read_text()
+    for rec in recordings:
+        assert Path(rec).stem in summary
+    assert (tmp_path / "report" / "positioning_errors.png").stat().st_size > 10_000
 
 
 @pytest.mark.slow
