@@ -8,7 +8,7 @@ monotonic clock, and measures:
 - ``downtime_s``: from the kill until the restarted service has declared its liveliness token;
 - ``zero_velocity_after_s`` (real time): from the kill until the first state whose applied
   twist is exactly zero — the simulator's stale-command timeout at work (for a killed
-  simulator: until its successor publishes, holding still);
+  simulator: until its successor publishes, from rest where the state file left it);
 - ``moved_while_down_m``: how far the robot went between that first zero-twist state (lockstep:
   the kill) and the service being back; ``ticks_while_down`` likewise in simulator ticks.
   Lockstep time only advances with commands, so a lockstep robot holds still by construction
@@ -119,6 +119,17 @@ def measure(w: _Watch, mode: str) -> dict[str, Any]:
     if down and seq_at_kill is not None:
         out["ticks_while_down"] = max(s.seq for _, s in down) - seq_at_kill
     if w.service not in IN_LOOP:
+        return out
+    if w.service == "simulator":
+        # The robot's own process was down: nothing moved it until its successor published,
+        # and that one starts from rest (zero twist) where the state file left it.
+        # The first state at rest after the kill is the successor's (one already on its way
+        # from the killed process may arrive just after the kill).
+        zero = next(((t, s) for t, s in after if not np.any(s.twist)), None)
+        if zero is not None and seq_at_kill is not None:
+            out["zero_velocity_after_s"] = zero[0] - t_kill if mode == "realtime" else None
+            in_flight = [s for t, s in after if t < zero[0]]
+            out["held_still"] = all(s.seq <= seq_at_kill + 1 for s in in_flight)
         return out
     if mode == "realtime":
         zero = next((t for t, s in after if not np.any(s.twist)), None)

@@ -51,6 +51,7 @@ def test_a_service_killed_mid_run_is_restarted_and_the_run_converges(
         assert row["held_still"], told
         if mode == "realtime":
             assert row["zero_velocity_after_s"] is not None
+        if mode == "realtime" and service != "simulator":  # the simulator is the robot
             assert row["moved_while_down_m"] == 0.0
     else:
         # The recorder is not in the loop: killed, the run goes on, the recording in parts.
