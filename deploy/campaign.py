@@ -30,16 +30,22 @@ from shared.config import load_scenario, to_toml
 
 BASE_SCENARIO = "paper-exp1"
 PHOTOS = ("coffee", "chelsea", "rocket", "camera")
-# Controller choices of spec ibvs.md, as scenario overrides. "default" is the product's.
+# Controller choices of spec ibvs.md, as scenario overrides of the product's defaults
+# ("default": adaptive gain, transferred features, L̂ at the desired pose, no weighting).
+# "paper" is the paper's law; each other entry changes one choice of the paper's law, so
+# that every choice is compared against the same reference (M-estimator weights apply to
+# stacked inliers only).
+PAPER = ['control.features="inliers"', 'control.gain_mode="constant"']
 CONFIGURATIONS: dict[str, list[str]] = {
     "default": [],
-    "transferred": ['control.features="transferred"'],
-    "huber": ['control.weighting="huber"'],
-    "tukey": ['control.weighting="tukey"'],
-    "L-current": ['control.interaction="current"'],
-    "L-mean": ['control.interaction="mean"'],
-    "adaptive-gain": ['control.gain_mode="adaptive"'],
-    "unicycle": ['robot.model="unicycle"', "robot.camera_offset_m=0.2"],
+    "paper": PAPER,
+    "transferred": [*PAPER, 'control.features="transferred"'],
+    "huber": [*PAPER, 'control.weighting="huber"'],
+    "tukey": [*PAPER, 'control.weighting="tukey"'],
+    "L-current": [*PAPER, 'control.interaction="current"'],
+    "L-mean": [*PAPER, 'control.interaction="mean"'],
+    "adaptive-gain": [*PAPER, 'control.gain_mode="adaptive"'],
+    "unicycle": [*PAPER, 'robot.model="unicycle"', "robot.camera_offset_m=0.2"],
 }
 
 

@@ -178,7 +178,10 @@ class ControlConfig:
     it applies to ``inliers`` only (transferred points have no residual)."""
 
     gain: float = 1.0
-    gain_mode: Literal["constant", "adaptive"] = "constant"
+    # Defaults chosen by the campaign (docs/benchmarks.md, "Robustness campaign"): adaptive
+    # gain and transferred features converged in every trial, in 11 % and 7 % fewer
+    # iterations than the paper's constant gain and stacked inliers on the same 100 trials.
+    gain_mode: Literal["constant", "adaptive"] = "adaptive"
     gain_zero: float = 2.0
     gain_slope: float = 30.0
     interaction: Literal["current", "desired", "mean"] = "desired"
@@ -187,7 +190,7 @@ class ControlConfig:
     min_features: int = 6
     convergence_px: float = 0.5
     convergence_frames: int = 3
-    features: Literal["inliers", "transferred"] = "inliers"
+    features: Literal["inliers", "transferred"] = "transferred"
     grid: int = 5
     weighting: Literal["none", "huber", "tukey"] = "none"
 
