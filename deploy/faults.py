@@ -9,10 +9,12 @@ monotonic clock, and measures:
 - ``zero_velocity_after_s`` (real time): from the kill until the first state whose applied
   twist is exactly zero — the simulator's stale-command timeout at work (for a killed
   simulator: until its successor publishes, from rest where the state file left it);
-- ``moved_while_down_m``: how far the robot went between that first zero-twist state (lockstep:
-  the kill) and the service being back; ``ticks_while_down`` likewise in simulator ticks.
-  Lockstep time only advances with commands, so a lockstep robot holds still by construction
-  (at most the one tick already in flight at the kill).
+- ``moved_while_down_m``: how far the robot went between the kill and the service being back
+  (real time: the commands already on their way, then nothing once the stale timeout has
+  stopped it); ``ticks_while_down`` likewise in simulator ticks. Lockstep time only advances
+  with commands, so a lockstep robot holds still by construction (at most the one tick
+  already in flight at the kill). ``held_still``: it came to rest before the service was
+  back and stayed at rest (real time), or advanced at most that one tick (lockstep).
 
 The recorder is not in the control loop: killing it must not disturb the run at all; the
 recording continues in ``<name>.part1.rrd`` (``shared.recording.read_run`` joins the parts).
@@ -131,17 +133,20 @@ def measure(w: _Watch, mode: str) -> dict[str, Any]:
             in_flight = [s for t, s in after if t < zero[0]]
             out["held_still"] = all(s.seq <= seq_at_kill + 1 for s in in_flight)
         return out
+    before = [s for t, s in w.states if t <= t_kill]
+    poses = ([before[-1].pose] if before else []) + [s.pose for _, s in down]
+    out["moved_while_down_m"] = _path_length(poses)
     if mode == "realtime":
-        zero = next((t for t, s in after if not np.any(s.twist)), None)
-        if zero is not None:
-            out["zero_velocity_after_s"] = zero - t_kill
-            still = [s for t, s in down if t >= zero]
-            out["moved_while_down_m"] = _path_length([s.pose for s in still])
-            out["held_still"] = zero < t_back and all(not np.any(s.twist) for s in still)
+        # At rest from the start of the last run of zero-twist states before the service was
+        # back: commands already on their way at the kill may still move the robot (a stale
+        # tick can come between them), then the stale timeout stops it for good.
+        rest = len(down)
+        while rest > 0 and not np.any(down[rest - 1][1].twist):
+            rest -= 1
+        if rest < len(down):
+            out["zero_velocity_after_s"] = down[rest][0] - t_kill
+        out["held_still"] = rest < len(down) and w.ready_at is not None
     else:
-        before = [s for t, s in w.states if t <= t_kill]
-        poses = ([before[-1].pose] if before else []) + [s.pose for _, s in down]
-        out["moved_while_down_m"] = _path_length(poses)
         # At most the tick already in flight when the kill came.
         out["held_still"] = (out["ticks_while_down"] or 0) <= 1
     return out

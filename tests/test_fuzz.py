@@ -10,6 +10,7 @@ import json
 import subprocess
 import sys
 import threading
+import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -150,12 +151,18 @@ def test_every_malformed_message_is_refused_and_counted_during_a_run(tmp_path: P
                 return seen if ok else None
 
             assert wait_for(linked, 30.0, interval=0.5), "".join(lines)
-            # Status is published every second: wait for two equal readings as the base.
-            before = wait_for(
-                lambda: (a := _rejected(endpoint, robot)) == _rejected(endpoint, robot) and a,
-                10.0,
-                interval=1.2,
-            )
+            # The base: counts after the last probe has surely been counted and reported
+            # (status goes out every second): three equal readings over 2.5 s.
+            time.sleep(2.5)
+
+            def steady() -> dict[str, dict[str, int]] | None:
+                readings = []
+                for _ in range(3):
+                    readings.append(_rejected(endpoint, robot))
+                    time.sleep(1.25)
+                return readings[0] if readings[0] and readings.count(readings[0]) == 3 else None
+
+            before = wait_for(steady, 30.0, interval=0.0)
             assert before
             rng = np.random.default_rng(7)
             sent: Counter[str] = Counter()

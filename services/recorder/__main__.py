@@ -6,9 +6,12 @@ with the same recording id instead of overwriting it."""
 from __future__ import annotations
 
 import argparse
+import threading
 import time
 import uuid
 from pathlib import Path
+
+import numpy as np
 
 from shared.messages import Command, Image, Matches, MessageError, ServoError, State, Status
 from shared.recording import RunRecording
@@ -43,21 +46,37 @@ def segment_path(path: Path) -> Path:
     return candidate
 
 
-def _log_reference(svc: Service, recording: RunRecording) -> bool:
+def _fetch_reference(svc: Service) -> tuple[Image, np.ndarray] | None:
+    """The reference image from the camera and its features as the features service computes
+    them, or None if the camera did not answer (or answered nonsense)."""
     payload = svc.bus.query(svc.bus.keys.reference, timeout=0.5)
     if payload is None:
-        return False
+        return None
     sc = svc.require_scenario()
     try:
         ref = Image.decode(payload)
     except MessageError as exc:  # a bad answer: asked again later
         svc.counters["bad_reference"] += 1
         svc.log.warning("ignored a malformed reference image: %s", exc)
-        return False
-    # The reference features as the features service computes them (once, static).
+        return None
     features = Detector(sc.features.detector, sc.features.max_features)
-    recording.log_reference(ref, features.detect_and_describe(ref.pixels).xy)
-    return True
+    return ref, features.detect_and_describe(ref.pixels).xy
+
+
+class _Reference(threading.Thread):
+    """Fetches the reference (retrying every ``REFERENCE_RETRY_S``) off the recording loop:
+    a restarted recorder must drain its inbox at once, not after computing features."""
+
+    def __init__(self, svc: Service) -> None:
+        super().__init__(name="reference", daemon=True)
+        self.svc = svc
+        self.result: tuple[Image, np.ndarray] | None = None
+
+    def run(self) -> None:
+        while not self.svc.stopping and self.result is None:
+            self.result = _fetch_reference(self.svc)
+            if self.result is None:
+                self.svc.stop_event.wait(REFERENCE_RETRY_S)
 
 
 def loop(svc: Service) -> None:
@@ -82,15 +101,15 @@ def loop(svc: Service) -> None:
         max_bytes=INBOX_BYTES,
     )
     svc.ready()
-    have_reference = False
-    next_ask = 0.0
+    reference = _Reference(svc)
+    reference.start()
+    logged_reference = False
     last_flush = time.monotonic()
     try:
         while not svc.stopping:
-            if not have_reference and time.monotonic() >= next_ask:
-                # The camera may still be starting: ask again every REFERENCE_RETRY_S.
-                have_reference = _log_reference(svc, recording)
-                next_ask = time.monotonic() + REFERENCE_RETRY_S
+            if not logged_reference and reference.result is not None:
+                recording.log_reference(*reference.result)
+                logged_reference = True
             msg = inbox.get(timeout=POLL_S)
             if msg is not None:
                 recording.log(msg)
@@ -99,11 +118,13 @@ def loop(svc: Service) -> None:
             if time.monotonic() - last_flush >= FLUSH_S:
                 recording.flush()
                 last_flush = time.monotonic()
-        if not have_reference:  # a short run may end before the next retry: ask once more
-            have_reference = _log_reference(svc, recording)
         for msg in inbox.drain():  # whatever arrived before the stop
             recording.log(msg)
             svc.counters["recorded"] += 1
+        if not logged_reference:  # a short run may end first: one last try
+            result = reference.result or _fetch_reference(svc)
+            if result is not None:
+                recording.log_reference(*result)
     finally:
         recording.close()
         svc.counters["overflow"] = sum(inbox.overflow.values())
