@@ -387,8 +387,8 @@ def query_status(
     try:
         with Bus(conf) as bus:
             payloads = bus.query_all(bus.keys.supervisor, timeout=timeout)
-    except BusError as exc:
-        raise SupervisorError(str(exc)) from None
+    except BusError:  # nothing listens there: no supervisor to answer
+        return None
     if not payloads:
         return None
     merged: dict[str, Any] | None = None

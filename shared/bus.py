@@ -1,12 +1,14 @@
 """The message bus: the only module that imports zenoh.
 
-Topology, by default: one process (the supervisor, or a test) listens on the stack's endpoint,
-``tcp/127.0.0.1:7447``; every service connects to it and listens on an ephemeral loopback port
-of its own, and Zenoh's gossip introduces the peers to each other. Multicast scouting is off and
-nothing listens beyond 127.0.0.1. A profile (``deploy/zenoh/<name>/``: ``hub.json5`` for the
-process that hosts the network, ``service.json5`` for all others) replaces that with a Zenoh
-router in the hosting process and every other session a client of it — the topology for
-several hosts and the only one that enforces access control (``deploy/zenoh/README.md``).
+Topology: one process hosts the network — the supervisor (or a test) listens on the stack's
+endpoint, by default ``tcp/127.0.0.1:7447``, as a Zenoh router run in-process — and every other
+session (services, tools) is a client connected to it. Every message passes the router, so a
+subscription declared before a liveliness token is in place for every publisher once the
+token is seen: no peer mesh to link up, nothing lost while it does. Multicast scouting is off
+and nothing listens beyond 127.0.0.1 unless an endpoint or a profile says so. A profile
+(``deploy/zenoh/<name>/``: ``hub.json5`` for the hosting process, ``service.json5`` for all
+others) sets the same roles from files: for several hosts, TLS and access control
+(``docs/operations.md``).
 
 Receiving: a subscription delivers decoded messages into an ``Inbox``, a bounded thread-safe
 queue filled directly on Zenoh's network thread. ``depth=1`` is latest-wins (images); larger
@@ -33,7 +35,6 @@ from shared.keys import Keys
 from shared.messages import Message, MessageError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-EPHEMERAL_LOOPBACK = "tcp/127.0.0.1:0"
 
 log = logging.getLogger("vservo.bus")
 M = TypeVar("M", bound=Message)
@@ -79,10 +80,10 @@ class BusConfig:
     ``listen``/``connect``: Zenoh endpoints such as ``tcp/127.0.0.1:7447``. ``robot``: the
     namespace chunk of ``vservo/<robot>/…``. ``config_file``: an optional Zenoh JSON5 file
     (a profile's ``hub.json5`` or ``service.json5``, see ``deploy/zenoh/``) applied first;
-    ``listen``/``connect`` given here then replace the file's. ``listen=None``: the file's,
-    or without a file an ephemeral loopback port (a peer that others can link up with).
-    ``name``: this process's identity, ``${NAME}`` in the file. Multicast scouting is always
-    off: vservo sessions find each other through the endpoints they are given.
+    ``listen``/``connect`` given here then replace the file's. Without a file the role
+    follows the endpoints: listening only — the hub, a router; connecting only — a client;
+    both — a peer. ``name``: this process's identity, ``${NAME}`` in the file. Multicast
+    scouting is always off: vservo sessions find each other through the endpoints given.
     """
 
     robot: str = "robot0"
@@ -96,22 +97,24 @@ class BusConfig:
             conf = load_zenoh_file(self.config_file, self.name)
         else:
             conf = zenoh.Config()
-            conf.insert_json5("mode", json.dumps("peer"))
+            conf.insert_json5("mode", json.dumps(self.mode))
+            conf.insert_json5("scouting/gossip/enabled", "false")
         conf.insert_json5("scouting/multicast/enabled", "false")
-        listen = self.listen
-        if listen is None and not self.config_file:
-            listen = (EPHEMERAL_LOOPBACK,)
-        if listen is not None:
-            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+        if self.listen is not None:
+            conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        elif not self.config_file:
+            conf.insert_json5("listen/endpoints", "[]")
         if self.connect or not self.config_file:
             conf.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
         return conf
 
     @property
     def mode(self) -> str:
-        """``peer``, ``client`` or ``router`` (from the file; peer without one)."""
+        """``router``, ``client`` or ``peer``: from the file, else from the endpoints."""
         if not self.config_file:
-            return "peer"
+            if self.listen and not self.connect:
+                return "router"
+            return "peer" if self.listen else "client"
         raw = json.loads(load_zenoh_file(self.config_file, self.name).get_json("mode") or "null")
         return raw if isinstance(raw, str) else "peer"
 
@@ -377,12 +380,8 @@ class Bus:
         """Wait until all ``names`` have liveliness tokens, at most ``timeout`` seconds or until
         ``stop()``; return those still missing.
 
-        A service declares its token after its subscriptions, but right after this session
-        joined the network, seeing a token does not yet mean that a message published from
-        here reaches that service: peers link up directly through gossip, and until the
-        subscriber's declaration has come over that link, messages to it are lost (measured:
-        one trial in six lost the first messages to one service). The lockstep simulator
-        re-sends its state for exactly that reason.
+        A service declares its token after its subscriptions; both go to the router in
+        order, so once the token is seen here, a message published from here reaches it.
         """
         missing = set(names)
         cond = threading.Condition()

@@ -21,7 +21,7 @@ import tomllib
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from shared.bus import DEFAULT_ENDPOINT, EPHEMERAL_LOOPBACK, Bus, BusConfig, BusError
+from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
 from shared.config import ConfigError, Scenario, load_scenario
 from shared.messages import Status
 
@@ -63,8 +63,8 @@ def add_bus_arguments(parser: argparse.ArgumentParser) -> None:
         "--listen",
         action="append",
         default=[],
-        help=f"Zenoh endpoint to listen on (repeatable; default {EPHEMERAL_LOOPBACK}, or as "
-        "the --zenoh-config file says)",
+        help="Zenoh endpoint to listen on as well, making this process a peer (repeatable; "
+        "default: none, a client of the hub, or as the --zenoh-config file says)",
     )
     parser.add_argument(
         "--zenoh-config",
