@@ -161,6 +161,7 @@ def run_with_kill(
     scenario: str = "paper-exp1",
     endpoint: str | None = None,
     robot: str | None = None,
+    overrides: list[str] | None = None,
 ) -> dict[str, Any]:
     """One case: a run of ``scenario`` in ``mode`` with ``service`` SIGKILLed at
     ``kill_frame``; returns the run's summary fields and ``measure``'s numbers."""
@@ -181,6 +182,7 @@ def run_with_kill(
         record=str(record),
         robot=robot or f"fault{service}{mode}",
         endpoint=endpoint or f"tcp/127.0.0.1:{_free_port()}",
+        overrides=list(overrides or []),
         quiet_services=True,
         on_frame=watch.on_frame,
     )
@@ -218,7 +220,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
         for mode in modes:
             r = run_with_kill(
                 service, mode, folder=Path(args.out), kill_frame=args.kill_frame,
-                scenario=args.scenario,
+                scenario=args.scenario, overrides=args.set,
             )  # fmt: skip
             r.pop("log")
             rows.append(r)
@@ -242,6 +244,8 @@ def add_parsers(bsub: Any) -> None:
     p.add_argument("--modes", default="lockstep,realtime")
     p.add_argument("--kill-frame", type=int, default=15)
     p.add_argument("--scenario", default="paper-exp1")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
+                   help="scenario overrides for every run")  # fmt: skip
     p.add_argument("--out", default="runs/faults", help="folder for the recordings")
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_faults)

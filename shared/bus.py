@@ -222,30 +222,49 @@ class Inbox(Generic[M]):
 
 class Publisher:
     """Publishes messages on one key. ``latest=True`` (images): congestion control DROP, so a
-    slow subscriber never stalls the publisher; otherwise BLOCK and express (commands)."""
+    slow subscriber never stalls the publisher; otherwise BLOCK and express (commands).
+
+    Messages go out with ``session.put``, not through a declared Zenoh publisher: a declared
+    publisher filters on the writer's side by the subscriptions it has heard of, and until
+    the router's answer arrives it drops what it is given (a camera's first image was lost so
+    under load). ``has_subscribers``/``wait_for_subscribers`` declare a publisher for the
+    matching status only when asked (tests and tools).
+    """
 
     def __init__(self, session: zenoh.Session, key: str, *, latest: bool) -> None:
         self.key = key
-        if latest:
-            self._pub = session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.DROP
-            )
-        else:
-            self._pub = session.declare_publisher(
-                key, congestion_control=zenoh.CongestionControl.BLOCK, express=True
-            )
+        self._session = session
+        self._qos: dict[str, Any] = (
+            {"congestion_control": zenoh.CongestionControl.DROP}
+            if latest
+            else {"congestion_control": zenoh.CongestionControl.BLOCK, "express": True}
+        )
+        self._matcher: Any = None
         self.published = 0
 
     def put(self, msg: Message) -> None:
-        self._pub.put(msg.encode())
+        self._session.put(self.key, msg.encode(), **self._qos)
         self.published += 1
 
     def put_bytes(self, payload: bytes) -> None:
         """Raw bytes, for tests and tools that must send what no encoder would make."""
-        self._pub.put(payload)
+        self._session.put(self.key, payload, **self._qos)
+
+    def _matching(self) -> Any:
+        if self._matcher is None:
+            self._matcher = self._session.declare_publisher(self.key, **self._qos)
+        return self._matcher
+
+    def close(self) -> None:
+        if self._matcher is not None:
+            try:
+                self._matcher.undeclare()
+            except Exception:  # already gone with its session
+                pass
+            self._matcher = None
 
     def has_subscribers(self) -> bool:
-        status = self._pub.matching_status
+        status = self._matching().matching_status
         return bool(getattr(status, "matching", status))
 
     def wait_for_subscribers(self, timeout: float) -> bool:
@@ -257,7 +276,7 @@ class Publisher:
             if status.matching:
                 event.set()
 
-        listener = self._pub.declare_matching_listener(
+        listener = self._matching().declare_matching_listener(
             zenoh.handlers.Callback(on_change, indirect=False)
         )
         try:
@@ -279,6 +298,7 @@ class Bus:
         self.keys = Keys(config.robot)
         self._session: zenoh.Session | None = None
         self._declared: list[Any] = []
+        self._publishers: list[Publisher] = []
         self._inboxes: list[Inbox[Any]] = []
 
     def __enter__(self) -> Bus:
@@ -301,6 +321,9 @@ class Bus:
             raise BusError(f"cannot open the Zenoh session: {exc}") from None
 
     def close(self) -> None:
+        for pub in self._publishers:
+            pub.close()
+        self._publishers.clear()
         for entity in reversed(self._declared):
             try:
                 entity.undeclare()
@@ -319,7 +342,7 @@ class Bus:
 
     def publisher(self, key: str, *, latest: bool = False) -> Publisher:
         pub = Publisher(self.session, key, latest=latest)
-        self._declared.append(pub._pub)
+        self._publishers.append(pub)
         return pub
 
     def subscribe(

@@ -33,9 +33,11 @@ def test_a_service_killed_mid_run_is_restarted_and_the_run_converges(
     service: str, mode: str, tmp_path: Path
 ) -> None:
     out = tmp_path / "faults.json"
+    # The recorder's new segment needs a stretch of run after its restart: a slower approach.
+    slower = ["--set", "control.gain=0.4"] if service == "recorder" else []
     r = _vservo(
         "bench", "faults", "--services", service, "--modes", mode, "--kill-frame", "15",
-        "--out", str(tmp_path), "--json", str(out),
+        "--out", str(tmp_path), "--json", str(out), *slower,
     )  # fmt: skip
     told = r.stdout + r.stderr
     assert r.returncode == 0, told

@@ -106,6 +106,17 @@ class Proc:
         return "".join(self.lines)
 
 
+def _join(conf: BusConfig) -> Bus | None:
+    """An open client session, or None while nothing listens yet (a client refuses to open
+    until the router does)."""
+    try:
+        bus = Bus(conf)
+        bus.open()
+        return bus
+    except BusError:
+        return None
+
+
 # Joins as a peer with multicast scouting on and connects to the given endpoints; prints how
 # many samples of vservo/** it received in the given seconds.
 EAVESDROP = textwrap.dedent(
@@ -130,8 +141,11 @@ def test_the_default_stack_cannot_be_joined_from_another_host(hosts: Hosts, tmp_
     stack = Proc([*VSERVO, "up", "--endpoint", f"tcp/127.0.0.1:{port}", "--robot", "lonely",
                   "--record", str(tmp_path / "lonely.rrd")])  # fmt: skip
     try:
-        seen = Bus(BusConfig(robot="lonely", connect=(f"tcp/127.0.0.1:{port}",)))
-        with seen as bus:
+        opened = wait_for(lambda: _join(BusConfig(robot="lonely",
+                                                  connect=(f"tcp/127.0.0.1:{port}",))), 120.0,
+                          interval=0.5)  # fmt: skip
+        assert opened, stack.output()
+        with opened as bus:
             states = bus.subscribe({bus.keys.state: State}, depth=64)
             assert wait_for(lambda: states.get(0.5) is not None, 120.0), stack.output()
         # The stack is live here; from the other namespace, every address of this host.
@@ -166,16 +180,7 @@ def test_a_run_across_two_hosts_converges_and_a_cut_link_stops_the_robot(
     compute = None
     conf = BusConfig(robot=robot, connect=(hub,), config_file=str(MULTIHOST / "service.json5"))
     try:
-
-        def joined() -> Bus | None:
-            try:  # a client refuses to open until the router listens
-                bus = Bus(conf)
-                bus.open()
-                return bus
-            except BusError:
-                return None
-
-        opened = wait_for(joined, 120.0, interval=0.5)
+        opened = wait_for(lambda: _join(conf), 120.0, interval=0.5)
         assert opened, robot_host.output()
         with opened as bus:
             states = bus.subscribe({bus.keys.state: State}, depth=100_000)

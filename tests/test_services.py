@@ -117,7 +117,7 @@ def _geometric_matches(seq: int, pose: np.ndarray, n_inliers: int | None = None)
 def test_controller_commands_toward_the_goal(hub: Bus, start_service) -> None:  # type: ignore[no-untyped-def]
     commands = hub.subscribe({hub.keys.command: Command}, depth=8)
     errors = hub.subscribe({hub.keys.servo_error: ServoError}, depth=8)
-    ctl = start_service("controller")
+    ctl = start_service("controller", "--set", 'control.features="inliers"')  # these matches
     pub = hub.publisher(hub.keys.matches)
     assert pub.wait_for_subscribers(10.0)
     pub.put(_geometric_matches(1, np.array([0.05, 0.0, 0.0])))  # 5 cm right of the goal
