@@ -108,7 +108,8 @@ def test_every_malformed_message_is_refused_and_counted_during_a_run(tmp_path: P
     run = subprocess.Popen(
         [sys.executable, "-m", "deploy.cli", "run", "--endpoint", endpoint, "--robot", robot,
          "--record", str(tmp_path / "run.rrd"), "--json", str(out), "--max-iterations", "2000",
-         "--set", "control.gain=0.25"],  # a slow approach: the fuzzing happens mid-run
+         "--set", "control.gain=0.1", "--set", 'control.gain_mode="constant"'],
+        # a slow approach (about 440 iterations): the fuzzing happens mid-run
         cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
         stdin=subprocess.DEVNULL,
     )  # fmt: skip
