@@ -1,7 +1,9 @@
 """Recorder: subscribe to the robot's namespace and log every message into a rerun recording,
 flushed at least every second so that a killed recorder loses at most its last second.
 A recorder restarted on an existing file writes the next segment (``<name>.part<N>.rrd``)
-with the same recording id instead of overwriting it."""
+with the same recording id instead of overwriting it; a long run is split into segments of
+``SEGMENT_S`` the same way (the rerun stream holds memory until it is closed). Readers,
+the viewer, replay and report take the segments as one run."""
 
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from shared.runtime import POLL_S, Service, service_main
 from shared.vision.features import Detector
 
 FLUSH_S = 1.0
+SEGMENT_S = 60.0  # a long run is written as one-minute segments <name>.rrd, <name>.part1.rrd, …
 # What a recorder that falls behind may hold: about 70 raw 640×480 frames with their messages.
 # Beyond it the oldest are dropped and counted (inbox_dropped in vservo status).
 INBOX_BYTES = 64 * 1024 * 1024
@@ -82,12 +85,17 @@ class _Reference(threading.Thread):
 def loop(svc: Service) -> None:
     sc = svc.require_scenario()
     keys = svc.bus.keys
-    path = segment_path(Path(svc.args.output))
-    path.parent.mkdir(parents=True, exist_ok=True)
-    recording = RunRecording(
-        path, svc.args.recording_id or str(uuid.uuid4()), sc, viewer_url=svc.args.viewer
-    )
-    svc.log.info("recording to %s", path)
+    output = Path(svc.args.output)
+    output.parent.mkdir(parents=True, exist_ok=True)
+    recording_id = svc.args.recording_id or str(uuid.uuid4())
+
+    def open_segment() -> RunRecording:
+        path = segment_path(output)
+        svc.log.info("recording to %s", path)
+        return RunRecording(path, recording_id, sc, viewer_url=svc.args.viewer)
+
+    recording = open_segment()
+    segment_started = time.monotonic()
     inbox = svc.bus.subscribe(
         {
             keys.state: State,
@@ -118,6 +126,14 @@ def loop(svc: Service) -> None:
             if time.monotonic() - last_flush >= FLUSH_S:
                 recording.flush()
                 last_flush = time.monotonic()
+            if time.monotonic() - segment_started >= SEGMENT_S:
+                # The rerun stream keeps growing in memory until it is closed: a new
+                # segment (same recording id) every SEGMENT_S bounds the recorder's RSS.
+                recording.close()
+                recording = open_segment()
+                segment_started = time.monotonic()
+                if logged_reference and reference.result is not None:
+                    recording.log_reference(*reference.result)
         for msg in inbox.drain():  # whatever arrived before the stop
             recording.log(msg)
             svc.counters["recorded"] += 1
