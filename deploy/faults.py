@@ -13,8 +13,10 @@ monotonic clock, and measures:
   (real time: the commands already on their way, then nothing once the stale timeout has
   stopped it); ``ticks_while_down`` likewise in simulator ticks. Lockstep time only advances
   with commands, so a lockstep robot holds still by construction (at most the one tick
-  already in flight at the kill). ``held_still``: it came to rest before the service was
-  back and stayed at rest (real time), or advanced at most that one tick (lockstep).
+  already in flight at the kill). ``held_still``: in real time every tick from
+  ``stale_command_s`` after the newest frame that can have been in the pipeline at the kill
+  until the service was back is at rest (if the service is back sooner, the robot only ever
+  ran on commands younger than the timeout); in lockstep at most that one tick advanced.
 
 The recorder is not in the control loop: killing it must not disturb the run at all; the
 recording continues in ``<name>.part1.rrd`` (``shared.recording.read_run`` joins the parts).
@@ -24,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import io
+import math
 import os
 import signal
 import threading
@@ -37,8 +40,10 @@ import numpy as np
 from deploy.bench import write_json
 from deploy.runner import RunOptions, run
 from deploy.supervisor import Supervisor
+from shared.config import load_scenario
 from shared.keys import SERVICES
 from shared.messages import State
+from shared.runtime import parse_overrides
 
 IN_LOOP = ("camera", "features", "controller", "simulator")  # the recorder only listens
 
@@ -49,6 +54,8 @@ class _Watch:
 
     service: str
     kill_frame: int
+    stale_s: float = 0.5  # the scenario's run.stale_command_s
+    dt_s: float = 0.1  # its tick in real time, 1 / run.rate_hz
     killed_at: float | None = None
     killed_pid: int | None = None
     kill_seq: int | None = None
@@ -145,7 +152,12 @@ def measure(w: _Watch, mode: str) -> dict[str, Any]:
             rest -= 1
         if rest < len(down):
             out["zero_velocity_after_s"] = down[rest][0] - t_kill
-        out["held_still"] = rest < len(down) and w.ready_at is not None
+        # Counted in ticks, not on this process's clock: the newest command can come from a
+        # frame two ticks after the kill (already in the pipeline); it may drive the robot
+        # for stale_command_s, then every tick while the service is down must be at rest.
+        horizon = (seq_at_kill or 0) + 3 + math.ceil(w.stale_s / w.dt_s)
+        late = [s for _, s in down if s.seq >= horizon]
+        out["held_still"] = w.ready_at is not None and all(not np.any(s.twist) for s in late)
     else:
         # At most the tick already in flight when the kill came.
         out["held_still"] = (out["ticks_while_down"] or 0) <= 1
@@ -175,7 +187,8 @@ def run_with_kill(
     record = folder / f"{service}-{mode}.rrd"
     for old in folder.glob(f"{service}-{mode}*.rrd"):
         old.unlink()
-    watch = _Watch(service, kill_frame)
+    sc = load_scenario(scenario).with_overrides(**parse_overrides(overrides or []))
+    watch = _Watch(service, kill_frame, sc.run.stale_command_s, 1.0 / sc.run.rate_hz)
     opts = RunOptions(
         scenario=scenario,
         realtime=mode == "realtime",

@@ -49,10 +49,8 @@ def test_a_service_killed_mid_run_is_restarted_and_the_run_converges(
     assert row["downtime_s"] is not None, "the supervisor never reported it ready again"
     if service in IN_LOOP:
         # Lockstep: at most the tick in flight at the kill; real time: at rest (zero twist)
-        # from the stale-command timeout on, before the service was back.
+        # from the stale-command timeout on, until the service was back.
         assert row["held_still"], told
-        if mode == "realtime":
-            assert row["zero_velocity_after_s"] is not None
     else:
         # The recorder is not in the loop: killed, the run goes on, the recording in parts.
         rec = Path(row["recording"])
