@@ -12,6 +12,7 @@ import io
 import json
 import os
 import platform
+import socket
 import threading
 import time
 from pathlib import Path
@@ -51,6 +52,23 @@ def write_json(path: str | None, data: dict[str, Any]) -> None:
         print(f"\nwrote {path}")
 
 
+def free_endpoint() -> str:
+    """A loopback endpoint on a port free now: each benchmark run gets its own network."""
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+def stamp_arrivals(inbox: Any, arrivals: dict[int, float], done: threading.Event) -> None:
+    """Until ``done``: record when each message's ``seq`` is first handed over (perf_counter).
+    Run one thread per stream: a shared polling loop would add its own period to the
+    measured latency."""
+    while not done.is_set():
+        msg = inbox.get(timeout=0.1)
+        if msg is not None:
+            arrivals.setdefault(msg.seq, time.perf_counter())
+
+
 def _percentiles(values: list[float]) -> dict[str, float | None]:
     if not values:
         return {"median": None, "p90": None, "p99": None, "n": 0}
@@ -84,14 +102,6 @@ def bench_realtime(
     stages: dict[str, list[float]] = {}
     done = threading.Event()
 
-    def stamp(inbox: Any, arrivals: dict[int, float]) -> None:
-        # One thread per stream, stamping each message as it is handed over: a shared
-        # polling loop would add its own period to the measured latency.
-        while not done.is_set():
-            msg = inbox.get(timeout=0.1)
-            if msg is not None:
-                arrivals.setdefault(msg.seq, time.perf_counter())
-
     sup.open()
     try:
         keys = sup.bus.keys
@@ -101,8 +111,8 @@ def bench_realtime(
         errors = sup.bus.subscribe({keys.servo_error: ServoError}, depth=4096)
         sup.start()
         threads = [
-            threading.Thread(target=stamp, args=(images, image_at), daemon=True),
-            threading.Thread(target=stamp, args=(commands, command_at), daemon=True),
+            threading.Thread(target=stamp_arrivals, args=(images, image_at, done), daemon=True),
+            threading.Thread(target=stamp_arrivals, args=(commands, command_at, done), daemon=True),
         ]
         for t in threads:
             t.start()

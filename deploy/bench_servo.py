@@ -10,12 +10,11 @@ from __future__ import annotations
 import argparse
 import io
 import math
-import socket
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from deploy.bench import machine, write_json
+from deploy.bench import free_endpoint, machine, write_json
 from deploy.runner import RunFailed, RunOptions, run
 from deploy.supervisor import SupervisorError
 from shared.config import load_scenario
@@ -33,19 +32,13 @@ DETECTORS = ("surf", "sift")
 ESTIMATORS = ("prosac", "ransac", "opencv-prosac", "opencv-ransac", "opencv-magsac")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def run_combination(scenario: str, detector: str, estimator: str, folder: Path) -> dict[str, Any]:
     """One lockstep run; the row of the JSON table."""
     opts = RunOptions(
         scenario=scenario,
         record=str(folder / f"{Path(scenario).stem}-{detector}-{estimator}.rrd"),
         robot=f"bench-{detector}-{estimator}".replace("_", "-"),
-        endpoint=f"tcp/127.0.0.1:{_free_port()}",
+        endpoint=free_endpoint(),
         overrides=[f'features.detector="{detector}"', f'features.estimator="{estimator}"'],
         quiet_services=True,
     )

@@ -18,14 +18,13 @@ import argparse
 import concurrent.futures as cf
 import io
 import math
-import socket
 import sys
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from deploy.bench import machine, write_json
+from deploy.bench import free_endpoint, machine, write_json
 from shared.config import load_scenario, to_toml
 
 BASE_SCENARIO = "paper-exp1"
@@ -107,12 +106,6 @@ def trial_scenario(seed: int, k: int, texture_list: list[str], max_iterations: i
     return to_toml(sc)
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 def run_trial(job: dict[str, Any]) -> dict[str, Any]:
     """One trial of one configuration (runs in a worker process)."""
     from deploy.runner import RunFailed, RunOptions, run
@@ -126,7 +119,7 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
         scenario=str(scenario),
         record=str(record),
         robot=f"camp{job['trial']}x{job['config_index']}",
-        endpoint=f"tcp/127.0.0.1:{_free_port()}",
+        endpoint=free_endpoint(),
         overrides=job["overrides"],
         quiet_services=True,
     )

@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.bench import write_json
+from deploy.bench import free_endpoint, machine, write_json
 from deploy.runner import RunOptions, run
 from deploy.supervisor import Supervisor
 from shared.config import load_scenario
@@ -181,8 +181,6 @@ def run_with_kill(
         raise ValueError(f"unknown service {service!r} (known: {', '.join(SERVICES)})")
     if mode not in ("lockstep", "realtime"):
         raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
-    from deploy.campaign import _free_port
-
     folder.mkdir(parents=True, exist_ok=True)
     record = folder / f"{service}-{mode}.rrd"
     for old in folder.glob(f"{service}-{mode}*.rrd"):
@@ -194,7 +192,7 @@ def run_with_kill(
         realtime=mode == "realtime",
         record=str(record),
         robot=robot or f"fault{service}{mode}",
-        endpoint=endpoint or f"tcp/127.0.0.1:{_free_port()}",
+        endpoint=endpoint or free_endpoint(),
         overrides=list(overrides or []),
         quiet_services=True,
         on_frame=watch.on_frame,
@@ -245,8 +243,6 @@ def cmd_faults(args: argparse.Namespace) -> int:
                 f"{_fmt(r['ticks_while_down'], 'd'):>7}{_fmt(moved, '.1f'):>10}",
                 flush=True,
             )
-    from deploy.bench import machine
-
     write_json(args.json, {"benchmark": "faults", "machine": machine(), "rows": rows})
     return 0 if all(r["converged"] for r in rows) else 1
 

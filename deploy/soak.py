@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.bench import machine, write_json
+from deploy.bench import free_endpoint, machine, stamp_arrivals, write_json
 from deploy.supervisor import Supervisor, recording_args
 from shared.messages import Command, State
 
@@ -83,12 +83,6 @@ def soak(
     command_at: dict[int, float] = {}
     done = threading.Event()
 
-    def stamp(inbox: Any, arrivals: dict[int, float]) -> None:
-        while not done.is_set():
-            msg = inbox.get(timeout=0.1)
-            if msg is not None:
-                arrivals.setdefault(msg.seq, time.perf_counter())
-
     windows: list[dict[str, Any]] = []
     sup.open()
     try:
@@ -97,7 +91,9 @@ def soak(
         commands = sup.bus.subscribe({keys.command: Command}, depth=4096)
         sup.start()
         for inbox, arrivals in ((states, state_at), (commands, command_at)):
-            threading.Thread(target=stamp, args=(inbox, arrivals), daemon=True).start()
+            threading.Thread(
+                target=stamp_arrivals, args=(inbox, arrivals, done), daemon=True
+            ).start()
         started = time.monotonic()
         end = started + 60.0 * minutes
         published = {"camera": 0, "features": 0}
@@ -166,8 +162,6 @@ def soak(
 
 
 def cmd_soak(args: argparse.Namespace) -> int:
-    from deploy.campaign import _free_port
-
     print(
         f"soak: {args.scenario} in real time at {args.rate_hz:g} Hz for {args.minutes:g} min, "
         f"a line every {args.window_s:g} s",
@@ -179,7 +173,7 @@ def cmd_soak(args: argparse.Namespace) -> int:
         window_s=args.window_s,
         scenario=args.scenario,
         robot=args.robot,
-        endpoint=args.endpoint or f"tcp/127.0.0.1:{_free_port()}",
+        endpoint=args.endpoint or free_endpoint(),
         folder=Path(args.out),
         keep=args.keep,
         echo=lambda line: print(line, flush=True),

@@ -17,8 +17,31 @@ import numpy as np
 import pytest
 
 from shared.bus import Bus, BusConfig
+from shared.messages import Command, Image, Matches, Message, ServoError, State, Status
 
 REPO = Path(__file__).resolve().parent.parent
+
+
+# One valid example of every message that crosses the bus.
+VALID_MESSAGES: dict[type[Message], Message] = {
+    State: State(seq=3, stamp=0.3, pose=np.array([0.1, -0.2, 0.05]), twist=np.zeros(3)),
+    Image: Image(seq=1, stamp=0.1, pose=np.zeros(3), pixels=np.zeros((8, 9, 3), np.uint8)),
+    Matches: Matches(
+        seq=2,
+        stamp=0.2,
+        desired_xy=np.ones((4, 2), np.float32),
+        current_xy=np.ones((4, 2), np.float32),
+        score=np.full(4, 0.5, np.float32),
+        inlier=np.array([True, False, True, True]),
+        homography=np.eye(3),
+        keypoints_xy=np.zeros((5, 2), np.float32),
+        timings_ms={"detect": 1.0},
+        estimator_stats={"inliers": 3.0},
+    ),
+    ServoError: ServoError(seq=2, stamp=0.2, error=np.zeros(8), mean_px=1.5),
+    Command: Command(seq=2, stamp=0.2, model="planar3", values=np.array([0.1, 0.0, -0.2])),
+    Status: Status(seq=0, stamp=1.0, service="camera", pid=12, counters={"published": 3}),
+}
 
 
 def free_port() -> int:

@@ -33,26 +33,10 @@ from shared.messages import (
     Status,
 )
 from tests.conftest import REPO, free_port, wait_for
+from tests.conftest import VALID_MESSAGES as VALID
 
 PER_KEY = 1000  # malformed messages on each key
 KINDS = ("random-bytes", "truncated", "schema", "version", "shape", "nan-inf", "absurd-size")
-VALID: dict[type[Message], Message] = {
-    State: State(seq=3, stamp=0.3, pose=np.zeros(3), twist=np.zeros(3)),
-    Image: Image(seq=1, stamp=0.1, pose=np.zeros(3), pixels=np.zeros((16, 16, 3), np.uint8)),
-    Matches: Matches(
-        seq=2,
-        stamp=0.2,
-        desired_xy=np.ones((4, 2), np.float32),
-        current_xy=np.ones((4, 2), np.float32),
-        score=np.zeros(4, np.float32),
-        inlier=np.ones(4, bool),
-        homography=np.eye(3),
-        keypoints_xy=np.zeros((4, 2), np.float32),
-    ),  # fmt: skip
-    ServoError: ServoError(seq=2, stamp=0.2, error=np.zeros(8)),
-    Command: Command(seq=2, stamp=0.2, model="planar3", values=np.zeros(3)),
-    Status: Status(seq=0, stamp=1.0, service="camera", pid=1),
-}
 
 
 def malformed(cls: type[Message], kind: str, rng: np.random.Generator) -> bytes:
@@ -152,10 +136,9 @@ def test_every_malformed_message_is_refused_and_counted_during_a_run(tmp_path: P
                 return seen if ok else None
 
             assert wait_for(linked, 30.0, interval=0.5), "".join(lines)
+
             # The base: counts after the last probe has surely been counted and reported
             # (status goes out every second): three equal readings over 2.5 s.
-            time.sleep(2.5)
-
             def steady() -> dict[str, dict[str, int]] | None:
                 readings = []
                 for _ in range(3):

@@ -26,16 +26,13 @@ from shared.config import (
     to_toml,
 )
 from shared.messages import (
-    Command,
     Image,
     Matches,
     Message,
     MessageError,
-    ServoError,
-    State,
-    Status,
 )
 from shared.runtime import parse_overrides
+from tests.conftest import VALID_MESSAGES as VALID
 
 PROPS = settings(
     derandomize=True,
@@ -45,51 +42,36 @@ PROPS = settings(
     suppress_health_check=[HealthCheck.too_slow, HealthCheck.function_scoped_fixture],
 )
 
-# One valid example of every message that crosses the bus.
-VALID: dict[type[Message], Message] = {
-    State: State(seq=3, stamp=0.3, pose=np.array([0.1, -0.2, 0.05]), twist=np.zeros(3)),
-    Image: Image(seq=1, stamp=0.1, pose=np.zeros(3), pixels=np.zeros((8, 9, 3), np.uint8)),
-    Matches: Matches(
-        seq=2,
-        stamp=0.2,
-        desired_xy=np.ones((4, 2), np.float32),
-        current_xy=np.ones((4, 2), np.float32),
-        score=np.full(4, 0.5, np.float32),
-        inlier=np.array([True, False, True, True]),
-        homography=np.eye(3),
-        keypoints_xy=np.zeros((5, 2), np.float32),
-        timings_ms={"detect": 1.0},
-        estimator_stats={"inliers": 3.0},
-    ),
-    ServoError: ServoError(seq=2, stamp=0.2, error=np.zeros(8), mean_px=1.5),
-    Command: Command(seq=2, stamp=0.2, model="planar3", values=np.array([0.1, 0.0, -0.2])),
-    Status: Status(seq=0, stamp=1.0, service="camera", pid=12, counters={"published": 3}),
-}
 TYPES = list(VALID)
 
-# Anything msgpack can carry: the values a forger could put in a field.
-_leaves = [
-    st.none(),
-    st.booleans(),
-    st.integers(min_value=-(2**63), max_value=2**64 - 1),
-    st.floats(allow_nan=True, allow_infinity=True),
-    st.text(max_size=20),
-    st.binary(max_size=64),
-]
-# Each kind of value equally often (a plain one_of/recursive draws the rare kinds rarely).
-packable = st.sampled_from(
-    [
-        *_leaves,
-        st.recursive(
-            st.one_of(_leaves),
-            lambda inner: (
-                st.lists(inner, max_size=4)
-                | st.dictionaries(st.text(max_size=8), inner, max_size=4)
-            ),
-            max_leaves=12,
+
+def every_kind(leaves: list[Any], size: int, max_leaves: int) -> Any:
+    """Values of each kind in ``leaves``, or lists and maps of them, each kind equally often
+    (a plain one_of/recursive draws the rare kinds rarely)."""
+    nested = st.recursive(
+        st.one_of(leaves),
+        lambda inner: (
+            st.lists(inner, max_size=size)
+            | st.dictionaries(st.text(max_size=2 * size), inner, max_size=size)
         ),
-    ]
-).flatmap(lambda strategy: strategy)
+        max_leaves=max_leaves,
+    )
+    return st.sampled_from([*leaves, nested]).flatmap(lambda strategy: strategy)
+
+
+# Anything msgpack can carry: the values a forger could put in a field.
+packable = every_kind(
+    [
+        st.none(),
+        st.booleans(),
+        st.integers(min_value=-(2**63), max_value=2**64 - 1),
+        st.floats(allow_nan=True, allow_infinity=True),
+        st.text(max_size=20),
+        st.binary(max_size=64),
+    ],
+    size=4,
+    max_leaves=12,
+)
 
 
 def _body(msg: Message) -> dict[str, Any]:
@@ -216,29 +198,19 @@ def _toml(value: Any) -> str:
     raise TypeError(value)
 
 
-_toml_leaves = [
-    st.booleans(),
-    st.integers(min_value=-(2**63), max_value=2**63 - 1),
-    # Beyond 64 bits TOML forbids them, yet Python's parser hands them over (and float()
-    # of 10**400 overflows).
-    st.integers(min_value=10**300, max_value=10**400),
-    st.floats(),
-    st.text(max_size=20),
-]
-# Each kind of value equally often (a plain one_of/recursive draws the rare kinds rarely).
-tomlable = st.sampled_from(
+tomlable = every_kind(
     [
-        *_toml_leaves,
-        st.recursive(
-            st.one_of(_toml_leaves),
-            lambda inner: (
-                st.lists(inner, max_size=3)
-                | st.dictionaries(st.text(max_size=6), inner, max_size=3)
-            ),
-            max_leaves=8,
-        ),
-    ]
-).flatmap(lambda strategy: strategy)
+        st.booleans(),
+        st.integers(min_value=-(2**63), max_value=2**63 - 1),
+        # Beyond 64 bits TOML forbids them, yet Python's parser hands them over (and
+        # float() of 10**400 overflows).
+        st.integers(min_value=10**300, max_value=10**400),
+        st.floats(),
+        st.text(max_size=20),
+    ],
+    size=3,
+    max_leaves=8,
+)
 BASE = load_scenario("paper-exp1")
 BASE_SECTIONS = {
     line.strip("[]"): None for line in to_toml(BASE).splitlines() if line.startswith("[")
