@@ -8,6 +8,7 @@ import shutil
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -36,13 +37,47 @@ def _coloured(img: np.ndarray) -> int:
     return int(np.count_nonzero((hsv[..., 1] > 90) & (hsv[..., 2] > 60)))
 
 
+def _camera_px(shot: np.ndarray) -> int:
+    """Orange pixels where the default blueprint puts the camera view (top left)."""
+    h, w = shot.shape[:2]
+    return _orange(shot[int(0.06 * h) : int(0.5 * h), int(0.15 * w) : int(0.52 * w)])
+
+
+def _plot_px(shot: np.ndarray) -> int:
+    """Coloured pixels where it puts the feature-error plot (top of the right column)."""
+    h, w = shot.shape[:2]
+    return _coloured(shot[int(0.07 * h) : int(0.22 * h), int(0.53 * w) : int(0.77 * w)])
+
+
+def _watch(url: str, drawn: Callable[[np.ndarray], bool], timeout: float = 120.0) -> np.ndarray:
+    """Open ``url`` in headless Chromium and screenshot it every 2 s until ``drawn(shot)`` or
+    ``timeout``; the last screenshot (BGR)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=CHROMIUM,
+            headless=True,
+            args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"],
+        )
+        page = browser.new_page(viewport={"width": 1280, "height": 800})
+        page.goto(url)
+        deadline = time.monotonic() + timeout
+        shot = np.zeros((1, 1, 3), np.uint8)
+        while time.monotonic() < deadline:
+            shot = cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_COLOR)
+            if drawn(shot):
+                break
+            time.sleep(2.0)
+        browser.close()
+    return shot
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(
     CHROMIUM is None, reason="no Chromium on this machine (Debian package chromium)"
 )
 def test_web_viewer_draws_the_camera_image_and_the_error_plot(tmp_path: Path) -> None:
-    from playwright.sync_api import sync_playwright
-
     web_port, grpc_port = free_port(), free_port()
     viewer = subprocess.Popen(
         [sys.executable, "-m", "deploy.cli", "view", str(GOLDEN), "--web",
@@ -56,29 +91,8 @@ def test_web_viewer_draws_the_camera_image_and_the_error_plot(tmp_path: Path) ->
         assert line.startswith("web viewer: http://127.0.0.1:"), line
         url = line.split()[2]
         assert wait_listening(web_port, 30.0) and wait_listening(grpc_port, 30.0)
-        with sync_playwright() as p:
-            browser = p.chromium.launch(
-                executable_path=CHROMIUM,
-                headless=True,
-                args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"],
-            )
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
-            page.goto(url)
-            deadline = time.monotonic() + 120.0
-            camera = plot = 0
-            shot = np.zeros((1, 1, 3), np.uint8)
-            while time.monotonic() < deadline:
-                png = page.screenshot()
-                shot = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
-                h, w = shot.shape[:2]
-                # The default blueprint: camera top-left of the viewport, the feature-error
-                # plot top of the right column.
-                camera = _orange(shot[int(0.06 * h) : int(0.5 * h), int(0.15 * w) : int(0.52 * w)])
-                plot = _coloured(shot[int(0.07 * h) : int(0.22 * h), int(0.53 * w) : int(0.77 * w)])
-                if camera > 3000 and plot > 150:
-                    break
-                time.sleep(2.0)
-            browser.close()
+        shot = _watch(url, lambda s: _camera_px(s) > 3000 and _plot_px(s) > 150)
+        camera, plot = _camera_px(shot), _plot_px(shot)
         cv2.imwrite(str(tmp_path / "viewer.png"), shot)
         assert camera > 3000, f"camera image not drawn ({camera} orange px), see {tmp_path}"
         assert plot > 150, f"error plot not drawn ({plot} coloured px), see {tmp_path}"
@@ -98,8 +112,6 @@ def test_run_view_streams_live_to_the_web_viewer(tmp_path: Path) -> None:
     import os
     import signal
 
-    from playwright.sync_api import sync_playwright
-
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     run = subprocess.run(
         [sys.executable, "-m", "deploy.cli", "run", "--view", "--scenario",
@@ -113,22 +125,7 @@ def test_run_view_streams_live_to_the_web_viewer(tmp_path: Path) -> None:
     pid = int(first.rsplit("pid ", 1)[1].rstrip(")"))
     try:
         assert (tmp_path / "live.rrd").exists()  # the file is written as well
-        with sync_playwright() as p:
-            browser = p.chromium.launch(
-                executable_path=CHROMIUM,
-                headless=True,
-                args=["--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"],
-            )
-            page = browser.new_page(viewport={"width": 1280, "height": 800})
-            page.goto(url)
-            camera = 0
-            deadline = time.monotonic() + 120.0
-            while time.monotonic() < deadline and camera <= 3000:
-                shot = cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_COLOR)
-                h, w = shot.shape[:2]
-                camera = _orange(shot[int(0.06 * h) : int(0.5 * h), int(0.15 * w) : int(0.52 * w)])
-                time.sleep(2.0)
-            browser.close()
+        camera = _camera_px(_watch(url, lambda s: _camera_px(s) > 3000))
         assert camera > 3000, f"the streamed camera image was not drawn ({camera} orange px)"
     finally:
         os.kill(pid, signal.SIGTERM)  # the live viewer outlives the run by design
