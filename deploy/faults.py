@@ -1,7 +1,10 @@
-"""``vservo bench faults``: SIGKILL one service in the middle of a run and watch the robot.
+"""``vservo bench faults``: SIGKILL one service in the middle of a run — or SIGSTOP it, so
+that it hangs — and watch the robot.
 
 Each case is a ``vservo run`` of a scenario (lockstep or real time) during which the named
-service is killed once the loop has reached ``kill_frame``. The supervisor restarts it; this
+service is killed (``kill``) or stopped (``hang``: the process stays, its heartbeat and loop
+stop, so only the supervisor's watchdog can tell) once the loop has reached ``kill_frame``.
+The supervisor restarts it; this
 module watches the simulator's states on the bus, stamped on arrival with this process's
 monotonic clock, and measures:
 
@@ -38,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from deploy.bench import free_endpoint, machine, write_json
+from deploy.interrupt import keep_on_interrupt
 from deploy.runner import RunOptions, run
 from deploy.supervisor import Supervisor
 from shared.config import load_scenario
@@ -46,6 +50,7 @@ from shared.messages import State
 from shared.runtime import parse_overrides
 
 IN_LOOP = ("camera", "features", "controller", "simulator")  # the recorder only listens
+FAULTS = ("kill", "hang")
 
 
 @dataclass
@@ -55,11 +60,13 @@ class _Watch:
     service: str
     kill_frame: int
     stale_s: float = 0.5  # the scenario's run.stale_command_s
+    fault: str = "kill"  # kill: SIGKILL; hang: SIGSTOP (the watchdog must find it)
     dt_s: float = 0.1  # its tick in real time, 1 / run.rate_hz
     killed_at: float | None = None
     killed_pid: int | None = None
     kill_seq: int | None = None
     ready_at: float | None = None
+    reason: str | None = None  # the supervisor's reason for the restart
     states: list[tuple[float, State]] = field(default_factory=list)
     _stop: threading.Event = field(default_factory=threading.Event)
     _thread: threading.Thread | None = None
@@ -78,7 +85,7 @@ class _Watch:
             self.kill_seq = seq
             self.killed_pid = pid
             self.killed_at = time.monotonic()
-            os.kill(pid, signal.SIGKILL)
+            os.kill(pid, signal.SIGSTOP if self.fault == "hang" else signal.SIGKILL)
 
     def _collect(self, inbox: Any, sup: Supervisor) -> None:
         while not self._stop.is_set():
@@ -90,6 +97,7 @@ class _Watch:
                 row = next(r for r in sup.table() if r["name"] == self.service)
                 if row["restarts"] >= 1 and row["state"] == "ready":
                     self.ready_at = now
+                    self.reason = row["reason"]
 
     def close(self) -> None:
         self._stop.set()
@@ -174,19 +182,23 @@ def run_with_kill(
     endpoint: str | None = None,
     robot: str | None = None,
     overrides: list[str] | None = None,
+    fault: str = "kill",
 ) -> dict[str, Any]:
-    """One case: a run of ``scenario`` in ``mode`` with ``service`` SIGKILLed at
-    ``kill_frame``; returns the run's summary fields and ``measure``'s numbers."""
+    """One case: a run of ``scenario`` in ``mode`` with ``service`` SIGKILLed (``fault``
+    kill) or SIGSTOPped (hang) at ``kill_frame``; returns the run's summary fields and
+    ``measure``'s numbers."""
+    if fault not in FAULTS:
+        raise ValueError(f"fault must be one of {', '.join(FAULTS)}, got {fault!r}")
     if service not in SERVICES:
         raise ValueError(f"unknown service {service!r} (known: {', '.join(SERVICES)})")
     if mode not in ("lockstep", "realtime"):
         raise ValueError(f"mode must be lockstep or realtime, got {mode!r}")
     folder.mkdir(parents=True, exist_ok=True)
-    record = folder / f"{service}-{mode}.rrd"
-    for old in folder.glob(f"{service}-{mode}*.rrd"):
+    record = folder / f"{service}-{mode}-{fault}.rrd"
+    for old in folder.glob(f"{service}-{mode}-{fault}*.rrd"):
         old.unlink()
     sc = load_scenario(scenario).with_overrides(**parse_overrides(overrides or []))
-    watch = _Watch(service, kill_frame, sc.run.stale_command_s, 1.0 / sc.run.rate_hz)
+    watch = _Watch(service, kill_frame, sc.run.stale_command_s, fault, 1.0 / sc.run.rate_hz)
     opts = RunOptions(
         scenario=scenario,
         realtime=mode == "realtime",
@@ -206,7 +218,9 @@ def run_with_kill(
     return {
         "service": service,
         "mode": mode,
+        "fault": fault,
         "kill_frame": watch.kill_seq,
+        "restart_reason": watch.reason,
         "converged": s["converged"],
         "iterations": s["iterations"],
         "final_feature_error_px": s["final_feature_error_px"],
@@ -224,33 +238,45 @@ def _fmt(v: Any, spec: str) -> str:
 def cmd_faults(args: argparse.Namespace) -> int:
     services = args.services.split(",") if args.services else list(SERVICES)
     modes = args.modes.split(",")
-    rows = []
-    print(f"{'service':<11}{'mode':<10}{'conv.':>6}{'iter.':>6}{'restarts':>9}"
+    faults = args.faults.split(",")
+    rows: list[dict[str, Any]] = []
+    print(f"{'service':<11}{'mode':<10}{'fault':<6}{'conv.':>6}{'iter.':>6}{'restarts':>9}"
           f"{'down s':>8}{'zero-v s':>10}{'ticks':>7}{'moved mm':>10}")  # fmt: skip
-    for service in services:
-        for mode in modes:
-            r = run_with_kill(
-                service, mode, folder=Path(args.out), kill_frame=args.kill_frame,
-                scenario=args.scenario, overrides=args.set,
-            )  # fmt: skip
-            r.pop("log")
-            rows.append(r)
-            moved = None if r["moved_while_down_m"] is None else 1e3 * r["moved_while_down_m"]
-            print(
-                f"{service:<11}{mode:<10}{'yes' if r['converged'] else 'NO':>6}"
-                f"{r['iterations']:>6}{r['restarts'][service]:>9}"
-                f"{_fmt(r['downtime_s'], '.2f'):>8}{_fmt(r['zero_velocity_after_s'], '.2f'):>10}"
-                f"{_fmt(r['ticks_while_down'], 'd'):>7}{_fmt(moved, '.1f'):>10}",
-                flush=True,
-            )
+    cases = [(s, m, f) for s in services for m in modes for f in faults]
+    partial = keep_on_interrupt(args.json, lambda: {"benchmark": "faults", "rows": rows})
+    with partial:
+        _run_cases(cases, args, rows)
     write_json(args.json, {"benchmark": "faults", "machine": machine(), "rows": rows})
     return 0 if all(r["converged"] for r in rows) else 1
 
 
+def _run_cases(
+    cases: list[tuple[str, str, str]], args: argparse.Namespace, rows: list[dict[str, Any]]
+) -> None:
+    for service, mode, fault in cases:
+        r = run_with_kill(
+            service, mode, folder=Path(args.out), kill_frame=args.kill_frame,
+            scenario=args.scenario, overrides=args.set, fault=fault,
+        )  # fmt: skip
+        r.pop("log")
+        rows.append(r)
+        moved = None if r["moved_while_down_m"] is None else 1e3 * r["moved_while_down_m"]
+        print(
+            f"{service:<11}{mode:<10}{fault:<6}{'yes' if r['converged'] else 'NO':>6}"
+            f"{r['iterations']:>6}{r['restarts'][service]:>9}"
+            f"{_fmt(r['downtime_s'], '.2f'):>8}{_fmt(r['zero_velocity_after_s'], '.2f'):>10}"
+            f"{_fmt(r['ticks_while_down'], 'd'):>7}{_fmt(moved, '.1f'):>10}",
+            flush=True,
+        )
+
+
 def add_parsers(bsub: Any) -> None:
-    p = bsub.add_parser("faults", help="SIGKILL each service mid-run: restart, hold, converge")
+    p = bsub.add_parser(
+        "faults", help="SIGKILL or SIGSTOP each service mid-run: restart, hold, converge"
+    )
     p.add_argument("--services", default=None, help=f"comma list of {', '.join(SERVICES)}")
     p.add_argument("--modes", default="lockstep,realtime")
+    p.add_argument("--faults", default="kill", help="comma list of kill (SIGKILL), hang (SIGSTOP)")
     p.add_argument("--kill-frame", type=int, default=15)
     p.add_argument("--scenario", default="paper-exp1")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",

@@ -38,12 +38,18 @@ class SupervisorError(RuntimeError):
     """The stack could not be started or a service keeps failing."""
 
 
+PROFILES = Path(__file__).resolve().parent / "zenoh"  # the packaged profiles, by name
+
+
 def profile_files(profile: str | None) -> tuple[str | None, str | None]:
-    """``(hub.json5, service.json5)`` of a profile folder (``(None, None)`` without one);
+    """``(hub.json5, service.json5)`` of a profile folder, or of a packaged profile given by
+    name (``multihost``, ``secure``: ``deploy/zenoh/<name>``), ``(None, None)`` without one;
     ``ConfigError`` if either is missing."""
     if profile is None:
         return None, None
     folder = Path(profile)
+    if not folder.is_dir() and (PROFILES / profile).is_dir():
+        folder = PROFILES / profile
     files = (folder / "hub.json5", folder / "service.json5")
     for f in files:
         if not f.is_file():
@@ -63,6 +69,11 @@ class Child:
     exit_code: int | None = None
     restart_at: float | None = None
     status: dict[str, Any] = field(default_factory=dict)
+    last_line: str = ""  # the last line it logged: what it was doing
+    last_beat: float | None = None  # monotonic time of its last status (or of becoming ready)
+    loop_age_s: float = 0.0  # from its last status
+    hung: str | None = None  # why the watchdog killed the current process
+    reason: str | None = None  # why it was last restarted
 
     @property
     def pid(self) -> int | None:
@@ -169,13 +180,31 @@ class Supervisor:
                     return
                 if self.failure:
                     raise SupervisorError(self.failure)
+                if self._stop.is_set():
+                    raise SupervisorError("stopped while the stack was starting")
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise SupervisorError(
-                        f"{', '.join(missing)} not ready within {timeout:.0f} s "
-                        "(no liveliness token)"
+                        f"{', '.join(missing)} not ready within {timeout:g} s "
+                        "(no liveliness token):\n"
+                        + "\n".join(self._describe(self.children[n]) for n in missing)
                     )
                 self._cond.wait(min(remaining, 0.2))
+
+    def _describe(self, child: Child) -> str:
+        """One line on what a child is doing: pid, whether it runs, CPU time used (from
+        /proc: a busy process computes, an idle one waits), and the last line it logged."""
+        proc = child.proc
+        if proc is None:
+            return f"  {child.name}: not started"
+        code = proc.poll()
+        if code is not None:
+            how = f"exit code {code}" if code >= 0 else f"signal {signal.Signals(-code).name}"
+            where = f"exited ({how})"
+        else:
+            where = f"running, {_cpu_seconds(proc.pid):.1f} s of CPU"
+        said = child.last_line or "(nothing logged)"
+        return f"  {child.name} (pid {proc.pid}, {child.state}, {where}): last said {said!r}"
 
     def stop(self) -> None:
         """SIGTERM every child (last stage first), SIGKILL what has not exited after
@@ -250,6 +279,7 @@ class Supervisor:
                 self.log(f"[supervisor] cannot renice {child.name}: {exc}")
         child.state = "starting"
         child.restart_at = None
+        child.last_beat, child.loop_age_s, child.hung = None, 0.0, None
         threading.Thread(
             target=self._forward,
             args=(child.name, child.proc),
@@ -260,7 +290,9 @@ class Supervisor:
     def _forward(self, name: str, proc: subprocess.Popen[str]) -> None:
         assert proc.stdout is not None
         for line in proc.stdout:
-            self.log(f"[{name}] {line.rstrip()}")
+            line = line.rstrip()
+            self.children[name].last_line = line
+            self.log(f"[{name}] {line}")
 
     def _on_alive(self, name: str, alive: bool) -> None:
         with self._cond:
@@ -269,6 +301,7 @@ class Supervisor:
                 child = self.children.get(name)
                 if child and child.state in ("starting", "restarting"):
                     child.state = "ready"
+                    child.last_beat = time.monotonic()  # the watchdog's baseline
             else:
                 self._alive.discard(name)
             self._cond.notify_all()
@@ -281,7 +314,10 @@ class Supervisor:
             with self._cond:
                 child = self.children.get(status.service)
                 if child and child.pid == status.pid:
+                    child.last_beat = time.monotonic()
+                    child.loop_age_s = status.loop_age_s
                     child.status = {
+                        "notes": status.notes,
                         "seq": status.seq,
                         "counters": status.counters,
                         "rejected": status.rejected,
@@ -309,12 +345,15 @@ class Supervisor:
             return
         code = child.proc.poll()
         if code is None:
+            self._watchdog(child, now)
             return
         child.exit_code = code
         self._alive.discard(child.name)
         policy = self.stack.policy(child.name)
         wants = policy.restart == "always" or (policy.restart == "on-failure" and code != 0)
         how = f"exit code {code}" if code >= 0 else f"signal {signal.Signals(-code).name}"
+        if child.hung:
+            how = f"hung: {child.hung}; killed"
         if not wants:
             child.state = "exited"
             self.log(f"[supervisor] {child.name} exited ({how})")
@@ -329,13 +368,33 @@ class Supervisor:
             return
         delay = min(policy.backoff_max_s, policy.backoff_s * 2**child.restarts)
         self.log(f"[supervisor] {child.name} died ({how}); restarting in {delay:.1f} s")
+        child.reason = how
         child.state = "restarting"
         child.restart_at = now + delay
 
+    def _watchdog(self, child: Child, now: float) -> None:
+        """Kill a ready child that is hung (see ``ServiceConfig.watchdog_s``): its loop has
+        not come back for input, or its heartbeat stopped (the whole process is stopped or
+        frozen). The exit is then handled as a death, so the restart policy applies."""
+        limit = self.stack.policy(child.name).watchdog_s
+        if not limit or child.state != "ready" or child.hung or child.last_beat is None:
+            return
+        silent = now - child.last_beat
+        if silent > limit:
+            why = f"no heartbeat for {silent:.1f} s (stopped or frozen)"
+        elif child.loop_age_s > limit:
+            why = f"its loop made no progress for {child.loop_age_s:.1f} s"
+        else:
+            return
+        child.hung = why
+        self.log(f"[supervisor] {child.name} is hung: {why}; killing it")
+        assert child.proc is not None
+        child.proc.kill()  # SIGKILL also ends a stopped process
+
     # ------------------------------------------------------------------ status
     def table(self) -> list[dict[str, Any]]:
-        """One row per service: name, pid, state, restarts, exit_code, last seq, counters,
-        rejected (malformed messages per key)."""
+        """One row per service: name, pid, state, restarts, reason (of the last restart),
+        exit_code, last seq, counters, rejected (malformed messages per key), notes."""
         with self._cond:
             return [
                 {
@@ -343,10 +402,12 @@ class Supervisor:
                     "pid": c.pid,
                     "state": c.state,
                     "restarts": c.restarts,
+                    "reason": c.reason,
                     "exit_code": c.exit_code,
                     "seq": c.status.get("seq"),
                     "counters": c.status.get("counters", {}),
                     "rejected": c.status.get("rejected", {}),
+                    "notes": c.status.get("notes", {}),
                 }
                 for c in self.children.values()
             ]
@@ -365,6 +426,15 @@ class Supervisor:
     def restarts(self) -> dict[str, int]:
         with self._cond:
             return {c.name: c.restarts for c in self.children.values()}
+
+
+def _cpu_seconds(pid: int) -> float:
+    """User + system CPU time of a process so far (``/proc/<pid>/stat``); NaN if unknown."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return float("nan")
 
 
 def recording_args(recording: Path) -> dict[str, list[str]]:
@@ -436,12 +506,13 @@ def run_foreground(args: argparse.Namespace) -> int:
         supervisor.log(f"[supervisor] {signal.Signals(signum).name}: stopping the stack")
         supervisor._stop.set()
 
-    SignalLatch(on_signal).install()
+    latch = SignalLatch(on_signal)
+    latch.install()
     try:
         supervisor.start()
     except SupervisorError as exc:
         print(f"vservo up: {exc}", file=sys.stderr)
-        return 1
+        return 130 if latch.received is not None else 1
     where = f"joined {args.connect}" if args.connect else f"on {args.endpoint}"
     names = ", ".join(supervisor.stack.order)
     recorded = f"; recording to {recording}" if "recorder" in supervisor.stack.order else ""
@@ -455,6 +526,9 @@ def run_foreground(args: argparse.Namespace) -> int:
     if supervisor.failure:
         print(f"vservo up: {supervisor.failure}", file=sys.stderr)
         return 1
+    if latch.received is not None:
+        print(f"vservo up: interrupted; the stack is stopped ({recording})", file=sys.stderr)
+        return 130
     return 0
 
 
@@ -463,8 +537,8 @@ def add_profile_argument(parser: argparse.ArgumentParser) -> None:
         "--profile",
         default=os.environ.get("VSERVO_PROFILE"),
         metavar="DIR",
-        help="Zenoh profile folder with hub.json5 and service.json5, e.g. deploy/zenoh/multihost "
-        "(default: loopback peers)",
+        help="Zenoh profile: a folder with hub.json5 and service.json5, or a packaged one by "
+        "name (multihost, secure) (default: this machine only)",
     )
 
 

@@ -35,6 +35,7 @@ from shared.keys import Keys
 from shared.messages import Message, MessageError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
+HUB_BLOCK_WAIT_US = 500_000  # see BusConfig.to_zenoh
 
 log = logging.getLogger("vservo.bus")
 M = TypeVar("M", bound=Message)
@@ -100,6 +101,15 @@ class BusConfig:
             conf.insert_json5("mode", json.dumps(self.mode))
             conf.insert_json5("scouting/gossip/enabled", "false")
         conf.insert_json5("scouting/multicast/enabled", "false")
+        if self.mode == "router":
+            # A client that stops reading (a hung service) fills the hub's queue towards it;
+            # a reliable message for it then blocks the hub's routing until this wait ends
+            # and the link is closed: Zenoh's 5 s would stall every stream, and every
+            # heartbeat, for 5 s. The supervisor's watchdog restarts the hung service.
+            conf.insert_json5(
+                "transport/link/tx/queue/congestion_control/block/wait_before_close",
+                str(HUB_BLOCK_WAIT_US),
+            )
         if self.listen is not None:
             conf.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
         elif not self.config_file:

@@ -111,6 +111,7 @@ _KINDS: dict[str, Any] = {
     "bool": bool,
     "dict[str, float]": ("map", float),
     "dict[str, int]": ("map", int),
+    "dict[str, str]": ("map", str),
     "np.ndarray": "array",
     "np.ndarray | None": "array",
 }
@@ -310,7 +311,10 @@ class Command(Message):
 class Status(Message):
     """Periodic status of one service: ``state`` in starting, ready, stopping; ``seq`` the last
     tick it handled (or 0); ``counters`` of handled/published messages; ``rejected`` counts of
-    malformed payloads per key."""
+    malformed payloads per key. ``loop_age_s``: seconds since the service loop last came back
+    for input (0 before it runs): the supervisor's watchdog restarts a service whose loop is
+    stuck although its heartbeat thread still sends this. ``notes``: conditions a user should
+    know of, e.g. ``{"disk": "low: images no longer recorded"}``."""
 
     SCHEMA: ClassVar[str] = "vservo.status"
     service: str = ""
@@ -318,3 +322,10 @@ class Status(Message):
     state: str = _choice("starting", "ready", "stopping")
     counters: dict[str, int] = field(default_factory=dict)
     rejected: dict[str, int] = field(default_factory=dict)
+    loop_age_s: float = 0.0
+    notes: dict[str, str] = field(default_factory=dict)
+
+    def validate(self) -> None:
+        super().validate()
+        if self.loop_age_s < 0:
+            raise MessageError(f"{self.SCHEMA}.loop_age_s: {self.loop_age_s} is negative")

@@ -3,7 +3,11 @@ signals, readiness and a periodic status heartbeat.
 
 A service's ``main`` builds a ``Service`` and hands its loop to ``Service.run``; the loop
 checks ``service.stopping`` at least every ``POLL_S`` seconds, so SIGTERM/SIGINT end it
-cleanly within that time. Exit codes: 0 clean stop, 1 crashed, 2 bad configuration.
+cleanly within that time. That check, made on the loop's own thread, is also the loop's sign
+of life: the heartbeat reports how long ago it last came (``Status.loop_age_s``), and the
+supervisor restarts a service whose loop stays away longer than the stack's ``watchdog_s``
+(a deadlock, a blocking call) or whose heartbeat stops (SIGSTOP). Exit codes: 0 clean stop,
+1 crashed, 2 bad configuration.
 """
 
 from __future__ import annotations
@@ -171,6 +175,9 @@ class Service:
         self.stop_event = threading.Event()
         self._signals = SignalLatch(self._on_signal)
         self.counters: collections.Counter[str] = collections.Counter()
+        self.notes: dict[str, str] = {}  # conditions reported in the status (Status.notes)
+        self._loop_thread: int | None = None
+        self._loop_seen: float | None = None  # monotonic time the loop last checked in
         self.seq = 0
         self.state = "starting"
         self.scenario: Scenario | None = None
@@ -182,11 +189,23 @@ class Service:
 
     @property
     def stopping(self) -> bool:
+        """True once asked to stop. Asked from the loop's thread, it also marks the loop as
+        alive (``Status.loop_age_s``); other threads asking do not."""
+        if threading.get_ident() == self._loop_thread:
+            self._loop_seen = time.monotonic()
         return self._signals.received is not None or self.stop_event.is_set()
+
+    def loop_age_s(self) -> float:
+        """Seconds since the loop last checked ``stopping`` (0 until it is ready)."""
+        seen = self._loop_seen
+        if seen is None or self.state != "ready":
+            return 0.0
+        return max(0.0, time.monotonic() - seen)
 
     def ready(self) -> None:
         """Declare the liveliness token: the supervisor starts the next service on it."""
         self.bus.declare_alive(self.name)
+        self._loop_seen = time.monotonic()  # what came before (a compile, a render) is start-up
         self.state = "ready"
         self._publish_status()
         self.log.info("ready")
@@ -200,6 +219,8 @@ class Service:
             state=self.state,
             counters={**self.counters, **self.bus.inbox_stats()},
             rejected=self.bus.rejected(),
+            loop_age_s=self.loop_age_s(),
+            notes=dict(self.notes),
         )
         self._status_pub.put(status)
 
@@ -232,9 +253,11 @@ class Service:
                 self._status_pub = self.bus.publisher(self.bus.keys.status(self.name))
                 beat = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
                 beat.start()
+                self._loop_thread = threading.get_ident()
                 try:
                     loop(self)
                 finally:
+                    self._loop_thread = None
                     self.state = "stopping"
                     self.stop_event.set()
                     try:

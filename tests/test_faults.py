@@ -64,3 +64,29 @@ def test_a_service_killed_mid_run_is_restarted_and_the_run_converges(
             chk = _vservo("replay", str(rec), "--check", "--endpoint",
                           f"tcp/127.0.0.1:{free_port()}", "--robot", f"rp{mode}")  # fmt: skip
             assert chk.returncode == 0, chk.stdout + chk.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("service", SERVICES)
+def test_a_hung_service_is_found_by_the_watchdog_and_restarted(
+    service: str, tmp_path: Path
+) -> None:
+    """SIGSTOP: the process stays, its liveliness token with it for a while, and nothing it
+    does can report the hang; the supervisor's watchdog sees the heartbeat stop, kills it
+    and restarts it, the robot is at rest meanwhile and the run converges."""
+    out = tmp_path / "faults.json"
+    slower = ["--set", "control.gain=0.4"] if service == "recorder" else []
+    r = _vservo(
+        "bench", "faults", "--services", service, "--modes", "realtime", "--faults", "hang",
+        "--kill-frame", "15", "--out", str(tmp_path), "--json", str(out), *slower,
+    )  # fmt: skip
+    told = r.stdout + r.stderr
+    assert r.returncode == 0, told
+    (row,) = json.loads(out.read_text())["rows"]
+    print(told)
+    assert row["fault"] == "hang" and row["killed"], told
+    assert row["converged"], told
+    assert row["restarts"] == {n: int(n == service) for n in SERVICES}, told
+    assert row["restart_reason"] and row["restart_reason"].startswith("hung: "), row
+    if service in IN_LOOP:
+        assert row["held_still"], told
