@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from deploy.bench import free_endpoint, machine, write_json
+from deploy.interrupt import keep_on_interrupt
 from deploy.runner import RunFailed, RunOptions, run
 from deploy.supervisor import SupervisorError
 from shared.config import load_scenario
@@ -77,8 +78,9 @@ def cmd_servo(args: argparse.Namespace) -> int:
         load_scenario(name)  # a bad name fails before anything runs (ConfigError → exit 2)
     detectors = tuple(args.detectors)
     estimators = tuple(args.estimators)
-    rows = []
-    with tempfile.TemporaryDirectory(prefix="vservo-bench-servo-") as tmp:
+    rows: list[dict[str, Any]] = []
+    partial = keep_on_interrupt(args.json, lambda: {"benchmark": "servo", "rows": rows})
+    with partial, tempfile.TemporaryDirectory(prefix="vservo-bench-servo-") as tmp:
         for sc in scenarios:
             for det in detectors:
                 for est in estimators:
@@ -117,8 +119,8 @@ def cmd_servo(args: argparse.Namespace) -> int:
             f"{_fmt(pe.get('theta_rad'), '+.4f'):>9}{_fmt(r['mismatches'], 'd'):>7}"
             f"{_fmt(r['ms_per_iteration'], '.1f'):>7}"
         )
-    paper = {f"{k[0]}/{k[1]}": v for k, v in PAPER_ITERATIONS.items()}
-    out = {"benchmark": "servo", "machine": machine(), "rows": rows, "paper_iterations": paper}
+    papers = {f"{k[0]}/{k[1]}": v for k, v in PAPER_ITERATIONS.items()}
+    out = {"benchmark": "servo", "machine": machine(), "rows": rows, "paper_iterations": papers}
     write_json(args.json, out)
     return 0
 

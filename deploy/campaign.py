@@ -17,15 +17,22 @@ from __future__ import annotations
 import argparse
 import concurrent.futures as cf
 import io
+import json
 import math
+import os
+import signal
+import subprocess
 import sys
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from deploy.bench import free_endpoint, machine, write_json
-from shared.config import load_scenario, to_toml
+from deploy.interrupt import EXIT_INTERRUPTED, Progress, exit_quietly_on_interrupt
+from shared.config import ConfigError, load_scenario, to_toml
 
 BASE_SCENARIO = "paper-exp1"
 PHOTOS = ("coffee", "chelsea", "rocket", "camera")
@@ -107,7 +114,8 @@ def trial_scenario(seed: int, k: int, texture_list: list[str], max_iterations: i
 
 
 def run_trial(job: dict[str, Any]) -> dict[str, Any]:
-    """One trial of one configuration (runs in a worker process)."""
+    """One trial of one configuration, in this process: its stack runs under a supervisor
+    here, its services' log lines go to ``trial-K-CONFIG.log`` beside the recording."""
     from deploy.runner import RunFailed, RunOptions, run
     from deploy.supervisor import SupervisorError
     from shared.config import ConfigError
@@ -122,8 +130,14 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
         endpoint=free_endpoint(),
         overrides=job["overrides"],
         quiet_services=True,
+        service_log=str(record.with_suffix(".log")),
     )
-    row: dict[str, Any] = {"trial": job["trial"], "config": job["config"], "recording": str(record)}
+    row: dict[str, Any] = {
+        "trial": job["trial"],
+        "config": job["config"],
+        "recording": str(record),
+        "log": str(record.with_suffix(".log")),
+    }
     try:
         r = run(opts, out=io.StringIO())
     except (RunFailed, SupervisorError, ConfigError) as exc:
@@ -141,6 +155,74 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
         "final_pose_error": s["final_pose_error"],
         "mismatches": r.mismatches,
     }
+
+
+class Trials:
+    """Runs trials, ``workers`` at a time, each as its own process (``python -m
+    deploy.campaign JOB``): a trial that crashes or is interrupted takes nothing else with
+    it. ``interrupt`` stops the running ones the way Ctrl-C stops ``vservo run`` (each stops
+    its stack) and starts no more."""
+
+    def __init__(self, workers: int) -> None:
+        self.pool = cf.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="trial")
+        self._running: set[subprocess.Popen[str]] = set()
+        self._lock = threading.Lock()
+        self._stopping = False
+
+    def submit(self, job: dict[str, Any]) -> cf.Future[dict[str, Any] | None]:
+        return self.pool.submit(self._run, job)
+
+    def _run(self, job: dict[str, Any]) -> dict[str, Any] | None:
+        with self._lock:
+            if self._stopping:
+                return None
+            proc = subprocess.Popen(
+                [sys.executable, "-m", "deploy.campaign", json.dumps(job)],
+                stdin=subprocess.DEVNULL,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
+            self._running.add(proc)
+        try:
+            stdout, stderr = proc.communicate()
+        finally:
+            with self._lock:
+                self._running.discard(proc)
+        if proc.returncode == EXIT_INTERRUPTED or self._stopping:
+            return None
+        lines = stdout.strip().splitlines()
+        try:
+            row: dict[str, Any] = json.loads(lines[-1])
+            return row
+        except (IndexError, json.JSONDecodeError):
+            record = Path(job["folder"]) / f"trial-{job['trial']}-{job['config']}.rrd"
+            return {
+                "trial": job["trial"],
+                "config": job["config"],
+                "recording": str(record),
+                "log": str(record.with_suffix(".log")),
+                "converged": False,
+                "cause": "stack",
+                "iterations": None,
+                "error": f"the trial process ended with code {proc.returncode}: "
+                + (stderr.strip().splitlines() or ["(no output)"])[-1],
+            }
+
+    def interrupt(self, timeout: float = 10.0) -> None:
+        with self._lock:
+            self._stopping = True
+            running = list(self._running)
+        for proc in running:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        deadline = time.monotonic() + timeout
+        for proc in running:
+            try:
+                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                proc.kill()
+        self.pool.shutdown(wait=True, cancel_futures=True)
 
 
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
@@ -162,21 +244,22 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _progress(done: int, total: int, tty: bool) -> None:
-    if tty:
-        filled = int(30 * done / total)
-        sys.stdout.write(f"\r  [{'#' * filled}{'.' * (30 - filled)}] {done}/{total}")
-        sys.stdout.flush()
-    elif done == total or done % max(1, total // 10) == 0:
-        print(f"  {done}/{total} runs", flush=True)
-
-
 def cmd_campaign(args: argparse.Namespace) -> int:
-    names = args.configs.split(",") if args.configs else list(CONFIGURATIONS)
+    names = list(CONFIGURATIONS) if args.configs == "all" else args.configs.split(",")
+    if args.workers < 1 or args.trials < 1:
+        raise ConfigError("--workers and --trials must be at least 1")
     unknown = sorted(set(names) - set(CONFIGURATIONS))
     if unknown:
-        raise SystemExit(f"unknown configuration(s) {unknown} (known: {', '.join(CONFIGURATIONS)})")
+        raise ConfigError(
+            f"unknown configuration(s) {unknown} (known: {', '.join(CONFIGURATIONS)}, all)"
+        )
     out_dir = Path(args.out or Path("runs") / f"campaign-{args.seed}")
+    taken = sorted(out_dir.glob("trial-*.rrd")) + sorted(out_dir.glob("trial-*.log"))
+    if taken:
+        raise ConfigError(
+            f"{out_dir} already holds a campaign's results ({taken[0].name} and "
+            f"{len(taken) - 1} more): choose another folder with --out, or remove it"
+        )
     out_dir.mkdir(parents=True, exist_ok=True)
     tex = textures(out_dir)
     for k in range(args.trials):
@@ -190,24 +273,30 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         for k in range(args.trials)
     ]  # fmt: skip
     print(
-        f"campaign: {args.trials} trials × {len(names)} configurations, seed {args.seed}, "
+        f"campaign: {args.trials} trials × {len(names)} configuration(s), seed {args.seed}, "
         f"{args.workers} worker(s); scenarios and recordings in {out_dir}",
         flush=True,
     )
     rows: list[dict[str, Any]] = []
-    tty = sys.stdout.isatty()
-    with cf.ProcessPoolExecutor(max_workers=args.workers) as pool:
-        futures = [pool.submit(run_trial, j) for j in jobs]
-        for fut in cf.as_completed(futures):
-            rows.append(fut.result())
-            _progress(len(rows), len(jobs), tty)
-    if tty:
-        print()
+    trials = Trials(args.workers)
+    interrupted = False
+    with Progress(len(jobs), "run") as progress:
+        try:
+            for fut in cf.as_completed([trials.submit(j) for j in jobs]):
+                row = fut.result()
+                if row is not None:
+                    rows.append(row)
+                    progress.advance()
+        except KeyboardInterrupt:
+            interrupted = True
+            trials.interrupt()
+    trials.pool.shutdown(wait=True)
     if args.keep == "failures":
         for r in rows:
             if r["converged"]:
                 Path(r["recording"]).unlink(missing_ok=True)
-                r["recording"] = None
+                Path(r["log"]).unlink(missing_ok=True)
+                r["recording"] = r["log"] = None
     configs = {n: summarise([r for r in rows if r["config"] == n]) for n in names}
     print(f"\n{'configuration':<15}{'success':>9}{'median it.':>12}{'p90 it.':>9}  failures")
     for n, c in configs.items():
@@ -216,15 +305,29 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         med = "–" if it["median"] is None else f"{it['median']:.0f}"
         p90 = "–" if it["p90"] is None else f"{it['p90']:.0f}"
         print(f"{n:<15}{100 * c['success_rate']:>8.1f}%{med:>12}{p90:>9}  {fails}")
+    for r in sorted(rows, key=lambda r: (r["config"], r["trial"])):
+        if r["cause"] == "stack":  # the stack itself failed: say where to look
+            print(f"\ntrial {r['trial']} {r['config']}: {r['error']}\n  services' log: {r['log']}")
     result = {
         "benchmark": "campaign",
         "machine": machine(),
         "trials": args.trials,
         "seed": args.seed,
+        "runs_done": len(rows),
+        "runs_planned": len(jobs),
+        "interrupted": interrupted,
         "success_rate": configs[names[0]]["success_rate"],
         "configurations": configs,
     }
     write_json(args.json, result)
+    if interrupted:
+        print(
+            f"vservo bench campaign: interrupted after {len(rows)} of {len(jobs)} runs; every "
+            "trial's stack is stopped"
+            + (f", the runs done are in {args.json}" if args.json else ""),
+            file=sys.stderr,
+        )
+        return EXIT_INTERRUPTED
     return 0
 
 
@@ -234,11 +337,25 @@ def add_parsers(bsub: Any) -> None:
     )
     p.add_argument("--trials", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=1)
-    p.add_argument("--configs", default=None, help=f"comma list of {', '.join(CONFIGURATIONS)}")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="trials at once (default: the number of cores)",
+    )
+    p.add_argument(
+        "--configs",
+        default="default",
+        help=f"comma list of {', '.join(CONFIGURATIONS)}, or all (default: default)",
+    )
     p.add_argument("--max-iterations", type=int, default=300)
     p.add_argument("--keep", choices=("failures", "all"), default="failures",
                    help="which recordings to keep (JPEG frames)")  # fmt: skip
     p.add_argument("--out", default=None, help="folder for trial scenarios and recordings")
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_campaign)
+
+
+if __name__ == "__main__":  # one trial: the job as JSON in, its row as JSON out
+    with exit_quietly_on_interrupt():
+        print(json.dumps(run_trial(json.loads(sys.argv[1]))), flush=True)

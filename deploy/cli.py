@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from deploy import bench, replay, report, view
+from deploy import bench, interrupt, replay, report, view
 from deploy.runner import RunFailed, RunOptions, format_summary, run
 from deploy.supervisor import (
     SupervisorError,
@@ -48,9 +48,6 @@ def cmd_run(args: argparse.Namespace) -> int:
     except (RunFailed, SupervisorError) as exc:
         print(f"vservo run: {exc}", file=sys.stderr)
         return 3
-    except KeyboardInterrupt:  # the stack was stopped on the way out (runner's finally)
-        print("\nvservo run: interrupted; the stack is stopped", file=sys.stderr)
-        return 130
     print(format_summary(result))
     _write_json(args.json, result.summary)
     if args.json:
@@ -81,12 +78,18 @@ def cmd_status(args: argparse.Namespace) -> int:
             f"{row['name']:<12}{row['pid'] or '-':>8}  {row['state']:<11}{row['restarts']:>8}"
             f"{row['seq'] if row['seq'] is not None else '-':>8}  {rejected or '0'}"
         )
+    for row in answer["services"]:
+        if row.get("reason"):
+            print(f"{row['name']}: last restart after {row['reason']}")
+        for topic, note in (row.get("notes") or {}).items():
+            print(f"{row['name']}: {topic} {note}")
     if answer.get("failure"):
         print(f"failure: {answer['failure']}")
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """Every command's options and defaults."""
     parser = argparse.ArgumentParser(prog="vservo", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     robot_default = os.environ.get("VSERVO_ROBOT", "robot0")
@@ -137,13 +140,21 @@ def main(argv: list[str] | None = None) -> int:
     replay.add_parser(sub, robot_default, endpoint_default)
     view.add_parser(sub)
     report.add_parser(sub)
+    return parser
 
-    args = parser.parse_args(argv)
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    interrupt.install()
     try:
         code: int = args.func(args)
     except ConfigError as exc:
         print(f"vservo: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # what it started was stopped on the way out (finally blocks)
+        name = " ".join(x for x in (args.command, getattr(args, "bench", None)) if x)
+        print(f"\nvservo {name}: interrupted; everything it started is stopped", file=sys.stderr)
+        return interrupt.EXIT_INTERRUPTED
     return code
 
 

@@ -23,10 +23,10 @@ import sys
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from deploy.supervisor import Supervisor, SupervisorError
-from shared.bus import DEFAULT_ENDPOINT
+from shared.bus import DEFAULT_ENDPOINT, Inbox
 from shared.config import ASSET_DIR, ConfigError, load_stack, scenario_from_toml, to_toml
 from shared.messages import Command, ServoError
 from shared.recording import COMMAND_NAMES, RecordingError, read_run
@@ -36,7 +36,7 @@ TOLERANCES = {"command": 1e-3, "servo/mean_px": 0.05, "servo/error_norm": 1e-3}
 STALL_S = 60.0  # no new command for this long: the replay failed
 
 
-def _scenario_file(toml_text: str, mode: str, folder: Path) -> Path:
+def _scenario_file(toml_text: str, mode: Literal["lockstep", "realtime"], folder: Path) -> Path:
     """The recorded scenario, made runnable without the files it named: the reference comes
     from the recording, and no rendering happens, so a texture that is not found is replaced
     by the packaged one."""
@@ -90,7 +90,7 @@ def replay(args: argparse.Namespace) -> int:
     if run.truncated:
         names = ", ".join(str(p) for p in run.truncated)
         print(f"vservo replay: {names} cut short; replaying the frames before the cut")
-    mode = "realtime" if args.realtime else "lockstep"
+    mode: Literal["lockstep", "realtime"] = "realtime" if args.realtime else "lockstep"
     frames = run.frames
     with tempfile.TemporaryDirectory(prefix="vservo-replay-") as tmp:
         try:
@@ -128,7 +128,7 @@ def replay(args: argparse.Namespace) -> int:
         try:
             sup.open()
             keys = sup.bus.keys
-            inbox = sup.bus.subscribe(
+            inbox: Inbox[Command | ServoError] = sup.bus.subscribe(
                 {keys.command: Command, keys.servo_error: ServoError}, depth=4096
             )
             sup.start()
@@ -177,12 +177,9 @@ def replay(args: argparse.Namespace) -> int:
                     f"  {row['name']:<11} {row['state']:<10} restarts {row['restarts']}",
                     file=sys.stderr,
                 )
-            sup.stop()
             return 3
-        except KeyboardInterrupt:
-            sup.stop()
-            return 130
-        sup.stop()
+        finally:
+            sup.stop()  # also on Ctrl-C: the stack stops before the interrupt goes on
     elapsed = time.monotonic() - started
     signals = _compare(run.series, computed, frames)
     missing = [f for f in frames if f not in done_frames]

@@ -8,8 +8,10 @@ recorder to catch up, stops the stack and returns the summary.
 from __future__ import annotations
 
 import math
+import shutil
 import statistics
 import sys
+import threading
 import time
 from collections import defaultdict
 from collections.abc import Callable
@@ -45,6 +47,8 @@ class RunOptions:
     overrides: list[str] = field(default_factory=list)
     profile: str | None = None
     quiet_services: bool = False
+    # Every service's log line (and the supervisor's) is also appended to this file.
+    service_log: str | None = None
     view: bool = False
     # Called with each new frame's number and the supervisor, on the runner's thread (fault
     # injection in deploy/faults.py); it must return quickly.
@@ -73,6 +77,31 @@ class RunResult:
 
 def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
     """Run a scenario to convergence or its iteration limit."""
+    log_file = open(opts.service_log, "a", encoding="utf-8") if opts.service_log else None
+    log_lock = threading.Lock()
+    tty = out.isatty()
+
+    def log(line: str) -> None:
+        if log_file is not None:
+            with log_lock:
+                log_file.write(f"{time.strftime('%H:%M:%S')} {line}\n")
+                log_file.flush()
+        if opts.quiet_services and not line.startswith("[supervisor]"):
+            return
+        out.write(("\n" if tty else "") + line + "\n")
+        out.flush()
+
+    try:
+        return _run(opts, out, log)
+    finally:
+        if log_file is not None:
+            with log_lock:
+                log_file.close()
+                log_file = None
+
+
+def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult:
+    tty = out.isatty()
     overrides = list(opts.overrides)
     if opts.max_iterations is not None:
         overrides.append(f"run.max_iterations={opts.max_iterations}")
@@ -88,14 +117,6 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
     recording.parent.mkdir(parents=True, exist_ok=True)
     state_file = recording.with_suffix(".sim-state")
     state_file.unlink(missing_ok=True)
-    tty = out.isatty()
-
-    def log(line: str) -> None:
-        if opts.quiet_services and not line.startswith("[supervisor]"):
-            return
-        out.write(("\n" if tty else "") + line + "\n")
-        out.flush()
-
     service_args = recording_args(recording)
     if opts.view:
         from deploy.view import start_live_viewer
@@ -253,6 +274,19 @@ def _wait_for_recorder(supervisor: Supervisor, seq: int) -> None:
         time.sleep(0.1)
 
 
+def _vservo_command() -> str:
+    """How to type ``vservo`` here: the bare name where it is on the PATH, else the script
+    beside this interpreter (``.venv/bin/vservo`` after ``make run``)."""
+    beside = Path(sys.executable).parent / "vservo"
+    found = shutil.which("vservo")
+    if found is not None and Path(found).resolve() == beside.resolve():
+        return "vservo"
+    try:
+        return str(beside.relative_to(Path.cwd()))
+    except ValueError:
+        return str(beside)
+
+
 def format_summary(result: RunResult) -> str:
     """The one-screen summary printed after a run."""
     summary = result.summary
@@ -277,7 +311,7 @@ def format_summary(result: RunResult) -> str:
         "restarts      "
         + (", ".join(f"{k} {v}" for k, v in summary["restarts"].items() if v) or "none"),
         f"recording     {summary['recording']}",
-        f"view it with  .venv/bin/vservo view {summary['recording']}",
+        f"view it with  {_vservo_command()} view {summary['recording']}",
         "              (add --web where there is no display: it prints the URL to open)",
     ]
     return "\n".join(lines)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -104,22 +103,18 @@ def cmd_view(args: argparse.Namespace) -> int:
         return 2
     files = [p for p in segments(path) if p.exists()]
     proc = start_viewer(files, web=args.web, web_port=args.web_port, grpc_port=args.port)
-
-    def stop(_signum: int, _frame: object) -> None:
-        raise KeyboardInterrupt  # handled below: no lock is taken here
-
-    signal.signal(signal.SIGTERM, stop)
     if args.web:
         print(f"web viewer: {web_url(args.web_port, args.port)}  (Ctrl-C stops it)", flush=True)
     try:
         return proc.wait()
-    except KeyboardInterrupt:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
-        return 130
+    finally:  # Ctrl-C or SIGTERM (deploy.interrupt): the viewer stops with us
+        if proc.poll() is None:
+            proc.terminate()
+            try:
+                proc.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
 
 
 def wait_listening(port: int, timeout: float = 20.0) -> bool:

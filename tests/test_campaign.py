@@ -4,6 +4,7 @@ campaign's trial generator."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import tomllib
@@ -12,6 +13,7 @@ from pathlib import Path
 import pytest
 
 from deploy.campaign import trial_scenario
+from deploy.cli import build_parser
 from shared.config import scenario_from_toml
 
 REPO = Path(__file__).resolve().parents[1]
@@ -63,12 +65,27 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
     # The campaign's recordings overlay in one report, a row and a curve per run.
     recordings = sorted(str(p) for p in (tmp_path / "c").glob("trial-*.rrd"))
     assert len(recordings) == 4
+    for rec in recordings:  # each trial's services' log, beside its recording
+        log = Path(rec).with_suffix(".log").read_text()
+        assert "[features] INFO vservo.features: ready" in log, log
     rep = _vservo("report", *recordings, "--out", str(tmp_path / "report"))
     assert rep.returncode == 0, rep.stdout + rep.stderr
     summary = (tmp_path / "report" / "summary.md").read_text()
     for rec in recordings:
         assert Path(rec).stem in summary
     assert (tmp_path / "report" / "positioning_errors.png").stat().st_size > 10_000
+    # The same folder again: refused before anything runs, saying the way out.
+    before = sorted(p.name for p in (tmp_path / "c").iterdir())
+    again = _vservo("bench", "campaign", "--trials", "2", "--seed", "5", "--out",
+                    str(tmp_path / "c"))  # fmt: skip
+    assert again.returncode == 2, again.stdout + again.stderr
+    assert "already holds a campaign's results" in again.stderr and "--out" in again.stderr
+    assert sorted(p.name for p in (tmp_path / "c").iterdir()) == before
+
+
+def test_the_campaign_defaults_fit_the_common_question() -> None:
+    args = build_parser().parse_args(["bench", "campaign"])
+    assert args.configs == "default" and args.workers == (os.cpu_count() or 1)
 
 
 @pytest.mark.slow
