@@ -78,9 +78,10 @@ class CameraConfig:
     def __post_init__(self) -> None:
         _require(32 <= self.width <= 4096, "width", "must be 32…4096 pixels")
         _require(32 <= self.height <= 4096, "height", "must be 32…4096 pixels")
-        _require(self.fx > 0 and self.fy > 0, "fx", "focal lengths must be > 0")
-        _require(0 <= self.cx < self.width, "cx", "must lie inside the image")
-        _require(0 <= self.cy < self.height, "cy", "must lie inside the image")
+        _require(self.fx > 0, "fx", "focal lengths must be > 0")
+        _require(self.fy > 0, "fy", "focal lengths must be > 0")
+        _require(0 <= self.cx < self.width, "cx", "must lie inside the image (0 ≤ cx < width)")
+        _require(0 <= self.cy < self.height, "cy", "must lie inside the image (0 ≤ cy < height)")
         _require(0 < self.height_m < 5, "height_m", "must be 0…5 m")
 
 
@@ -96,7 +97,8 @@ class TargetConfig:
     distance_m: float = 1.0
 
     def __post_init__(self) -> None:
-        _require(self.width_m > 0 and self.height_m > 0, "width_m", "target size must be > 0")
+        _require(self.width_m > 0, "width_m", "target size must be > 0")
+        _require(self.height_m > 0, "height_m", "target size must be > 0")
         _require(0.1 <= self.distance_m <= 20, "distance_m", "must be 0.1…20 m")
 
 
@@ -110,7 +112,8 @@ class PoseConfig:
     theta_rad: float = 0.0
 
     def __post_init__(self) -> None:
-        _require(abs(self.x_m) <= 5 and abs(self.z_m) <= 5, "x_m", "must be within ±5 m")
+        _require(abs(self.x_m) <= 5, "x_m", "must be within ±5 m")
+        _require(abs(self.z_m) <= 5, "z_m", "must be within ±5 m")
         _require(abs(self.theta_rad) <= math.pi / 2, "theta_rad", "must be within ±π/2")
 
 
@@ -234,15 +237,27 @@ class RunConfig:
 
 @dataclass(frozen=True)
 class RecordingConfig:
-    """How the recorder stores camera images: ``raw`` (lossless, largest, the default),
-    ``png`` (lossless, compressed) or ``jpeg`` at ``jpeg_quality`` (lossy: for long runs;
-    replay ``--check`` tolerances do not hold on JPEG frames)."""
+    """How the recorder stores camera images: ``raw`` (lossless, largest), ``png`` (lossless,
+    compressed) or ``jpeg`` at ``jpeg_quality`` (lossy: replay ``--check`` tolerances do not
+    hold on JPEG frames); ``auto`` (the default) is ``raw`` in lockstep, so that a lockstep
+    run replays exactly, and ``jpeg`` in real time, where a run is open-ended (raw 640×480
+    frames at 10 Hz are 9 MB/s). ``min_free_mb``: below this much free space on the
+    recording's disk the recorder stores no more images (scalars, matches and commands go
+    on), says so in its log and in ``vservo status``, and resumes above twice as much."""
 
-    images: Literal["raw", "png", "jpeg"] = "raw"
-    jpeg_quality: int = 90
+    images: Literal["auto", "raw", "png", "jpeg"] = "auto"
+    jpeg_quality: int = 75
+    min_free_mb: float = 500.0
 
     def __post_init__(self) -> None:
         _require(1 <= self.jpeg_quality <= 100, "jpeg_quality", "must be 1…100")
+        _require(0 <= self.min_free_mb <= 1e9, "min_free_mb", "must be 0…1e9")
+
+    def image_format(self, mode: str) -> Literal["raw", "png", "jpeg"]:
+        """The format for a run in ``mode`` (``lockstep`` or ``realtime``)."""
+        if self.images == "auto":
+            return "raw" if mode == "lockstep" else "jpeg"
+        return self.images
 
 
 @dataclass(frozen=True)
@@ -316,7 +331,10 @@ class ServiceConfig:
     a non-zero exit or a signal, ``always`` after any exit, ``never``), at most
     ``max_restarts`` times, waiting ``backoff_s`` doubled per restart up to ``backoff_max_s``;
     ``ready_timeout_s`` to show its liveliness token. ``nice``: scheduling niceness (0…19);
-    services off the critical path (the recorder) run nicer so they use idle CPU only."""
+    services off the critical path (the recorder) run nicer so they use idle CPU only.
+    ``watchdog_s``: a ready service whose loop has not come back for input for this long, or
+    whose heartbeat has stopped for this long, is hung: killed and restarted like one that
+    died (0: never)."""
 
     restart: Literal["on-failure", "always", "never"] = "on-failure"
     max_restarts: int = 5
@@ -324,12 +342,18 @@ class ServiceConfig:
     backoff_max_s: float = 5.0
     ready_timeout_s: float = 60.0
     nice: int = 0
+    watchdog_s: float = 5.0
 
     def __post_init__(self) -> None:
         _require(0 <= self.nice <= 19, "nice", "must be 0…19")
         _require(0 <= self.max_restarts <= 1000, "max_restarts", "must be 0…1000")
         _require(0 <= self.backoff_s <= self.backoff_max_s, "backoff_s", "must be 0…backoff_max_s")
         _require(self.ready_timeout_s > 0, "ready_timeout_s", "must be > 0")
+        _require(
+            self.watchdog_s == 0 or 2.0 <= self.watchdog_s <= 3600,
+            "watchdog_s",
+            "must be 0 (off) or 2…3600 s (the heartbeat comes every second)",
+        )
 
 
 @dataclass(frozen=True)

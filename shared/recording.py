@@ -128,9 +128,10 @@ class RunRecording:
 
     def _image(self, pixels: np.ndarray) -> Any:
         fmt = self.scenario.recording
-        if fmt.images == "raw":
+        images = fmt.image_format(self.scenario.run.mode)
+        if images == "raw":
             return rr.Image(pixels)
-        if fmt.images == "png":
+        if images == "png":
             ok, buf = cv2.imencode(".png", cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR))
             if not ok:
                 raise RuntimeError("PNG encoding failed")

@@ -8,7 +8,7 @@ import os
 import signal
 import subprocess
 import sys
-import time
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -172,6 +172,7 @@ def test_a_killed_recorder_loses_at_most_its_last_second_and_continues(tmp_path:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     robot = "killrec"
     rec = tmp_path / "k.rrd"
+    part = tmp_path / "k.part1.rrd"
     scenario = tmp_path / "long.toml"
     scenario.write_text(
         GOLDEN_SCENARIO.read_text().replace("max_iterations = 15", "max_iterations = 1000")
@@ -200,7 +201,8 @@ def test_a_killed_recorder_loses_at_most_its_last_second_and_continues(tmp_path:
         )
         recorder = next(r for r in status()["services"] if r["name"] == "recorder")  # type: ignore[index]
         seen = recorder["seq"]
-        time.sleep(1.5)  # at least one flush after `seen`
+        # Killed once frame `seen` is on disk (flushed), not after a guessed pause.
+        assert wait_for(lambda: seen in read_run(rec).frames, 60.0), "never flushed"
         os.kill(recorder["pid"], signal.SIGKILL)
         assert wait_for(
             lambda: (
@@ -212,13 +214,82 @@ def test_a_killed_recorder_loses_at_most_its_last_second_and_continues(tmp_path:
             ),
             60.0,
         )
-        time.sleep(2.0)
+        # The new segment carries on: frames after the kill reach the disk.
+        assert wait_for(lambda: part.exists() and max(read_run(rec).frames) > seen + 1, 60.0)
     finally:
         up.send_signal(signal.SIGINT)
         up.wait(timeout=60)
-    part = tmp_path / "k.part1.rrd"
     assert rec.exists() and part.exists()
     run = read_run(rec)
     assert run.paths == [rec, part]
     assert set(range(seen + 1)) <= set(run.frames)  # everything up to the kill, flushed
     assert max(run.frames) > seen + 1  # and the new segment carries on
+
+
+def _image_columns(path: Path) -> set[str]:
+    """The component columns under ``camera/image`` in a recording (rerun's own reader)."""
+    from rerun.chunk import RrdReader
+
+    names: set[str] = set()
+    for chunk in RrdReader(path).stream().to_chunks():
+        if str(chunk.entity_path).lstrip("/") == "camera/image" and not chunk.is_static:
+            names |= set(chunk.to_record_batch().schema.names)
+    return names
+
+
+@pytest.mark.slow
+def test_real_time_records_jpeg_under_a_megabyte_a_second_lockstep_stays_lossless(
+    tmp_path: Path,
+) -> None:
+    rt, lock = tmp_path / "rt.rrd", tmp_path / "lock.rrd"
+    r = _vservo("run", "--realtime", "--record", str(rt), "--json", str(tmp_path / "rt.json"),
+                *_endpoint())  # fmt: skip
+    assert r.returncode == 0, r.stdout + r.stderr
+    run = read_run(rt)
+    sc = scenario_from_toml(run.scenario_toml or "")
+    assert (sc.camera.width, sc.camera.height, sc.run.rate_hz) == (640, 480, 10.0)
+    assert "EncodedImage:blob" in _image_columns(rt) and len(run.images) >= 10
+    seconds = (max(run.frames) + 1) / sc.run.rate_hz  # of run: frames at the tick rate
+    size = sum(p.stat().st_size for p in run.paths)
+    assert size / seconds <= 1e6, f"{size / seconds / 1e6:.2f} MB per second of run"
+    r = _vservo("run", "--max-iterations", "3", "--record", str(lock), *_endpoint())
+    assert r.returncode in (0, 1), r.stdout + r.stderr
+    assert "Image:buffer" in _image_columns(lock)  # raw: what the pipeline saw, exactly
+
+
+@pytest.mark.slow
+def test_low_disk_stops_the_images_keeps_the_rest_and_says_so(tmp_path: Path) -> None:
+    """``recording.min_free_mb`` above any disk's free space: the guard's low-disk path on
+    the real free space of the recording's disk."""
+    rec = tmp_path / "low.rrd"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    robot = f"low{os.getpid()}"
+    up = subprocess.Popen(
+        [sys.executable, "-m", "deploy.cli", "up", "--endpoint", endpoint, "--robot", robot,
+         "--record", str(rec), "--set", "recording.min_free_mb=1e9"],
+        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        stdin=subprocess.DEVNULL,
+    )  # fmt: skip
+    lines: list[str] = []
+    reader = threading.Thread(target=lines.extend, args=(up.stdout or [],), daemon=True)
+    reader.start()
+
+    def recorder() -> dict | None:
+        s = _vservo("status", "--json", "--endpoint", endpoint, "--robot", robot, timeout=30)
+        rows = json.loads(s.stdout)["services"] if s.returncode == 0 else []
+        row = next((r for r in rows if r["name"] == "recorder"), None)
+        ok = row and row["notes"].get("disk") and row["counters"].get("images_skipped", 0) >= 5
+        return row if ok else None
+
+    try:
+        row = wait_for(recorder, 120.0, interval=0.5)
+        assert row, "".join(lines)
+        human = _vservo("status", "--endpoint", endpoint, "--robot", robot)
+        assert "recorder: disk low:" in human.stdout, human.stdout
+    finally:
+        up.send_signal(signal.SIGINT)
+        assert up.wait(timeout=60) == 130
+        reader.join(timeout=10)
+    assert any("disk low:" in x and "camera images not recorded" in x for x in lines), lines
+    run = read_run(rec)
+    assert run.images == {} and len(run.series["servo/mean_px"]) >= 5  # scalars all there

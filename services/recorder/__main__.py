@@ -8,6 +8,7 @@ the viewer, replay and report take the segments as one run."""
 from __future__ import annotations
 
 import argparse
+import shutil
 import threading
 import time
 import uuid
@@ -15,7 +16,17 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.messages import Command, Image, Matches, MessageError, ServoError, State, Status
+from shared.bus import Inbox
+from shared.messages import (
+    Command,
+    Image,
+    Matches,
+    Message,
+    MessageError,
+    ServoError,
+    State,
+    Status,
+)
 from shared.recording import RunRecording
 from shared.runtime import POLL_S, Service, service_main
 from shared.vision.features import Detector
@@ -82,6 +93,44 @@ class _Reference(threading.Thread):
                 self.svc.stop_event.wait(REFERENCE_RETRY_S)
 
 
+class DiskGuard:
+    """Stops storing camera images while the recording's disk has less than ``min_free_mb``
+    free, and stores them again above twice that; the rest of the run (scalars, matches,
+    commands) is still recorded. Says so in the log and in the status (``notes["disk"]``,
+    ``counters["images_skipped"]``)."""
+
+    def __init__(self, svc: Service, folder: Path, min_free_mb: float) -> None:
+        self.svc, self.folder, self.min_free_mb = svc, folder, min_free_mb
+        self.images = True
+
+    def check(self) -> None:
+        try:
+            free_mb = shutil.disk_usage(self.folder).free / 1e6
+        except OSError as exc:  # the folder went away: nothing to decide on
+            self.svc.log.warning("cannot read the free space of %s: %s", self.folder, exc)
+            return
+        if self.images and free_mb < self.min_free_mb:
+            self.images = False
+            note = f"low: {free_mb:.0f} MB free on {self.folder}, camera images not recorded"
+            self.svc.notes["disk"] = note
+            self.svc.log.warning(
+                "disk %s (below recording.min_free_mb = %.0f); scalars still are",
+                note,
+                self.min_free_mb,
+            )
+        elif not self.images and free_mb > 2 * self.min_free_mb:
+            self.images = True
+            self.svc.notes.pop("disk", None)
+            self.svc.log.info("disk has %.0f MB free again: recording camera images", free_mb)
+
+    def keep(self, msg: object) -> bool:
+        """Whether to record ``msg`` now (not a camera image while the disk is low)."""
+        if self.images or not isinstance(msg, Image):
+            return True
+        self.svc.counters["images_skipped"] += 1
+        return False
+
+
 def loop(svc: Service) -> None:
     sc = svc.require_scenario()
     keys = svc.bus.keys
@@ -95,8 +144,10 @@ def loop(svc: Service) -> None:
         return RunRecording(path, recording_id, sc, viewer_url=svc.args.viewer)
 
     recording = open_segment()
+    guard = DiskGuard(svc, output.parent, sc.recording.min_free_mb)
+    guard.check()
     segment_started = time.monotonic()
-    inbox = svc.bus.subscribe(
+    inbox: Inbox[Message] = svc.bus.subscribe(
         {
             keys.state: State,
             keys.image: Image,
@@ -119,13 +170,14 @@ def loop(svc: Service) -> None:
                 recording.log_reference(*reference.result)
                 logged_reference = True
             msg = inbox.get(timeout=POLL_S)
-            if msg is not None:
+            if msg is not None and guard.keep(msg):
                 recording.log(msg)
                 svc.counters["recorded"] += 1
                 svc.seq = max(recording.last_seq, 0)  # -1 until a frame: not a valid seq
             if time.monotonic() - last_flush >= FLUSH_S:
                 recording.flush()
                 last_flush = time.monotonic()
+                guard.check()
             if time.monotonic() - segment_started >= SEGMENT_S:
                 # The rerun stream keeps growing in memory until it is closed: a new
                 # segment (same recording id) every SEGMENT_S bounds the recorder's RSS.
@@ -135,7 +187,8 @@ def loop(svc: Service) -> None:
                 if logged_reference and reference.result is not None:
                     recording.log_reference(*reference.result)
         for msg in inbox.drain():  # whatever arrived before the stop
-            recording.log(msg)
+            if guard.keep(msg):
+                recording.log(msg)
             svc.counters["recorded"] += 1
         if not logged_reference:  # a short run may end first: one last try
             result = reference.result or _fetch_reference(svc)
