@@ -26,7 +26,7 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check shared services deploy tests
 
 typecheck: $(STAMP)
-	$(BIN)/mypy shared
+	$(BIN)/mypy shared services deploy tests
 
 test: lint typecheck
 	$(BIN)/python -m pytest -q tests

@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -279,7 +279,7 @@ ROBUST_SIZES = (500, 50)
 SUCCESS_CORNER_PX = 2.0  # a synthetic scene is solved when the corners are this close
 
 
-def _stat(values: list[float], q: float) -> float | None:
+def _stat(values: Sequence[float], q: float) -> float | None:
     return float(np.percentile(values, q)) if values else None
 
 

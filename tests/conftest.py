@@ -10,14 +10,17 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
 
 from shared.bus import Bus, BusConfig
 from shared.messages import Command, Image, Matches, Message, ServoError, State, Status
+
+T = TypeVar("T")
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -93,12 +96,18 @@ class ServiceProcess:
     def output(self) -> str:
         return "\n".join(self.lines)
 
+    def wait(self, timeout: float = 15.0) -> int:
+        """Wait for the process to exit and for its output to be read to the end: the last
+        lines it wrote are still in the pipe when it exits."""
+        code = self.proc.wait(timeout=timeout)
+        self._reader.join(timeout=timeout)
+        assert not self._reader.is_alive(), f"{self.name}: its output never ended"
+        return code
+
     def stop(self, timeout: float = 15.0) -> int:
         if self.proc.poll() is None:
             self.proc.terminate()
-        code = self.proc.wait(timeout=timeout)
-        self._reader.join(timeout=5.0)
-        return code
+        return self.wait(timeout)
 
 
 @pytest.fixture
@@ -130,8 +139,9 @@ def start_service(endpoint: str, robot: str, hub: Bus) -> Iterator:
             svc.stop()
 
 
-def wait_for(predicate, timeout: float, interval: float = 0.05):  # type: ignore[no-untyped-def]
-    """Poll ``predicate`` until it returns something truthy or ``timeout`` passes."""
+def wait_for(predicate: Callable[[], Any], timeout: float, interval: float = 0.05) -> Any:
+    """Poll ``predicate`` until it returns something truthy or ``timeout`` passes; its last
+    value."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         value = predicate()
@@ -139,6 +149,12 @@ def wait_for(predicate, timeout: float, interval: float = 0.05):  # type: ignore
             return value
         time.sleep(interval)
     return predicate()
+
+
+def gather(seen: list[T], inbox: Any) -> list[T]:
+    """``seen`` with everything queued in ``inbox`` appended (for ``wait_for`` predicates)."""
+    seen.extend(inbox.drain())
+    return seen
 
 
 @pytest.fixture(scope="session")

@@ -35,7 +35,7 @@ def test_a_depth_one_inbox_keeps_the_latest_and_counts_the_rest() -> None:
 
 def test_a_byte_bound_drops_the_oldest_under_their_own_key() -> None:
     size = len(_image(0))
-    inbox = Inbox({"img": Image, "s": State}, depth=100, max_bytes=3 * size)
+    inbox: Inbox[Image | State] = Inbox({"img": Image, "s": State}, depth=100, max_bytes=3 * size)
     inbox._deliver("s", State, _state(0))
     for k in range(1, 6):
         inbox._deliver("img", Image, _image(k))

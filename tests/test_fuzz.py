@@ -10,7 +10,6 @@ import json
 import subprocess
 import sys
 import threading
-import time
 from collections import Counter
 from pathlib import Path
 from typing import Any
@@ -122,32 +121,22 @@ def test_every_malformed_message_is_refused_and_counted_during_a_run(tmp_path: P
             pubs = {key: bus.publisher(key) for key in targets}  # all BLOCK: none dropped
             probe = b"\xc1"  # never valid msgpack
 
-            def linked() -> dict[str, dict[str, int]] | None:
-                # A session that has just joined loses messages to a peer it is still
-                # linking up with (see Bus.wait_alive): probe until every counter moved.
-                for pub in pubs.values():
-                    pub.put_bytes(probe)
+            # One probe per key first: through the hub nothing sent by a joined session is
+            # lost, so each service counts exactly one, and once that is reported every
+            # earlier message has been handled (one session, one key: in order).
+            for pub in pubs.values():
+                pub.put_bytes(probe)
+            probes = {(svc, c): 1 for _, where in targets.values() for svc, c in where.items()}
+
+            def reached(want: dict[tuple[str, str], int]) -> dict[str, dict[str, int]] | None:
                 seen = _rejected(endpoint, robot) or {}
-                ok = all(
-                    seen.get(svc, {}).get(counted, 0) > 0
-                    for _, where in targets.values()
-                    for svc, counted in where.items()
-                )
-                return seen if ok else None
+                done = all(seen.get(s, {}).get(c, 0) >= n for (s, c), n in want.items())
+                return seen if done else None
 
-            assert wait_for(linked, 30.0, interval=0.5), "".join(lines)
-
-            # The base: counts after the last probe has surely been counted and reported
-            # (status goes out every second): three equal readings over 2.5 s.
-            def steady() -> dict[str, dict[str, int]] | None:
-                readings = []
-                for _ in range(3):
-                    readings.append(_rejected(endpoint, robot))
-                    time.sleep(1.25)
-                return readings[0] if readings[0] and readings.count(readings[0]) == 3 else None
-
-            before = wait_for(steady, 30.0, interval=0.0)
-            assert before
+            before = wait_for(lambda: reached(probes), 30.0, interval=0.5)
+            assert before, f"a probe was lost: {_rejected(endpoint, robot)}; " + "".join(lines)
+            for (svc, key), n in probes.items():
+                assert before[svc][key] == n, (svc, key, before[svc][key])
             rng = np.random.default_rng(7)
             sent: Counter[str] = Counter()
             for key, (cls, _) in targets.items():
@@ -162,12 +151,7 @@ def test_every_malformed_message_is_refused_and_counted_during_a_run(tmp_path: P
                 for svc, counted in where.items()
             }
 
-            def counted() -> dict[str, dict[str, int]] | None:
-                seen = _rejected(endpoint, robot) or {}
-                done = all(seen.get(s, {}).get(c, 0) >= n for (s, c), n in expected.items())
-                return seen if done else None
-
-            after = wait_for(counted, 60.0, interval=1.0)
+            after = wait_for(lambda: reached(expected), 60.0, interval=1.0)
             got = _rejected(endpoint, robot)
             assert after, f"expected {expected}, counted {got}"
             for (svc, key), n in expected.items():

@@ -79,7 +79,7 @@ def test_unicycle_map_matches_a_rigid_body_turning_about_its_axle(offset: float)
     camera_new = axle_new + offset * np.array([np.sin(heading), np.cos(heading)])
     simulated = integrate_planar(pose, twist, dt)
     np.testing.assert_allclose(simulated[:2], camera_new, atol=1e-12)
-    np.testing.assert_allclose(camera_twist("unicycle", [v, w], offset), twist)
+    np.testing.assert_allclose(camera_twist("unicycle", np.array([v, w]), offset), twist)
 
 
 def test_integration_is_exact_for_constant_twists() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import numpy as np
 import pytest
@@ -33,7 +34,9 @@ def _features(pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.mark.parametrize("interaction", ["desired", "current", "mean"])
-def test_point_model_converges_exponentially(interaction: str) -> None:
+def test_point_model_converges_exponentially(
+    interaction: Literal["current", "desired", "mean"],
+) -> None:
     s_star, z_star = _features(np.zeros(3))
     pose = np.array([0.11, 0.13, 0.12])
     gain, dt = 1.0, 0.05

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import msgpack
 import numpy as np
 import pytest
@@ -101,7 +103,7 @@ def _body(msg: Message) -> dict:
     return msgpack.unpackb(msg.encode(), raw=False)
 
 
-def _pack(body: dict) -> bytes:
+def _pack(body: Any) -> bytes:
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -129,7 +131,7 @@ def _state_body() -> dict:
         (lambda b: b["pose"].update(shape=[-3]), "not a list of sizes"),
     ],
 )
-def test_malformed_state_is_rejected(mutate, expected: str) -> None:  # type: ignore[no-untyped-def]
+def test_malformed_state_is_rejected(mutate, expected: str) -> None:
     body = _state_body()
     mutate(body)
     with pytest.raises(MessageError, match=expected.replace("[", r"\[").replace("]", r"\]")):

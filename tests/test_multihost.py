@@ -28,7 +28,7 @@ import pytest
 
 from shared.bus import Bus, BusConfig, BusError
 from shared.messages import ServoError, State
-from tests.conftest import REPO, free_port, wait_for
+from tests.conftest import REPO, free_port, gather, wait_for
 
 MULTIHOST = REPO / "deploy" / "zenoh" / "multihost"
 VSERVO = [sys.executable, "-m", "deploy.cli"]
@@ -90,7 +90,7 @@ class Proc:
             stdin=subprocess.DEVNULL,
         )  # fmt: skip
         threading.Thread(
-            target=lambda: self.lines.extend(self.proc.stdout or []), daemon=True
+            target=self.lines.extend, args=(self.proc.stdout or [],), daemon=True
         ).start()
 
     def stop(self) -> int:
@@ -156,7 +156,7 @@ def test_the_default_stack_cannot_be_joined_from_another_host(hosts: Hosts, tmp_
         )  # fmt: skip
         assert "received 0" in spy.stdout, spy.stdout + spy.stderr
     finally:
-        assert stack.stop() == 0, stack.output()
+        assert stack.stop() == 130, stack.output()  # stopped by Ctrl-C
 
 
 @pytest.mark.slow
@@ -211,10 +211,10 @@ def test_a_run_across_two_hosts_converges_and_a_cut_link_stops_the_robot(
             after = [st for t, st in timeline if t >= zero]
             assert after and all(not np.any(st.twist) for st in after), "it moved again"
             # Restored: the run picks up and converges.
-            assert wait_for(
-                lambda: seen.extend(errors.drain()) or (seen and seen[-1].converged), 120.0
-            ), robot_host.output() + compute.output()
+            assert wait_for(lambda: (s := gather(seen, errors)) and s[-1].converged, 120.0), (
+                robot_host.output() + compute.output()
+            )
     finally:
         hosts.link(up=True)
-        codes = [compute.stop() if compute else 0, robot_host.stop()]
-    assert codes == [0, 0], robot_host.output() + (compute.output() if compute else "")
+        codes = [compute.stop() if compute else 130, robot_host.stop()]
+    assert codes == [130, 130], robot_host.output() + (compute.output() if compute else "")

@@ -5,8 +5,10 @@ silently wrong value."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
+import re
 from pathlib import Path
 from typing import Any
 
@@ -267,13 +269,51 @@ def test_a_scenario_with_one_field_forged_is_refused_or_valid(
                     assert math.isfinite(v)
 
 
+def _scalar_fields() -> list[tuple[str, str]]:
+    """Every (section, field) of a scenario whose value is a scalar (bool, int, float, str)."""
+    out = []
+    for section in dataclasses.fields(Scenario):
+        value = getattr(BASE, section.name)
+        if dataclasses.is_dataclass(value):
+            for f in dataclasses.fields(value):
+                if isinstance(getattr(value, f.name), bool | int | float | str):
+                    out.append((section.name, f.name))
+    return out
+
+
+SCALAR_FIELDS = _scalar_fields()
+TOML_VALUES = st.one_of(
+    st.booleans(),
+    st.integers(min_value=-(10**6), max_value=10**6),
+    st.floats(allow_nan=False, allow_infinity=False, width=64),
+    st.text(alphabet=st.characters(codec="ascii", exclude_characters='"\\'), max_size=12),
+)
+
+
 @PROPS
-@given(items=st.lists(st.text(max_size=40), max_size=4))
-def test_overrides_apply_or_raise_a_config_error(items: list[str]) -> None:
+@given(target=st.sampled_from(SCALAR_FIELDS), value=TOML_VALUES)
+def test_overrides_apply_or_raise_a_config_error(target: tuple[str, str], value: Any) -> None:
+    """An override either lands, exactly as given, on its field and nowhere else, or is
+    refused with a ConfigError that names the field (it found fields blamed for their
+    neighbours' values: start.x_m for z_m, camera.fx for fy, target.width_m for height_m)."""
+    section, name = target
     try:
-        BASE.with_overrides(**parse_overrides(items))
-    except ConfigError:
-        pass
+        sc = BASE.with_overrides(**parse_overrides([f"{section}.{name}={_toml(value)}"]))
+    except ConfigError as exc:
+        # The field itself, or (a constraint between two fields) the other one, naming it.
+        text = str(exc)
+        blamed = re.search(rf"{section}\.(\w+): (.*)$", text, re.S)
+        assert blamed is not None, text
+        assert blamed.group(1) == name or name in blamed.group(2), text
+        return
+    got = getattr(getattr(sc, section), name)
+    assert got == value and type(got) is type(getattr(getattr(BASE, section), name))
+    for other in dataclasses.fields(Scenario):
+        if other.name != section:
+            assert getattr(sc, other.name) == getattr(BASE, other.name)
+    for f in dataclasses.fields(getattr(sc, section)):
+        if f.name != name:
+            assert getattr(getattr(sc, section), f.name) == getattr(getattr(BASE, section), f.name)
 
 
 @PROPS

@@ -55,7 +55,7 @@ def test_ransac_draws_at_least_what_its_bound_asks() -> None:
 
 
 def test_ordering_decides_how_many_hypotheses_prosac_draws() -> None:
-    drawn: dict[str, list[int]] = {"sorted": [], "random": [], "worst-first": []}
+    drawn: dict[str, list[int | None]] = {"sorted": [], "random": [], "worst-first": []}
     ransac = []
     solved_adversarial = 0
     for seed in range(10):
@@ -70,8 +70,10 @@ def test_ordering_decides_how_many_hypotheses_prosac_draws() -> None:
                 assert corner_error(r.H, sc.H) < 2.0, (order, seed)
         sc = _scene(0.3, seed)
         ransac.append(estimate_homography(sc.src, sc.dst, method="ransac").iterations)
-    med = {k: float(np.median(v)) for k, v in drawn.items()}
-    assert med["sorted"] * 10 <= float(np.median(ransac))  # the 1/10 at w ≤ 0.3
+    med = {k: float(np.median(np.asarray(v, dtype=float))) for k, v in drawn.items()}
+    assert med["sorted"] * 10 <= float(
+        np.median(np.asarray(ransac, dtype=float))
+    )  # the 1/10 at w ≤ 0.3
     assert med["sorted"] < med["random"] < med["worst-first"]
     # Worst first at w = 0.3 the pool holds outliers for thousands of samples: documented to
     # fail often within 10 000 hypotheses, but never to crash or return garbage.

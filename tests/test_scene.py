@@ -33,7 +33,7 @@ RENDERERS = [
 
 
 def _with_renderer(sc: Scenario, renderer: str) -> Scenario:
-    return dataclasses.replace(sc, camera=dataclasses.replace(sc.camera, renderer=renderer))
+    return sc.with_overrides(camera={"renderer": renderer})
 
 
 @pytest.fixture(params=RENDERERS)
@@ -65,7 +65,7 @@ def _polygon_centroid_area(p: np.ndarray) -> tuple[np.ndarray, float]:
 @pytest.mark.parametrize(
     "pose", [[0.0, 0.0, 0.0], [0.05, 0.1, -0.05], [0.08, -0.2, 0.15], [-0.1, -0.3, -0.08]]
 )
-def test_render_matches_the_pinhole_projection(dark_target, pose: list[float]) -> None:  # type: ignore[no-untyped-def]
+def test_render_matches_the_pinhole_projection(dark_target, pose: list[float]) -> None:
     pose_a = np.array(pose)
     with Scene(dark_target) as scene:
         assert scene.renderer == dark_target.camera.renderer

@@ -25,7 +25,7 @@ import pytest
 
 from shared.bus import Bus, BusConfig, BusError
 from shared.messages import Command, State
-from tests.conftest import REPO, free_port, wait_for
+from tests.conftest import REPO, free_port, gather, wait_for
 
 SECURE = REPO / "deploy" / "zenoh" / "secure"
 
@@ -60,13 +60,13 @@ def robot_host(profile: Path, tmp_path_factory: pytest.TempPathFactory) -> Itera
         stdin=subprocess.DEVNULL,
     )  # fmt: skip
     lines: list[str] = []
-    threading.Thread(target=lambda: lines.extend(up.stdout or []), daemon=True).start()
+    threading.Thread(target=lines.extend, args=(up.stdout or [],), daemon=True).start()
     try:
         assert wait_for(lambda: any("up on" in line for line in lines), 120.0), "".join(lines)
         yield endpoint
     finally:
         up.send_signal(signal.SIGINT)
-        assert up.wait(timeout=60) == 0, "".join(lines)
+        assert up.wait(timeout=60) == 130, "".join(lines)  # stopped by Ctrl-C
 
 
 def _client(profile: Path, endpoint: str, name: str, service_file: Path | None = None) -> Bus:
@@ -76,17 +76,20 @@ def _client(profile: Path, endpoint: str, name: str, service_file: Path | None =
     return bus
 
 
-def _states_seen(bus: Bus, seconds: float) -> list[State]:
+def _states_seen(bus: Bus, n: int, timeout: float = 30.0) -> list[State]:
+    """The first ``n`` states this session receives (fewer if ``timeout`` passes first):
+    the stack re-sends its state every 0.5 s while no command comes."""
     inbox = bus.subscribe({bus.keys.state: State}, depth=10_000)
-    time.sleep(seconds)
-    return inbox.drain()
+    seen: list[State] = []
+    wait_for(lambda: len(gather(seen, inbox)) >= n, timeout)
+    return seen
 
 
 def test_without_valid_credentials_nothing_joins(
     profile: Path, robot_host: str, tmp_path: Path
 ) -> None:
     with _client(profile, robot_host, "operator") as ok:  # the control: a valid login sees data
-        assert wait_for(lambda: _states_seen(ok, 0.5), 30.0)
+        assert _states_seen(ok, 1)
     text = (profile / "service.json5").read_text()
     no_cert = tmp_path / "no-cert.json5"
     no_cert.write_text(
@@ -110,18 +113,24 @@ def test_without_valid_credentials_nothing_joins(
     # A peer that keeps retrying in the background instead of failing: it receives nothing.
     peer = tmp_path / "peer.json5"
     peer.write_text(no_cert.read_text().replace('mode: "client"', 'mode: "peer"'))
-    with Bus(BusConfig(robot="secure", connect=(robot_host,), config_file=str(peer))) as spy:
-        assert _states_seen(spy, 3.0) == []
+    with (
+        Bus(BusConfig(robot="secure", connect=(robot_host,), config_file=str(peer))) as spy,
+        _client(profile, robot_host, "operator") as ok,
+    ):
+        spied = spy.subscribe({spy.keys.state: State}, depth=10_000)
+        assert len(_states_seen(ok, 6)) == 6  # 3 s of the stack's re-sent states…
+        assert spied.drain() == []  # …and none of them reached the spy
 
 
-def _forge(profile: Path, endpoint: str, identity: str, seconds: float) -> list[State]:
-    """Publish, as ``identity``, a command for every state seen; return the states seen."""
+def _forge(profile: Path, endpoint: str, identity: str, n: int) -> list[State]:
+    """Publish, as ``identity``, a command for every state seen, until ``n`` states were
+    seen (a refused command leaves the robot re-sending its state every 0.5 s); return them."""
     with _client(profile, endpoint, identity) as bus:
         states = bus.subscribe({bus.keys.state: State}, depth=10_000)
         pub = bus.publisher(bus.keys.command)
         seen: list[State] = []
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
+        end = time.monotonic() + 60.0  # a bound only: n states come within a few seconds
+        while len(seen) < n and time.monotonic() < end:
             st = states.get(0.1)
             if st is None:
                 continue
@@ -136,11 +145,11 @@ def _forge(profile: Path, endpoint: str, identity: str, seconds: float) -> list[
 
 def test_only_the_controller_identity_moves_the_robot(profile: Path, robot_host: str) -> None:
     for identity in ("operator", "camera", "simulator"):
-        seen = _forge(profile, robot_host, identity, 3.0)
+        seen = _forge(profile, robot_host, identity, 6)
         assert seen, f"{identity} saw no state (the stack should be live)"
         assert len({s.seq for s in seen}) == 1, (
             f"{identity} moved the robot: {[s.seq for s in seen]}"
         )
-    seen = _forge(profile, robot_host, "controller", 3.0)
+    seen = _forge(profile, robot_host, "controller", 6)
     assert len({s.seq for s in seen}) >= 3, [s.seq for s in seen]
     assert seen[-1].pose[0] > seen[0].pose[0]  # it did drive sideways

@@ -23,13 +23,13 @@ from tests.conftest import wait_for
 GRID = np.array([[x, y, 1.0] for x in np.linspace(-0.3, 0.3, 5) for y in np.linspace(-0.2, 0.2, 4)])
 
 
-def _get(inbox, timeout: float = 20.0):  # type: ignore[no-untyped-def]
+def _get(inbox, timeout: float = 20.0):
     msg = inbox.get(timeout=timeout)
     assert msg is not None, "nothing arrived in time"
     return msg
 
 
-def _status_of(hub: Bus, name: str, predicate, timeout: float = 10.0) -> Status:  # type: ignore[no-untyped-def]
+def _status_of(hub: Bus, name: str, predicate, timeout: float = 10.0) -> Status:
     inbox = hub.subscribe({hub.keys.status(name): Status}, depth=64)
     deadline = time.monotonic() + timeout
     last = None
@@ -42,7 +42,7 @@ def _status_of(hub: Bus, name: str, predicate, timeout: float = 10.0) -> Status:
     raise AssertionError(f"no matching status from {name}; last: {last}")
 
 
-def test_camera_renders_each_state_and_serves_the_reference(hub: Bus, start_service) -> None:  # type: ignore[no-untyped-def]
+def test_camera_renders_each_state_and_serves_the_reference(hub: Bus, start_service) -> None:
     images = hub.subscribe({hub.keys.image: Image}, depth=8)
     cam = start_service("camera")
     pub = hub.publisher(hub.keys.state)
@@ -57,7 +57,9 @@ def test_camera_renders_each_state_and_serves_the_reference(hub: Bus, start_serv
         rendered, _ = scene.render(pose)
     expected = perturb(rendered, sc.perturbations, np.random.default_rng([sc.seed, 5]))
     np.testing.assert_array_equal(img.pixels, expected)
-    ref = Image.decode(hub.query(hub.keys.reference, timeout=10.0))
+    answer = hub.query(hub.keys.reference, timeout=10.0)
+    assert answer is not None, "the camera did not answer for the reference"
+    ref = Image.decode(answer)
     assert ref.seq == 0 and ref.pixels.mean() > img.pixels.mean()  # not darkened
     pub.put_bytes(b"\x93garbage")
     st = _status_of(hub, "camera", lambda s: sum(s.rejected.values()) >= 1)
@@ -66,7 +68,7 @@ def test_camera_renders_each_state_and_serves_the_reference(hub: Bus, start_serv
     assert "dropped malformed message on" in cam.output()
 
 
-def test_features_matches_a_rendered_view(hub: Bus, start_service, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+def test_features_matches_a_rendered_view(hub: Bus, start_service, tmp_path: Path) -> None:
     sc = load_scenario("paper-exp1")
     with Scene(sc) as scene:
         ref, _ = scene.render(np.zeros(3))
@@ -114,7 +116,7 @@ def _geometric_matches(seq: int, pose: np.ndarray, n_inliers: int | None = None)
     )
 
 
-def test_controller_commands_toward_the_goal(hub: Bus, start_service) -> None:  # type: ignore[no-untyped-def]
+def test_controller_commands_toward_the_goal(hub: Bus, start_service) -> None:
     commands = hub.subscribe({hub.keys.command: Command}, depth=8)
     errors = hub.subscribe({hub.keys.servo_error: ServoError}, depth=8)
     ctl = start_service("controller", "--set", 'control.features="inliers"')  # these matches
@@ -147,7 +149,7 @@ def _stand_in_for_consumers(hub: Bus) -> None:
         hub.declare_alive(name)
 
 
-def test_simulator_lockstep(hub: Bus, start_service) -> None:  # type: ignore[no-untyped-def]
+def test_simulator_lockstep(hub: Bus, start_service) -> None:
     sc = load_scenario("paper-exp1")
     states = hub.subscribe({hub.keys.state: State}, depth=32)
     _stand_in_for_consumers(hub)
@@ -181,15 +183,16 @@ def test_simulator_lockstep(hub: Bus, start_service) -> None:  # type: ignore[no
     )
     assert st.seq == 1, "the robot must not have moved on"
     sim.proc.send_signal(signal.SIGINT)
-    assert sim.proc.wait(timeout=10) == 0
+    assert sim.wait(timeout=10) == 0
 
 
-def test_simulator_realtime_holds_still_without_commands(hub: Bus, start_service) -> None:  # type: ignore[no-untyped-def]
+def test_simulator_realtime_holds_still_without_commands(hub: Bus, start_service) -> None:
     states = hub.subscribe({hub.keys.state: State}, depth=64)
     _stand_in_for_consumers(hub)
     start_service("simulator", "--set", 'run.mode="realtime"', "--set", "run.rate_hz=50.0")
     first = _get(states)
-    seen = wait_for(lambda: [s for s in states.drain() if s.seq >= first.seq + 10], 10.0)
+    # 60 ticks: a command 50 ticks old then still has a valid (non-negative) frame number.
+    seen = wait_for(lambda: [s for s in states.drain() if s.seq >= first.seq + 60], 10.0)
     assert seen and all(s.mode == "realtime" for s in seen)
     np.testing.assert_array_equal(seen[-1].pose, first.pose)
     pub = hub.publisher(hub.keys.command)
@@ -197,20 +200,24 @@ def test_simulator_realtime_holds_still_without_commands(hub: Bus, start_service
     # A command computed from a frame 1 s back (50 ticks) is stale on arrival: refused.
     now = max(s.seq for s in seen + states.drain())
     pub.put(Command(seq=now - 50, stamp=0.0, model="planar3", values=np.array([0.0, 0.1, 0.0])))
-    time.sleep(0.3)
-    assert not [s for s in states.drain() if s.twist.any()], "a stale command was applied"
+    # The simulator has judged it (counted it stale), and ten ticks later nothing moved.
+    judged = _status_of(hub, "simulator", lambda s: s.counters.get("stale_commands", 0) >= 1)
+    assert not judged.rejected, "the command was refused as malformed, not judged stale"
+    after = wait_for(lambda: [s for s in states.drain() if s.seq >= judged.seq + 10], 10.0)
+    assert after, "the simulator stopped ticking"
+    assert not [s for s in after if s.twist.any()], "a stale command was applied"
     now = wait_for(lambda: states.drain() or None, 5.0)[-1].seq  # the newest tick
     pub.put(Command(seq=now, stamp=0.0, model="planar3", values=np.array([0.0, 0.1, 0.0])))
     moved = wait_for(lambda: [s for s in states.drain() if s.twist[1] > 0], 5.0)
     assert moved, "a fresh command is applied"
-    # …and once it is older than stale_command_s (0.5 s) the robot stops.
-    time.sleep(0.8)  # let the command go stale: this is the behaviour under test
-    states.drain()
-    later = _get(states)
-    assert not later.twist.any()
+    # …and once it is older than stale_command_s (0.5 s, 25 ticks) the robot stops, by itself.
+    last_moving = moved[-1].seq
+    rest = wait_for(lambda: [s for s in states.drain() if not s.twist.any()], 10.0)
+    assert rest and rest[0].seq > last_moving, "the robot never stopped"
+    assert not [s for s in states.drain() if s.twist.any()], "it moved again with no command"
 
 
-def test_recorder_writes_a_readable_recording(hub: Bus, start_service, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+def test_recorder_writes_a_readable_recording(hub: Bus, start_service, tmp_path: Path) -> None:
     from rerun.chunk import RrdReader
 
     out = tmp_path / "run.rrd"
@@ -283,20 +290,18 @@ def test_a_bad_scenario_fails_fast_with_the_field(tmp_path: Path) -> None:
         "controller",
     ],
 )
-def test_every_service_stops_on_sigterm(hub: Bus, start_service, name: str, ready: bool) -> None:  # type: ignore[no-untyped-def]
+def test_every_service_stops_on_sigterm(hub: Bus, start_service, name: str, ready: bool) -> None:
     svc = start_service(name, wait_ready=ready)
     if not ready:
         assert wait_for(lambda: any("waiting for the reference" in x for x in svc.lines), 30.0)
-    started = time.monotonic()
-    assert svc.stop(timeout=10.0) == 0
-    assert time.monotonic() - started < 10.0
+    assert svc.stop(timeout=10.0) == 0  # raises if it has not stopped within 10 s
     assert "stopped" in svc.output()
 
 
 @pytest.mark.parametrize("name", ["controller", "camera"])
 def test_a_burst_of_signals_still_stops_a_service_cleanly(
     hub: Bus, start_service, name: str
-) -> None:  # type: ignore[no-untyped-def]
+) -> None:
     """Signals arriving inside the handling of an earlier one (the supervisor's SIGTERM, the
     parent-death SIGTERM, a Ctrl-C) once deadlocked a service on a lock taken in the
     handler; the handler now takes none."""
@@ -311,5 +316,5 @@ def test_a_burst_of_signals_still_stops_a_service_cleanly(
             break
     # It must end, not hang; the exit code is the last signal's when one lands after the
     # interpreter has begun shutting down (default handlers are back by then).
-    svc.proc.wait(timeout=15.0)
+    svc.wait(timeout=15.0)
     assert "stopped" in svc.output(), svc.output()

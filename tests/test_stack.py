@@ -3,6 +3,7 @@ and bad input, each with real processes on a loopback Zenoh."""
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import signal
@@ -20,7 +21,7 @@ from deploy.supervisor import Supervisor
 from shared.bus import Bus, BusConfig
 from shared.keys import SERVICES, Keys
 from shared.messages import State
-from tests.conftest import REPO, free_port, wait_for
+from tests.conftest import REPO, free_port, gather, wait_for
 
 SUMMARY_FIELDS = {
     "scenario",
@@ -156,6 +157,10 @@ def _start(*args: str, output: int = subprocess.PIPE) -> subprocess.Popen[str]:
     )
 
 
+def _gone(pid: int) -> bool:
+    return not Path(f"/proc/{pid}").exists()
+
+
 def _wait_ready(endpoint: str, robot: str) -> dict | None:
     """The supervisor's status once every service is ready, or None after 90 s."""
     return wait_for(
@@ -176,7 +181,7 @@ def test_up_status_bad_input_restart_and_clean_stop(tmp_path: Path) -> None:
         "up", "--endpoint", endpoint, "--robot", robot, "--record", str(tmp_path / "up.rrd")
     )
     lines: list[str] = []
-    threading.Thread(target=lambda: lines.extend(up.stdout or []), daemon=True).start()
+    threading.Thread(target=lines.extend, args=(up.stdout or [],), daemon=True).start()
     try:
         ready = _wait_ready(endpoint, robot)
         assert ready, "".join(lines)
@@ -234,9 +239,9 @@ def test_up_status_bad_input_restart_and_clean_stop(tmp_path: Path) -> None:
     finally:
         up.send_signal(signal.SIGINT)
         code = up.wait(timeout=60)
-    assert code == 0, "".join(lines)
+    assert code == 130, "".join(lines)  # stopped by Ctrl-C
     for pid in pids:  # every child is gone
-        assert wait_for(lambda pid=pid: not Path(f"/proc/{pid}").exists(), 10.0)
+        assert wait_for(functools.partial(_gone, pid), 10.0), pid
     assert any("restarting controller" in line for line in lines)
 
 
@@ -258,14 +263,14 @@ def test_lockstep_robot_holds_still_while_the_controller_is_down(tmp_path: Path)
     try:
         states = sup.bus.subscribe({sup.bus.keys.state: State}, depth=4096)
         seen: list[State] = []
-        assert wait_for(lambda: seen.extend(states.drain()) or (seen and seen[-1].seq >= 10), 60.0)
+        assert wait_for(lambda: (s := gather(seen, states)) and s[-1].seq >= 10, 60.0)
         pid = _rows({"services": sup.table()})["controller"]["pid"]
         os.kill(pid, signal.SIGKILL)
         killed_at = time.monotonic()
         assert wait_for(lambda: sup.restarts()["controller"] == 1, 30.0)
         frozen_seq = max(s.seq for s in seen + states.drain())
         # While it was down the simulator only re-sent its state; now the run goes on.
-        assert wait_for(lambda: seen.extend(states.drain()) or seen[-1].seq >= frozen_seq + 5, 60.0)
+        assert wait_for(lambda: gather(seen, states)[-1].seq >= frozen_seq + 5, 60.0)
         by_seq: dict[int, list[np.ndarray]] = {}
         for s in seen:
             by_seq.setdefault(s.seq, []).append(s.pose)
@@ -322,7 +327,7 @@ def test_services_stop_when_the_supervisor_is_killed(tmp_path: Path) -> None:
         up.kill()
         up.wait(timeout=10)
     for pid in pids:  # the parent-death signal ends every child
-        assert wait_for(lambda pid=pid: not Path(f"/proc/{pid}").exists(), 15.0), pid
+        assert wait_for(functools.partial(_gone, pid), 15.0), pid
     # …and the recording they wrote stays readable.
     from rerun.chunk import RrdReader
 

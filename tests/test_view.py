@@ -63,9 +63,12 @@ def _watch(url: str, drawn: Callable[[np.ndarray], bool], timeout: float = 120.0
         page = browser.new_page(viewport={"width": 1280, "height": 800})
         page.goto(url)
         deadline = time.monotonic() + timeout
-        shot = np.zeros((1, 1, 3), np.uint8)
+        shot: np.ndarray = np.zeros((1, 1, 3), np.uint8)
         while time.monotonic() < deadline:
-            shot = cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_COLOR)
+            decoded = cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_COLOR)
+            if decoded is None:
+                continue
+            shot = decoded
             if drawn(shot):
                 break
             time.sleep(2.0)

@@ -7,6 +7,7 @@ from __future__ import annotations
 import time
 
 import cv2
+import numpy as np
 
 from shared.messages import Image, Matches, MessageError
 from shared.runtime import POLL_S, Service, service_main
@@ -23,7 +24,7 @@ def _reference(svc: Service) -> Image | None:
         if bgr is None:
             raise RuntimeError(f"cannot read the reference image {path}")
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        return Image(seq=0, stamp=0.0, pose=[0.0, 0.0, 0.0], pixels=rgb, render_ms=0.0)
+        return Image(seq=0, stamp=0.0, pose=np.zeros(3), pixels=rgb, render_ms=0.0)
     svc.log.info("waiting for the reference image on %s", svc.bus.keys.reference)
     deadline = time.monotonic() + REFERENCE_TIMEOUT_S
     while not svc.stopping and time.monotonic() < deadline:
