@@ -23,15 +23,18 @@ import threading
 import time
 import tomllib
 from collections.abc import Callable, Sequence
-from typing import Any
+from typing import Any, TypeVar
 
 from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
 from shared.config import ConfigError, Scenario, load_scenario
-from shared.messages import Status
+from shared.messages import MessageError, Status
 
 POLL_S = 0.2
+QUERY_TIMEOUT_S = 2.0  # how long one query waits for its answer
+QUERY_RETRY_S = 0.5  # the least time between two queries of Service.fetch
 SIGNAL_POLL_S = 0.05  # how soon the watcher turns a received signal into the stop event
 HEARTBEAT_S = 1.0
+T = TypeVar("T")
 EXIT_CRASH, EXIT_CONFIG = 1, 2
 
 
@@ -270,6 +273,36 @@ class Service:
             return EXIT_CRASH
         self.log.info("stopped")
         return 0
+
+    def ask(self, key: str, decode: Callable[[bytes], T], what: str) -> T | None:
+        """One query on ``key``: its first answer decoded, or None if none came within
+        ``QUERY_TIMEOUT_S`` or it was malformed (then logged and counted as ``bad_<what>``)."""
+        payload = self.bus.query(key, timeout=QUERY_TIMEOUT_S)
+        if payload is None:
+            return None
+        try:
+            return decode(payload)
+        except MessageError as exc:  # a bad answer: the caller may ask again
+            self.counters[f"bad_{what}"] += 1
+            self.log.warning("ignored a malformed %s: %s", what, exc)
+            return None
+
+    def fetch(
+        self, key: str, decode: Callable[[bytes], T], what: str, deadline_s: float | None = None
+    ) -> T | None:
+        """``ask`` until an answer comes, the service stops or ``deadline_s`` passes, at most
+        once every ``QUERY_RETRY_S``. A key that nobody serves yet is answered at once with
+        nothing: asked in a tight loop (5000 queries a second) it floods the hub, which then
+        admitted no new session — a campaign's first stacks lost their camera and recorder
+        so, each features service spinning while it waited for the camera's reference."""
+        end = None if deadline_s is None else time.monotonic() + deadline_s
+        while not self.stopping and (end is None or time.monotonic() < end):
+            asked = time.monotonic()
+            answer = self.ask(key, decode, what)
+            if answer is not None:
+                return answer
+            self.stop_event.wait(max(0.0, QUERY_RETRY_S - (time.monotonic() - asked)))
+        return None
 
     def require_scenario(self) -> Scenario:
         if self.scenario is None:

@@ -4,7 +4,6 @@ processes, and real photographs from scikit-image."""
 from __future__ import annotations
 
 import os
-import socket
 import subprocess
 import sys
 import threading
@@ -17,6 +16,7 @@ from typing import Any, TypeVar
 import numpy as np
 import pytest
 
+from deploy.bench import free_port
 from shared.bus import Bus, BusConfig
 from shared.messages import Command, Image, Matches, Message, ServoError, State, Status
 
@@ -45,12 +45,6 @@ VALID_MESSAGES: dict[type[Message], Message] = {
     Command: Command(seq=2, stamp=0.2, model="planar3", values=np.array([0.1, 0.0, -0.2])),
     Status: Status(seq=0, stamp=1.0, service="camera", pid=12, counters={"published": 3}),
 }
-
-
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture

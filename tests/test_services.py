@@ -318,3 +318,32 @@ def test_a_burst_of_signals_still_stops_a_service_cleanly(
     # interpreter has begun shutting down (default handlers are back by then).
     svc.wait(timeout=15.0)
     assert "stopped" in svc.output(), svc.output()
+
+
+def test_features_waiting_for_the_reference_does_not_flood_the_hub(hub: Bus, start_service) -> None:
+    """Nobody serves the reference yet: each query is answered at once with nothing. The
+    service used to ask again at once, 5000 times a second, which kept the hub from
+    admitting the camera and the recorder of a campaign's first stacks. It asks at most
+    twice a second now; the window is three of its heartbeats."""
+    import zenoh
+
+    asked: list[float] = []
+
+    def count(_query: zenoh.Query) -> None:  # never answers: as if nobody served it
+        asked.append(time.monotonic())
+
+    quiet = hub.session.declare_queryable(hub.keys.reference, zenoh.handlers.Callback(count))
+    try:
+        svc = start_service("features", wait_ready=False)
+        assert wait_for(lambda: any("waiting for the reference" in x for x in svc.lines), 60.0)
+        beats = hub.subscribe({hub.keys.status("features"): Status}, depth=64)
+        first = _get(beats)
+        before = len(asked)
+        for _ in range(3):
+            last = _get(beats)
+        queries = len(asked) - before
+        span = last.stamp - first.stamp  # on the service's own clock
+        assert queries <= 2.0 * span + 3, f"{queries} queries in {span:.1f} s"
+        assert svc.stop(timeout=10.0) == 0
+    finally:
+        quiet.undeclare()

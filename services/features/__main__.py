@@ -4,12 +4,10 @@ best-first, robust homography; publish the matches with the inlier mask and timi
 
 from __future__ import annotations
 
-import time
-
 import cv2
 import numpy as np
 
-from shared.messages import Image, Matches, MessageError
+from shared.messages import Image, Matches
 from shared.runtime import POLL_S, Service, service_main
 from shared.vision.pipeline import FeaturePipeline
 
@@ -26,17 +24,7 @@ def _reference(svc: Service) -> Image | None:
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         return Image(seq=0, stamp=0.0, pose=np.zeros(3), pixels=rgb, render_ms=0.0)
     svc.log.info("waiting for the reference image on %s", svc.bus.keys.reference)
-    deadline = time.monotonic() + REFERENCE_TIMEOUT_S
-    while not svc.stopping and time.monotonic() < deadline:
-        payload = svc.bus.query(svc.bus.keys.reference, timeout=2.0)
-        if payload is None:
-            continue
-        try:
-            return Image.decode(payload)
-        except MessageError as exc:  # a bad answer: ask again until the deadline
-            svc.counters["bad_reference"] += 1
-            svc.log.warning("ignored a malformed reference image: %s", exc)
-    return None
+    return svc.fetch(svc.bus.keys.reference, Image.decode, "reference", REFERENCE_TIMEOUT_S)
 
 
 def loop(svc: Service) -> None:

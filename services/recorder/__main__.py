@@ -22,7 +22,6 @@ from shared.messages import (
     Image,
     Matches,
     Message,
-    MessageError,
     ServoError,
     State,
     Status,
@@ -36,7 +35,6 @@ SEGMENT_S = 60.0  # a long run is written as one-minute segments <name>.rrd, <na
 # What a recorder that falls behind may hold: about 70 raw 640×480 frames with their messages.
 # Beyond it the oldest are dropped and counted (inbox_dropped in vservo status).
 INBOX_BYTES = 64 * 1024 * 1024
-REFERENCE_RETRY_S = 1.0
 
 
 def _arguments(parser: argparse.ArgumentParser) -> None:
@@ -60,26 +58,18 @@ def segment_path(path: Path) -> Path:
     return candidate
 
 
-def _fetch_reference(svc: Service) -> tuple[Image, np.ndarray] | None:
-    """The reference image from the camera and its features as the features service computes
-    them, or None if the camera did not answer (or answered nonsense)."""
-    payload = svc.bus.query(svc.bus.keys.reference, timeout=0.5)
-    if payload is None:
+def _with_features(svc: Service, ref: Image | None) -> tuple[Image, np.ndarray] | None:
+    """The reference image with its features as the features service computes them."""
+    if ref is None:
         return None
     sc = svc.require_scenario()
-    try:
-        ref = Image.decode(payload)
-    except MessageError as exc:  # a bad answer: asked again later
-        svc.counters["bad_reference"] += 1
-        svc.log.warning("ignored a malformed reference image: %s", exc)
-        return None
     features = Detector(sc.features.detector, sc.features.max_features)
     return ref, features.detect_and_describe(ref.pixels).xy
 
 
 class _Reference(threading.Thread):
-    """Fetches the reference (retrying every ``REFERENCE_RETRY_S``) off the recording loop:
-    a restarted recorder must drain its inbox at once, not after computing features."""
+    """Fetches the reference off the recording loop: a restarted recorder must drain its
+    inbox at once, not after computing features."""
 
     def __init__(self, svc: Service) -> None:
         super().__init__(name="reference", daemon=True)
@@ -87,10 +77,8 @@ class _Reference(threading.Thread):
         self.result: tuple[Image, np.ndarray] | None = None
 
     def run(self) -> None:
-        while not self.svc.stopping and self.result is None:
-            self.result = _fetch_reference(self.svc)
-            if self.result is None:
-                self.svc.stop_event.wait(REFERENCE_RETRY_S)
+        ref = self.svc.fetch(self.svc.bus.keys.reference, Image.decode, "reference")
+        self.result = _with_features(self.svc, ref)
 
 
 class DiskGuard:
@@ -191,7 +179,9 @@ def loop(svc: Service) -> None:
                 recording.log(msg)
             svc.counters["recorded"] += 1
         if not logged_reference:  # a short run may end first: one last try
-            result = reference.result or _fetch_reference(svc)
+            result = reference.result or _with_features(
+                svc, svc.ask(keys.reference, Image.decode, "reference")
+            )
             if result is not None:
                 recording.log_reference(*result)
     finally:
