@@ -31,7 +31,12 @@ from typing import Any
 import numpy as np
 
 from deploy.bench import free_endpoint, machine, write_json
-from deploy.interrupt import EXIT_INTERRUPTED, Progress, exit_quietly_on_interrupt
+from deploy.interrupt import (
+    EXIT_INTERRUPTED,
+    Progress,
+    exit_interrupted,
+    exit_quietly_on_interrupt,
+)
 from shared.config import ConfigError, load_scenario, to_toml
 
 BASE_SCENARIO = "paper-exp1"
@@ -327,7 +332,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             + (f", the runs done are in {args.json}" if args.json else ""),
             file=sys.stderr,
         )
-        return EXIT_INTERRUPTED
+        exit_interrupted()
     return 0
 
 

@@ -154,7 +154,7 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # what it started was stopped on the way out (finally blocks)
         name = " ".join(x for x in (args.command, getattr(args, "bench", None)) if x)
         print(f"\nvservo {name}: interrupted; everything it started is stopped", file=sys.stderr)
-        return interrupt.EXIT_INTERRUPTED
+        interrupt.exit_interrupted()
     return code
 
 

@@ -11,12 +11,13 @@ processes behind. ``deploy.cli.main`` prints one line and exits 130 — no trace
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import sys
 import time
 from collections.abc import Callable, Iterator
 from types import FrameType, TracebackType
-from typing import Any, TextIO
+from typing import Any, NoReturn, TextIO
 
 from tqdm import tqdm
 
@@ -27,6 +28,18 @@ def _interrupt(_signum: int, _frame: FrameType | None) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     raise KeyboardInterrupt
+
+
+def exit_interrupted() -> NoReturn:
+    """End an interrupted command now, with ``EXIT_INTERRUPTED``, once its clean-up has
+    run. Not through the interpreter's shutdown: an interrupted ``bench features`` once
+    ended there by SIGINT (status −2) after it had printed its line, with SIGINT ignored by
+    then — a native library re-armed it (LLVM, inside llvmlite, installs SIGINT handlers of
+    its own). Everything the command wrote is closed by then; the standard streams are
+    flushed here."""
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(EXIT_INTERRUPTED)
 
 
 def install() -> None:
@@ -43,7 +56,7 @@ def exit_quietly_on_interrupt() -> Iterator[None]:
     try:
         yield
     except KeyboardInterrupt:
-        raise SystemExit(EXIT_INTERRUPTED) from None
+        exit_interrupted()
 
 
 @contextlib.contextmanager

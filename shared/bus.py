@@ -35,7 +35,7 @@ from shared.keys import Keys
 from shared.messages import Message, MessageError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
-HUB_BLOCK_WAIT_US = 500_000  # see BusConfig.to_zenoh
+HUB_BLOCK_WAIT_US = 1_000_000  # see BusConfig.to_zenoh
 
 log = logging.getLogger("vservo.bus")
 M = TypeVar("M", bound=Message)
@@ -104,8 +104,10 @@ class BusConfig:
         if self.mode == "router":
             # A client that stops reading (a hung service) fills the hub's queue towards it;
             # a reliable message for it then blocks the hub's routing until this wait ends
-            # and the link is closed: Zenoh's 5 s would stall every stream, and every
-            # heartbeat, for 5 s. The supervisor's watchdog restarts the hung service.
+            # and the link is closed. Zenoh's 5 s stalled every stream, heartbeats too, for
+            # 5 s, so that the watchdog took a healthy service for hung as well; 1 s stays
+            # under the watchdog and still gives a slow reader (the niced recorder under
+            # load) a second. The supervisor's watchdog restarts the hung service.
             conf.insert_json5(
                 "transport/link/tx/queue/congestion_control/block/wait_before_close",
                 str(HUB_BLOCK_WAIT_US),

@@ -148,7 +148,11 @@ def test_lockstep_runs_are_bit_for_bit_repeatable(tmp_path: Path) -> None:
             continue  # wall-clock times differ by nature
         fa, va = a.signal(name)
         fb, vb = b.signal(name)
-        keep_a, keep_b = np.isin(fa, common), np.isin(fb, common)
+        # Frames both runs recorded for this signal: a frame already on its way when the run
+        # stopped at its limit may or may not reach the recorder before it stops.
+        both = np.intersect1d(fa, fb)
+        assert set(range(6)) <= set(both.tolist()), (name, fa, fb)
+        keep_a, keep_b = np.isin(fa, both), np.isin(fb, both)
         np.testing.assert_array_equal(va[keep_a], vb[keep_b], err_msg=name)
 
 
