@@ -94,10 +94,16 @@ class _Watch:
             if st is not None:
                 self.states.append((now, st))
             if self.killed_at is not None and self.ready_at is None:
-                row = next(r for r in sup.table() if r["name"] == self.service)
-                if row["restarts"] >= 1 and row["state"] == "ready":
-                    self.ready_at = now
-                    self.reason = row["reason"]
+                # Back when the supervisor saw the successor's token, on the same clock: the
+                # successor declares it before it handles anything, so a state moved by its
+                # first command always comes later. (Polling the table instead once counted
+                # such a state as "while down".)
+                with sup._cond:
+                    child = sup.children[self.service]
+                    back, reason = child.ready_at, child.reason
+                if child.restarts >= 1 and back is not None and back > self.killed_at:
+                    self.ready_at = back
+                    self.reason = reason
 
     def close(self) -> None:
         self._stop.set()

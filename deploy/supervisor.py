@@ -74,6 +74,7 @@ class Child:
     loop_age_s: float = 0.0  # from its last status
     hung: str | None = None  # why the watchdog killed the current process
     reason: str | None = None  # why it was last restarted
+    ready_at: float | None = None  # monotonic time its liveliness token was last seen
 
     @property
     def pid(self) -> int | None:
@@ -301,7 +302,7 @@ class Supervisor:
                 child = self.children.get(name)
                 if child and child.state in ("starting", "restarting"):
                     child.state = "ready"
-                    child.last_beat = time.monotonic()  # the watchdog's baseline
+                    child.ready_at = child.last_beat = time.monotonic()  # the watchdog's baseline
             else:
                 self._alive.discard(name)
             self._cond.notify_all()
