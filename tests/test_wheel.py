@@ -36,13 +36,14 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """The ``bin/`` of a clean venv with the wheel and its runtime dependencies."""
     where = tmp_path_factory.mktemp("wheel")
     build = subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "--no-deps", "-w", str(where / "dist"), str(REPO)],
+        [sys.executable, "-m", "pip", "wheel", "-v", "--no-deps", "-w", str(where / "dist"),
+         str(REPO)],
         capture_output=True, text=True, timeout=600, env=_env(), cwd=where,
     )  # fmt: skip
     assert build.returncode == 0, build.stdout + build.stderr
     told = build.stdout + build.stderr
-    # setuptools names every folder of code or data it would leave out
-    assert "is not found in the" not in told and "would be ignored" not in told, told
+    # setuptools (its output shown by -v) names every folder it would leave out
+    assert "would be ignored" not in told and "absent from the `packages`" not in told, told
     (wheel,) = (where / "dist").glob("vservo-*.whl")
     names = set(zipfile.ZipFile(wheel).namelist())
     for tracked in subprocess.run(
