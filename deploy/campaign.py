@@ -123,26 +123,17 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
     here, its services' log lines go to ``trial-K-CONFIG.log`` beside the recording."""
     from deploy.runner import RunFailed, RunOptions, run
     from deploy.supervisor import SupervisorError
-    from shared.config import ConfigError
 
-    folder = Path(job["folder"])
-    scenario = folder / f"trial-{job['trial']}.toml"
-    record = folder / f"trial-{job['trial']}-{job['config']}.rrd"
+    row = _row(job)
     opts = RunOptions(
-        scenario=str(scenario),
-        record=str(record),
+        scenario=str(Path(job["folder"]) / f"trial-{job['trial']}.toml"),
+        record=row["recording"],
         robot=f"camp{job['trial']}x{job['config_index']}",
         endpoint=free_endpoint(),
         overrides=job["overrides"],
         quiet_services=True,
-        service_log=str(record.with_suffix(".log")),
+        service_log=row["log"],
     )
-    row: dict[str, Any] = {
-        "trial": job["trial"],
-        "config": job["config"],
-        "recording": str(record),
-        "log": str(record.with_suffix(".log")),
-    }
     try:
         r = run(opts, out=io.StringIO())
     except (RunFailed, SupervisorError, ConfigError) as exc:
@@ -159,6 +150,18 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
         "final_feature_error_px": s["final_feature_error_px"],
         "final_pose_error": s["final_pose_error"],
         "mismatches": r.mismatches,
+    }
+
+
+def _row(job: dict[str, Any]) -> dict[str, Any]:
+    """The fields of a trial's row that are known before it runs: which trial, and where
+    its recording and its services' log go."""
+    record = Path(job["folder"]) / f"trial-{job['trial']}-{job['config']}.rrd"
+    return {
+        "trial": job["trial"],
+        "config": job["config"],
+        "recording": str(record),
+        "log": str(record.with_suffix(".log")),
     }
 
 
@@ -201,12 +204,8 @@ class Trials:
             row: dict[str, Any] = json.loads(lines[-1])
             return row
         except (IndexError, json.JSONDecodeError):
-            record = Path(job["folder"]) / f"trial-{job['trial']}-{job['config']}.rrd"
             return {
-                "trial": job["trial"],
-                "config": job["config"],
-                "recording": str(record),
-                "log": str(record.with_suffix(".log")),
+                **_row(job),
                 "converged": False,
                 "cause": "stack",
                 "iterations": None,

@@ -98,10 +98,8 @@ class _Watch:
                 # successor declares it before it handles anything, so a state moved by its
                 # first command always comes later. (Polling the table instead once counted
                 # such a state as "while down".)
-                with sup._cond:
-                    child = sup.children[self.service]
-                    back, reason = child.ready_at, child.reason
-                if child.restarts >= 1 and back is not None and back > self.killed_at:
+                back, reason = sup.last_return(self.service)
+                if back is not None and back > self.killed_at:
                     self.ready_at = back
                     self.reason = reason
 

@@ -200,8 +200,7 @@ class Supervisor:
             return f"  {child.name}: not started"
         code = proc.poll()
         if code is not None:
-            how = f"exit code {code}" if code >= 0 else f"signal {signal.Signals(-code).name}"
-            where = f"exited ({how})"
+            where = f"exited ({_exit_text(code)})"
         else:
             where = f"running, {_cpu_seconds(proc.pid):.1f} s of CPU"
         said = child.last_line or "(nothing logged)"
@@ -352,9 +351,7 @@ class Supervisor:
         self._alive.discard(child.name)
         policy = self.stack.policy(child.name)
         wants = policy.restart == "always" or (policy.restart == "on-failure" and code != 0)
-        how = f"exit code {code}" if code >= 0 else f"signal {signal.Signals(-code).name}"
-        if child.hung:
-            how = f"hung: {child.hung}; killed"
+        how = f"hung: {child.hung}; killed" if child.hung else _exit_text(code)
         if not wants:
             child.state = "exited"
             self.log(f"[supervisor] {child.name} exited ({how})")
@@ -424,9 +421,21 @@ class Supervisor:
             use_bin_type=True,
         )
 
+    def last_return(self, name: str) -> tuple[float | None, str | None]:
+        """When the supervisor last saw ``name``'s liveliness token (monotonic; None before
+        it restarted at least once) and why it had been restarted."""
+        with self._cond:
+            child = self.children[name]
+            return (child.ready_at if child.restarts else None), child.reason
+
     def restarts(self) -> dict[str, int]:
         with self._cond:
             return {c.name: c.restarts for c in self.children.values()}
+
+
+def _exit_text(code: int) -> str:
+    """A process's end as ``Popen.returncode`` tells it: ``exit code 1``, ``signal SIGKILL``."""
+    return f"exit code {code}" if code >= 0 else f"signal {signal.Signals(-code).name}"
 
 
 def _cpu_seconds(pid: int) -> float:

@@ -177,7 +177,7 @@ def loop(svc: Service) -> None:
         for msg in inbox.drain():  # whatever arrived before the stop
             if guard.keep(msg):
                 recording.log(msg)
-            svc.counters["recorded"] += 1
+                svc.counters["recorded"] += 1
         if not logged_reference:  # a short run may end first: one last try
             result = reference.result or _with_features(
                 svc, svc.ask(keys.reference, Image.decode, "reference")
