@@ -7,10 +7,9 @@ import argparse
 import json
 import os
 import sys
-from pathlib import Path
-from typing import Any
 
 from deploy import bench, interrupt, replay, report, view
+from deploy.bench.common import write_json
 from deploy.runner import RunFailed, RunOptions, format_summary, run
 from deploy.supervisor import (
     SupervisorError,
@@ -21,12 +20,6 @@ from deploy.supervisor import (
 )
 from shared.bus import DEFAULT_ENDPOINT
 from shared.config import ConfigError, scenario_names
-
-
-def _write_json(path: str | None, data: Any) -> None:
-    if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -49,7 +42,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"vservo run: {exc}", file=sys.stderr)
         return 3
     print(format_summary(result))
-    _write_json(args.json, result.summary)
+    write_json(args.json, result.summary, say=False)
     if args.json:
         print(f"summary       {args.json}")
     return 0 if result.summary["converged"] else 1

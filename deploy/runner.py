@@ -25,10 +25,11 @@ import numpy as np
 from deploy.supervisor import Supervisor, SupervisorError, recording_args
 from shared.bus import DEFAULT_ENDPOINT
 from shared.config import load_scenario
+from shared.geometry.camera import intrinsic_matrix, project, target_corners
+from shared.geometry.homography import transfer
+from shared.geometry.kinematics import ground_to_camera, pose_error
 from shared.messages import Command, Matches, ServoError, State
 from shared.runtime import parse_overrides
-from shared.sim.camera import intrinsic_matrix, project, target_corners
-from shared.sim.kinematics import ground_to_camera, pose_error
 
 RECORDER_CATCH_UP_S = 15.0
 
@@ -51,7 +52,7 @@ class RunOptions:
     service_log: str | None = None
     view: bool = False
     # Called with each new frame's number and the supervisor, on the runner's thread (fault
-    # injection in deploy/faults.py); it must return quickly.
+    # injection in deploy/bench/faults.py); it must return quickly.
     on_frame: Callable[[int, Supervisor], None] | None = None
 
 
@@ -249,8 +250,7 @@ def count_mismatches(m: Matches, pose: Any, scenario: Any) -> int:
     current = project(ground_to_camera(corners, np.asarray(pose, dtype=np.float64)), K)
     H = cv2.getPerspectiveTransform(desired, current.astype(np.float32))
     des = m.desired_xy[m.inlier].astype(np.float64)
-    p = np.column_stack([des, np.ones(len(des))]) @ H.T
-    err = np.linalg.norm(p[:, :2] / p[:, 2:3] - m.current_xy[m.inlier], axis=1)
+    err = np.linalg.norm(transfer(H, des) - m.current_xy[m.inlier], axis=1)
     return int(np.count_nonzero(err > MISMATCH_PX))
 
 

@@ -40,8 +40,9 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from shared.config import Scenario, to_toml
+from shared.geometry.camera import intrinsic_matrix, project, target_corners
+from shared.geometry.homography import transfer
 from shared.messages import Command, Image, Matches, Message, ServoError, State, Status
-from shared.sim.camera import intrinsic_matrix, project, target_corners
 
 COMMAND_NAMES = {"planar3": ("vx_mps", "vz_mps", "wy_rps"), "unicycle": ("v_mps", "w_rps")}
 TWIST_NAMES = ("vx_mps", "vz_mps", "wy_rps")
@@ -195,8 +196,7 @@ class RunRecording:
             strips = np.stack([msg.desired_xy[sel], msg.current_xy[sel] + shift], axis=1)
             rec.log(f"matches/{name}", rr.LineStrips2D(strips, colors=colour, radii=0.5))
         if msg.homography is not None:
-            p = np.column_stack([self.target_ref, np.ones(4)]) @ msg.homography.T
-            outline = p[:, :2] / p[:, 2:3]
+            outline = transfer(msg.homography, self.target_ref)
             closed = np.vstack([outline, outline[:1]])
             rec.log("camera/image/target", rr.LineStrips2D([closed], colors=TARGET_COLOUR))
         else:

@@ -16,7 +16,7 @@ from typing import Any, TypeVar
 import numpy as np
 import pytest
 
-from deploy.bench import free_port
+from deploy.bench.common import free_port
 from shared.bus import Bus, BusConfig
 from shared.messages import Command, Image, Matches, Message, ServoError, State, Status
 

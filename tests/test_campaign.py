@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from deploy.campaign import trial_scenario
+from deploy.bench.campaign import trial_scenario
 from deploy.cli import build_parser
 from shared.config import scenario_from_toml
 

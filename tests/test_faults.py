@@ -1,7 +1,7 @@
 """Faults: every service SIGKILLed in the middle of a run, in lockstep and in real time — the
 supervisor restarts it, the robot holds still meanwhile, the run converges and counts the
 restart; a recorder killed mid-run leaves a recording in parts that report and replay read.
-Each case is one ``vservo bench faults`` (deploy/faults.py) with real processes."""
+Each case is one ``vservo bench faults`` (deploy/bench/faults.py) with real processes."""
 
 from __future__ import annotations
 

@@ -5,8 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared.control.interaction import planar3_interaction, point_interaction, unicycle_jacobian
-from shared.sim.kinematics import camera_twist, ground_to_camera, integrate_planar
+from shared.control.interaction import planar3_interaction, point_interaction
+from shared.geometry.kinematics import (
+    camera_twist,
+    ground_to_camera,
+    integrate_planar,
+    unicycle_jacobian,
+)
 
 
 def _rotation(axis_angle: np.ndarray) -> np.ndarray:

@@ -18,11 +18,10 @@ from shared.control.law import (
     depths_from_homography,
     euclidean_homography,
     plane_depths,
-    saturate,
 )
 from shared.control.servo import ServoController
-from shared.sim.camera import intrinsic_matrix, project
-from shared.sim.kinematics import ground_to_camera, integrate_planar
+from shared.geometry.camera import intrinsic_matrix, project
+from shared.geometry.kinematics import ground_to_camera, integrate_planar, saturate
 
 # A planar grid of points 1 m ahead of the desired pose (ground frame: x, y down, z).
 GRID = np.array([[x, y, 1.0] for x in (-0.3, -0.1, 0.1, 0.3) for y in (-0.25, 0.0, 0.25)])

@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
+from deploy.bench.evaluation import corner_error, homography_scene
 from shared.vision import _robust_jit as jit
-from shared.vision.evaluation import corner_error, homography_scene
 from shared.vision.robust import METHODS, OWN_METHODS, estimate_homography
 
 

@@ -10,8 +10,9 @@ import numpy as np
 import pytest
 
 from shared.config import PerturbationConfig, Scenario, load_scenario
-from shared.sim.camera import intrinsic_matrix, perturb, project
-from shared.sim.kinematics import ground_to_camera
+from shared.geometry.camera import intrinsic_matrix, project
+from shared.geometry.kinematics import ground_to_camera
+from shared.sim.camera import perturb
 from shared.sim.scene import Scene, _load_egl
 
 

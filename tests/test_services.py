@@ -14,9 +14,10 @@ import pytest
 
 from shared.bus import Bus
 from shared.config import load_scenario
+from shared.geometry.camera import intrinsic_matrix, project
+from shared.geometry.kinematics import ground_to_camera, integrate_planar
 from shared.messages import Command, Image, Matches, ServoError, State, Status
-from shared.sim.camera import intrinsic_matrix, perturb, project
-from shared.sim.kinematics import ground_to_camera, integrate_planar
+from shared.sim.camera import perturb
 from shared.sim.scene import Scene
 from tests.conftest import wait_for
 

@@ -43,6 +43,6 @@ def test_a_short_soak_reports_memory_queues_and_latency(tmp_path: Path) -> None:
         assert w["queued"]["controller"] <= 8 and w["queued"]["simulator"] <= 16, w
         assert w["queued"]["recorder"] <= 512, w
     assert sum(w["frames"]["features"] for w in windows) > 0
-    assert sum(w["latency_ms"]["p50"] is not None for w in windows) >= 2
+    assert sum(w["latency_ms"]["median"] is not None for w in windows) >= 2
     assert set(result["rss_growth_pct"]) == set(SERVICES)
     assert not list(tmp_path.glob("soak*.rrd"))  # the throwaway recording is gone

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.vision.evaluation import score_pair
+from deploy.bench.evaluation import score_pair
 from shared.vision.surf import (
     SurfKeypoints,
     SurfParams,
@@ -180,7 +180,7 @@ QUALITY_FLOORS = {
 
 
 def test_repeatability_and_matching_score_on_real_photos_stay_above_floors() -> None:
-    from deploy.bench_vision import detectors, photo_pairs
+    from deploy.bench.photos import detectors, photo_pairs
 
     extract = detectors()["surf"]
     by_family: dict[str, list] = {}

@@ -45,13 +45,3 @@ def planar3_interaction(xy: np.ndarray, depth: np.ndarray | float) -> np.ndarray
     """The paper's 3-DOF reduction, (2N, 3), columns (vx, vz, ωy):
     Lx = [−1/Z, x/Z, −(1+x²)], Ly = [0, y/Z, −x·y] (eqs. 15–16; the paper prints +1/Z)."""
     return point_interaction(xy, depth)[:, PLANAR3_COLUMNS]
-
-
-def unicycle_jacobian(camera_offset_m: float) -> np.ndarray:
-    """(3, 2) map from unicycle inputs (v, ω) to the planar camera twist (vx, vz, ωy).
-
-    The camera sits ``camera_offset_m`` = l ahead of the wheel axis on the robot's forward
-    axis (the camera's z). Turning at ω about the axis (the camera's y, down) moves the camera
-    origin by ω × (0, 0, l) = (ω·l, 0, 0): vx = l·ω, vz = v, ωy = ω.
-    """
-    return np.array([[0.0, camera_offset_m], [1.0, 0.0], [0.0, 1.0]])

@@ -13,7 +13,8 @@ from typing import Literal
 
 import numpy as np
 
-from shared.control.interaction import planar3_interaction, unicycle_jacobian
+from shared.control.interaction import planar3_interaction
+from shared.geometry.kinematics import saturate, unicycle_jacobian
 
 Interaction = Literal["current", "desired", "mean"]
 
@@ -44,18 +45,6 @@ def damped_pinv(L: np.ndarray, max_condition: float) -> tuple[np.ndarray, float]
         mu = s[0] / max_condition
         inv_s = s / (s * s + mu * mu)
     return (Vt.T * inv_s) @ U.T, cond
-
-
-def saturate(twist: np.ndarray, limits: np.ndarray) -> tuple[np.ndarray, float]:
-    """Scale the whole twist so no component exceeds its limit (keeps its direction);
-    return it and the scale applied (1.0 when within limits). Non-finite input gives zeros."""
-    twist = np.asarray(twist, dtype=np.float64)
-    if not np.all(np.isfinite(twist)):
-        return np.zeros_like(twist), 0.0
-    ratio = float(np.max(np.abs(twist) / limits)) if twist.size else 0.0
-    if ratio <= 1.0:
-        return twist, 1.0
-    return twist / ratio, 1.0 / ratio
 
 
 def plane_depths(xy: np.ndarray, normal: np.ndarray, distance: float) -> np.ndarray:

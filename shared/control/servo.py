@@ -23,7 +23,8 @@ from shared.control.law import (
     m_estimator_weights,
     plane_depths,
 )
-from shared.sim.camera import intrinsic_matrix, normalise, project, target_corners
+from shared.geometry.camera import intrinsic_matrix, normalise, project, target_corners
+from shared.geometry.homography import transfer
 
 # The target plane in the desired camera frame: n*ᵀX = d*, n* along the optical axis.
 DESIRED_NORMAL = np.array([0.0, 0.0, 1.0])
@@ -102,16 +103,14 @@ class ServoController:
         weights = None
         if self.control.features == "transferred":
             des = self.grid_xy
-            p = np.column_stack([des, np.ones(len(des))]) @ np.asarray(H, np.float64).T
-            if not np.all(np.abs(p[:, 2]) > 1e-9):
+            cur = transfer(H, des)
+            if not np.all(np.isfinite(cur)):
                 return self._lost("the homography sends the target to infinity", started)
-            cur = p[:, :2] / p[:, 2:3]
         else:
             des = np.asarray(desired_xy, np.float64)[inlier]
             cur = np.asarray(current_xy, np.float64)[inlier]
             if self.control.weighting != "none":
-                p = np.column_stack([des, np.ones(len(des))]) @ np.asarray(H, np.float64).T
-                residual = np.linalg.norm(p[:, :2] / p[:, 2:3] - cur, axis=1)
+                residual = np.linalg.norm(transfer(H, des) - cur, axis=1)
                 weights = m_estimator_weights(residual, self.control.weighting)
         s_star, s = normalise(des, self.K), normalise(cur, self.K)
         z_star = plane_depths(s_star, DESIRED_NORMAL, self.distance)

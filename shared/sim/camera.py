@@ -1,4 +1,5 @@
-"""The pinhole camera: intrinsics, projection, and image perturbations.
+"""What the simulated camera adds to the pinhole model (``shared.geometry.camera``): the
+renderer's projection matrix and the image perturbations.
 
 Pixel coordinates: u right, v down, origin at the centre of the top-left pixel (OpenCV).
 """
@@ -8,26 +9,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from shared.config import CameraConfig, PerturbationConfig, TargetConfig
-
-
-def intrinsic_matrix(cam: CameraConfig) -> np.ndarray:
-    """K (3, 3) from the camera configuration."""
-    return np.array([[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]])
-
-
-def normalise(uv: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Pixels (N, 2) → normalised coordinates (N, 2): x = (u − cx)/fx, y = (v − cy)/fy."""
-    uv = np.asarray(uv, dtype=np.float64)
-    return np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]])
-
-
-def project(points_c: np.ndarray, K: np.ndarray) -> np.ndarray:
-    """Camera-frame points (N, 3), Z > 0, → pixels (N, 2)."""
-    p = np.asarray(points_c, dtype=np.float64)
-    return np.column_stack(
-        [K[0, 0] * p[:, 0] / p[:, 2] + K[0, 2], K[1, 1] * p[:, 1] / p[:, 2] + K[1, 2]]
-    )
+from shared.config import CameraConfig, PerturbationConfig
 
 
 def gl_projection(
@@ -71,18 +53,3 @@ def perturb(rgb: np.ndarray, pert: PerturbationConfig, rng: np.random.Generator)
         noisy = img.astype(np.float32) + rng.normal(0.0, pert.noise_sigma, img.shape)
         img = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
     return np.ascontiguousarray(img)
-
-
-def target_corners(target: TargetConfig) -> np.ndarray:
-    """The target's corners (4, 3) in metres in the ground frame, which is the desired
-    camera's frame (x right, y down, z forward): top-left, top-right, bottom-right,
-    bottom-left as the desired camera sees them."""
-    hw, hh = target.width_m / 2, target.height_m / 2
-    return np.array(
-        [
-            [-hw, -hh, target.distance_m],
-            [hw, -hh, target.distance_m],
-            [hw, hh, target.distance_m],
-            [-hw, hh, target.distance_m],
-        ]
-    )

@@ -5,8 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from shared.config import RobotConfig
-from shared.control.law import saturate
-from shared.sim.kinematics import camera_twist, integrate_planar
+from shared.geometry.kinematics import camera_twist, integrate_planar, saturate
 
 
 class Robot:

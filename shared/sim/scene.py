@@ -31,7 +31,8 @@ import numpy as np
 import pybullet
 
 from shared.config import Scenario
-from shared.sim.camera import gl_projection, target_corners
+from shared.geometry.camera import target_corners
+from shared.sim.camera import gl_projection
 
 NEAR_M, FAR_M = 0.05, 30.0
 # Light (used by the TinyRenderer; the EGL renderer lights the scene its own way): a fixed

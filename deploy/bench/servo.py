@@ -9,12 +9,11 @@ from __future__ import annotations
 
 import argparse
 import io
-import math
 import tempfile
 from pathlib import Path
 from typing import Any
 
-from deploy.bench import free_endpoint, machine, write_json
+from deploy.bench.common import fmt, free_endpoint, machine_info, write_json
 from deploy.interrupt import keep_on_interrupt
 from deploy.runner import RunFailed, RunOptions, run
 from deploy.supervisor import SupervisorError
@@ -68,10 +67,6 @@ def run_combination(scenario: str, detector: str, estimator: str, folder: Path) 
     }
 
 
-def _fmt(v: Any, spec: str) -> str:
-    return "–" if v is None or (isinstance(v, float) and math.isnan(v)) else format(v, spec)
-
-
 def cmd_servo(args: argparse.Namespace) -> int:
     scenarios = PAPER_SCENARIOS if args.scenarios == "paper" else tuple(args.scenarios.split(","))
     for name in scenarios:
@@ -89,7 +84,7 @@ def cmd_servo(args: argparse.Namespace) -> int:
                     print(
                         f"  {row['scenario']:<18} {det:<5} {est:<14} "
                         f"{'converged' if row['converged'] else 'NOT converged':<14} "
-                        f"{_fmt(row['iterations'], 'd')} iterations",
+                        f"{fmt(row['iterations'], 'd')} iterations",
                         flush=True,
                     )
     sc0 = load_scenario(scenarios[0])
@@ -112,20 +107,25 @@ def cmd_servo(args: argparse.Namespace) -> int:
         )
         print(
             f"{r['scenario']:<18}{r['detector']:<9}{r['estimator']:<15}"
-            f"{'yes' if r['converged'] else 'no':<6}{_fmt(r['iterations'], 'd'):>6}"
-            f"{_fmt(paper, 'd'):>7}{_fmt(r['final_feature_error_px'], '.2f'):>9}"
-            f"{_fmt(pe.get('x_m', None) and pe['x_m'] * 100, '+.2f'):>8}"
-            f"{_fmt(pe.get('z_m', None) and pe['z_m'] * 100, '+.2f'):>8}"
-            f"{_fmt(pe.get('theta_rad'), '+.4f'):>9}{_fmt(r['mismatches'], 'd'):>7}"
-            f"{_fmt(r['ms_per_iteration'], '.1f'):>7}"
+            f"{'yes' if r['converged'] else 'no':<6}{fmt(r['iterations'], 'd'):>6}"
+            f"{fmt(paper, 'd'):>7}{fmt(r['final_feature_error_px'], '.2f'):>9}"
+            f"{fmt(pe.get('x_m', None) and pe['x_m'] * 100, '+.2f'):>8}"
+            f"{fmt(pe.get('z_m', None) and pe['z_m'] * 100, '+.2f'):>8}"
+            f"{fmt(pe.get('theta_rad'), '+.4f'):>9}{fmt(r['mismatches'], 'd'):>7}"
+            f"{fmt(r['ms_per_iteration'], '.1f'):>7}"
         )
     papers = {f"{k[0]}/{k[1]}": v for k, v in PAPER_ITERATIONS.items()}
-    out = {"benchmark": "servo", "machine": machine(), "rows": rows, "paper_iterations": papers}
+    out = {
+        "benchmark": "servo",
+        "machine": machine_info(),
+        "rows": rows,
+        "paper_iterations": papers,
+    }
     write_json(args.json, out)
     return 0
 
 
-def add_parsers(bsub: Any) -> None:
+def add_parser(bsub: Any) -> None:
     p = bsub.add_parser("servo", help="the paper's scenarios for every detector × estimator")
     p.add_argument("--scenarios", default="paper", help="'paper' or NAME,NAME,… (or TOML paths)")
     p.add_argument(

@@ -1,112 +1,23 @@
-"""``vservo bench …``: benchmarks that print a table and save their numbers as JSON.
-
-``features`` (``deploy/bench_vision.py``): detector quality and speed on real photographs.
-``loop``: per-stage latency (render, detect, match, estimate, control, transport) and
-image→command latency (median, p99) in real-time mode, and lockstep iterations per second.
+"""``vservo bench loop``: per-stage latency (render, detect, match, estimate, control,
+transport) and image→command latency (median, p99) in real-time mode,
+and lockstep iterations per second.
 """
 
 from __future__ import annotations
 
 import argparse
 import io
-import json
 import os
-import platform
-import random
-import socket
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from deploy.bench.common import machine_info, percentiles, stamp_arrivals, write_json
 from deploy.runner import RunOptions, run
 from deploy.supervisor import Supervisor
 from shared.bus import DEFAULT_ENDPOINT
 from shared.messages import Command, Image, Matches, ServoError
-
-
-def machine() -> dict[str, Any]:
-    """What the numbers were measured on."""
-    cpu = "unknown"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count(),
-        "python": platform.python_version(),
-        "platform": platform.platform(),
-    }
-
-
-def write_json(path: str | None, data: dict[str, Any]) -> None:
-    """Save a benchmark's numbers at ``--json PATH`` (if given) and say where."""
-    if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(data, indent=2) + "\n")
-        print(f"\nwrote {path}")
-
-
-def _ephemeral_ports() -> tuple[int, int]:
-    """The kernel's range for the local ports of outgoing connections."""
-    try:
-        lo, hi = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
-        return int(lo), int(hi)
-    except (OSError, ValueError):
-        return 32768, 60999
-
-
-def free_port() -> int:
-    """A loopback TCP port free now, outside the ephemeral range: a port the kernel hands
-    out (bind to port 0) can be taken by any outgoing connection before it is listened on,
-    and a stack's ten sessions make many."""
-    lo, hi = _ephemeral_ports()
-    start, stop = (20000, lo) if lo > 21000 else (hi + 1, 65536)
-    pick = random.SystemRandom()
-    for _ in range(100):
-        port = pick.randrange(start, stop)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    with socket.socket() as s:  # every try taken: whatever the kernel gives
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def free_endpoint() -> str:
-    """A loopback endpoint on a port free now: each benchmark run gets its own network."""
-    return f"tcp/127.0.0.1:{free_port()}"
-
-
-def stamp_arrivals(inbox: Any, arrivals: dict[int, float], done: threading.Event) -> None:
-    """Until ``done``: record when each message's ``seq`` is first handed over (perf_counter).
-    Run one thread per stream: a shared polling loop would add its own period to the
-    measured latency."""
-    while not done.is_set():
-        msg = inbox.get(timeout=0.1)
-        if msg is not None:
-            arrivals.setdefault(msg.seq, time.perf_counter())
-
-
-def _percentiles(values: list[float]) -> dict[str, float | None]:
-    if not values:
-        return {"median": None, "p90": None, "p99": None, "n": 0}
-    a = np.asarray(values)
-    return {
-        "median": float(np.median(a)),
-        "p90": float(np.percentile(a, 90)),
-        "p99": float(np.percentile(a, 99)),
-        "n": len(values),
-    }
 
 
 def bench_realtime(
@@ -160,13 +71,13 @@ def bench_realtime(
         done.set()
         sup.stop()
     latency = [(command_at[s] - image_at[s]) * 1e3 for s in command_at if s in image_at]
-    stage = {k: _percentiles(v) for k, v in stages.items()}
+    stage = {k: percentiles(v) for k, v in stages.items()}
     processing = sum(
         (stage[k]["median"] or 0.0)
         for k in ("detect", "match", "estimate", "control")
         if k in stage
     )
-    e2e = _percentiles(latency)
+    e2e = percentiles(latency)
     transport = (e2e["median"] - processing) if e2e["median"] is not None else None
     return {
         "image_to_command_ms": e2e,
@@ -202,7 +113,7 @@ def cmd_loop(args: argparse.Namespace) -> int:
         "benchmark": "loop",
         "scenario": args.scenario,
         "overrides": args.set,
-        "machine": machine(),
+        "machine": machine_info(),
         "lockstep": {
             "iterations": lock.summary["iterations"],
             "iterations_per_s": lock.iterations_per_s,
@@ -232,9 +143,7 @@ def cmd_loop(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_parser(sub: Any) -> None:
-    p = sub.add_parser("bench", help="benchmarks (print a table, --json saves it)")
-    bsub = p.add_subparsers(dest="bench", required=True)
+def add_parser(bsub: Any) -> None:
     loop = bsub.add_parser("loop", help="stage and end-to-end latency, lockstep rate")
     loop.add_argument("--scenario", default="paper-exp1")
     loop.add_argument("--iterations", type=int, default=80)
@@ -250,11 +159,3 @@ def add_parser(sub: Any) -> None:
     loop.add_argument("--robot", default="bench")
     loop.add_argument("--endpoint", default=os.environ.get("VSERVO_ENDPOINT", DEFAULT_ENDPOINT))
     loop.set_defaults(func=cmd_loop)
-
-    from deploy import bench_servo, bench_vision, campaign, faults, soak  # they import from here
-
-    bench_vision.add_parsers(bsub)
-    bench_servo.add_parsers(bsub)
-    campaign.add_parsers(bsub)
-    faults.add_parsers(bsub)
-    soak.add_parsers(bsub)

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.bench import free_endpoint, machine, write_json
+from deploy.bench.common import free_endpoint, machine_info, write_json
 from deploy.interrupt import (
     EXIT_INTERRUPTED,
     Progress,
@@ -167,7 +167,7 @@ def _row(job: dict[str, Any]) -> dict[str, Any]:
 
 class Trials:
     """Runs trials, ``workers`` at a time, each as its own process (``python -m
-    deploy.campaign JOB``): a trial that crashes or is interrupted takes nothing else with
+    deploy.bench.campaign JOB``): a trial that crashes or is interrupted takes nothing else with
     it. ``interrupt`` stops the running ones the way Ctrl-C stops ``vservo run`` (each stops
     its stack) and starts no more."""
 
@@ -185,7 +185,7 @@ class Trials:
             if self._stopping:
                 return None
             proc = subprocess.Popen(
-                [sys.executable, "-m", "deploy.campaign", json.dumps(job)],
+                [sys.executable, "-m", "deploy.bench.campaign", json.dumps(job)],
                 stdin=subprocess.DEVNULL,
                 stdout=subprocess.PIPE,
                 stderr=subprocess.PIPE,
@@ -314,7 +314,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             print(f"\ntrial {r['trial']} {r['config']}: {r['error']}\n  services' log: {r['log']}")
     result = {
         "benchmark": "campaign",
-        "machine": machine(),
+        "machine": machine_info(),
         "trials": args.trials,
         "seed": args.seed,
         "runs_done": len(rows),
@@ -335,7 +335,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_parsers(bsub: Any) -> None:
+def add_parser(bsub: Any) -> None:
     p = bsub.add_parser(
         "campaign", help="Monte Carlo over poses and perturbations, per configuration"
     )

@@ -27,9 +27,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
-from deploy.bench import free_endpoint, machine, stamp_arrivals, write_json
+from deploy.bench.common import free_endpoint, machine_info, percentiles, stamp_arrivals, write_json
 from deploy.supervisor import Supervisor, recording_args
 from shared.messages import Command, State
 
@@ -45,13 +43,6 @@ def rss_mb(pid: int | None) -> float | None:
     except OSError:
         return None
     return None
-
-
-def _pct(values: list[float]) -> dict[str, float | None]:
-    if not values:
-        return {"p50": None, "p90": None, "p99": None}
-    a = np.asarray(values)
-    return {k: float(np.percentile(a, q)) for k, q in (("p50", 50), ("p90", 90), ("p99", 99))}
 
 
 def soak(
@@ -120,7 +111,7 @@ def soak(
                 "queued": {n: c.get("inbox_queued", 0) for n, c in counters.items()},
                 "features_skipped": counters.get("features", {}).get("inbox_dropped", 0),
                 "frames": frames,
-                "latency_ms": _pct(latency),
+                "latency_ms": percentiles(latency),
                 "restarts": sum(r["restarts"] for r in rows.values()),
             }
             windows.append(w)
@@ -148,8 +139,8 @@ def soak(
         for name in windows[0]["rss_mb"]:
             a, b = windows[0]["rss_mb"][name], windows[-1]["rss_mb"][name]
             growth[name] = None if a is None or b is None else 100.0 * (b - a) / a
-    first = windows[0]["latency_ms"]["p50"] if windows else None
-    last = windows[-1]["latency_ms"]["p50"] if windows else None
+    first = windows[0]["latency_ms"]["median"] if windows else None
+    last = windows[-1]["latency_ms"]["median"] if windows else None
     return {
         "minutes": minutes,
         "rate_hz": rate_hz,
@@ -186,11 +177,11 @@ def cmd_soak(args: argparse.Namespace) -> int:
     print(f"latency p50, last window / first: {'–' if ratio is None else f'{ratio:.2f}'}")
     if result["failure"]:
         print(f"failure: {result['failure']}")
-    write_json(args.json, {"benchmark": "soak", "machine": machine(), **result})
+    write_json(args.json, {"benchmark": "soak", "machine": machine_info(), **result})
     return 1 if result["failure"] else 0
 
 
-def add_parsers(bsub: Any) -> None:
+def add_parser(bsub: Any) -> None:
     p = bsub.add_parser("soak", help="real time for minutes: memory, queues, latency over time")
     p.add_argument("--minutes", type=float, default=5.0)
     p.add_argument("--rate-hz", type=float, default=30.0, help="simulator/camera rate")

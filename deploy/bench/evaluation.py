@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from shared.geometry.homography import transfer
 from shared.vision.matching import match
 from shared.vision.robust import estimate_homography
 
@@ -87,17 +88,6 @@ def synthetic_warps(image: np.ndarray, seed: int = 0) -> list[Warp]:
             Warp("noise", f"σ {sigma:g}", eye, np.clip(noisy, 0, 255).round().astype(np.uint8))
         )
     return out
-
-
-def _apply(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
-    """(N, 2) points through the homography H (3, 3); rows at infinity become NaN."""
-    if len(xy) == 0:
-        return np.zeros((0, 2))
-    p = np.column_stack([xy.astype(np.float64), np.ones(len(xy))]) @ H.T
-    with np.errstate(divide="ignore", invalid="ignore"):
-        q = p[:, :2] / p[:, 2:3]
-    q[~np.isfinite(q).all(axis=1)] = np.nan
-    return q
 
 
 def _inside(xy: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
@@ -168,9 +158,9 @@ def score_pair(
     B, for the true homography ``H`` (3, 3) from A to B pixels."""
     H = np.asarray(H, np.float64)
     Hinv = np.linalg.inv(H)
-    a_in_b = _apply(H, xy_a)
+    a_in_b = transfer(H, xy_a)
     common_a = _inside(a_in_b, shape_b)
-    common_b = _inside(_apply(Hinv, xy_b), shape_a)
+    common_b = _inside(transfer(Hinv, xy_b), shape_a)
     n_common = int(min(common_a.sum(), common_b.sum()))
     pa, pb = a_in_b[common_a], xy_b[common_b].astype(np.float64)
     repeated = 0
@@ -192,7 +182,7 @@ def score_pair(
         if result.H is not None:
             h, w = shape_a[:2]
             corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
-            diff = _apply(result.H, corners) - _apply(H, corners)
+            diff = transfer(result.H, corners) - transfer(H, corners)
             e = float(np.mean(np.linalg.norm(diff, axis=1)))
             corner = e if math.isfinite(e) else math.inf
     return PairScore(
@@ -257,7 +247,7 @@ def homography_scene(
     inlier = np.zeros(n, dtype=bool)
     inlier[:k] = True
     src = rng.uniform([0, 0], [w - 1, h - 1], (n, 2))
-    dst = _apply(H, src) + rng.normal(0.0, noise_px, (n, 2))
+    dst = transfer(H, src) + rng.normal(0.0, noise_px, (n, 2))
     dst[k:] = rng.uniform([0, 0], [w - 1, h - 1], (n - k, 2))
     score = np.where(inlier, rng.normal(0.5, 0.15, n), rng.normal(0.72, 0.06, n))
     score = np.clip(score, 0.05, 0.7999)
@@ -276,5 +266,5 @@ def corner_error(H_est: np.ndarray | None, H_true: np.ndarray, w: int = 640, h: 
     if H_est is None:
         return math.inf
     corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
-    e = float(np.mean(np.linalg.norm(_apply(H_est, corners) - _apply(H_true, corners), axis=1)))
+    e = float(np.mean(np.linalg.norm(transfer(H_est, corners) - transfer(H_true, corners), axis=1)))
     return e if math.isfinite(e) else math.inf

@@ -40,7 +40,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.bench import free_endpoint, machine, write_json
+from deploy.bench.common import fmt, free_endpoint, machine_info, write_json
 from deploy.interrupt import keep_on_interrupt
 from deploy.runner import RunOptions, run
 from deploy.supervisor import Supervisor
@@ -235,10 +235,6 @@ def run_with_kill(
     }
 
 
-def _fmt(v: Any, spec: str) -> str:
-    return "–" if v is None else format(v, spec)
-
-
 def cmd_faults(args: argparse.Namespace) -> int:
     services = args.services.split(",") if args.services else list(SERVICES)
     modes = args.modes.split(",")
@@ -250,7 +246,7 @@ def cmd_faults(args: argparse.Namespace) -> int:
     partial = keep_on_interrupt(args.json, lambda: {"benchmark": "faults", "rows": rows})
     with partial:
         _run_cases(cases, args, rows)
-    write_json(args.json, {"benchmark": "faults", "machine": machine(), "rows": rows})
+    write_json(args.json, {"benchmark": "faults", "machine": machine_info(), "rows": rows})
     return 0 if all(r["converged"] for r in rows) else 1
 
 
@@ -268,13 +264,13 @@ def _run_cases(
         print(
             f"{service:<11}{mode:<10}{fault:<6}{'yes' if r['converged'] else 'NO':>6}"
             f"{r['iterations']:>6}{r['restarts'][service]:>9}"
-            f"{_fmt(r['downtime_s'], '.2f'):>8}{_fmt(r['zero_velocity_after_s'], '.2f'):>10}"
-            f"{_fmt(r['ticks_while_down'], 'd'):>7}{_fmt(moved, '.1f'):>10}",
+            f"{fmt(r['downtime_s'], '.2f'):>8}{fmt(r['zero_velocity_after_s'], '.2f'):>10}"
+            f"{fmt(r['ticks_while_down'], 'd'):>7}{fmt(moved, '.1f'):>10}",
             flush=True,
         )
 
 
-def add_parsers(bsub: Any) -> None:
+def add_parser(bsub: Any) -> None:
     p = bsub.add_parser(
         "faults", help="SIGKILL or SIGSTOP each service mid-run: restart, hold, converge"
     )

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.vision.evaluation import score_pair, synthetic_warps
+from deploy.bench.evaluation import score_pair, synthetic_warps
 from shared.vision.features import Detector
 
 

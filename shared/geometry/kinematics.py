@@ -1,4 +1,5 @@
-"""Planar robot kinematics in the ground frame of the desired pose.
+"""Planar robot kinematics in the ground frame of the desired pose: the camera twist a command
+produces, its saturation, and its exact integration.
 
 Ground frame g: origin at the desired camera position, x right, y down, z forward (the desired
 camera's axes). A pose is (x_m, z_m, theta_rad): the camera's position on the ground plane and
@@ -11,8 +12,6 @@ from __future__ import annotations
 import math
 
 import numpy as np
-
-from shared.control.interaction import unicycle_jacobian
 
 
 def integrate_planar(pose: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarray:
@@ -34,7 +33,7 @@ def integrate_planar(pose: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarr
 
 def camera_twist(model: str, values: np.ndarray, camera_offset_m: float) -> np.ndarray:
     """The camera twist (vx, vz, ωy) produced by a command of ``model`` (planar3: itself;
-    unicycle: J·(v, ω), see ``shared.control.interaction.unicycle_jacobian``)."""
+    unicycle: J·(v, ω), see ``unicycle_jacobian``)."""
     values = np.asarray(values, dtype=np.float64)
     if model == "planar3":
         return values.copy()
@@ -55,3 +54,25 @@ def ground_to_camera(points_g: np.ndarray, pose: np.ndarray) -> np.ndarray:
 def pose_error(pose: np.ndarray) -> dict[str, float]:
     """Pose error (ΔTx, ΔTz, Δθy) with respect to the desired pose (0, 0, 0)."""
     return {"x_m": float(pose[0]), "z_m": float(pose[1]), "theta_rad": float(pose[2])}
+
+
+def unicycle_jacobian(camera_offset_m: float) -> np.ndarray:
+    """(3, 2) map from unicycle inputs (v, ω) to the planar camera twist (vx, vz, ωy).
+
+    The camera sits ``camera_offset_m`` = l ahead of the wheel axis on the robot's forward
+    axis (the camera's z). Turning at ω about the axis (the camera's y, down) moves the camera
+    origin by ω × (0, 0, l) = (ω·l, 0, 0): vx = l·ω, vz = v, ωy = ω.
+    """
+    return np.array([[0.0, camera_offset_m], [1.0, 0.0], [0.0, 1.0]])
+
+
+def saturate(twist: np.ndarray, limits: np.ndarray) -> tuple[np.ndarray, float]:
+    """Scale the whole twist so no component exceeds its limit (keeps its direction);
+    return it and the scale applied (1.0 when within limits). Non-finite input gives zeros."""
+    twist = np.asarray(twist, dtype=np.float64)
+    if not np.all(np.isfinite(twist)):
+        return np.zeros_like(twist), 0.0
+    ratio = float(np.max(np.abs(twist) / limits)) if twist.size else 0.0
+    if ratio <= 1.0:
+        return twist, 1.0
+    return twist / ratio, 1.0 / ratio

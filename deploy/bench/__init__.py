@@ -1,0 +1,20 @@
+"""``vservo bench …``: benchmarks that print a table and save their numbers as JSON
+(``--json``). One module per bench, each with its ``add_parser``; ``common`` holds what they
+share. Benches sit above the deployment (``deploy.runner``, ``deploy.supervisor``) and use it
+as a user would; nothing below imports them."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from deploy.bench import campaign, faults, features, loop, matching, robust, servo, soak
+
+BENCHES = (features, robust, matching, loop, servo, campaign, faults, soak)
+
+
+def add_parser(sub: Any) -> None:
+    """``vservo bench`` and one sub-command per bench."""
+    p = sub.add_parser("bench", help="benchmarks (print a table, --json saves it)")
+    bsub = p.add_subparsers(dest="bench", required=True)
+    for bench in BENCHES:
+        bench.add_parser(bsub)

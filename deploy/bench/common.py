@@ -1,0 +1,107 @@
+"""What every bench shares: the machine it ran on, its JSON output, a network of its own for
+each run, arrival stamps and percentiles."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import random
+import socket
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def machine_info() -> dict[str, Any]:
+    """What the numbers were measured on."""
+    cpu = "unknown"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+    }
+
+
+def write_json(path: str | None, data: Any, *, say: bool = True) -> None:
+    """Save numbers at ``--json PATH`` (if given), and say where unless ``say`` is false."""
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+        if say:
+            print(f"\nwrote {path}")
+
+
+def _ephemeral_ports() -> tuple[int, int]:
+    """The kernel's range for the local ports of outgoing connections."""
+    try:
+        lo, hi = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
+        return int(lo), int(hi)
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
+def free_port() -> int:
+    """A loopback TCP port free now, outside the ephemeral range: a port the kernel hands
+    out (bind to port 0) can be taken by any outgoing connection before it is listened on,
+    and a stack's ten sessions make many."""
+    lo, hi = _ephemeral_ports()
+    start, stop = (20000, lo) if lo > 21000 else (hi + 1, 65536)
+    pick = random.SystemRandom()
+    for _ in range(100):
+        port = pick.randrange(start, stop)
+        with socket.socket() as s:
+            try:
+                s.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
+    with socket.socket() as s:  # every try taken: whatever the kernel gives
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def free_endpoint() -> str:
+    """A loopback endpoint on a port free now: each benchmark run gets its own network."""
+    return f"tcp/127.0.0.1:{free_port()}"
+
+
+def stamp_arrivals(inbox: Any, arrivals: dict[int, float], done: threading.Event) -> None:
+    """Until ``done``: record when each message's ``seq`` is first handed over (perf_counter).
+    Run one thread per stream: a shared polling loop would add its own period to the
+    measured latency."""
+    while not done.is_set():
+        msg = inbox.get(timeout=0.1)
+        if msg is not None:
+            arrivals.setdefault(msg.seq, time.perf_counter())
+
+
+def percentiles(values: list[float]) -> dict[str, float | None]:
+    """Median, 90th and 99th percentile of ``values`` and their count (None when empty)."""
+    if not values:
+        return {"median": None, "p90": None, "p99": None, "n": 0}
+    a = np.asarray(values)
+    return {
+        "median": float(np.median(a)),
+        "p90": float(np.percentile(a, 90)),
+        "p99": float(np.percentile(a, 99)),
+        "n": len(values),
+    }
+
+
+def fmt(v: Any, spec: str) -> str:
+    """A table cell: ``v`` formatted, or a dash for a value not measured (None, NaN)."""
+    if v is None or (isinstance(v, float) and v != v):
+        return "–"
+    return format(v, spec)

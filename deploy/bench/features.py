@@ -1,0 +1,160 @@
+"""``vservo bench features``: our SURF against OpenCV's detectors on real photographs under
+known homographies (and on Oxford-style sequences with ``--data``), 1000 strongest points each,
+one thread: repeatability, matching score, precision, homographies recovered, time."""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from deploy.bench.common import machine_info, write_json
+from deploy.bench.evaluation import PairScore, score_pair
+from deploy.bench.photos import (
+    N_FEATURES,
+    PHOTOS,
+    Extract,
+    Pair,
+    detectors,
+    oxford_pairs,
+    photo_pairs,
+)
+from shared.vision import surf
+
+
+def _time_ms(extract: Extract, image: np.ndarray, repeats: int) -> float:
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        extract(image)
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)) * 1e3
+
+
+def evaluate(pairs: list[Pair], names: list[str], repeats: int) -> dict[str, Any]:
+    """Score every detector on every pair; time each on every distinct source image."""
+    dets = detectors()
+    results: dict[str, Any] = {}
+    for name in names:
+        extract = dets[name]
+        cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        rows = []
+        for p in pairs:
+            if id(p.a) not in cache:
+                cache[id(p.a)] = extract(p.a)
+            xa, da = cache[id(p.a)]
+            xb, db = extract(p.b)
+            s = score_pair(xa, da, xb, db, p.H, p.a.shape, p.b.shape)
+            rows.append({"source": p.source, "family": p.family, "case": p.name, **_row(s)})
+        sources = {id(p.a): p.a for p in pairs}
+        ms = [_time_ms(extract, img, repeats) for img in sources.values()]
+        results[name] = {
+            "pairs": rows,
+            "ms_per_image": float(np.median(ms)),
+            "points_per_image": float(np.mean([len(cache[k][0]) for k in sources])),
+        }
+    return results
+
+
+def _row(s: PairScore) -> dict[str, Any]:
+    return {
+        "n_common": s.n_common,
+        "repeatability": s.repeatability,
+        "matching_score": s.matching_score,
+        "precision": s.precision,
+        "matches": s.matches,
+        "correct": s.correct,
+        "corner_error_px": s.corner_error_px if np.isfinite(s.corner_error_px) else None,
+        "homography_ok": s.homography_ok,
+    }
+
+
+def summarise(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Means over pairs (precision pooled over all matches)."""
+    matches = sum(r["matches"] for r in rows)
+    return {
+        "repeatability": float(np.mean([r["repeatability"] for r in rows])),
+        "matching_score": float(np.mean([r["matching_score"] for r in rows])),
+        "precision": sum(r["correct"] for r in rows) / matches if matches else 0.0,
+        "correct": float(np.mean([r["correct"] for r in rows])),
+        "homography_ok": sum(r["homography_ok"] for r in rows),
+        "pairs": len(rows),
+    }
+
+
+def _print_tables(title: str, results: dict[str, Any]) -> None:
+    ref = results.get("sift", {}).get("ms_per_image")
+    print(f"\n{title}")
+    print(
+        f"{'detector':<14}{'points':>7}{'repeat.':>9}{'m.score':>9}{'precis.':>9}"
+        f"{'correct':>9}{'H ok':>9}{'ms/img':>9}{'× sift':>8}"
+    )
+    for name, r in results.items():
+        s = summarise(r["pairs"])
+        ratio = r["ms_per_image"] / ref if ref else float("nan")
+        print(
+            f"{name:<14}{r['points_per_image']:>7.0f}{s['repeatability']:>9.3f}"
+            f"{s['matching_score']:>9.3f}{s['precision']:>9.3f}{s['correct']:>9.1f}"
+            f"{str(s['homography_ok']) + '/' + str(s['pairs']):>9}"
+            f"{r['ms_per_image']:>9.1f}{ratio:>8.2f}"
+        )
+    families = sorted({row["family"] for r in results.values() for row in r["pairs"]})
+    print("\nmatching score by family")
+    print(f"{'detector':<14}" + "".join(f"{f[:12]:>13}" for f in families))
+    for name, r in results.items():
+        cells = []
+        for f in families:
+            rows = [row for row in r["pairs"] if row["family"] == f]
+            cells.append(f"{summarise(rows)['matching_score']:>13.3f}")
+        print(f"{name:<14}" + "".join(cells))
+
+
+def cmd_features(args: argparse.Namespace) -> int:
+    cv2.setNumThreads(1)  # one thread for every detector, as the comparison requires
+    names = list(detectors())
+    if args.detectors:
+        unknown = sorted(set(args.detectors) - set(names))
+        if unknown:
+            raise SystemExit(f"unknown detector(s) {unknown} (available: {', '.join(names)})")
+        names = args.detectors
+    warm = surf.warm_up()
+    print(f"SURF kernels ready in {warm:.2f} s; detectors: {', '.join(names)}", flush=True)
+    unknown = sorted(set(args.photos) - set(PHOTOS))
+    if unknown:
+        raise SystemExit(f"unknown photo(s) {unknown} (available: {', '.join(PHOTOS)})")
+    sets = {"photos": photo_pairs(args.seed, tuple(args.photos))}
+    if args.data:
+        sets["data"] = oxford_pairs(Path(args.data))
+    out: dict[str, Any] = {
+        "benchmark": "features",
+        "machine": machine_info(),
+        "n_features": N_FEATURES,
+        "seed": args.seed,
+        "sets": {},
+    }
+    for label, pairs in sets.items():
+        print(f"{label}: {len(pairs)} pairs …", flush=True)
+        results = evaluate(pairs, names, args.repeats)
+        _print_tables(f"{label} ({len(pairs)} pairs)", results)
+        out["sets"][label] = {
+            name: {**{k: v for k, v in r.items() if k != "pairs"}, **summarise(r["pairs"])}
+            | {"pairs": r["pairs"]}
+            for name, r in results.items()
+        }
+    write_json(args.json, out)
+    return 0
+
+
+def add_parser(bsub: Any) -> None:
+    p = bsub.add_parser("features", help="SURF vs OpenCV detectors under known homographies")
+    p.add_argument("--data", default=None, help="folder of Oxford-style sequences")
+    p.add_argument("--json", default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--repeats", type=int, default=5, help="timing repeats per image")
+    p.add_argument("--detectors", nargs="+", default=None, metavar="NAME")
+    p.add_argument("--photos", nargs="+", default=list(PHOTOS), metavar="NAME")
+    p.set_defaults(func=cmd_features)
