@@ -10,6 +10,7 @@ import sys
 
 from deploy import bench, interrupt, replay, report, view
 from deploy.bench.common import write_json
+from deploy.catalogue import scenario_names
 from deploy.runner import RunFailed, RunOptions, format_summary, run
 from deploy.supervisor import (
     SupervisorError,
@@ -19,7 +20,7 @@ from deploy.supervisor import (
     run_foreground,
 )
 from shared.bus import DEFAULT_ENDPOINT
-from shared.config import ConfigError, scenario_names
+from shared.config import ConfigError
 
 
 def cmd_run(args: argparse.Namespace) -> int:

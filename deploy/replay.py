@@ -25,13 +25,13 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
+from deploy.catalogue import REPLAY_STACK, load_stack
 from deploy.supervisor import Supervisor, SupervisorError
 from shared.bus import DEFAULT_ENDPOINT, Inbox
-from shared.config import ASSET_DIR, ConfigError, load_stack, scenario_from_toml, to_toml
+from shared.config import ASSET_DIR, ConfigError, scenario_from_toml, to_toml
 from shared.messages import Command, ServoError
 from shared.recording import COMMAND_NAMES, RecordingError, read_run
 
-REPLAY_STACK = Path(__file__).with_name("replay-stack.toml")
 TOLERANCES = {"command": 1e-3, "servo/mean_px": 0.05, "servo/error_norm": 1e-3}
 STALL_S = 60.0  # no new command for this long: the replay failed
 

@@ -22,9 +22,9 @@ from typing import Any, TextIO
 import cv2
 import numpy as np
 
+from deploy.catalogue import load_scenario
 from deploy.supervisor import Supervisor, SupervisorError, recording_args
 from shared.bus import DEFAULT_ENDPOINT
-from shared.config import load_scenario
 from shared.geometry.camera import intrinsic_matrix, project, target_corners
 from shared.geometry.homography import transfer
 from shared.geometry.kinematics import ground_to_camera, pose_error

@@ -26,8 +26,9 @@ from typing import Any
 
 import msgpack
 
+from deploy.catalogue import PROFILES, load_scenario, load_stack, scenario_file
 from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
-from shared.config import ConfigError, StackConfig, load_scenario, load_stack
+from shared.config import ConfigError, StackConfig
 from shared.messages import Status
 from shared.runtime import SignalLatch, parse_overrides
 
@@ -38,7 +39,6 @@ class SupervisorError(RuntimeError):
     """The stack could not be started or a service keeps failing."""
 
 
-PROFILES = Path(__file__).resolve().parent / "zenoh"  # the packaged profiles, by name
 
 
 def profile_files(profile: str | None) -> tuple[str | None, str | None]:
@@ -119,7 +119,14 @@ class Supervisor:
             conf = BusConfig(robot=robot, listen=(endpoint,), connect=(), config_file=hub_file,
                              name="supervisor")  # fmt: skip
         self.bus = Bus(conf)
-        common = ["--scenario", scenario, "--robot", robot, "--connect", self.endpoint]
+        common = [
+            "--scenario",
+            str(scenario_file(scenario)),
+            "--robot",
+            robot,
+            "--connect",
+            self.endpoint,
+        ]
         for item in overrides:
             common += ["--set", item]
         if service_file:

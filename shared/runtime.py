@@ -162,7 +162,9 @@ class Service:
     ) -> None:
         self.name = name
         parser = argparse.ArgumentParser(prog=f"python -m services.{name}")
-        parser.add_argument("--scenario", default="paper-exp1", help="scenario name or TOML file")
+        parser.add_argument(
+            "--scenario", required=True, help="the scenario TOML file (the supervisor passes it)"
+        )
         parser.add_argument(
             "--set",
             action="append",

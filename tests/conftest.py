@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 
 from deploy.bench.common import free_port
+from deploy.catalogue import scenario_file
 from shared.bus import Bus, BusConfig
 from shared.messages import Command, Image, Matches, Message, ServoError, State, Status
 
@@ -70,6 +71,8 @@ class ServiceProcess:
     def __init__(self, name: str, args: list[str]) -> None:
         self.name = name
         self.lines: list[str] = []
+        if "--scenario" not in args:  # what the supervisor passes when it starts one
+            args = ["--scenario", str(scenario_file("paper-exp1")), *args]
         self.proc = subprocess.Popen(
             [sys.executable, "-m", f"services.{name}", *args],
             cwd=REPO,
@@ -118,7 +121,9 @@ def start_service(endpoint: str, robot: str, hub: Bus) -> Iterator:
         wait_ready: bool = True,
     ) -> ServiceProcess:
         svc = ServiceProcess(
-            name, ["--scenario", scenario, "--robot", robot, "--connect", endpoint, *args]
+            name,
+            ["--scenario", str(scenario_file(scenario)), "--robot", robot, "--connect", endpoint]
+            + list(args),
         )
         started.append(svc)
         if not wait_ready:

@@ -7,7 +7,8 @@ from pathlib import Path
 
 import pytest
 
-from shared.config import ConfigError, FeaturesConfig, load_scenario, load_stack, scenario_names
+from deploy.catalogue import load_scenario, load_stack, scenario_names
+from shared.config import ConfigError, FeaturesConfig
 from shared.runtime import parse_overrides
 from shared.vision.features import DETECTORS
 from shared.vision.robust import METHODS

@@ -8,7 +8,7 @@ from typing import Literal
 import numpy as np
 import pytest
 
-from shared.config import load_scenario
+from deploy.catalogue import load_scenario
 from shared.control.law import (
     ConvergenceMonitor,
     LawSettings,
@@ -194,7 +194,7 @@ def test_a_zero_weight_feature_does_not_move_the_command() -> None:
 def test_transferred_features_follow_the_homography_not_the_matches() -> None:
     import dataclasses
 
-    from shared.config import load_scenario
+    from deploy.catalogue import load_scenario
     from shared.control.servo import ServoController
 
     sc = load_scenario("paper-exp1")

@@ -18,15 +18,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from shared.config import (
-    ConfigError,
-    Scenario,
-    StackConfig,
-    load_scenario,
-    load_stack,
-    scenario_from_toml,
-    to_toml,
-)
+from deploy.catalogue import load_scenario, load_stack
+from shared.config import ConfigError, Scenario, StackConfig, scenario_from_toml, to_toml
 from shared.messages import (
     Image,
     Matches,

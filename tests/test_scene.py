@@ -9,7 +9,8 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.config import PerturbationConfig, Scenario, load_scenario
+from deploy.catalogue import load_scenario
+from shared.config import PerturbationConfig, Scenario
 from shared.geometry.camera import intrinsic_matrix, project
 from shared.geometry.kinematics import ground_to_camera
 from shared.sim.camera import perturb

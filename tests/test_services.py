@@ -12,8 +12,8 @@ import msgpack
 import numpy as np
 import pytest
 
+from deploy.catalogue import load_scenario
 from shared.bus import Bus
-from shared.config import load_scenario
 from shared.geometry.camera import intrinsic_matrix, project
 from shared.geometry.kinematics import ground_to_camera, integrate_planar
 from shared.messages import Command, Image, Matches, ServoError, State, Status

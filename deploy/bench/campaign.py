@@ -31,13 +31,14 @@ from typing import Any
 import numpy as np
 
 from deploy.bench.common import free_endpoint, machine_info, write_json
+from deploy.catalogue import load_scenario
 from deploy.interrupt import (
     EXIT_INTERRUPTED,
     Progress,
     exit_interrupted,
     exit_quietly_on_interrupt,
 )
-from shared.config import ConfigError, load_scenario, to_toml
+from shared.config import ConfigError, to_toml
 
 BASE_SCENARIO = "paper-exp1"
 PHOTOS = ("coffee", "chelsea", "rocket", "camera")

@@ -41,10 +41,10 @@ from typing import Any
 import numpy as np
 
 from deploy.bench.common import fmt, free_endpoint, machine_info, write_json
+from deploy.catalogue import load_scenario
 from deploy.interrupt import keep_on_interrupt
 from deploy.runner import RunOptions, run
 from deploy.supervisor import Supervisor
-from shared.config import load_scenario
 from shared.keys import SERVICES
 from shared.messages import State
 from shared.runtime import parse_overrides

@@ -14,10 +14,10 @@ from pathlib import Path
 from typing import Any
 
 from deploy.bench.common import fmt, free_endpoint, machine_info, write_json
+from deploy.catalogue import load_scenario
 from deploy.interrupt import keep_on_interrupt
 from deploy.runner import RunFailed, RunOptions, run
 from deploy.supervisor import SupervisorError
-from shared.config import load_scenario
 
 PAPER_SCENARIOS = ("paper-exp1", "table1-brightness", "table1-rotation", "table1-scale")
 # The paper's iteration counts (Section 4 and Table 1), SURF + PROSAC unless noted.

@@ -1,0 +1,41 @@
+"""Configuration, validated at load: the scenario (``scenario``), the stack (``stack``) and
+the TOML ↔ dataclass conversion they share (``toml``). The names are re-exported here."""
+
+from shared.config.scenario import (
+    ASSET_DIR,
+    CameraConfig,
+    ControlConfig,
+    FeaturesConfig,
+    PerturbationConfig,
+    PoseConfig,
+    RecordingConfig,
+    RobotConfig,
+    RunConfig,
+    Scenario,
+    TargetConfig,
+    load_scenario,
+    scenario_from_toml,
+)
+from shared.config.stack import ServiceConfig, StackConfig, load_stack
+from shared.config.toml import ConfigError, to_toml
+
+__all__ = [
+    "ASSET_DIR",
+    "CameraConfig",
+    "ConfigError",
+    "ControlConfig",
+    "FeaturesConfig",
+    "PerturbationConfig",
+    "PoseConfig",
+    "RecordingConfig",
+    "RobotConfig",
+    "RunConfig",
+    "Scenario",
+    "ServiceConfig",
+    "StackConfig",
+    "TargetConfig",
+    "load_scenario",
+    "load_stack",
+    "scenario_from_toml",
+    "to_toml",
+]

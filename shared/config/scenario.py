@@ -1,0 +1,319 @@
+"""The scenario: where the robot starts, what the camera sees, how features, control, the
+run and the recording are configured. Read from a TOML file (``load_scenario``) or from the
+text a recording keeps (``scenario_from_toml``); validated at load."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+from shared.config.toml import ConfigError, FieldError, build, load_toml, require
+
+ASSET_DIR = Path(__file__).resolve().parent.parent / "assets"
+
+
+@dataclass(frozen=True)
+class RobotConfig:
+    """``planar3``: the base follows the camera twist (vx, vz, ωy) — the paper's model.
+    ``unicycle``: inputs (v, ω), the camera ``camera_offset_m`` ahead of the wheel axis; lateral
+    errors are controllable only with an offset ≠ 0. Limits apply to the camera twist."""
+
+    model: Literal["planar3", "unicycle"] = "planar3"
+    camera_offset_m: float = 0.0
+    max_linear_mps: float = 0.25
+    max_angular_rps: float = 0.6
+
+    def __post_init__(self) -> None:
+        require(self.max_linear_mps > 0, "max_linear_mps", "must be > 0")
+        require(self.max_angular_rps > 0, "max_angular_rps", "must be > 0")
+        require(abs(self.camera_offset_m) <= 2.0, "camera_offset_m", "must be within ±2 m")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """Pinhole intrinsics in pixels (principal point in the pixel-centre convention: the
+    image centre of a 640×480 camera is (319.5, 239.5)); ``height_m`` above the floor;
+    ``renderer``: ``auto`` (EGL when available, else the TinyRenderer), ``egl`` or ``tiny``
+    (see ``shared.sim.scene``)."""
+
+    renderer: Literal["auto", "egl", "tiny"] = "auto"
+    width: int = 640
+    height: int = 480
+    fx: float = 600.0
+    fy: float = 600.0
+    cx: float = 319.5
+    cy: float = 239.5
+    height_m: float = 0.5
+
+    def __post_init__(self) -> None:
+        require(32 <= self.width <= 4096, "width", "must be 32…4096 pixels")
+        require(32 <= self.height <= 4096, "height", "must be 32…4096 pixels")
+        require(self.fx > 0, "fx", "focal lengths must be > 0")
+        require(self.fy > 0, "fy", "focal lengths must be > 0")
+        require(0 <= self.cx < self.width, "cx", "must lie inside the image (0 ≤ cx < width)")
+        require(0 <= self.cy < self.height, "cy", "must lie inside the image (0 ≤ cy < height)")
+        require(0 < self.height_m < 5, "height_m", "must be 0…5 m")
+
+
+@dataclass(frozen=True)
+class TargetConfig:
+    """A planar textured target facing the desired camera pose, ``distance_m`` ahead of it
+    along the optical axis, centred on the optical axis. ``texture``: a file in the package's
+    assets, or a path relative to the scenario file."""
+
+    texture: str = "astronaut.png"
+    width_m: float = 0.8
+    height_m: float = 0.8
+    distance_m: float = 1.0
+
+    def __post_init__(self) -> None:
+        require(self.width_m > 0, "width_m", "target size must be > 0")
+        require(self.height_m > 0, "height_m", "target size must be > 0")
+        require(0.1 <= self.distance_m <= 20, "distance_m", "must be 0.1…20 m")
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """A camera pose relative to the desired one: lateral ``x_m``, forward ``z_m`` (toward the
+    target), heading ``theta_rad`` about the camera's y axis (down; positive turns right)."""
+
+    x_m: float = 0.0
+    z_m: float = 0.0
+    theta_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        require(abs(self.x_m) <= 5, "x_m", "must be within ±5 m")
+        require(abs(self.z_m) <= 5, "z_m", "must be within ±5 m")
+        require(abs(self.theta_rad) <= math.pi / 2, "theta_rad", "must be within ±π/2")
+
+
+@dataclass(frozen=True)
+class PerturbationConfig:
+    """Applied to every current image (never to the reference): ``illumination`` scales every
+    pixel (0.6 = the paper's 40 % drop; above 1 saturates), ``noise_sigma`` Gaussian noise in
+    grey levels, ``blur_sigma_px`` Gaussian blur, ``occlusions`` rectangles [u0, v0, u1, v1] as
+    fractions of the image width and height, filled with grey."""
+
+    illumination: float = 1.0
+    noise_sigma: float = 0.0
+    blur_sigma_px: float = 0.0
+    occlusions: tuple[tuple[float, float, float, float], ...] = ()
+
+    def __post_init__(self) -> None:
+        require(0.05 <= self.illumination <= 3.0, "illumination", "must be 0.05…3")
+        require(0 <= self.noise_sigma <= 100, "noise_sigma", "must be 0…100 grey levels")
+        require(0 <= self.blur_sigma_px <= 20, "blur_sigma_px", "must be 0…20 px")
+        for i, (u0, v0, u1, v1) in enumerate(self.occlusions):
+            ok = 0 <= u0 < u1 <= 1 and 0 <= v0 < v1 <= 1
+            require(ok, f"occlusions[{i}]", "must be [u0, v0, u1, v1] with 0 ≤ u0 < u1 ≤ 1")
+
+
+@dataclass(frozen=True)
+class FeaturesConfig:
+    """Detector, Lowe ratio, robust estimator and its reprojection threshold (pixels).
+    ``reference_image``: optional image file for the desired view (relative to the scenario
+    file); empty means the camera renders it at the desired pose."""
+
+    detector: Literal["surf", "sift", "orb"] = "surf"
+    estimator: Literal["prosac", "ransac", "opencv-prosac", "opencv-ransac", "opencv-magsac"] = (
+        "prosac"
+    )
+    ratio: float = 0.8
+    threshold_px: float = 3.0
+    confidence: float = 0.999
+    max_iterations: int = 10000
+    max_features: int = 1000
+    reference_image: str = ""
+
+    def __post_init__(self) -> None:
+        require(0 < self.ratio <= 1, "ratio", "must be in (0, 1]")
+        require(0 < self.threshold_px <= 50, "threshold_px", "must be in (0, 50] px")
+        require(0.5 <= self.confidence < 1, "confidence", "must be in [0.5, 1)")
+        require(1 <= self.max_iterations <= 1_000_000, "max_iterations", "must be 1…1e6")
+        require(10 <= self.max_features <= 100_000, "max_features", "must be 10…100000")
+
+
+@dataclass(frozen=True)
+class ControlConfig:
+    """The law V = −λ·L̂⁺·e (paper eq. 6; spec ibvs.md).
+
+    ``interaction``: where L̂ is evaluated (current, desired or mean). ``depth``: Z from the
+    desired pose (``desired``) or per point from the homography (``homography``).
+    ``gain_mode`` ``adaptive``: λ(‖e‖) = (λ0 − λ∞)·exp(−λ'0·‖e‖/(λ0 − λ∞)) + λ∞ with
+    λ0 = ``gain_zero``, λ∞ = ``gain``, λ'0 = ``gain_slope``. ``max_condition``: above this
+    condition number of L̂ the pseudo-inverse is damped. Converged when the mean feature error
+    stays below ``convergence_px`` for ``convergence_frames`` frames.
+    ``features``: ``inliers`` stacks the inlier matches (the paper's); ``transferred`` uses a
+    fixed ``grid``×``grid`` set of points on the target in the desired image, mapped into the
+    current image by the estimated homography (the same features every frame).
+    ``weighting``: ``huber`` or ``tukey`` weights each inlier feature by its transfer residual
+    under the homography (robust scale: 1.4826 × median residual), ``none`` the paper's;
+    it applies to ``inliers`` only (transferred points have no residual)."""
+
+    gain: float = 1.0
+    # Defaults chosen by the campaign (docs/benchmarks.md, "Robustness campaign"): adaptive
+    # gain and transferred features converged in every trial, in 11 % and 7 % fewer
+    # iterations than the paper's constant gain and stacked inliers on the same 100 trials.
+    gain_mode: Literal["constant", "adaptive"] = "adaptive"
+    gain_zero: float = 2.0
+    gain_slope: float = 30.0
+    interaction: Literal["current", "desired", "mean"] = "desired"
+    depth: Literal["desired", "homography"] = "desired"
+    max_condition: float = 1e4
+    min_features: int = 6
+    convergence_px: float = 0.5
+    convergence_frames: int = 3
+    features: Literal["inliers", "transferred"] = "transferred"
+    grid: int = 5
+    weighting: Literal["none", "huber", "tukey"] = "none"
+
+    def __post_init__(self) -> None:
+        require(0 < self.gain <= 20, "gain", "must be in (0, 20]")
+        require(2 <= self.grid <= 20, "grid", "must be 2…20 points a side")
+        require(self.gain_zero >= self.gain, "gain_zero", "λ0 must be ≥ gain (λ∞)")
+        require(self.gain_slope > 0, "gain_slope", "must be > 0")
+        require(self.max_condition > 1, "max_condition", "must be > 1")
+        require(self.min_features >= 2, "min_features", "must be ≥ 2 (3 DOF need 2 points)")
+        require(self.convergence_px > 0, "convergence_px", "must be > 0")
+        require(self.convergence_frames >= 1, "convergence_frames", "must be ≥ 1")
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """``lockstep``: the simulator advances one tick of ``dt_s`` when the command for the
+    current frame arrives, re-sending the state every ``resend_s`` meanwhile (deterministic).
+    ``realtime``: ticks at ``rate_hz`` with the latest command, zero velocity when it is older
+    than ``stale_command_s``. ``vservo run`` gives up after ``timeout_s`` in all, or when no
+    new frame has come through the loop for ``stall_timeout_s``."""
+
+    mode: Literal["lockstep", "realtime"] = "lockstep"
+    max_iterations: int = 300
+    dt_s: float = 0.1
+    rate_hz: float = 10.0
+    stale_command_s: float = 0.5
+    resend_s: float = 2.0
+    timeout_s: float = 600.0
+    stall_timeout_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        require(self.stall_timeout_s > self.resend_s, "stall_timeout_s", "must exceed resend_s")
+        require(1 <= self.max_iterations <= 1_000_000, "max_iterations", "must be 1…1e6")
+        require(0 < self.dt_s <= 1, "dt_s", "must be in (0, 1] s")
+        require(0 < self.rate_hz <= 200, "rate_hz", "must be in (0, 200] Hz")
+        require(0 < self.stale_command_s <= 10, "stale_command_s", "must be in (0, 10] s")
+        require(0.05 <= self.resend_s <= 60, "resend_s", "must be 0.05…60 s")
+        require(self.timeout_s > 0, "timeout_s", "must be > 0 s")
+
+
+@dataclass(frozen=True)
+class RecordingConfig:
+    """How the recorder stores camera images: ``raw`` (lossless, largest), ``png`` (lossless,
+    compressed) or ``jpeg`` at ``jpeg_quality`` (lossy: replay ``--check`` tolerances do not
+    hold on JPEG frames); ``auto`` (the default) is ``raw`` in lockstep, so that a lockstep
+    run replays exactly, and ``jpeg`` in real time, where a run is open-ended (raw 640×480
+    frames at 10 Hz are 9 MB/s). ``min_free_mb``: below this much free space on the
+    recording's disk the recorder stores no more images (scalars, matches and commands go
+    on), says so in its log and in ``vservo status``, and resumes above twice as much."""
+
+    images: Literal["auto", "raw", "png", "jpeg"] = "auto"
+    jpeg_quality: int = 75
+    min_free_mb: float = 500.0
+
+    def __post_init__(self) -> None:
+        require(1 <= self.jpeg_quality <= 100, "jpeg_quality", "must be 1…100")
+        require(0 <= self.min_free_mb <= 1e9, "min_free_mb", "must be 0…1e9")
+
+    def image_format(self, mode: str) -> Literal["raw", "png", "jpeg"]:
+        """The format for a run in ``mode`` (``lockstep`` or ``realtime``)."""
+        if self.images == "auto":
+            return "raw" if mode == "lockstep" else "jpeg"
+        return self.images
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A whole servoing scenario. ``path`` is the file it came from (set by the loader)."""
+
+    name: str
+    description: str = ""
+    seed: int = 0
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    target: TargetConfig = field(default_factory=TargetConfig)
+    start: PoseConfig = field(default_factory=PoseConfig)
+    perturbations: PerturbationConfig = field(default_factory=PerturbationConfig)
+    features: FeaturesConfig = field(default_factory=FeaturesConfig)
+    control: ControlConfig = field(default_factory=ControlConfig)
+    run: RunConfig = field(default_factory=RunConfig)
+    recording: RecordingConfig = field(default_factory=RecordingConfig)
+    path: str = ""
+
+    def __post_init__(self) -> None:
+        require(bool(self.name.strip()), "name", "must not be empty")
+        require(0 <= self.seed < 2**63, "seed", "must be a non-negative 64-bit integer")
+
+    def resolve(self, relative: str) -> Path:
+        """A file named in the scenario: relative to the scenario file, else a packaged asset."""
+        p = Path(relative)
+        if p.is_absolute():
+            return p
+        if self.path and (Path(self.path).parent / p).exists():
+            return Path(self.path).parent / p
+        return ASSET_DIR / p
+
+    def texture_path(self) -> Path:
+        return self.resolve(self.target.texture)
+
+    def check_files(self) -> None:
+        """Raise ``ConfigError`` if a file the scenario names does not exist."""
+        where = self.path or self.name
+        named = {
+            "target.texture": self.target.texture,
+            "features.reference_image": self.features.reference_image,
+        }
+        for field_name, value in named.items():
+            if value and not self.resolve(value).exists():
+                raise ConfigError(f"{where}: {field_name}: no file {self.resolve(value)}")
+
+    def with_overrides(self, **sections: dict[str, Any]) -> Scenario:
+        """A copy with fields replaced, e.g. ``with_overrides(run={"max_iterations": 5})``;
+        validated like a file."""
+        values: dict[str, Any] = {}
+        hints = typing.get_type_hints(Scenario)
+        for name, changes in sections.items():
+            where = self.path or self.name
+            if name not in hints or not dataclasses.is_dataclass(hints[name]):
+                raise ConfigError(f"{where}: {name}: unknown section")
+            merged = {**dataclasses.asdict(getattr(self, name)), **changes}
+            try:
+                values[name] = build(hints[name], merged, name)
+            except FieldError as exc:
+                raise ConfigError(f"{where}: {exc.path}: {exc.reason}") from None
+        changed = dataclasses.replace(self, **values)
+        changed.check_files()
+        return changed
+
+
+def scenario_from_toml(text: str, where: str = "(recorded scenario)") -> Scenario:
+    """Parse and validate scenario TOML text; raise ``ConfigError`` naming ``where``."""
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{where}: not valid TOML ({exc})") from None
+    try:
+        return build(Scenario, data, "")
+    except FieldError as exc:
+        raise ConfigError(f"{where}: {exc.path}: {exc.reason}") from None
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Load and validate the scenario file ``path``, and check the files it names; raise
+    ``ConfigError``. (Scenarios by name: ``deploy.catalogue``.)"""
+    scenario = load_toml(Scenario, Path(path))
+    scenario.check_files()
+    return scenario

@@ -1,0 +1,77 @@
+"""The stack: which services run, in which stages, and how the supervisor restarts and
+watches each of them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from shared.config.toml import load_toml, require
+from shared.keys import ALL_SERVICES
+
+
+@dataclass(frozen=True)
+class ServiceConfig:
+    """How the supervisor runs one service: ``restart`` policy (``on-failure`` restarts after
+    a non-zero exit or a signal, ``always`` after any exit, ``never``), at most
+    ``max_restarts`` times, waiting ``backoff_s`` doubled per restart up to ``backoff_max_s``;
+    ``ready_timeout_s`` to show its liveliness token. ``nice``: scheduling niceness (0…19);
+    services off the critical path (the recorder) run nicer so they use idle CPU only.
+    ``watchdog_s``: a ready service whose loop has not come back for input for this long, or
+    whose heartbeat has stopped for this long, is hung: killed and restarted like one that
+    died (0: never)."""
+
+    restart: Literal["on-failure", "always", "never"] = "on-failure"
+    max_restarts: int = 5
+    backoff_s: float = 0.5
+    backoff_max_s: float = 5.0
+    ready_timeout_s: float = 60.0
+    nice: int = 0
+    watchdog_s: float = 5.0
+
+    def __post_init__(self) -> None:
+        require(0 <= self.nice <= 19, "nice", "must be 0…19")
+        require(0 <= self.max_restarts <= 1000, "max_restarts", "must be 0…1000")
+        require(0 <= self.backoff_s <= self.backoff_max_s, "backoff_s", "must be 0…backoff_max_s")
+        require(self.ready_timeout_s > 0, "ready_timeout_s", "must be > 0")
+        require(
+            self.watchdog_s == 0 or 2.0 <= self.watchdog_s <= 3600,
+            "watchdog_s",
+            "must be 0 (off) or 2…3600 s (the heartbeat comes every second)",
+        )
+
+
+@dataclass(frozen=True)
+class StackConfig:
+    """The services to start, in stages: the services of one stage start together, the next
+    stage once all of them are ready (the simulator last, so no tick is lost); each service
+    with its restart policy."""
+
+    stages: tuple[tuple[str, ...], ...] = (
+        ("recorder", "camera", "features", "controller"),
+        ("simulator",),
+    )
+    services: dict[str, ServiceConfig] = field(default_factory=dict)
+    path: str = ""
+
+    def __post_init__(self) -> None:
+        names = self.order
+        for name in names:
+            require(name in ALL_SERVICES, "stages", f"unknown service {name!r}")
+        require(len(set(names)) == len(names), "stages", "lists a service twice")
+        for name in self.services:
+            require(name in names, f"services.{name}", "is not in any stage")
+
+    @property
+    def order(self) -> tuple[str, ...]:
+        return tuple(name for stage in self.stages for name in stage)
+
+    def policy(self, name: str) -> ServiceConfig:
+        return self.services.get(name, ServiceConfig())
+
+
+def load_stack(path: str | Path) -> StackConfig:
+    """Load and validate a stack file; raise ``ConfigError``. (The packaged one:
+    ``deploy.catalogue``.)"""
+    return load_toml(StackConfig, Path(path))
