@@ -9,18 +9,17 @@ import numpy as np
 import pytest
 
 from deploy.catalogue import load_scenario
+from shared.control.features import PointFeatures, m_estimator_weights
 from shared.control.law import (
     ConvergenceMonitor,
     LawSettings,
     adaptive_gain,
     compute_command,
     damped_pinv,
-    depths_from_homography,
-    euclidean_homography,
-    plane_depths,
 )
 from shared.control.servo import ServoController
 from shared.geometry.camera import intrinsic_matrix, project
+from shared.geometry.homography import depths_from_homography, euclidean_homography, plane_depths
 from shared.geometry.kinematics import ground_to_camera, integrate_planar, saturate
 
 # A planar grid of points 1 m ahead of the desired pose (ground frame: x, y down, z).
@@ -43,7 +42,7 @@ def test_point_model_converges_exponentially(
     norms = []
     for _ in range(200):
         s, z = _features(pose)
-        result = compute_command(s, s_star, z, z_star, settings)
+        result = compute_command(PointFeatures(s, s_star, z, z_star), settings)
         norms.append(np.linalg.norm(result.error))
         pose = integrate_planar(pose, result.twist, dt)
     norms_a = np.array(norms)
@@ -68,10 +67,10 @@ def test_unicycle_with_camera_offset_converges_laterally() -> None:
     )
     for _ in range(800):
         s, z = _features(pose)
-        result = compute_command(s, s_star, z, z_star, settings)
+        result = compute_command(PointFeatures(s, s_star, z, z_star), settings)
         pose = integrate_planar(pose, result.twist, 0.05)
     s0, z0 = _features(np.array([0.08, -0.1, 0.05]))
-    first = compute_command(s0, s_star, z0, z_star, settings).error
+    first = compute_command(PointFeatures(s0, s_star, z0, z_star), settings).error
     assert np.linalg.norm(result.error) < 0.05 * np.linalg.norm(first)
 
 
@@ -103,13 +102,26 @@ def test_damped_pinv_bounds_ill_conditioned_matrices() -> None:
 
 def test_degenerate_features_never_give_nan() -> None:
     s = np.zeros((3, 2))  # three identical points: L̂ has rank 2 at most
-    result = compute_command(s + 0.01, s, np.ones(3), np.ones(3), LawSettings())
+    result = compute_command(PointFeatures(s + 0.01, s, np.ones(3), np.ones(3)), LawSettings())
     assert np.all(np.isfinite(result.values))
+
+
+def test_stacked_feature_sets_give_the_command_of_one_set() -> None:
+    """The law only stacks features: two sets give what their union gives."""
+    g = np.random.default_rng(5)
+    s_star = g.uniform(-0.3, 0.3, (9, 2))
+    s, z = s_star + g.normal(0, 0.02, (9, 2)), g.uniform(0.8, 1.2, 9)
+    settings = LawSettings(interaction="mean", limits=(10.0, 10.0, 10.0))
+    whole = compute_command(PointFeatures(s, s_star, z, z), settings)
+    parts = [PointFeatures(s[a:b], s_star[a:b], z[a:b], z[a:b]) for a, b in ((0, 4), (4, 9))]
+    stacked = compute_command(parts, settings)
+    np.testing.assert_allclose(stacked.values, whole.values, atol=1e-15)
+    np.testing.assert_array_equal(stacked.error, whole.error)
 
 
 def test_mismatched_shapes_raise() -> None:
     with pytest.raises(ValueError, match="same"):
-        compute_command(np.zeros((3, 2)), np.zeros((4, 2)), np.ones(3), np.ones(4), LawSettings())
+        PointFeatures(np.zeros((3, 2)), np.zeros((4, 2)), np.ones(3), np.ones(4))
 
 
 def test_adaptive_gain_limits() -> None:
@@ -159,8 +171,6 @@ def test_convergence_needs_consecutive_frames() -> None:
 
 
 def test_m_estimator_weights_downweight_outlying_residuals() -> None:
-    from shared.control.law import m_estimator_weights
-
     r = np.array([0.3, 0.5, 0.4, 0.6, 0.5, 12.0])
     assert np.array_equal(m_estimator_weights(r, "none"), np.ones(6))
     h = m_estimator_weights(r, "huber")
@@ -172,8 +182,6 @@ def test_m_estimator_weights_downweight_outlying_residuals() -> None:
 
 
 def test_a_zero_weight_feature_does_not_move_the_command() -> None:
-    from shared.control.law import LawSettings, compute_command
-
     g = np.random.default_rng(4)
     s_star = g.uniform(-0.3, 0.3, (8, 2))
     s = s_star + np.array([0.02, -0.01])
@@ -181,14 +189,14 @@ def test_a_zero_weight_feature_does_not_move_the_command() -> None:
     bad[7] += [0.5, 0.5]  # a surviving mismatch
     z = np.full(8, 1.0)
     settings = LawSettings(limits=(10.0, 10.0, 10.0))
-    clean = compute_command(s[:7], s_star[:7], z[:7], z[:7], settings)
-    dragged = compute_command(bad, s_star, z, z, settings)
+    clean = compute_command(PointFeatures(s[:7], s_star[:7], z[:7], z[:7]), settings)
+    dragged = compute_command(PointFeatures(bad, s_star, z, z), settings)
     weights = np.array([1.0] * 7 + [0.0])
-    robust = compute_command(bad, s_star, z, z, settings, weights)
+    robust = compute_command(PointFeatures(bad, s_star, z, z, weights), settings)
     np.testing.assert_allclose(robust.values, clean.values, atol=1e-12)
     assert np.linalg.norm(dragged.values - clean.values) > 1e-3
     with pytest.raises(ValueError, match="weights"):
-        compute_command(bad, s_star, z, z, settings, np.ones(3))
+        compute_command(PointFeatures(bad, s_star, z, z, np.ones(3)), settings)
 
 
 def test_transferred_features_follow_the_homography_not_the_matches() -> None:

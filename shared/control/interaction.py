@@ -1,4 +1,5 @@
-"""Interaction matrices of image points (spec ibvs.md; the paper's eqs. 7, 14–16).
+"""Interaction matrices of image points (the paper's eqs. 7, 14–16; Chaumette and Hutchinson,
+"Visual servo control, Part I", IEEE RAM 2006).
 
 Frames: camera x right, y down, z forward (OpenCV). Points are in normalised image coordinates
 x = (u − cx)/fx, y = (v − cy)/fy; depths Z in metres along the optical axis. The camera twist

@@ -1,9 +1,7 @@
-"""One servo iteration as a pure step: inlier matches in, command and error out.
+"""One servo iteration as a pure step: a frame's matches in, command and error out.
 
-The paper's choice of features: every inlier match, the desired keypoint against its current
-match (Section 4). Depth: the target is planar and faces the desired camera at
-``target.distance_m``, so Z* comes from that plane; with ``depth = "homography"`` the current
-depths come from the Euclidean homography (spec ibvs.md, "depth").
+The feature source (``shared.control.features``) turns the matches into point features;
+the law (``shared.control.law``) stacks them into V = −λ·L̂⁺·e.
 """
 
 from __future__ import annotations
@@ -14,20 +12,9 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.config import Scenario
-from shared.control.law import (
-    ConvergenceMonitor,
-    LawSettings,
-    compute_command,
-    depths_from_homography,
-    euclidean_homography,
-    m_estimator_weights,
-    plane_depths,
-)
-from shared.geometry.camera import intrinsic_matrix, normalise, project, target_corners
-from shared.geometry.homography import transfer
-
-# The target plane in the desired camera frame: n*ᵀX = d*, n* along the optical axis.
-DESIRED_NORMAL = np.array([0.0, 0.0, 1.0])
+from shared.control.features import Camera, InlierMatches, Lost, TransferredGrid
+from shared.control.law import ConvergenceMonitor, LawSettings, compute_command
+from shared.geometry.camera import intrinsic_matrix, project, target_corners
 
 
 @dataclass(frozen=True)
@@ -55,7 +42,6 @@ class ServoController:
         self.control = c
         self.model = r.model
         self.K = intrinsic_matrix(scenario.camera)
-        self.distance = scenario.target.distance_m
         self.settings = LawSettings(
             gain=c.gain,
             gain_mode=c.gain_mode,
@@ -69,6 +55,12 @@ class ServoController:
         )
         self.monitor = ConvergenceMonitor(c.convergence_px, c.convergence_frames)
         self.grid_xy = self._target_grid(scenario, c.grid)
+        camera = Camera(self.K, scenario.target.distance_m, c.depth)
+        self.source = (
+            TransferredGrid(camera, self.grid_xy)
+            if c.features == "transferred"
+            else InlierMatches(camera, c.weighting)
+        )
 
     def _target_grid(self, scenario: Scenario, n: int) -> np.ndarray:
         """``features = "transferred"``: n×n points (n², 2) on the target in the desired image,
@@ -100,38 +92,18 @@ class ServoController:
         n = int(np.count_nonzero(inlier))
         if H is None or n < self.control.min_features:
             return self._lost(f"{n} inliers (need {self.control.min_features})", started)
-        weights = None
-        if self.control.features == "transferred":
-            des = self.grid_xy
-            cur = transfer(H, des)
-            if not np.all(np.isfinite(cur)):
-                return self._lost("the homography sends the target to infinity", started)
-        else:
-            des = np.asarray(desired_xy, np.float64)[inlier]
-            cur = np.asarray(current_xy, np.float64)[inlier]
-            if self.control.weighting != "none":
-                residual = np.linalg.norm(transfer(H, des) - cur, axis=1)
-                weights = m_estimator_weights(residual, self.control.weighting)
-        s_star, s = normalise(des, self.K), normalise(cur, self.K)
-        z_star = plane_depths(s_star, DESIRED_NORMAL, self.distance)
-        if self.control.depth == "homography":
-            He = euclidean_homography(H, self.K)
-            if He is None:
-                return self._lost("degenerate homography", started)
-            z = depths_from_homography(He, s_star, z_star)
-        else:
-            z = z_star
-        if not (np.all(np.isfinite(z)) and np.all(z > 0)):
-            return self._lost("a feature's depth is not positive", started)
-        result = compute_command(s, s_star, z, z_star, self.settings, weights)
-        mean_px = float(np.mean(np.linalg.norm(cur - des, axis=1)))
+        features = self.source(desired_xy, current_xy, inlier, H)
+        if isinstance(features, Lost):
+            return self._lost(features.reason, started)
+        result = compute_command(features, self.settings)
+        mean_px = features.mean_px()
         converged = self.monitor.update(mean_px)
         ms = (time.perf_counter() - started) * 1e3
         return ServoOutput(
             result.values,
             result.error,
             mean_px,
-            len(des),
+            len(features),
             "ok",
             "; ".join(result.notes),
             converged,

@@ -1,5 +1,7 @@
-"""Homographies applied to image points (Hartley and Zisserman, "Multiple View Geometry",
-ch. 4): x' ~ H·x in homogeneous coordinates."""
+"""Homographies of a planar target: applied to image points (Hartley and Zisserman,
+"Multiple View Geometry", ch. 4: x' ~ H·x in homogeneous coordinates), and the depths they
+give (the Euclidean homography He = R + t·n*ᵀ/d*: Malis and Chaumette, "2 1/2 D visual
+servoing", IEEE T-RA 1999)."""
 
 from __future__ import annotations
 
@@ -27,3 +29,40 @@ def transfer(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
     bad = ~(np.abs(p[:, 2]) > AT_INFINITY) | ~np.isfinite(q).all(axis=1)
     q[bad] = np.nan
     return q
+
+
+def plane_depths(xy: np.ndarray, normal: np.ndarray, distance: float) -> np.ndarray:
+    """Depth Z of the points where the rays through ``xy`` (N, 2, normalised) meet the plane
+    nᵀX = d (camera frame, n unit, d > 0 m): Z = d / (nᵀ·(x, y, 1))."""
+    rays = np.column_stack([xy, np.ones(len(xy))])
+    denom = rays @ np.asarray(normal, dtype=np.float64)
+    with np.errstate(divide="ignore"):
+        z = distance / denom
+    return np.where(denom > 1e-9, z, np.nan)
+
+
+def euclidean_homography(H_pixels: np.ndarray, K: np.ndarray) -> np.ndarray | None:
+    """The Euclidean homography He = K⁻¹·H·K (desired → current normalised coordinates),
+    scaled so that its middle singular value is 1 and it maps points in front to points in
+    front — then He = R + t·n*ᵀ/d* exactly. None if H is degenerate."""
+    if H_pixels is None or not np.all(np.isfinite(H_pixels)):
+        return None
+    He = np.linalg.inv(K) @ H_pixels @ K
+    s = np.linalg.svd(He, compute_uv=False)
+    if s[1] <= 1e-12:
+        return None
+    He = He / s[1]
+    if He[2, 2] < 0:  # the desired optical axis point must map in front of the camera
+        He = -He
+    return He
+
+
+def depths_from_homography(
+    He: np.ndarray, xy_desired: np.ndarray, z_desired: np.ndarray
+) -> np.ndarray:
+    """Current depths of planar points from the Euclidean homography.
+
+    A point on the plane is X* = Z*·(x*, y*, 1) in the desired frame and X = R·X* + t =
+    He·X* in the current one (since n*ᵀX* = d*), so Z = Z*·(He·(x*, y*, 1))₃."""
+    rays = np.column_stack([xy_desired, np.ones(len(xy_desired))])
+    return z_desired * (rays @ He[2])
