@@ -9,16 +9,12 @@ import os
 import sys
 
 from deploy import bench, interrupt, replay, report, view
-from deploy.bench.common import write_json
 from deploy.catalogue import scenario_names
+from deploy.output import write_json
 from deploy.runner import RunFailed, RunOptions, format_summary, run
-from deploy.supervisor import (
-    SupervisorError,
-    add_profile_argument,
-    add_up_arguments,
-    query_status,
-    run_foreground,
-)
+from deploy.status import query_status
+from deploy.supervisor import SupervisorError, add_profile_argument
+from deploy.up import add_up_arguments, run_foreground
 from shared.bus import DEFAULT_ENDPOINT
 from shared.config import ConfigError
 

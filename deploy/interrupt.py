@@ -67,7 +67,7 @@ def keep_on_interrupt(path: str | None, results: Callable[[], dict[str, Any]]) -
         yield
     except KeyboardInterrupt:
         if path:
-            from deploy.bench.common import write_json
+            from deploy.output import write_json
 
             write_json(path, {**results(), "interrupted": True})
         raise

@@ -31,9 +31,12 @@ from shared.bus import DEFAULT_ENDPOINT, Inbox
 from shared.config import ASSET_DIR, ConfigError, scenario_from_toml, to_toml
 from shared.messages import Command, ServoError
 from shared.recording import COMMAND_NAMES, RecordingError, read_run
+from shared.recording import entities as E
 
-TOLERANCES = {"command": 1e-3, "servo/mean_px": 0.05, "servo/error_norm": 1e-3}
+TOLERANCES = {"command": 1e-3, E.MEAN_PX: 0.05, E.ERROR_NORM: 1e-3}
 STALL_S = 60.0  # no new command for this long: the replay failed
+TRAILING_S = 2.0  # real time: how long the last frames may trail the replay's end
+WAKE_S = 0.5  # at most this long between two looks at the stack while messages wait
 
 
 def _scenario_file(toml_text: str, mode: Literal["lockstep", "realtime"], folder: Path) -> Path:
@@ -60,7 +63,7 @@ def _compare(
 ) -> dict[str, Any]:
     signals: dict[str, Any] = {}
     for name, rec in sorted(recorded.items()):
-        tol = TOLERANCES["command"] if name.startswith("command/") else TOLERANCES.get(name)
+        tol = TOLERANCES["command"] if name.startswith(E.command("")) else TOLERANCES.get(name)
         if tol is None:
             continue
         got = computed.get(name, {})
@@ -133,43 +136,48 @@ def replay(args: argparse.Namespace) -> int:
             )
             sup.start()
             last_new = time.monotonic()
-            done_frames: set[int] = set()
+            done_frames: set[int] = set()  # frames with their command
+            error_frames: set[int] = set()  # frames with their servo error
+            trailing_until: float | None = None  # real time: the replay is done; wait so long
 
-            def take() -> bool:
-                """Record what arrived; True if a frame got its first command."""
-                fresh = False
-                for msg in inbox.drain():
-                    if isinstance(msg, Command):
-                        for n, v in zip(COMMAND_NAMES[msg.model], msg.values, strict=True):
-                            computed.setdefault(f"command/{n}", {})[msg.seq] = float(v)
-                        fresh |= msg.seq not in done_frames
-                        done_frames.add(msg.seq)
-                    elif isinstance(msg, ServoError):
-                        computed.setdefault("servo/mean_px", {})[msg.seq] = msg.mean_px
-                        computed.setdefault("servo/error_norm", {})[msg.seq] = msg.error_norm
+            def take(msg: Command | ServoError) -> bool:
+                """Record one message; True if a frame got its first command."""
+                if isinstance(msg, ServoError):
+                    computed.setdefault(E.MEAN_PX, {})[msg.seq] = msg.mean_px
+                    computed.setdefault(E.ERROR_NORM, {})[msg.seq] = msg.error_norm
+                    error_frames.add(msg.seq)
+                    return False
+                for n, v in zip(COMMAND_NAMES[msg.model], msg.values, strict=True):
+                    computed.setdefault(E.command(n), {})[msg.seq] = float(v)
+                fresh = msg.seq not in done_frames
+                done_frames.add(msg.seq)
                 return fresh
 
-            while True:
-                if take():
+            def all_in() -> bool:
+                """Lockstep: every frame has its command and its servo error (they travel on
+                two keys, and the command, sent express, may overtake the error). Real time
+                (frames are skipped): the last frame has both, or the replay is done and
+                ``TRAILING_S`` has passed since."""
+                wanted = set(frames) if mode == "lockstep" else set(frames[-1:])
+                if wanted <= done_frames and wanted <= error_frames:
+                    return True
+                return trailing_until is not None and time.monotonic() >= trailing_until
+
+            while not all_in():
+                msg = inbox.get(timeout=WAKE_S)  # the next message, or a look at the stack
+                if msg is not None and take(msg):
                     last_new = time.monotonic()
                 if sup.failure:
                     raise SupervisorError(sup.failure)
-                if done_frames >= set(frames):
-                    time.sleep(0.3)  # the last servo error may trail its command
-                    take()
-                    break
-                replay_row = next((r for r in sup.table() if r["name"] == "replay"), None)
-                finished = bool(replay_row and replay_row.get("counters", {}).get("done"))
-                if mode == "realtime" and finished:
-                    time.sleep(1.0)  # the pipeline's last frames are still on their way
-                    take()
-                    break
+                if mode == "realtime" and trailing_until is None:
+                    row = next((r for r in sup.table() if r["name"] == "replay"), None)
+                    if row and row.get("counters", {}).get("done"):
+                        trailing_until = time.monotonic() + TRAILING_S
                 if time.monotonic() - last_new > STALL_S:
                     raise SupervisorError(
                         f"no new command for {STALL_S:.0f} s after frame "
                         f"{max(done_frames, default=-1)}"
                     )
-                time.sleep(0.05)
         except SupervisorError as exc:
             print(f"vservo replay: {exc}", file=sys.stderr)
             for row in sup.table():

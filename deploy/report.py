@@ -19,6 +19,7 @@ import numpy as np
 
 from shared.config import ConfigError, scenario_from_toml
 from shared.recording import RecordedRun, RecordingError, read_run
+from shared.recording import entities as E
 
 
 def _plot(runs: dict[str, RecordedRun], out: Path) -> list[Path]:
@@ -29,9 +30,9 @@ def _plot(runs: dict[str, RecordedRun], out: Path) -> list[Path]:
 
     written = []
     panels = [
-        ("pose/x_m", "ΔTx (cm)", 100.0),
-        ("pose/z_m", "ΔTz (cm)", 100.0),
-        ("pose/theta_rad", "Δθy (rad)", 1.0),
+        (E.pose("x_m"), "ΔTx (cm)", 100.0),
+        (E.pose("z_m"), "ΔTz (cm)", 100.0),
+        (E.pose("theta_rad"), "Δθy (rad)", 1.0),
     ]
     fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
     for ax, (name, label, scale) in zip(axes, panels, strict=True):
@@ -49,7 +50,7 @@ def _plot(runs: dict[str, RecordedRun], out: Path) -> list[Path]:
     fig.savefig(written[-1], dpi=110)
     plt.close(fig)
 
-    components = sorted({n for r in runs.values() for n in r.series if n.startswith("command/")})
+    components = sorted({n for r in runs.values() for n in r.series if n.startswith(E.command(""))})
     fig, axes = plt.subplots(max(1, len(components)), 1, figsize=(7, 7), sharex=True, squeeze=False)
     for ax, name in zip(axes[:, 0], components, strict=False):
         for run_name, run in runs.items():
@@ -69,7 +70,7 @@ def _plot(runs: dict[str, RecordedRun], out: Path) -> list[Path]:
 
     fig, ax = plt.subplots(figsize=(7, 3.5))
     for run_name, run in runs.items():
-        f, v = run.signal("servo/mean_px")
+        f, v = run.signal(E.MEAN_PX)
         ax.semilogy(f, np.maximum(v, 1e-3), label=run_name)
     ax.set_xlabel("iteration")
     ax.set_ylabel("mean feature error (px)")
@@ -92,10 +93,10 @@ def _row(name: str, run: RecordedRun) -> dict[str, Any]:
             scenario, threshold = sc.name, sc.control.convergence_px
         except ConfigError:
             scenario = "(unreadable scenario)"
-    f, err = run.signal("servo/mean_px")
-    final = {k: run.signal(f"pose/{k}")[1] for k in ("x_m", "z_m", "theta_rad")}
-    hyp = run.signal("estimator/hypotheses")[1]
-    inl = run.signal("estimator/inliers")[1]
+    f, err = run.signal(E.MEAN_PX)
+    final = {k: run.signal(E.pose(k))[1] for k in ("x_m", "z_m", "theta_rad")}
+    hyp = run.signal(E.estimator("hypotheses"))[1]
+    inl = run.signal(E.estimator("inliers"))[1]
     converged_at = None
     if threshold is not None and len(err):
         below = np.flatnonzero(err < threshold)

@@ -263,15 +263,16 @@ def _table_text(rows: list[dict[str, Any]]) -> str:
 
 
 def _wait_for_recorder(supervisor: Supervisor, seq: int) -> None:
-    """Give the recorder time to log everything up to ``seq`` before it is stopped."""
-    deadline = time.monotonic() + RECORDER_CATCH_UP_S
-    while time.monotonic() < deadline:
+    """Give the recorder time (at most ``RECORDER_CATCH_UP_S``) to log everything up to
+    ``seq`` before it is stopped: until its status reports that frame, or it is not running."""
+
+    def caught_up() -> bool:
         row = next((r for r in supervisor.table() if r["name"] == "recorder"), None)
         if row is None or row["state"] not in ("ready", "starting", "restarting"):
-            return
-        if row["seq"] is not None and row["seq"] >= seq:
-            return
-        time.sleep(0.1)
+            return True
+        return row["seq"] is not None and row["seq"] >= seq
+
+    supervisor.wait(caught_up, timeout=RECORDER_CATCH_UP_S)
 
 
 def _vservo_command() -> str:

@@ -1,12 +1,12 @@
 """The process supervisor: starts the stack's services, waits for each stage's liveliness
-tokens, forwards their logs with a ``[name]`` prefix, restarts a crashed service with backoff,
-answers status queries over Zenoh, and stops everything cleanly.
+tokens, forwards their logs with a ``[name]`` prefix, restarts a crashed or hung service with
+backoff, answers status queries over Zenoh, and stops everything cleanly.
 
-Run it as ``vservo up`` (or ``python -m deploy.supervisor``); ``vservo run`` uses the same
-class in-process. The supervisor's session listens on the stack's endpoint; services connect
-to it. Children get SIGTERM if the supervisor dies (Linux parent-death signal) and run in
-their own session, so a terminal's Ctrl-C reaches only the supervisor, which then stops them
-in order.
+``vservo up`` (``deploy.up``) runs it in the foreground; ``vservo run`` uses the same class
+in-process; ``deploy.status`` asks a running one for its table. The supervisor's session
+listens on the stack's endpoint; services connect to it. Children get SIGTERM if the
+supervisor dies (Linux parent-death signal) and run in their own session, so a terminal's
+Ctrl-C reaches only the supervisor, which then stops them in order.
 """
 
 from __future__ import annotations
@@ -30,15 +30,13 @@ from deploy.catalogue import PROFILES, load_scenario, load_stack, scenario_file
 from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
 from shared.config import ConfigError, StackConfig
 from shared.messages import Status
-from shared.runtime import SignalLatch, parse_overrides
+from shared.runtime import parse_overrides
 
 STOP_TIMEOUT_S = 10.0
 
 
 class SupervisorError(RuntimeError):
     """The stack could not be started or a service keeps failing."""
-
-
 
 
 def profile_files(profile: str | None) -> tuple[str | None, str | None]:
@@ -197,7 +195,7 @@ class Supervisor:
                         "(no liveliness token):\n"
                         + "\n".join(self._describe(self.children[n]) for n in missing)
                     )
-                self._cond.wait(min(remaining, 0.2))
+                self._cond.wait(remaining)  # woken by every token, status and reaped exit
 
     def _describe(self, child: Child) -> str:
         """One line on what a child is doing: pid, whether it runs, CPU time used (from
@@ -213,10 +211,17 @@ class Supervisor:
         said = child.last_line or "(nothing logged)"
         return f"  {child.name} (pid {proc.pid}, {child.state}, {where}): last said {said!r}"
 
+    def request_stop(self) -> None:
+        """Ask ``wait`` and a starting stack to give up (from a signal watcher); ``stop``
+        then stops the children."""
+        self._stop.set()
+        with self._cond:
+            self._cond.notify_all()
+
     def stop(self) -> None:
         """SIGTERM every child (last stage first), SIGKILL what has not exited after
         ``STOP_TIMEOUT_S``; close the bus. Safe to call twice."""
-        self._stop.set()
+        self.request_stop()
         if self._monitor is not None and self._monitor is not threading.current_thread():
             self._monitor.join(timeout=5.0)
         with self._cond:
@@ -256,10 +261,16 @@ class Supervisor:
             child.proc.wait(timeout=5.0)
         child.exit_code = child.proc.returncode
 
-    def wait(self, stop_when: Callable[[], bool] = lambda: False) -> None:
-        """Block until a signal, a service failing for good, or ``stop_when()``."""
-        while not self._stop.is_set() and not self.failure and not stop_when():
-            self._stop.wait(0.2)
+    def wait(
+        self, stop_when: Callable[[], bool] = lambda: False, timeout: float | None = None
+    ) -> bool:
+        """Block until a signal, a service failing for good, ``stop_when()`` (asked whenever
+        the table changes: a status, a token, a reaped exit) or ``timeout`` seconds; return
+        whether it ended before the timeout."""
+        with self._cond:
+            return self._cond.wait_for(
+                lambda: self._stop.is_set() or bool(self.failure) or stop_when(), timeout
+            )
 
     # ------------------------------------------------------------------ internals
     def _spawn(self, child: Child) -> None:
@@ -314,10 +325,7 @@ class Supervisor:
             self._cond.notify_all()
 
     def _collect_status(self, inbox: Any) -> None:
-        while not self._stop.is_set():
-            status = inbox.get(timeout=0.5)
-            if status is None:
-                continue
+        for status in inbox:  # until the bus closes
             with self._cond:
                 child = self.children.get(status.service)
                 if child and child.pid == status.pid:
@@ -330,6 +338,7 @@ class Supervisor:
                         "rejected": status.rejected,
                         "service_state": status.state,
                     }
+                self._cond.notify_all()
 
     def _watch(self) -> None:
         """Reap exits and restart with backoff; runs until ``stop``."""
@@ -464,91 +473,6 @@ def recording_args(recording: Path) -> dict[str, list[str]]:
     }
 
 
-def query_status(
-    robot: str, endpoint: str, timeout: float = 3.0, profile: str | None = None
-) -> dict[str, Any] | None:
-    """Ask the running supervisors for their tables over Zenoh (several when the stack is
-    spread over hosts: their rows are merged); None if none answered."""
-    _, service_file = profile_files(profile)
-    conf = BusConfig(robot=robot, connect=(endpoint,), config_file=service_file)
-    try:
-        with Bus(conf) as bus:
-            payloads = bus.query_all(bus.keys.supervisor, timeout=timeout)
-    except BusError:  # nothing listens there: no supervisor to answer
-        return None
-    if not payloads:
-        return None
-    merged: dict[str, Any] | None = None
-    for payload in payloads:
-        try:
-            answer = msgpack.unpackb(payload, raw=False)
-        except Exception as exc:  # msgpack raises several unrelated types
-            raise SupervisorError(f"the status answer is not msgpack ({exc})") from None
-        if not isinstance(answer, dict) or not isinstance(answer.get("services"), list):
-            raise SupervisorError("the status answer is not a supervisor's table")
-        if merged is None:
-            merged = answer
-        else:
-            merged["services"] = merged["services"] + answer["services"]
-            merged["failure"] = merged.get("failure") or answer.get("failure")
-    return merged
-
-
-def run_foreground(args: argparse.Namespace) -> int:
-    """``vservo up``: run the stack until SIGINT/SIGTERM; non-zero if a service keeps failing."""
-    run_dir = Path(args.runs_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    stamp = time.strftime("%Y%m%d-%H%M%S")
-    name = Path(args.scenario).stem
-    recording = Path(args.record) if args.record else run_dir / f"{name}-{stamp}.rrd"
-    service_args = recording_args(recording)
-    if args.view:
-        from deploy.view import start_live_viewer
-
-        _, viewer_url, where = start_live_viewer()
-        service_args["recorder"] += ["--viewer", viewer_url]
-        print(f"[supervisor] {where}", flush=True)
-    supervisor = Supervisor(
-        args.scenario,
-        robot=args.robot,
-        endpoint=args.endpoint,
-        join=args.connect,
-        stack=load_stack(args.stack) if args.stack else None,
-        overrides=args.set,
-        service_args=service_args,
-        profile=args.profile,
-    )
-
-    def on_signal(signum: int) -> None:
-        supervisor.log(f"[supervisor] {signal.Signals(signum).name}: stopping the stack")
-        supervisor._stop.set()
-
-    latch = SignalLatch(on_signal)
-    latch.install()
-    try:
-        supervisor.start()
-    except SupervisorError as exc:
-        print(f"vservo up: {exc}", file=sys.stderr)
-        return 130 if latch.received is not None else 1
-    where = f"joined {args.connect}" if args.connect else f"on {args.endpoint}"
-    names = ", ".join(supervisor.stack.order)
-    recorded = f"; recording to {recording}" if "recorder" in supervisor.stack.order else ""
-    print(
-        f"[supervisor] {names} up {where} (robot {args.robot}){recorded}; Ctrl-C stops it",
-        flush=True,
-    )
-    supervisor.wait()
-    supervisor.stop()
-    recording.with_suffix(".sim-state").unlink(missing_ok=True)
-    if supervisor.failure:
-        print(f"vservo up: {supervisor.failure}", file=sys.stderr)
-        return 1
-    if latch.received is not None:
-        print(f"vservo up: interrupted; the stack is stopped ({recording})", file=sys.stderr)
-        return 130
-    return 0
-
-
 def add_profile_argument(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--profile",
@@ -557,35 +481,3 @@ def add_profile_argument(parser: argparse.ArgumentParser) -> None:
         help="Zenoh profile: a folder with hub.json5 and service.json5, or a packaged one by "
         "name (multihost, secure) (default: this machine only)",
     )
-
-
-def add_up_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", default="paper-exp1", help="scenario name or TOML file")
-    parser.add_argument("--robot", default=os.environ.get("VSERVO_ROBOT", "robot0"))
-    parser.add_argument(
-        "--endpoint",
-        default=os.environ.get("VSERVO_ENDPOINT", DEFAULT_ENDPOINT),
-        help=f"Zenoh endpoint the stack listens on (default {DEFAULT_ENDPOINT})",
-    )
-    parser.add_argument(
-        "--connect",
-        default=None,
-        metavar="ENDPOINT",
-        help="join the network another host's supervisor hosts there, instead of hosting it",
-    )
-    add_profile_argument(parser)
-    parser.add_argument(
-        "--stack", default=None, help="stack file: which services run here (default all)"
-    )
-    parser.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE")
-    parser.add_argument("--record", default=None, help="recording path (.rrd)")
-    parser.add_argument("--runs-dir", default="runs", help="where recordings go (default runs/)")
-    parser.add_argument(
-        "--view", action="store_true", help="also stream live to a rerun viewer (web if no display)"
-    )
-
-
-if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m deploy.supervisor")
-    add_up_arguments(parser)
-    raise SystemExit(run_foreground(parser.parse_args()))

@@ -11,9 +11,11 @@ others) sets the same roles from files: for several hosts, TLS and access contro
 (``docs/operations.md``).
 
 Receiving: a subscription delivers decoded messages into an ``Inbox``, a bounded thread-safe
-queue filled directly on Zenoh's network thread. ``depth=1`` is latest-wins (images); larger
-depths are FIFO that drop the oldest when full, counted. A payload that fails to decode is
-dropped, logged (rate-limited) and counted per key — it never reaches the service loop.
+queue filled directly on Zenoh's network thread, read as ``for msg in inbox:`` until it is
+closed (``Service.each`` closes a service's inboxes when it stops). ``depth=1`` is
+latest-wins (images); larger depths are FIFO that drop the oldest when full, counted. A
+payload that fails to decode is dropped, logged (rate-limited) and counted per key — it never
+reaches the service loop.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import logging
 import re
 import threading
 import time
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Generic, TypeVar
@@ -38,7 +40,7 @@ DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 HUB_BLOCK_WAIT_US = 1_000_000  # see BusConfig.to_zenoh
 
 log = logging.getLogger("vservo.bus")
-M = TypeVar("M", bound=Message)
+MessageT = TypeVar("MessageT", bound=Message)
 
 
 class BusError(RuntimeError):
@@ -151,18 +153,19 @@ class _RateLimitedLog:
         log.warning("%s%s", text, suffix)
 
 
-class Inbox(Generic[M]):
+class Inbox(Generic[MessageT]):
     """A bounded queue of decoded messages from one or more keys.
 
     ``depth`` 1 keeps only the latest message. ``max_bytes`` also bounds the payload bytes
     held (large messages — images — would otherwise make a deep FIFO hold hundreds of MB);
-    the oldest messages go first. ``received``/``rejected``/``overflow`` count per key:
-    decoded, malformed, and dropped (under the dropped message's key) because the consumer
-    was behind.
+    the oldest messages go first. Iterating waits for each message and ends once the inbox
+    is closed; what is still queued then stays for ``drain``. ``received``/``rejected``/
+    ``overflow`` count per key: decoded, malformed, and dropped (under the dropped message's
+    key) because the consumer was behind.
     """
 
     def __init__(
-        self, decoders: Mapping[str, type[M]], depth: int, max_bytes: int | None = None
+        self, decoders: Mapping[str, type[MessageT]], depth: int, max_bytes: int | None = None
     ) -> None:
         if depth < 1:
             raise ValueError("inbox depth must be at least 1")
@@ -171,15 +174,16 @@ class Inbox(Generic[M]):
         self._decoders = dict(decoders)
         self._depth = depth
         self._max_bytes = max_bytes
-        self._items: collections.deque[tuple[str, M, int]] = collections.deque()
+        self._items: collections.deque[tuple[str, MessageT, int]] = collections.deque()
         self._bytes = 0
+        self._closed = False
         self._cond = threading.Condition()
         self.received: collections.Counter[str] = collections.Counter()
         self.rejected: collections.Counter[str] = collections.Counter()
         self.overflow: collections.Counter[str] = collections.Counter()
         self._log = _RateLimitedLog()
 
-    def _deliver(self, key: str, msg_type: type[M], payload: bytes) -> None:
+    def _deliver(self, key: str, msg_type: type[MessageT], payload: bytes) -> None:
         try:
             msg = msg_type.decode(payload)
         except MessageError as exc:
@@ -201,16 +205,34 @@ class Inbox(Generic[M]):
             self.received[key] += 1
             self._cond.notify_all()
 
-    def get(self, timeout: float) -> M | None:
-        """The oldest queued message, waiting at most ``timeout`` seconds; None on timeout."""
+    def get(self, timeout: float | None) -> MessageT | None:
+        """The oldest queued message, waiting at most ``timeout`` seconds (None: until one
+        comes); None on timeout or once the inbox is closed."""
         with self._cond:
-            if not self._cond.wait_for(lambda: bool(self._items), timeout=timeout):
+            self._cond.wait_for(lambda: bool(self._items) or self._closed, timeout=timeout)
+            if self._closed or not self._items:
                 return None
             _, msg, size = self._items.popleft()
             self._bytes -= size
             return msg
 
-    def drain(self) -> list[M]:
+    def __iter__(self) -> Iterator[MessageT]:
+        """Every message as it comes, until the inbox is closed."""
+        while (msg := self.get(None)) is not None:
+            yield msg
+
+    def close(self) -> None:
+        """End every wait and iteration on this inbox, now and later (messages that still
+        arrive are counted and queued, for ``drain``)."""
+        with self._cond:
+            self._closed = True
+            self._cond.notify_all()
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def drain(self) -> list[MessageT]:
         """Everything queued now, oldest first, without waiting."""
         with self._cond:
             items = [msg for _, msg, _ in self._items]
@@ -333,6 +355,9 @@ class Bus:
             raise BusError(f"cannot open the Zenoh session: {exc}") from None
 
     def close(self) -> None:
+        """Close the session; every inbox closes with it (their iterations end)."""
+        for inbox in self._inboxes:
+            inbox.close()
         for pub in self._publishers:
             pub.close()
         self._publishers.clear()
@@ -358,13 +383,15 @@ class Bus:
         return pub
 
     def subscribe(
-        self, decoders: Mapping[str, type[M]], *, depth: int, max_bytes: int | None = None
-    ) -> Inbox[M]:
+        self, decoders: Mapping[str, type[MessageT]], *, depth: int, max_bytes: int | None = None
+    ) -> Inbox[MessageT]:
         """One inbox fed by every key in ``decoders`` ({key: message class})."""
-        inbox: Inbox[M] = Inbox(decoders, depth, max_bytes)
+        inbox: Inbox[MessageT] = Inbox(decoders, depth, max_bytes)
         for key, msg_type in decoders.items():
 
-            def deliver(sample: zenoh.Sample, key: str = key, msg_type: type[M] = msg_type) -> None:
+            def deliver(
+                sample: zenoh.Sample, key: str = key, msg_type: type[MessageT] = msg_type
+            ) -> None:
                 inbox._deliver(key, msg_type, sample.payload.to_bytes())
 
             sub = self.session.declare_subscriber(

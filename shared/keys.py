@@ -90,17 +90,6 @@ class Keys:
         """Queryable: the supervisor's table of services."""
         return f"{self.namespace}/supervisor/status"
 
-    def subscribed_by(self, service: str) -> tuple[str, ...]:
-        """The data keys a service subscribes to (used by tests that feed bad input)."""
-        return {
-            "simulator": (self.command,),
-            "camera": (self.state,),
-            "features": (self.image,),
-            "controller": (self.matches,),
-            "recorder": (self.state, self.image, self.matches, self.servo_error, self.command),
-            "replay": (self.command,),
-        }[service]
-
     @staticmethod
     def service_of(key: str) -> str:
         """The last chunk of a status or liveliness key: the service name."""

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import types
+import typing
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Self
 
@@ -104,17 +106,31 @@ def _decode_mapping(where: str, raw: Any, value_kind: Any) -> dict[str, Any]:
     return out
 
 
-_KINDS: dict[str, Any] = {
-    "int": int,
-    "float": float,
-    "str": str,
-    "bool": bool,
-    "dict[str, float]": ("map", float),
-    "dict[str, int]": ("map", int),
-    "dict[str, str]": ("map", str),
-    "np.ndarray": "array",
-    "np.ndarray | None": "array",
-}
+def _kind(tp: Any) -> Any:
+    """How a field of type ``tp`` (a resolved annotation) is decoded: a scalar type,
+    ``("map", value type)`` or ``"array"``. Raises ``TypeError`` for any other type, when the
+    class is first decoded: a message with a field nobody can decode never ships silently."""
+    if tp in (int, float, str, bool):
+        return tp
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is dict and len(args) == 2 and args[0] is str and args[1] in (int, float, str):
+        return ("map", args[1])
+    if tp is np.ndarray or (
+        origin in (typing.Union, types.UnionType) and set(args) == {np.ndarray, type(None)}
+    ):
+        return "array"
+    raise TypeError(f"no decoder for a message field of type {tp!r}")
+
+
+_FIELD_KINDS: dict[type, dict[str, Any]] = {}
+
+
+def _field_kinds(cls: type) -> dict[str, Any]:
+    """{field name: kind} of a message class, from its resolved type hints (once)."""
+    if cls not in _FIELD_KINDS:
+        hints = typing.get_type_hints(cls)
+        _FIELD_KINDS[cls] = {f.name: _kind(hints[f.name]) for f in dataclasses.fields(cls)}
+    return _FIELD_KINDS[cls]
 
 
 @dataclass(kw_only=True)
@@ -162,7 +178,7 @@ class Message:
             if f.name not in obj:
                 raise MessageError(f"{fw}: missing")
             raw = obj[f.name]
-            kind = _KINDS[str(f.type)]
+            kind = _field_kinds(cls)[f.name]
             if kind == "array":
                 dtype, shape, optional = f.metadata["array"]
                 if raw is None and optional:
@@ -266,7 +282,7 @@ class Matches(Message):
 
 @dataclass(kw_only=True)
 class ServoError(Message):
-    """The servo error of tick ``seq`` (spec ibvs.md, eqs. 5–6 of the paper).
+    """The servo error of tick ``seq`` (eqs. 5–6 of the paper).
 
     ``error``: (2N,) float64, e = s − s* in normalised image coordinates, stacked (x, y) per
     feature. ``mean_px``: mean pixel distance between current and desired features.

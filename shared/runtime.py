@@ -1,13 +1,15 @@
 """What every service process shares: command-line options, logging, the scenario, the bus,
 signals, readiness and a periodic status heartbeat.
 
-A service's ``main`` builds a ``Service`` and hands its loop to ``Service.run``; the loop
-checks ``service.stopping`` at least every ``POLL_S`` seconds, so SIGTERM/SIGINT end it
-cleanly within that time. That check, made on the loop's own thread, is also the loop's sign
-of life: the heartbeat reports how long ago it last came (``Status.loop_age_s``), and the
-supervisor restarts a service whose loop stays away longer than the stack's ``watchdog_s``
-(a deadlock, a blocking call) or whose heartbeat stops (SIGSTOP). Exit codes: 0 clean stop,
-1 crashed, 2 bad configuration.
+A service's ``main`` builds a ``Service`` and hands its loop to ``Service.run``. The loop
+iterates over its input, ``for msg in service.each(inbox):``, as Zenoh's own examples do
+(``for sample in subscriber:``): it wakes for each message, and SIGTERM/SIGINT close the
+inboxes, which ends the iteration at once. A loop waiting for its input is idle; a loop that
+took a message and has not come back for the next is busy, and how long it has been busy is
+its sign of life: the heartbeat reports it (``Status.loop_age_s``), and the supervisor
+restarts a service busy longer than the stack's ``watchdog_s`` (a deadlock, a blocking call)
+or whose heartbeat stops (SIGSTOP). Exit codes: 0 clean stop, 1 crashed, 2 bad
+configuration.
 """
 
 from __future__ import annotations
@@ -22,19 +24,21 @@ import sys
 import threading
 import time
 import tomllib
-from collections.abc import Callable, Sequence
-from typing import Any, TypeVar
+from collections.abc import Callable, Iterator, Sequence
+from concurrent.futures import Future
+from typing import Any, TypeVar, overload
 
-from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
+from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError, Inbox
 from shared.config import ConfigError, Scenario, load_scenario
-from shared.messages import MessageError, Status
+from shared.messages import Message, MessageError, Status
+from shared.topology import consumers, inputs
 
-POLL_S = 0.2
 QUERY_TIMEOUT_S = 2.0  # how long one query waits for its answer
 QUERY_RETRY_S = 0.5  # the least time between two queries of Service.fetch
-SIGNAL_POLL_S = 0.05  # how soon the watcher turns a received signal into the stop event
 HEARTBEAT_S = 1.0
+CONSUMERS_TIMEOUT_S = 30.0
 T = TypeVar("T")
+MessageT = TypeVar("MessageT", bound=Message)
 EXIT_CRASH, EXIT_CONFIG = 1, 2
 
 
@@ -128,12 +132,18 @@ class SignalLatch:
 
     A signal handler must take no lock, because the code it interrupts may hold it:
     ``Event.set()`` and logging both lock, and a second SIGTERM arriving inside the first
-    handler's ``Event.set()`` once deadlocked a service for good. The handler here only
-    writes an attribute; ``received`` is readable at any time."""
+    handler's ``Event.set()`` once deadlocked a service for good. The Python handler here
+    only writes an attribute; the interpreter's own C handler writes a byte into a pipe
+    (``signal.set_wakeup_fd``, the self-pipe idiom), on which the watcher thread blocks, so
+    it wakes at once. A burst of signals nests Python handlers, so they must stay this small:
+    one that also wrote the pipe itself overflowed the stack under a thousand signals a
+    second. ``received`` is readable at any time. Install from the main thread."""
 
     def __init__(self, on_signal: Callable[[int], None]) -> None:
         self.received: int | None = None
         self._on_signal = on_signal
+        self._read_fd, self._write_fd = os.pipe()
+        os.set_blocking(self._write_fd, False)
 
     def _handler(self, signum: int, _frame: object) -> None:
         if self.received is None:
@@ -141,10 +151,11 @@ class SignalLatch:
 
     def _watch(self) -> None:
         while self.received is None:
-            time.sleep(SIGNAL_POLL_S)
+            os.read(self._read_fd, 1)  # a byte per signal, from the interpreter
         self._on_signal(self.received)
 
     def install(self) -> None:
+        signal.set_wakeup_fd(self._write_fd, warn_on_full_buffer=False)
         signal.signal(signal.SIGTERM, self._handler)
         signal.signal(signal.SIGINT, self._handler)
         threading.Thread(target=self._watch, name="signals", daemon=True).start()
@@ -183,6 +194,8 @@ class Service:
         self.notes: dict[str, str] = {}  # conditions reported in the status (Status.notes)
         self._loop_thread: int | None = None
         self._loop_seen: float | None = None  # monotonic time the loop last checked in
+        self._idle = False  # the loop is waiting for its input
+        self._inboxes: list[Inbox[Any]] = []  # closed when the service stops
         self.seq = 0
         self.state = "starting"
         self.scenario: Scenario | None = None
@@ -190,20 +203,78 @@ class Service:
 
     def _on_signal(self, signum: int) -> None:
         self.log.info("received %s, stopping", signal.Signals(signum).name)
+        self.stop()
+
+    def stop(self) -> None:
+        """Ask the loop to stop: ``stopping`` turns true and every inbox it iterates closes."""
         self.stop_event.set()
+        for inbox in list(self._inboxes):
+            inbox.close()
+
+    @overload
+    def each(self, inbox: Inbox[MessageT]) -> Iterator[MessageT]: ...
+
+    @overload
+    def each(
+        self, inbox: Inbox[MessageT], timeout: Callable[[], float]
+    ) -> Iterator[MessageT | None]: ...
+
+    def each(
+        self, inbox: Inbox[MessageT], timeout: Callable[[], float] | None = None
+    ) -> Iterator[MessageT | None]:
+        """The messages of ``inbox`` as they come, until the service stops (which closes the
+        inbox). With ``timeout`` (seconds, asked before each wait), None comes whenever that
+        long passes without a message: a loop with deadlines of its own (a tick, a flush)."""
+        self._inboxes.append(inbox)
+        if self.stopping:
+            inbox.close()
+        while not self.stopping:
+            self._idle = True
+            try:
+                msg = inbox.get(None if timeout is None else max(0.0, timeout()))
+            finally:
+                self._idle = False
+                self._loop_seen = time.monotonic()
+            if inbox.closed or self.stopping:
+                return
+            if msg is not None or timeout is not None:
+                yield msg
+
+    def inbox(self, depth: int, max_bytes: int | None = None) -> Inbox[Any]:
+        """One inbox of everything this service subscribes to (``shared.topology.FLOW``)."""
+        keys = inputs(self.bus.keys, self.name)
+        return self.bus.subscribe(keys, depth=depth, max_bytes=max_bytes)
+
+    def wait_for_consumers(self, output: str, among: Sequence[str]) -> None:
+        """Wait (stoppably, at most ``CONSUMERS_TIMEOUT_S``) until the services of ``among``
+        that subscribe to ``output`` are up: do not publish into the void. Something lost
+        while they link up is re-sent by the caller."""
+        names = consumers(output, tuple(among))
+        missing = self.bus.wait_alive(names, CONSUMERS_TIMEOUT_S, stop=lambda: self.stopping)
+        if missing and not self.stopping:
+            self.log.warning("%s not up yet; publishing anyway", ", ".join(sorted(missing)))
+
+    def wait_until_stopped(self) -> None:
+        """Idle until the service is asked to stop (a loop whose work is done)."""
+        self._idle = True
+        try:
+            self.stop_event.wait()
+        finally:
+            self._idle = False
 
     @property
     def stopping(self) -> bool:
         """True once asked to stop. Asked from the loop's thread, it also marks the loop as
-        alive (``Status.loop_age_s``); other threads asking do not."""
+        alive (``Status.loop_age_s``): a loop with no inbox (a start-up wait) checks it."""
         if threading.get_ident() == self._loop_thread:
             self._loop_seen = time.monotonic()
         return self._signals.received is not None or self.stop_event.is_set()
 
     def loop_age_s(self) -> float:
-        """Seconds since the loop last checked ``stopping`` (0 until it is ready)."""
+        """Seconds the loop has been busy since it last waited for input or checked
+        ``stopping`` (0 while it waits, and until it is ready)."""
         seen = self._loop_seen
-        if seen is None or self.state != "ready":
+        if seen is None or self.state != "ready" or self._idle:
             return 0.0
         return max(0.0, time.monotonic() - seen)
 
@@ -264,7 +335,7 @@ class Service:
                 finally:
                     self._loop_thread = None
                     self.state = "stopping"
-                    self.stop_event.set()
+                    self.stop()
                     try:
                         self._publish_status()
                     except Exception:  # shutting down: the status is best effort
@@ -305,6 +376,16 @@ class Service:
                 return answer
             self.stop_event.wait(max(0.0, QUERY_RETRY_S - (time.monotonic() - asked)))
         return None
+
+    def fetch_later(self, key: str, decode: Callable[[bytes], T], what: str) -> Future[T | None]:
+        """``fetch`` on a thread of its own: the loop goes on with its input meanwhile."""
+        future: Future[T | None] = Future()
+        threading.Thread(
+            target=lambda: future.set_result(self.fetch(key, decode, what)),
+            name=f"fetch-{what}",
+            daemon=True,
+        ).start()
+        return future
 
     def require_scenario(self) -> Scenario:
         if self.scenario is None:

@@ -18,7 +18,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from deploy.supervisor import query_status
+from deploy.status import query_status
 from shared.bus import Bus, BusConfig
 from shared.keys import SERVICES, Keys
 from shared.messages import (

@@ -211,3 +211,21 @@ def test_seeded_fuzz_raises_only_message_errors() -> None:
 def test_oversized_payload_is_rejected_before_parsing() -> None:
     with pytest.raises(MessageError, match="too large"):
         Image.decode(b"\0" * (64 * 1024 * 1024 + 1))
+
+
+def test_every_message_field_has_a_decoder_whatever_its_annotation_spelling() -> None:
+    """Field kinds come from the resolved type hints, not the annotation's text: an
+    annotation spelled another way decodes the same, and a type nobody can decode is an
+    error when the class is first used, not a silently wrong field."""
+    import dataclasses
+    import typing
+
+    from shared import messages
+
+    for cls in (c for c in vars(messages).values() if isinstance(c, type)):
+        if issubclass(cls, messages.Message) and cls is not messages.Message:
+            assert set(messages._field_kinds(cls)) == {f.name for f in dataclasses.fields(cls)}
+    assert messages._kind(typing.Optional[np.ndarray]) == "array"  # noqa: UP045
+    assert messages._kind(dict[str, float]) == ("map", float)
+    with pytest.raises(TypeError, match="no decoder"):
+        messages._kind(list[int])

@@ -21,6 +21,7 @@ from deploy.supervisor import Supervisor
 from shared.bus import Bus, BusConfig
 from shared.keys import SERVICES, Keys
 from shared.messages import State
+from shared.topology import inputs
 from tests.conftest import REPO, free_port, gather, wait_for
 
 SUMMARY_FIELDS = {
@@ -161,6 +162,11 @@ def _gone(pid: int) -> bool:
     return not Path(f"/proc/{pid}").exists()
 
 
+def _data_inputs(keys: Keys, service: str) -> list[str]:
+    """The keys a service subscribes to that one can publish on (not a wildcard)."""
+    return [k for k in inputs(keys, service) if "*" not in k]
+
+
 def _wait_ready(endpoint: str, robot: str) -> dict | None:
     """The supervisor's status once every service is ready, or None after 90 s."""
     return wait_for(
@@ -192,7 +198,7 @@ def test_up_status_bad_input_restart_and_clean_stop(tmp_path: Path) -> None:
         keys = Keys(robot)
         with Bus(BusConfig(robot=robot, connect=(endpoint,))) as bus:
             pubs = {
-                key: bus.publisher(key) for name in SERVICES for key in keys.subscribed_by(name)
+                key: bus.publisher(key) for name in SERVICES for key in _data_inputs(keys, name)
             }
             assert not bus.wait_alive(SERVICES, 10.0)
             garbage = [
@@ -212,7 +218,7 @@ def test_up_status_bad_input_restart_and_clean_stop(tmp_path: Path) -> None:
                 ok = all(
                     s.get(name, {}).get("rejected", {}).get(key, 0) >= len(garbage)
                     for name in SERVICES
-                    for key in keys.subscribed_by(name)
+                    for key in _data_inputs(keys, name)
                 )
                 return s if ok else None
 

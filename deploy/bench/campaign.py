@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.bench.common import free_endpoint, machine_info, write_json
+from deploy.bench.common import free_endpoint, machine_info
 from deploy.catalogue import load_scenario
 from deploy.interrupt import (
     EXIT_INTERRUPTED,
@@ -38,11 +38,12 @@ from deploy.interrupt import (
     exit_interrupted,
     exit_quietly_on_interrupt,
 )
+from deploy.output import write_json
 from shared.config import ConfigError, to_toml
 
 BASE_SCENARIO = "paper-exp1"
 PHOTOS = ("coffee", "chelsea", "rocket", "camera")
-# Controller choices of spec ibvs.md, as scenario overrides of the product's defaults
+# Controller choices, as scenario overrides of the product's defaults
 # ("default": adaptive gain, transferred features, L̂ at the desired pose, no weighting).
 # "paper" is the paper's law; each other entry changes one choice of the paper's law, so
 # that every choice is compared against the same reference (M-estimator weights apply to

@@ -3,7 +3,6 @@ each run, arrival stamps and percentiles."""
 
 from __future__ import annotations
 
-import json
 import os
 import platform
 import random
@@ -32,15 +31,6 @@ def machine_info() -> dict[str, Any]:
         "python": platform.python_version(),
         "platform": platform.platform(),
     }
-
-
-def write_json(path: str | None, data: Any, *, say: bool = True) -> None:
-    """Save numbers at ``--json PATH`` (if given), and say where unless ``say`` is false."""
-    if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
-        if say:
-            print(f"\nwrote {path}")
 
 
 def _ephemeral_ports() -> tuple[int, int]:
@@ -77,14 +67,18 @@ def free_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
 
 
-def stamp_arrivals(inbox: Any, arrivals: dict[int, float], done: threading.Event) -> None:
-    """Until ``done``: record when each message's ``seq`` is first handed over (perf_counter).
-    Run one thread per stream: a shared polling loop would add its own period to the
-    measured latency."""
-    while not done.is_set():
-        msg = inbox.get(timeout=0.1)
-        if msg is not None:
+def stamp_arrivals(inbox: Any, arrivals: dict[int, float]) -> threading.Thread:
+    """A thread that records when each message's ``seq`` is first handed over
+    (perf_counter), until ``inbox`` is closed. One thread per stream: a shared loop would add
+    its own delay to the measured latency."""
+
+    def stamp() -> None:
+        for msg in inbox:
             arrivals.setdefault(msg.seq, time.perf_counter())
+
+    thread = threading.Thread(target=stamp, name="arrivals", daemon=True)
+    thread.start()
+    return thread
 
 
 def percentiles(values: list[float]) -> dict[str, float | None]:

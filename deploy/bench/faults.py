@@ -40,9 +40,10 @@ from typing import Any
 
 import numpy as np
 
-from deploy.bench.common import fmt, free_endpoint, machine_info, write_json
+from deploy.bench.common import fmt, free_endpoint, machine_info
 from deploy.catalogue import load_scenario
 from deploy.interrupt import keep_on_interrupt
+from deploy.output import write_json
 from deploy.runner import RunOptions, run
 from deploy.supervisor import Supervisor
 from shared.keys import SERVICES
@@ -68,12 +69,14 @@ class _Watch:
     ready_at: float | None = None
     reason: str | None = None  # the supervisor's reason for the restart
     states: list[tuple[float, State]] = field(default_factory=list)
-    _stop: threading.Event = field(default_factory=threading.Event)
     _thread: threading.Thread | None = None
+    _inbox: Any = None
+    _sup: Supervisor | None = None
 
     def on_frame(self, seq: int, sup: Supervisor) -> None:
         if self._thread is None:
             inbox = sup.bus.subscribe({sup.bus.keys.state: State}, depth=4096)
+            self._inbox, self._sup = inbox, sup
             self._thread = threading.Thread(
                 target=self._collect, args=(inbox, sup), daemon=True, name="fault-watch"
             )
@@ -88,25 +91,22 @@ class _Watch:
             os.kill(pid, signal.SIGSTOP if self.fault == "hang" else signal.SIGKILL)
 
     def _collect(self, inbox: Any, sup: Supervisor) -> None:
-        while not self._stop.is_set():
-            st = inbox.get(timeout=0.05)
-            now = time.monotonic()
-            if st is not None:
-                self.states.append((now, st))
-            if self.killed_at is not None and self.ready_at is None:
-                # Back when the supervisor saw the successor's token, on the same clock: the
-                # successor declares it before it handles anything, so a state moved by its
-                # first command always comes later. (Polling the table instead once counted
-                # such a state as "while down".)
-                back, reason = sup.last_return(self.service)
-                if back is not None and back > self.killed_at:
-                    self.ready_at = back
-                    self.reason = reason
+        for st in inbox:
+            self.states.append((time.monotonic(), st))
 
     def close(self) -> None:
-        self._stop.set()
+        """Stop watching; ``ready_at``: when the supervisor saw the successor's token, on the
+        same clock as the states. The successor declares it before it handles anything, so a
+        state moved by its first command always comes later. (Polling the table instead
+        once counted such a state as "while down".)"""
+        if self._inbox is not None:
+            self._inbox.close()
         if self._thread is not None:
             self._thread.join(timeout=2.0)
+        if self.killed_at is not None and self._sup is not None:
+            back, reason = self._sup.last_return(self.service)
+            if back is not None and back > self.killed_at:
+                self.ready_at, self.reason = back, reason
 
 
 def _path_length(poses: list[np.ndarray]) -> float:

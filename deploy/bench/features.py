@@ -12,7 +12,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from deploy.bench.common import machine_info, write_json
+from deploy.bench.common import machine_info
 from deploy.bench.evaluation import PairScore, score_pair
 from deploy.bench.photos import (
     N_FEATURES,
@@ -23,6 +23,7 @@ from deploy.bench.photos import (
     oxford_pairs,
     photo_pairs,
 )
+from deploy.output import write_json
 from shared.vision import surf
 
 

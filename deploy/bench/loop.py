@@ -8,12 +8,11 @@ from __future__ import annotations
 import argparse
 import io
 import os
-import threading
-import time
 from pathlib import Path
 from typing import Any
 
-from deploy.bench.common import machine_info, percentiles, stamp_arrivals, write_json
+from deploy.bench.common import machine_info, percentiles, stamp_arrivals
+from deploy.output import write_json
 from deploy.runner import RunOptions, run
 from deploy.supervisor import Supervisor
 from shared.bus import DEFAULT_ENDPOINT
@@ -39,7 +38,6 @@ def bench_realtime(
     image_at: dict[int, float] = {}
     command_at: dict[int, float] = {}
     stages: dict[str, list[float]] = {}
-    done = threading.Event()
 
     sup.open()
     try:
@@ -49,26 +47,19 @@ def bench_realtime(
         matches = sup.bus.subscribe({keys.matches: Matches}, depth=4096)
         errors = sup.bus.subscribe({keys.servo_error: ServoError}, depth=4096)
         sup.start()
-        threads = [
-            threading.Thread(target=stamp_arrivals, args=(images, image_at, done), daemon=True),
-            threading.Thread(target=stamp_arrivals, args=(commands, command_at, done), daemon=True),
-        ]
-        for t in threads:
-            t.start()
-        end = time.monotonic() + seconds
-        while time.monotonic() < end:
-            time.sleep(0.2)
-            for m in matches.drain():
-                for k, v in m.timings_ms.items():
-                    stages.setdefault(k, []).append(v)
-            for e in errors.drain():
-                stages.setdefault("control", []).append(e.control_ms)
-        done.set()
+        threads = [stamp_arrivals(images, image_at), stamp_arrivals(commands, command_at)]
+        sup.wait(timeout=seconds)  # the measurement; a service failing for good ends it
+        images.close()
+        commands.close()
         for t in threads:
             t.join(timeout=1.0)
+        for m in matches.drain():
+            for k, v in m.timings_ms.items():
+                stages.setdefault(k, []).append(v)
+        for e in errors.drain():
+            stages.setdefault("control", []).append(e.control_ms)
         restarts = sup.restarts()
     finally:
-        done.set()
         sup.stop()
     latency = [(command_at[s] - image_at[s]) * 1e3 for s in command_at if s in image_at]
     stage = {k: percentiles(v) for k, v in stages.items()}

@@ -10,8 +10,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from deploy.bench.common import machine_info, write_json
+from deploy.bench.common import machine_info
 from deploy.bench.evaluation import ORDERS, corner_error, homography_scene
+from deploy.output import write_json
 from shared.vision import robust
 
 ROBUST_RATIOS = (0.9, 0.5, 0.3, 0.15)

@@ -13,9 +13,10 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from deploy.bench.common import fmt, free_endpoint, machine_info, write_json
+from deploy.bench.common import fmt, free_endpoint, machine_info
 from deploy.catalogue import load_scenario
 from deploy.interrupt import keep_on_interrupt
+from deploy.output import write_json
 from deploy.runner import RunFailed, RunOptions, run
 from deploy.supervisor import SupervisorError
 

@@ -22,12 +22,12 @@ first's. Recordings use JPEG frames and are deleted afterwards unless ``--keep``
 from __future__ import annotations
 
 import argparse
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
-from deploy.bench.common import free_endpoint, machine_info, percentiles, stamp_arrivals, write_json
+from deploy.bench.common import free_endpoint, machine_info, percentiles, stamp_arrivals
+from deploy.output import write_json
 from deploy.supervisor import Supervisor, recording_args
 from shared.messages import Command, State
 
@@ -72,7 +72,6 @@ def soak(
     )
     state_at: dict[int, float] = {}
     command_at: dict[int, float] = {}
-    done = threading.Event()
 
     windows: list[dict[str, Any]] = []
     sup.open()
@@ -81,10 +80,8 @@ def soak(
         states = sup.bus.subscribe({keys.state: State}, depth=4096)
         commands = sup.bus.subscribe({keys.command: Command}, depth=4096)
         sup.start()
-        for inbox, arrivals in ((states, state_at), (commands, command_at)):
-            threading.Thread(
-                target=stamp_arrivals, args=(inbox, arrivals, done), daemon=True
-            ).start()
+        stamp_arrivals(states, state_at)
+        stamp_arrivals(commands, command_at)
         started = time.monotonic()
         end = started + 60.0 * minutes
         published = {"camera": 0, "features": 0}
@@ -93,7 +90,7 @@ def soak(
              f"{'queued':>7}{'skipped':>9}{'cam fr':>8}{'feat fr':>8}"
              f"{'p50 ms':>8}{'p90 ms':>8}{'p99 ms':>8}")  # fmt: skip
         while time.monotonic() < end and not sup.failure:
-            time.sleep(max(0.0, min(window_s, end - time.monotonic())))
+            sup.wait(timeout=max(0.0, min(window_s, end - time.monotonic())))  # one window
             rows = {r["name"]: r for r in sup.table()}
             rss = {name: rss_mb(row["pid"]) for name, row in rows.items()}
             counters = {name: row["counters"] for name, row in rows.items()}
@@ -128,8 +125,7 @@ def soak(
                 command_at.pop(s, None)
         failure = sup.failure
     finally:
-        done.set()
-        sup.stop()
+        sup.stop()  # the stamping threads end with the bus
         recording.with_suffix(".sim-state").unlink(missing_ok=True)
         if not keep:
             for old in folder.glob("soak*.rrd"):

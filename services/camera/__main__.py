@@ -10,8 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.messages import Image, State
-from shared.runtime import POLL_S, Service, service_main
+from shared.messages import Image
+from shared.runtime import Service, service_main
 from shared.sim.camera import perturb
 from shared.sim.scene import Scene
 
@@ -25,13 +25,10 @@ def loop(svc: Service) -> None:
         reference = Image(seq=0, stamp=0.0, pose=desired, pixels=pixels, render_ms=ms).encode()
         svc.bus.queryable(keys.reference, lambda: reference)
         svc.log.info("rendering with the %s renderer", scene.renderer)
-        states = svc.bus.subscribe({keys.state: State}, depth=1)
+        states = svc.inbox(depth=1)
         image_pub = svc.bus.publisher(keys.image, latest=True)
         svc.ready()
-        while not svc.stopping:
-            state = states.get(timeout=POLL_S)
-            if state is None:
-                continue
+        for state in svc.each(states):
             rgb, render_ms = scene.render(state.pose)
             rng = np.random.default_rng([sc.seed, state.seq])
             rgb = perturb(rgb, sc.perturbations, rng)

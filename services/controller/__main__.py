@@ -4,22 +4,19 @@ publishes the servo error, then the command. Too few inliers: zero velocity and 
 from __future__ import annotations
 
 from shared.control.servo import ServoController
-from shared.messages import Command, Matches, ServoError
-from shared.runtime import POLL_S, Service, service_main
+from shared.messages import Command, ServoError
+from shared.runtime import Service, service_main
 
 
 def loop(svc: Service) -> None:
     sc = svc.require_scenario()
     keys = svc.bus.keys
     servo = ServoController(sc)
-    frames = svc.bus.subscribe({keys.matches: Matches}, depth=8)
+    frames = svc.inbox(depth=8)
     error_pub = svc.bus.publisher(keys.servo_error)
     command_pub = svc.bus.publisher(keys.command)
     svc.ready()
-    while not svc.stopping:
-        m = frames.get(timeout=POLL_S)
-        if m is None:
-            continue
+    for m in svc.each(frames):
         out = servo.step(m.desired_xy, m.current_xy, m.inlier, m.homography)
         if out.status == "lost":
             svc.counters["lost"] += 1

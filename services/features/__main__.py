@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from shared.messages import Image, Matches
-from shared.runtime import POLL_S, Service, service_main
+from shared.runtime import Service, service_main
 from shared.vision.pipeline import FeaturePipeline
 
 REFERENCE_TIMEOUT_S = 60.0
@@ -39,13 +39,10 @@ def loop(svc: Service) -> None:
         return
     pipeline = FeaturePipeline(sc.features, reference.pixels)
     svc.log.info("%d reference features (%s)", len(pipeline.reference), sc.features.detector)
-    images = svc.bus.subscribe({keys.image: Image}, depth=1)
+    images = svc.inbox(depth=1)
     matches_pub = svc.bus.publisher(keys.matches)
     svc.ready()
-    while not svc.stopping:
-        image = images.get(timeout=POLL_S)
-        if image is None:
-            continue
+    for image in svc.each(images):
         fm = pipeline.process(image.pixels)
         matches_pub.put(
             Matches(

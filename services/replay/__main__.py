@@ -3,20 +3,20 @@ place of the simulator and the camera.
 
 Serves the recorded reference image on the reference queryable, then for each recorded frame
 publishes its state and camera image. Lockstep (default): the next frame goes out once the
-command for this one has arrived; meanwhile the frame is re-sent every ``resend_s``. Real
+command for this one has arrived, re-sent meanwhile (``shared.sim.ticking.Lockstep``). Real
 time: frames go out at ``rate_hz`` whatever the pipeline keeps up with (latest wins).
 """
 
 from __future__ import annotations
 
 import argparse
-import time
 
 import numpy as np
 
-from shared.messages import Command, Image, State
-from shared.recording import POSE_NAMES, TWIST_NAMES, RecordingError, read_run
-from shared.runtime import POLL_S, Service, service_main
+from shared.messages import Image, State
+from shared.recording import POSE_NAMES, TWIST_NAMES, RecordingError, entities, read_run
+from shared.runtime import Service, service_main
+from shared.sim.ticking import Lockstep, RealTime
 
 FRAME_TIMEOUT_S = 60.0  # lockstep: give up on a frame that gets no command for this long
 
@@ -26,77 +26,64 @@ def _arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
 
 
-def _value(series: dict[str, dict[int, float]], name: str, frame: int) -> float:
-    return series.get(name, {}).get(frame, 0.0)
-
-
 def loop(svc: Service) -> None:
-    sc = svc.require_scenario()
-    keys = svc.bus.keys
+    sc, keys, mode = svc.require_scenario(), svc.bus.keys, svc.args.mode
     try:
         run = read_run(svc.args.input)
     except RecordingError as exc:
         raise RuntimeError(str(exc)) from None
     if run.reference is None:
         raise RuntimeError(f"{svc.args.input}: the recording holds no reference image")
-    reference = Image(
-        seq=0, stamp=0.0, pose=np.zeros(3), pixels=run.reference, render_ms=0.0
-    ).encode()
-    svc.bus.queryable(keys.reference, lambda: reference)
-    state_pub = svc.bus.publisher(keys.state)
-    image_pub = svc.bus.publisher(keys.image)
-    commands = svc.bus.subscribe({keys.command: Command}, depth=64)
+    reference = Image(seq=0, stamp=0.0, pose=np.zeros(3), pixels=run.reference, render_ms=0.0)
+    encoded = reference.encode()
+    svc.bus.queryable(keys.reference, lambda: encoded)
+    state_pub, image_pub = svc.bus.publisher(keys.state), svc.bus.publisher(keys.image)
+    commands = svc.inbox(depth=64)
     svc.ready()
-    missing = svc.bus.wait_alive(
-        ["features", "controller"], timeout=30.0, stop=lambda: svc.stopping
-    )
-    if missing and not svc.stopping:
-        svc.log.warning("%s not up yet; replaying anyway", ", ".join(sorted(missing)))
-    mode = svc.args.mode
-    period = 1.0 / sc.run.rate_hz
+    svc.wait_for_consumers("image", ("features",))
+    svc.wait_for_consumers("matches", ("controller",))
     svc.log.info("replaying %d frames (%s) from %s", len(run.frames), mode, svc.args.input)
 
     def publish(frame: int) -> None:
         stamp = run.stamps.get(frame, frame * sc.run.dt_s)
-        pose = np.array([_value(run.series, f"pose/{n}", frame) for n in POSE_NAMES])
-        twist = np.array([_value(run.series, f"twist/{n}", frame) for n in TWIST_NAMES])
+
+        def value(name: str) -> float:
+            return run.series.get(name, {}).get(frame, 0.0)
+
+        pose = np.array([value(entities.pose(n)) for n in POSE_NAMES])
+        twist = np.array([value(entities.twist(n)) for n in TWIST_NAMES])
+        render_ms = value(entities.timing("render"))
         state_pub.put(State(seq=frame, stamp=stamp, pose=pose, twist=twist, mode=mode))
         image_pub.put(
-            Image(
-                seq=frame,
-                stamp=stamp,
-                pose=pose,
-                pixels=run.images[frame],
-                render_ms=_value(run.series, "timing/render_ms", frame),
-            )
+            Image(seq=frame, stamp=stamp, pose=pose, pixels=run.images[frame], render_ms=render_ms)
         )
         svc.seq = frame
         svc.counters["published"] += 1
 
-    for frame in run.frames:
-        if svc.stopping:
-            return
-        publish(frame)
-        if mode == "realtime":
-            deadline = time.monotonic() + period
-            while not svc.stopping and time.monotonic() < deadline:
-                commands.get(timeout=max(0.0, min(POLL_S, deadline - time.monotonic())))
+    frames, k = run.frames, 0  # frames[k] is out, waiting for its command
+    if frames:
+        publish(frames[0])
+    lockstep, ticker = Lockstep(sc.run.resend_s), RealTime(1.0 / sc.run.rate_hz, 0.0, np.zeros(0))
+    timeout = lockstep.timeout if mode == "lockstep" else ticker.timeout
+    for cmd in svc.each(commands, timeout) if frames else ():
+        if mode == "realtime" and ticker.tick() is None:
             continue
-        sent = started = time.monotonic()
-        while not svc.stopping:
-            cmd = commands.get(timeout=POLL_S)
-            if cmd is not None and cmd.seq == frame:
-                break
-            now = time.monotonic()
-            if now - started > FRAME_TIMEOUT_S:
-                raise RuntimeError(f"no command for frame {frame} within {FRAME_TIMEOUT_S:.0f} s")
-            if now - sent >= sc.run.resend_s:
-                publish(frame)  # lost on the way, or a restarted service: send it again
-                sent = now
-    svc.counters["done"] = 1
-    svc.log.info("replay done: %d frames", len(run.frames))
-    while not svc.stopping:  # stay up until the supervisor stops the stack
-        time.sleep(POLL_S)
+        if mode == "lockstep" and (cmd is None or cmd.seq != frames[k]):
+            if lockstep.waiting_s() > FRAME_TIMEOUT_S:
+                raise RuntimeError(f"no command for frame {frames[k]} in {FRAME_TIMEOUT_S:.0f} s")
+            if lockstep.resend_due():  # lost on the way, or a restarted service: send it again
+                publish(frames[k])
+                lockstep.sent_again()
+            continue
+        k += 1
+        if k == len(frames):
+            break
+        publish(frames[k])
+        lockstep.sent_new()
+    if k == len(frames):
+        svc.counters["done"] = 1
+        svc.log.info("replay done: %d frames", len(frames))
+        svc.wait_until_stopped()  # stay up until the supervisor stops the stack
 
 
 if __name__ == "__main__":

@@ -140,7 +140,7 @@ class FeaturesConfig:
 
 @dataclass(frozen=True)
 class ControlConfig:
-    """The law V = −λ·L̂⁺·e (paper eq. 6; spec ibvs.md).
+    """The law V = −λ·L̂⁺·e (paper eq. 6).
 
     ``interaction``: where L̂ is evaluated (current, desired or mean). ``depth``: Z from the
     desired pose (``desired``) or per point from the homography (``homography``).
@@ -157,8 +157,8 @@ class ControlConfig:
 
     gain: float = 1.0
     # Defaults chosen by the campaign (docs/benchmarks.md, "Robustness campaign"): adaptive
-    # gain and transferred features converged in every trial, in 11 % and 7 % fewer
-    # iterations than the paper's constant gain and stacked inliers on the same 100 trials.
+    # gain and transferred features took fewer iterations than the paper's constant gain and
+    # stacked inliers on the same trials, and lost none.
     gain_mode: Literal["constant", "adaptive"] = "adaptive"
     gain_zero: float = 2.0
     gain_slope: float = 30.0

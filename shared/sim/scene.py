@@ -2,12 +2,12 @@
 camera (DIRECT mode: no display; the same pose renders the same bytes).
 
 World frame W (pybullet, z up): X_w = x_g, Y_w = z_g, Z_w = camera height − y_g, where g is the
-ground frame of ``shared.sim.kinematics``. The target stands ``distance_m`` ahead of the
+ground frame of ``shared.geometry.kinematics``. The target stands ``distance_m`` ahead of the
 desired camera, facing it, its centre on the desired optical axis.
 
 Renderers (``camera.renderer``): ``egl`` is pybullet's OpenGL renderer through its EGL plugin
-(Mesa's llvmpipe on a machine without a GPU), about 17 ms a 640×480 frame here; ``tiny`` is
-the TinyRenderer, about 48 ms, whose cost grows with every pixel it shades (hence no floor);
+(Mesa's llvmpipe on a machine without a GPU); ``tiny`` is the TinyRenderer, slower, whose
+cost grows with every pixel it shades (hence no floor; times in docs/benchmarks.md);
 ``auto`` takes ``egl`` when the plugin loads and ``tiny`` otherwise. Each renderer puts pixel
 centres slightly differently; ``PIXEL_OFFSET`` holds what ``tests/test_scene.py`` measured.
 """

@@ -1,5 +1,5 @@
 """numba kernel of the hypothesise-and-verify loop shared by our PROSAC and RANSAC
-(spec prosac.md; Chum & Matas, CVPR 2005; Fischler & Bolles 1981).
+(Chum & Matas, CVPR 2005; Fischler & Bolles 1981).
 
 One loop, two samplers: ``progressive=True`` draws PROSAC's semi-random samples from a growing
 pool of the best-ranked correspondences and stops by the paper's non-randomness and
@@ -16,7 +16,7 @@ import math
 import numpy as np
 from numba import njit
 
-M = 4  # minimal sample of a homography
+SAMPLE_SIZE = 4  # minimal sample of a homography
 LO_ROUNDS = 2  # least-squares refits of each new best model inside the loop
 
 STOP_MAXIMALITY = 0  # PROSAC: t reached k_{n*} (non-randomness and maximality hold)
@@ -27,18 +27,18 @@ STOP_NO_MODEL = 3  # no sample gave a model with 4 or more inliers
 
 @njit(cache=True, nogil=True)
 def growth_schedule(n_points: int, t_n: float, out: np.ndarray) -> None:
-    """PROSAC's integer growth schedule (spec: T'_m = 1, T'_{n+1} = T'_n + ⌈T_{n+1} − T_n⌉,
+    """PROSAC's integer growth schedule (Chum & Matas: T'_m = 1, T'_{n+1} = T'_n + ⌈T_{n+1} − T_n⌉,
     T_n = T_N·Π_{i<m}(n − i)/(N − i)) into ``out`` (N + 1,) int64, indexed by n (entries
     below m are 0). ``t_n``: T_N, the samples after which PROSAC has become RANSAC."""
     out[:] = 0
-    if n_points < M:
+    if n_points < SAMPLE_SIZE:
         return
     tn = t_n
-    for i in range(M):
-        tn *= (M - i) / (n_points - i)
-    out[M] = 1
-    for n in range(M, n_points):
-        nxt = tn * (n + 1) / (n + 1 - M)
+    for i in range(SAMPLE_SIZE):
+        tn *= (SAMPLE_SIZE - i) / (n_points - i)
+    out[SAMPLE_SIZE] = 1
+    for n in range(SAMPLE_SIZE, n_points):
+        nxt = tn * (n + 1) / (n + 1 - SAMPLE_SIZE)
         out[n + 1] = out[n] + int(math.ceil(nxt - tn))
         tn = nxt
 
@@ -49,10 +49,10 @@ def minimum_inliers(n_points: int, beta: float, psi: float, out: np.ndarray) -> 
     Σ_{i≥j} C(n − m, i − m) β^{i−m} (1 − β)^{n−i+m} < ψ, i.e. the support a wrong model
     reaches among the top n with probability under ψ (the m sample points support it by
     construction). Entries below m are m."""
-    for n in range(min(n_points + 1, M)):
-        out[n] = M
-    for n in range(M, n_points + 1):
-        trials = n - M
+    for n in range(min(n_points + 1, SAMPLE_SIZE)):
+        out[n] = SAMPLE_SIZE
+    for n in range(SAMPLE_SIZE, n_points + 1):
+        trials = n - SAMPLE_SIZE
         pmf = (1.0 - beta) ** trials  # P(X = 0), X ~ Bin(n − m, β)
         tail = 1.0  # P(X ≥ k) for k = 0
         k = 0
@@ -60,7 +60,7 @@ def minimum_inliers(n_points: int, beta: float, psi: float, out: np.ndarray) -> 
             tail -= pmf  # P(X ≥ k + 1)
             pmf *= (trials - k) / (k + 1) * beta / (1.0 - beta)
             k += 1
-        out[n] = k + M
+        out[n] = k + SAMPLE_SIZE
 
 
 @njit(cache=True, nogil=True)
@@ -76,12 +76,12 @@ def termination(
     k_best = np.inf
     n_star = n_points
     imin_star = 0
-    for length in range(max(n_floor, M), n_points + 1):
+    for length in range(max(n_floor, SAMPLE_SIZE), n_points + 1):
         count = support[length]
         if count < imin[length]:
             continue
         eps = count / length
-        k = 0.0 if eps >= 1.0 else math.log(eta0) / math.log(1.0 - eps**M)
+        k = 0.0 if eps >= 1.0 else math.log(eta0) / math.log(1.0 - eps**SAMPLE_SIZE)
         if k < k_best:
             k_best = k
             n_star = length
@@ -242,13 +242,13 @@ def search(
         minimum_inliers(n_points, beta, psi, imin)
     h = np.zeros((3, 3))
     mask = np.zeros(n_points, np.bool_)
-    idx = np.zeros(M, np.int64)
+    idx = np.zeros(SAMPLE_SIZE, np.int64)
     cum = np.zeros(n_points + 1, np.int64)
     lo_h = np.zeros((3, 3))
     lo_mask = np.zeros(n_points, np.bool_)
     best = 0
     verified = 0
-    n = M  # PROSAC's sampling pool U_n
+    n = SAMPLE_SIZE  # PROSAC's sampling pool U_n
     n_star = n_points
     imin_star = 0
     k_max = np.inf
@@ -262,12 +262,12 @@ def search(
                 n += 1
             if t <= schedule[n]:
                 # The paper's semi-random sample: u_n forced, m − 1 more from U_{n−1}.
-                _distinct(idx, M - 1, n - 1)
-                idx[M - 1] = n - 1
+                _distinct(idx, SAMPLE_SIZE - 1, n - 1)
+                idx[SAMPLE_SIZE - 1] = n - 1
             else:
-                _distinct(idx, M, n)
+                _distinct(idx, SAMPLE_SIZE, n)
         else:
-            _distinct(idx, M, n_points)
+            _distinct(idx, SAMPLE_SIZE, n_points)
         if sample_is_degenerate(src, dst, idx):
             continue
         if not homography_from_4(src, dst, idx, h):
@@ -298,10 +298,10 @@ def search(
             k_max, n_star, imin_star = termination(cum, imin, n_floor, eta0)
         else:
             eps = best / n_points
-            k_max = 0.0 if eps >= 1.0 else math.log(eta0) / math.log(1.0 - eps**M)
+            k_max = 0.0 if eps >= 1.0 else math.log(eta0) / math.log(1.0 - eps**SAMPLE_SIZE)
         if t >= k_max:
             break
-    if best < M:
+    if best < SAMPLE_SIZE:
         return t, verified, best, n_star, imin_star, STOP_NO_MODEL
     if t >= k_max:
         return (

@@ -1,4 +1,4 @@
-"""numba kernels for SURF's two hot loops (spec surf.md §2–4): the box-filter Hessian maps with
+"""numba kernels for SURF's two hot loops (Bay et al., §3–4): the box-filter Hessian maps with
 their 3×3×3 maxima, and orientation plus descriptor per point.
 
 They compute what the numpy path in ``surf.py`` computes, in the same order of operations
@@ -27,7 +27,8 @@ def hessian_layer(
     ii: np.ndarray, pad: int, side: int, step: int, weight: float, det: np.ndarray, sign: np.ndarray
 ) -> None:
     """Fill ``det`` (ny, nx) float64 and ``sign`` (ny, nx) int8 with det(H) and sign of the
-    Laplacian of the box filter of side ``side`` sampled every ``step`` pixels (spec §2)."""
+    Laplacian of the box filter of side ``side`` sampled every ``step`` pixels (Bay et al.,
+    §3.2–3.4)."""
     ny, nx = det.shape
     lobe = side // 3
     half = (side - 1) // 2
@@ -60,7 +61,8 @@ def hessian_layer(
 @njit(cache=True, nogil=True)
 def local_maxima(stack: np.ndarray, threshold: float) -> np.ndarray:
     """(k, y, x) rows (M, 3) int64 of inner-layer samples above ``threshold`` and ≥ all 26
-    neighbours in their 3×3×3 block (outside the map counts as −∞), in C order (spec §2)."""
+    neighbours in their 3×3×3 block (outside the map counts as −∞), in C order (Bay et al.,
+    §3.2–3.4)."""
     n, ny, nx = stack.shape
     out = np.empty((1024, 3), np.int64)
     m = 0
@@ -112,7 +114,7 @@ def _coord(v: float, pad: int, n: int) -> tuple[int, float]:
 @njit(cache=True, nogil=True)
 def _at(ii: np.ndarray, r0: int, a: float, c0: int, b: float) -> float:
     """Bilinear interpolation of the integral image: Σ I over the continuous region
-    above-left of the point, exact for a piecewise-constant image (spec §1)."""
+    above-left of the point, exact for a piecewise-constant image (Bay et al., §3.1)."""
     top = ii[r0, c0] + b * (ii[r0, c0 + 1] - ii[r0, c0])
     bottom = ii[r0 + 1, c0] + b * (ii[r0 + 1, c0 + 1] - ii[r0 + 1, c0])
     return top + a * (bottom - top)
@@ -165,8 +167,8 @@ def describe(
     angle: np.ndarray,
     out: np.ndarray,
 ) -> None:
-    """Orientation (spec §3, unless ``upright``) into ``angle`` (N,) float32 and the unit
-    descriptor (spec §4) into ``out`` (N, 64 or 128) float32 for points ``xy`` (N, 2),
+    """Orientation (Bay et al., §4.1; unless ``upright``) into ``angle`` (N,) float32 and the unit
+    descriptor (Bay et al., §4.2) into ``out`` (N, 64 or 128) float32 for points ``xy`` (N, 2),
     ``scale`` (N,). Sample layouts, weights and the angle bins come from the caller (the numpy
     path's), so that both paths compute the same sums in the same order."""
     n = xy.shape[0]

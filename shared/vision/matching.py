@@ -9,7 +9,7 @@ import numpy as np
 
 
 @dataclass(frozen=True)
-class Matches:
+class Correspondences:
     """Putative correspondences, best first (ascending ``ratio``): row i pairs
     ``desc_a[idx_a[i]]`` with ``desc_b[idx_b[i]]``; ``distance`` (N,) float32 descriptor
     distance; ``ratio`` (N,) float32 best / second-best distance."""
@@ -23,9 +23,9 @@ class Matches:
         return int(self.idx_a.shape[0])
 
 
-def _empty() -> Matches:
+def _empty() -> Correspondences:
     z = np.zeros(0, np.int64)
-    return Matches(z, z.copy(), np.zeros(0, np.float32), np.zeros(0, np.float32))
+    return Correspondences(z, z.copy(), np.zeros(0, np.float32), np.zeros(0, np.float32))
 
 
 def _nearest_two(
@@ -73,12 +73,12 @@ def match(
     laplacian_a: np.ndarray | None = None,
     laplacian_b: np.ndarray | None = None,
     mutual: bool = False,
-) -> Matches:
+) -> Correspondences:
     """Match every row of ``desc_a`` (Na, D) to its nearest row of ``desc_b`` (Nb, D) and keep
     it when nearest / second-nearest distance < ``ratio`` (Lowe). Euclidean distance for
     float descriptors, Hamming for uint8 (binary) ones, by OpenCV's brute-force matcher.
     ``laplacian_a``/``laplacian_b`` (±1 per row, SURF's sign of the Laplacian): a row is only
-    compared with rows of the same sign (spec surf.md §5) — both or neither. ``mutual``: also
+    compared with rows of the same sign (Bay et al., §4.3) — both or neither. ``mutual``: also
     require a to be b's nearest neighbour (among rows of its sign). Sorted best-first by
     ratio; ties keep the order of ``desc_a``, so the result is deterministic."""
     if desc_a.ndim != 2 or desc_b.ndim != 2 or desc_a.shape[1] != desc_b.shape[1]:
@@ -128,4 +128,4 @@ def match(
         return _empty()
     order = np.argsort(r[idx_a], kind="stable")
     idx_a = idx_a[order]
-    return Matches(idx_a, idx_b[idx_a], d1[idx_a], r[idx_a])
+    return Correspondences(idx_a, idx_b[idx_a], d1[idx_a], r[idx_a])

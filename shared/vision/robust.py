@@ -1,6 +1,6 @@
 """Robust homography estimation from correspondences sorted best-first.
 
-Backends: our ``prosac`` (Chum & Matas, CVPR 2005; spec prosac.md) and ``ransac`` (Fischler &
+Backends: our ``prosac`` (Chum & Matas, CVPR 2005) and ``ransac`` (Fischler &
 Bolles 1981), built from the same parts (``_robust_jit.py``: minimal solver, degeneracy
 checks, inlier scoring, final refit) so that comparing them compares samplers and nothing
 else, and which report their telemetry; and OpenCV's USAC (``opencv-prosac``,
@@ -113,7 +113,7 @@ def _seed(rng: None | int | np.random.Generator) -> int:
     raise ValueError(f"rng must be None, an int seed or a numpy Generator, got {type(rng)}")
 
 
-def _own(
+def _estimate_compiled(
     src: np.ndarray,
     dst: np.ndarray,
     method: str,
@@ -189,7 +189,9 @@ def estimate_homography(
     if reason is not None:
         return HomographyResult(None, none, None, None, reason, time.perf_counter() - started)
     if method in OWN_METHODS:  # the kernel checks distinctness and collinearity itself
-        return _own(src, dst, method, threshold_px, confidence, max_iterations, seed, started)
+        return _estimate_compiled(
+            src, dst, method, threshold_px, confidence, max_iterations, seed, started
+        )
     reason = _degenerate(src, dst)
     if reason is not None:
         return HomographyResult(None, none, None, None, reason, time.perf_counter() - started)

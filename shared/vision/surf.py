@@ -1,26 +1,24 @@
-"""SURF (Bay, Ess, Tuytelaars, Van Gool, CVIU 2008), written for vservo — spec: surf.md.
+"""SURF (Bay, Ess, Tuytelaars, Van Gool, CVIU 2008), written for vservo.
 
 Images are 2-D, uint8 or float in [0, 1]; pixel coordinates x right, y down, origin at the
 centre of the top-left pixel, each pixel a unit square around its centre. Everything works
-on the integral image of the image scaled to [0, 1] (spec §1); a box that reaches past the
+on the integral image of the image scaled to [0, 1] (Bay et al., §3.1); a box that reaches past the
 border reads zeros there (the integral image is padded by repeating its last row and column,
 and look-ups beyond the padding are clamped, which is the same thing).
 
-Choices where the paper leaves room (spec §2–4). Numbers are matching scores from
-``vservo bench features`` (5 photos × 20 warps, docs/benchmarks.md):
+Choices where the paper leaves room (Bay et al., §3–4); what each scored against its
+alternatives is in docs/benchmarks.md ("SURF design choices"):
 - detections are kept only where the largest filter of their octave fits inside the image;
 - the quadratic refinement moves to the neighbouring sample when an offset exceeds 0.5 and
   fits again, three times at most, as the reference does;
-- sampling step 2 in the first octave, the paper's: step 1 (OpenCV's) scored 0.546 against
-  0.545 at 1.4× the time;
+- sampling step 2 in the first octave, the paper's (``initial_step``);
 - Haar responses are box sums at the exact, unrounded sample position and side (2s in the
   descriptor, 4s for the orientation), read from the integral image by bilinear
-  interpolation, which is exact for a piecewise-constant image. Rounding positions to the
-  nearest pixel and sides to even integers, as the reference does, scored 0.503 instead of
-  0.545 (rotation 0.395 instead of 0.455): on a rotated grid of spacing s ≥ 2 px the
-  rounding error is a third of the spacing;
-- orientation: the paper's Gaussian σ = 2s (0.545; 2.5s as in implementations 0.543, 1.5s
-  0.542); the π/3 window slides over 42 angle bins (≈ 0.15 rad; 84 bins gave 0.547).
+  interpolation, which is exact for a piecewise-constant image (rounding positions to the
+  nearest pixel and sides to even integers, as the reference does, loses on rotations: on a
+  rotated grid of spacing s ≥ 2 px the rounding error is a third of the spacing);
+- orientation: the paper's Gaussian σ = 2s; the π/3 window slides over 42 angle bins
+  (≈ 0.15 rad).
 
 Two implementations of the hot loops: ``engine="numba"`` (the default, compiled kernels in
 ``_surf_jit.py``, cached on disk; call ``warm_up()`` once per process) and ``engine="numpy"``,
@@ -38,11 +36,11 @@ import numpy as np
 
 from shared.vision import _surf_jit
 
-HESSIAN_WEIGHT = 0.9  # the paper's Dxy weight in det(H) (spec §2)
-ORIENTATION_BINS = 42  # the sliding window's positions, 2π/42 ≈ 0.15 rad apart (spec §3)
+HESSIAN_WEIGHT = 0.9  # the paper's Dxy weight in det(H) (Bay et al., §3.2–3.4)
+ORIENTATION_BINS = 42  # the sliding window's positions, 2π/42 ≈ 0.15 rad apart (Bay et al., §4.1)
 WINDOW_BINS = 7  # the window, π/3, in bins
-ORIENTATION_SIGMA = 2.0  # Gaussian σ of the orientation samples, in units of s (spec §3)
-DESCRIPTOR_SIGMA = 3.3  # Gaussian σ of the descriptor samples, in units of s (spec §4)
+ORIENTATION_SIGMA = 2.0  # Gaussian σ of the orientation samples, in units of s (Bay et al., §4.1)
+DESCRIPTOR_SIGMA = 3.3  # Gaussian σ of the descriptor samples, in units of s (Bay et al., §4.2)
 ENGINES = ("numba", "numpy")
 Engine = Literal["numba", "numpy"]
 
@@ -137,7 +135,8 @@ def _image(gray: np.ndarray) -> np.ndarray:
 
 
 class _Integral:
-    """Integral image ii[y, x] = Σ I[r < y, c < x] (spec §1), padded by ``pad`` on every side
+    """Integral image ii[y, x] = Σ I[r < y, c < x] (Bay et al., §3.1), padded by ``pad`` on every
+    side
     so that any box within ``pad`` of the image is a constant-time look-up."""
 
     def __init__(self, img: np.ndarray, pad: int) -> None:
@@ -182,7 +181,7 @@ class _Integral:
 
 
 def filter_sides(n_octaves: int, n_scales: int) -> list[list[int]]:
-    """Filter sides L per octave: 9, 15, 21, 27 | 15, 27, 39, 51 | … (spec §2)."""
+    """Filter sides L per octave: 9, 15, 21, 27 | 15, 27, 39, 51 | … (Bay et al., §3.2–3.4)."""
     return [[3 * (2**o * k + 1) for k in range(1, n_scales + 1)] for o in range(1, n_octaves + 1)]
 
 
@@ -216,7 +215,7 @@ def _hessian_grid(
 
 def _local_maxima(stack: np.ndarray, threshold: float) -> np.ndarray:
     """Indices (k, y, x) of samples of the inner layers above ``threshold`` and ≥ all 26
-    neighbours in their 3×3×3 block (spec §2); ``stack`` is (layers, ny, nx)."""
+    neighbours in their 3×3×3 block (Bay et al., §3.2–3.4); ``stack`` is (layers, ny, nx)."""
     n, ny, nx = stack.shape
     padded = np.pad(stack, ((0, 0), (1, 1), (1, 1)), constant_values=-np.inf)
     planar = np.full((n, ny, nx), -np.inf)
@@ -260,7 +259,8 @@ def _fit(
 def _refine(
     stack: np.ndarray, idx: np.ndarray, iterations: int = 3
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Sub-sample position of each candidate (spec §2): fit the quadratic; where an offset
+    """Sub-sample position of each candidate (Bay et al., §3.2–3.4): fit the quadratic; where an
+    offset
     exceeds 0.5 sample, move to that neighbour and fit again, as the reference does (a peak
     half-way between two samples otherwise loses both), at most ``iterations`` times.
     Returns (k, y, x, dk, dy, dx) rows (N, 6) and the interpolated responses (N,), one row
@@ -310,7 +310,7 @@ def _octave(
 def detect(
     gray: np.ndarray, params: SurfParams = SurfParams(), *, engine: Engine = "numba"
 ) -> SurfKeypoints:
-    """Fast-Hessian interest points (spec §2), strongest first."""
+    """Fast-Hessian interest points (Bay et al., §3.2–3.4), strongest first."""
     _check_engine(engine)
     return _detect(_integral(_image(gray), params), params, engine)
 
@@ -384,7 +384,8 @@ def _haar(
 
 
 def _orientation(ii: _Integral, kp: SurfKeypoints) -> np.ndarray:
-    """Dominant orientation per point (spec §3): Haar responses of side 4s at the 109 samples
+    """Dominant orientation per point (Bay et al., §4.1): Haar responses of side 4s at the 109
+    samples
     with i² + j² < 36 (spacing s), Gaussian σ = 2s as the paper says, summed in a sliding π/3
     window; the angle of the longest sum. The window slides over 42 angle bins of 2π/42 and
     spans 7 of them (π/3 exactly), so each sample is binned once."""
@@ -415,7 +416,7 @@ def _orientation(ii: _Integral, kp: SurfKeypoints) -> np.ndarray:
 def _descriptors(
     ii: _Integral, xy: np.ndarray, scale: np.ndarray, angle: np.ndarray, extended: bool
 ) -> np.ndarray:
-    """The 4×4×(Σdx, Σdy, Σ|dx|, Σ|dy|) descriptor (spec §4): a 20s window rotated by the
+    """The 4×4×(Σdx, Σdy, Σ|dx|, Σ|dy|) descriptor (Bay et al., §4.2): a 20s window rotated by the
     angle, 20×20 samples at spacing s, Haar side 2s, Gaussian σ = 3.3s, responses rotated
     into the point's frame; SURF-128 splits the sums by the sign of the other response."""
     n = len(xy)
@@ -456,7 +457,7 @@ def describe(
     *,
     engine: Engine = "numba",
 ) -> SurfFeatures:
-    """Orientation (unless upright) and descriptors of ``keypoints`` (spec §3–4)."""
+    """Orientation (unless upright) and descriptors of ``keypoints`` (Bay et al., §4.1–4.2)."""
     _check_engine(engine)
     return _describe(_Integral(_image(gray), pad=2), keypoints, params, engine)
 

@@ -1,0 +1,83 @@
+"""The entity paths of a run's recording, spelled once: the recorder writes them, and the
+reader, replay, the report and the viewer read them.
+
+Timelines: ``frame`` (sequence: the simulator tick of the message) and ``sim_time``
+(duration: the tick's simulated time). Both come from the message, never from arrival time.
+
+Entity tree (pixels: x right, y down, origin at the centre of the top-left pixel):
+    scenario                          the effective scenario as TOML (static)
+    meta/camera                       intrinsics fx, fy, cx, cy, width, height (static)
+    reference/image                   the desired view (static); …/keypoints, …/target
+    camera                            placed right of the reference in the composite view
+    camera/image                      current image (raw, PNG or JPEG: ``[recording]``)
+    camera/image/keypoints            every current keypoint
+    camera/image/inliers, …/outliers  matched points kept / rejected by the estimator
+    camera/image/target               the target outline transferred by the estimated H
+    matches/inliers, matches/outliers lines from reference to current points (composite view)
+    servo/error                       the feature error vector e = s − s* (normalised, 2N)
+    servo/error_norm, servo/mean_px, servo/n_features, servo/n_inliers, servo/gain
+    command/<component>               velocity command (m/s, rad/s)
+    pose/x_m, pose/z_m, pose/theta_rad  true pose = pose error (ΔTx, ΔTz, Δθy) from the simulator
+    twist/<component>                 twist applied in the previous tick
+    timing/<stage>_ms                 per-stage wall time
+    estimator/<stat>, estimator/stop_reason   robust estimator telemetry
+    services/<name>                   status changes and restarts (text log)
+"""
+
+from __future__ import annotations
+
+FRAME, SIM_TIME = "frame", "sim_time"  # the timelines
+
+SCENARIO = "scenario"
+CAMERA_META = "meta/camera"
+REFERENCE = "reference/image"
+REFERENCE_KEYPOINTS = "reference/image/keypoints"
+REFERENCE_TARGET = "reference/image/target"
+CAMERA = "camera"
+IMAGE = "camera/image"
+KEYPOINTS = "camera/image/keypoints"
+INLIERS = "camera/image/inliers"
+OUTLIERS = "camera/image/outliers"
+TARGET = "camera/image/target"
+MATCH_LINES = "matches"  # matches/inliers, matches/outliers
+SERVO_ERROR = "servo/error"
+ERROR_NORM = "servo/error_norm"
+MEAN_PX = "servo/mean_px"
+N_FEATURES = "servo/n_features"
+N_INLIERS = "servo/n_inliers"
+GAIN = "servo/gain"
+STOP_REASON = "estimator/stop_reason"
+
+COMMAND_NAMES = {"planar3": ("vx_mps", "vz_mps", "wy_rps"), "unicycle": ("v_mps", "w_rps")}
+TWIST_NAMES = ("vx_mps", "vz_mps", "wy_rps")
+POSE_NAMES = ("x_m", "z_m", "theta_rad")
+
+
+def command(component: str) -> str:
+    """``command/<component>``: one velocity component (``COMMAND_NAMES``)."""
+    return f"command/{component}"
+
+
+def pose(component: str) -> str:
+    """``pose/<component>``: the true pose (``POSE_NAMES``)."""
+    return f"pose/{component}"
+
+
+def twist(component: str) -> str:
+    """``twist/<component>``: the twist applied in the previous tick (``TWIST_NAMES``)."""
+    return f"twist/{component}"
+
+
+def timing(stage: str) -> str:
+    """``timing/<stage>_ms``: a stage's wall time in ms."""
+    return f"timing/{stage}_ms"
+
+
+def estimator(stat: str) -> str:
+    """``estimator/<stat>``: robust estimator telemetry."""
+    return f"estimator/{stat}"
+
+
+def service(name: str) -> str:
+    """``services/<name>``: a service's status changes."""
+    return f"services/{name}"

@@ -1,0 +1,200 @@
+"""Reading a run back from its recording (one file or several segments) through the rerun
+SDK's own reader; a file cut short is read up to its last whole message
+(``shared.recording.salvage``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import tempfile
+import warnings
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import rerun as rr
+
+from shared.recording import entities as E
+from shared.recording.salvage import complete_prefix
+
+RRD_MAGIC = b"RRF2"
+
+
+class RecordingError(Exception):
+    """A recording that cannot be read: the message says which file and why."""
+
+
+def rrd_version(path: Path) -> tuple[int, int, int]:
+    """The rerun version that wrote ``path`` (from the RRD stream header)."""
+    try:
+        head = path.read_bytes()[:8]
+    except OSError as exc:
+        raise RecordingError(f"{path}: cannot read ({exc})") from None
+    if len(head) < 8 or head[:4] != RRD_MAGIC:
+        raise RecordingError(f"{path}: not a rerun recording (no RRD header)")
+    return head[4], head[5], head[6]
+
+
+def _read(path: Path) -> tuple[list[Any], str | None]:
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(path)
+    ids = [e.recording_id for e in reader.recordings() if e.kind == "recording"]
+    return reader.stream().to_chunks(), (ids[0] if ids else None)
+
+
+def _chunks(path: Path) -> tuple[list[Any], bool, str | None]:
+    """All chunks of one file, whether its tail was cut short (then read up to it), and its
+    recording id."""
+    if not path.exists():
+        raise RecordingError(f"{path}: no such file")
+    major, minor, patch = rrd_version(path)
+    ours = tuple(int(x) for x in rr.__version__.split(".")[:2])
+    if (major, minor) != ours:
+        raise RecordingError(
+            f"{path}: written by rerun {major}.{minor}.{patch}, this build reads "
+            f"{rr.__version__}; open it with that version "
+            f"(pip install rerun-sdk=={major}.{minor}.*) "
+            "or re-record it"
+        )
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # "no footer": a recording cut short, handled below
+            chunks, rid = _read(path)
+        return chunks, False, rid
+    except (RuntimeError, ValueError, OSError) as first:
+        data = path.read_bytes()
+        cut = complete_prefix(data)
+        if cut >= len(data) or cut <= 12:
+            raise RecordingError(f"{path}: corrupt recording ({first})") from None
+        with tempfile.TemporaryDirectory() as tmp:
+            salvaged = Path(tmp) / path.name
+            salvaged.write_bytes(data[:cut])
+            try:
+                with warnings.catch_warnings():
+                    warnings.simplefilter("ignore")
+                    chunks, rid = _read(salvaged)
+                return chunks, True, rid
+            except (RuntimeError, ValueError, OSError) as exc:
+                raise RecordingError(f"{path}: corrupt recording ({exc})") from None
+
+
+def segments(path: Path) -> list[Path]:
+    """``path`` and the segments a restarted recorder wrote beside it, in order."""
+    parts = sorted(
+        path.parent.glob(f"{path.stem}.part*{path.suffix}"),
+        key=lambda p: (
+            int(p.stem.rsplit(".part", 1)[1]) if p.stem.rsplit(".part", 1)[1].isdigit() else 0
+        ),
+    )
+    return [path, *parts]
+
+
+@dataclasses.dataclass
+class RecordedRun:
+    """What a run recorded, by frame. ``images``: frame → (H, W, 3) uint8; ``series``:
+    entity path (``servo/mean_px``, ``command/vx_mps``, ``pose/x_m``, …) → {frame: value};
+    ``stamps``: frame → sim time (s); ``scenario_toml``: the scenario it ran;
+    ``reference``: the desired view or None; ``truncated``: files cut short (read up to
+    their last whole message)."""
+
+    paths: list[Path]
+    recording_id: str | None
+    scenario_toml: str | None
+    reference: np.ndarray | None
+    images: dict[int, np.ndarray]
+    stamps: dict[int, float]
+    series: dict[str, dict[int, float]]
+    truncated: list[Path]
+
+    @property
+    def frames(self) -> list[int]:
+        return sorted(self.images)
+
+    def signal(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """(frames, values) of one scalar series, sorted by frame."""
+        d = self.series.get(name, {})
+        f = np.array(sorted(d), dtype=np.int64)
+        return f, np.array([d[k] for k in f], dtype=np.float64)
+
+
+def _decode_image(batch: Any, row: int) -> np.ndarray | None:
+    names = batch.schema.names
+    if "Image:buffer" in names:
+        buf = batch.column("Image:buffer")[row].as_py()
+        fmt = batch.column("Image:format")[row].as_py()
+        if not buf or not fmt:
+            return None
+        f = fmt[0]
+        data = np.frombuffer(bytes(buf[0]), dtype=np.uint8)
+        h, w = int(f["height"]), int(f["width"])
+        return data.reshape(h, w, -1) if data.size != h * w else data.reshape(h, w)
+    if "EncodedImage:blob" in names:
+        blob = batch.column("EncodedImage:blob")[row].as_py()
+        if not blob:
+            return None
+        bgr = cv2.imdecode(np.frombuffer(bytes(blob[0]), np.uint8), cv2.IMREAD_COLOR)
+        return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return None
+
+
+def read_run(path: str | Path) -> RecordedRun:
+    """Read a recording and its later segments (``<name>.partN.rrd``); raise
+    ``RecordingError`` with the file and the reason when one cannot be read."""
+    files = segments(Path(path))
+    images: dict[int, np.ndarray] = {}
+    stamps: dict[int, float] = {}
+    series: dict[str, dict[int, float]] = defaultdict(dict)
+    scenario = None
+    reference = None
+    recording_id = None
+    truncated = []
+    for f in files:
+        chunks, cut, rid = _chunks(f)
+        recording_id = recording_id or rid
+        if cut:
+            truncated.append(f)
+        for c in chunks:
+            entity = str(c.entity_path).lstrip("/")
+            batch = c.to_record_batch()
+            names = batch.schema.names
+            if c.is_static:
+                if entity == E.SCENARIO and "TextDocument:text" in names:
+                    scenario = batch.column("TextDocument:text")[0].as_py()[0]
+                elif entity == E.REFERENCE:
+                    reference = _decode_image(batch, 0)
+                continue
+            if E.FRAME not in names:
+                continue
+            frames = batch.column(E.FRAME).to_pylist()
+            sim = (
+                batch.column(E.SIM_TIME).to_pylist()
+                if E.SIM_TIME in names
+                else [None] * len(frames)
+            )
+            if entity == E.IMAGE:
+                for row, fr in enumerate(frames):
+                    img = _decode_image(batch, row)
+                    if img is not None and fr is not None:
+                        images[int(fr)] = img
+                        t = sim[row]
+                        if t is not None:
+                            stamps[int(fr)] = t.total_seconds()
+            elif "Scalars:scalars" in names:
+                col = batch.column("Scalars:scalars").to_pylist()
+                for fr, v in zip(frames, col, strict=True):
+                    if fr is not None and v:
+                        series[entity][int(fr)] = float(v[0])
+    if not images and not series:
+        raise RecordingError(f"{files[0]}: holds no frames of a vservo run")
+    return RecordedRun(
+        paths=files,
+        recording_id=recording_id,
+        scenario_toml=scenario,
+        reference=reference,
+        images=images,
+        stamps=stamps,
+        series=dict(series),
+        truncated=truncated,
+    )

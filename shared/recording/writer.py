@@ -1,0 +1,308 @@
+"""Writing a run into a rerun recording: what goes where (``shared.recording.entities``), the
+default viewer layout, one-minute segments and the low-disk guard."""
+
+from __future__ import annotations
+
+import shutil
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from shared.config import Scenario, to_toml
+from shared.geometry.camera import intrinsic_matrix, project, target_corners
+from shared.geometry.homography import transfer
+from shared.messages import Command, Image, Matches, Message, ServoError, State, Status
+from shared.recording import entities as E
+
+INLIER_COLOUR = (40, 220, 60)
+OUTLIER_COLOUR = (230, 40, 40)
+TARGET_COLOUR = (255, 200, 0)
+GAP_PX = 16  # between the reference and the current image in the composite view
+
+
+def blueprint() -> rrb.Blueprint:
+    """The default layout: the camera and the matches composite on the left, the curves
+    on the right."""
+    return rrb.Blueprint(
+        rrb.Horizontal(
+            rrb.Vertical(
+                rrb.Spatial2DView(name="camera", origin="/camera"),
+                rrb.Spatial2DView(
+                    name="matches",
+                    origin="/",
+                    contents=["/reference/**", "/camera/**", "/matches/**"],
+                ),
+            ),
+            rrb.Vertical(
+                rrb.TimeSeriesView(
+                    name="feature error",
+                    origin="/servo",
+                    contents=["/servo/mean_px", "/servo/error_norm"],
+                ),
+                rrb.TimeSeriesView(name="velocities", origin="/command"),
+                rrb.TimeSeriesView(name="pose error", origin="/pose"),
+                rrb.TimeSeriesView(name="timings (ms)", origin="/timing"),
+                rrb.TimeSeriesView(name="estimator", origin="/estimator"),
+            ),
+            column_shares=[3, 2],
+        ),
+        rrb.TimePanel(state="collapsed"),
+    )
+
+
+class RunRecording:
+    """One rerun recording stream saved to ``path`` (and streamed to a viewer at
+    ``viewer_url`` if given); ``log(msg)`` for every bus message."""
+
+    def __init__(
+        self,
+        path: Path,
+        recording_id: str,
+        scenario: Scenario,
+        viewer_url: str | None = None,
+    ) -> None:
+        self.path = path
+        self.scenario = scenario
+        self.stream = rr.RecordingStream("vservo", recording_id=recording_id)
+        sinks: list[Any] = [rr.FileSink(str(path))]
+        if viewer_url:
+            sinks.append(rr.GrpcSink(viewer_url))
+        self.stream.set_sinks(*sinks, default_blueprint=blueprint())
+        cam = scenario.camera
+        self.K = intrinsic_matrix(cam)
+        self.width = cam.width
+        self.stream.log(
+            E.SCENARIO, rr.TextDocument(to_toml(scenario), media_type="text/plain"), static=True
+        )
+        self.stream.log(
+            E.CAMERA_META,
+            rr.AnyValues(
+                fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height
+            ),
+            static=True,
+        )
+        self.stream.log(
+            E.CAMERA, rr.Transform3D(translation=[cam.width + GAP_PX, 0.0, 0.0]), static=True
+        )
+        self.target_ref = project(target_corners(scenario.target), self.K)  # (4, 2) pixels
+        self.last_seq = -1
+        self._status: dict[str, tuple[str, int]] = {}
+
+    def _set_time(self, msg: Message) -> None:
+        self.stream.set_time(E.FRAME, sequence=msg.seq)
+        self.stream.set_time(E.SIM_TIME, duration=msg.stamp)
+        self.last_seq = max(self.last_seq, msg.seq)
+
+    def _image(self, pixels: np.ndarray) -> Any:
+        fmt = self.scenario.recording
+        images = fmt.image_format(self.scenario.run.mode)
+        if images == "raw":
+            return rr.Image(pixels)
+        if images == "png":
+            ok, buf = cv2.imencode(".png", cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR))
+            if not ok:
+                raise RuntimeError("PNG encoding failed")
+            return rr.EncodedImage(contents=buf.tobytes(), media_type="image/png")
+        return rr.Image(pixels).compress(jpeg_quality=fmt.jpeg_quality)
+
+    def log_reference(self, image: Image, keypoints_xy: np.ndarray | None = None) -> None:
+        """The desired view and its features, once (static)."""
+        rec = self.stream
+        rec.log(E.REFERENCE, self._image(image.pixels), static=True)
+        if keypoints_xy is not None:
+            rec.log(E.REFERENCE_KEYPOINTS, rr.Points2D(keypoints_xy, radii=1.5), static=True)
+        closed = np.vstack([self.target_ref, self.target_ref[:1]])
+        rec.log(E.REFERENCE_TARGET, rr.LineStrips2D([closed], colors=TARGET_COLOUR), static=True)
+
+    def log(self, msg: Message) -> None:
+        if isinstance(msg, Status):
+            self._log_status(msg)
+            return
+        self._set_time(msg)
+        rec = self.stream
+        if isinstance(msg, State):
+            for name, value in zip(E.POSE_NAMES, msg.pose, strict=True):
+                rec.log(E.pose(name), rr.Scalars(float(value)))
+            for name, value in zip(E.TWIST_NAMES, msg.twist, strict=True):
+                rec.log(E.twist(name), rr.Scalars(float(value)))
+        elif isinstance(msg, Image):
+            rec.log(E.IMAGE, self._image(msg.pixels))
+        elif isinstance(msg, Matches):
+            self._log_matches(msg)
+        elif isinstance(msg, ServoError):
+            rec.log(E.SERVO_ERROR, rr.BarChart(msg.error))
+            rec.log(E.ERROR_NORM, rr.Scalars(msg.error_norm))
+            rec.log(E.MEAN_PX, rr.Scalars(msg.mean_px))
+            rec.log(E.N_FEATURES, rr.Scalars(float(msg.n_features)))
+            rec.log(E.GAIN, rr.Scalars(msg.gain))
+            rec.log(E.timing("control"), rr.Scalars(msg.control_ms))
+        elif isinstance(msg, Command):
+            for name, value in zip(E.COMMAND_NAMES[msg.model], msg.values, strict=True):
+                rec.log(E.command(name), rr.Scalars(float(value)))
+
+    def _log_matches(self, msg: Matches) -> None:
+        rec = self.stream
+        inl = msg.inlier
+        rec.log(E.KEYPOINTS, rr.Points2D(msg.keypoints_xy, radii=1.5))
+        rec.log(
+            E.INLIERS,
+            rr.Points2D(msg.current_xy[inl], colors=INLIER_COLOUR, radii=3.0),
+        )
+        rec.log(
+            E.OUTLIERS,
+            rr.Points2D(msg.current_xy[~inl], colors=OUTLIER_COLOUR, radii=3.0),
+        )
+        shift = np.array([self.width + GAP_PX, 0.0], np.float32)
+        for name, sel, colour in (
+            ("inliers", inl, INLIER_COLOUR),
+            ("outliers", ~inl, OUTLIER_COLOUR),
+        ):
+            strips = np.stack([msg.desired_xy[sel], msg.current_xy[sel] + shift], axis=1)
+            rec.log(f"{E.MATCH_LINES}/{name}", rr.LineStrips2D(strips, colors=colour, radii=0.5))
+        if msg.homography is not None:
+            outline = transfer(msg.homography, self.target_ref)
+            closed = np.vstack([outline, outline[:1]])
+            rec.log(E.TARGET, rr.LineStrips2D([closed], colors=TARGET_COLOUR))
+        else:
+            rec.log(E.TARGET, rr.Clear(recursive=False))
+        for stage, ms in msg.timings_ms.items():
+            rec.log(E.timing(stage), rr.Scalars(ms))
+        rec.log(E.N_INLIERS, rr.Scalars(float(np.count_nonzero(inl))))
+        for stat, value in msg.estimator_stats.items():
+            rec.log(E.estimator(stat), rr.Scalars(float(value)))
+        if msg.stop_reason:
+            rec.log(E.STOP_REASON, rr.TextLog(msg.stop_reason))
+
+    def _log_status(self, msg: Status) -> None:
+        """A line per change of a service's state or pid (a new pid is a restart)."""
+        key = (msg.state, msg.pid)
+        if self._status.get(msg.service) == key:
+            return
+        restarted = msg.service in self._status and self._status[msg.service][1] != msg.pid
+        self._status[msg.service] = key
+        self.stream.set_time(E.FRAME, sequence=max(self.last_seq, 0))
+        text = f"{msg.service}: {msg.state} (pid {msg.pid})" + (" — restarted" if restarted else "")
+        self.stream.log(
+            E.service(msg.service), rr.TextLog(text, level="WARN" if restarted else "INFO")
+        )
+
+    def flush(self) -> None:
+        self.stream.flush(timeout_sec=5.0)
+
+    def close(self) -> None:
+        self.stream.flush(timeout_sec=10.0)
+        self.stream.disconnect()
+
+
+def segment_path(path: Path) -> Path:
+    """``path`` if free, else the first free ``<stem>.part<N>.rrd`` beside it."""
+    if not path.exists():
+        return path
+    n = 1
+    while (candidate := path.with_name(f"{path.stem}.part{n}{path.suffix}")).exists():
+        n += 1
+    return candidate
+
+
+class SegmentedRecording:
+    """A run written as segments of at most ``segment_s`` seconds (``<name>.rrd``,
+    ``<name>.part1.rrd``, …, one recording id): the rerun stream holds memory until it is
+    closed, so a long run closes one segment and opens the next. A writer restarted on an
+    existing file starts the next segment instead of overwriting it. The reader takes the
+    segments as one run. Times: seconds of ``clock``."""
+
+    def __init__(
+        self,
+        output: Path,
+        recording_id: str,
+        scenario: Scenario,
+        *,
+        segment_s: float,
+        viewer_url: str | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self._clock = clock
+        self.output, self.recording_id, self.scenario = output, recording_id, scenario
+        self.segment_s, self.viewer_url = segment_s, viewer_url
+        self._reference: tuple[Image, np.ndarray | None] | None = None
+        self.current = self._open()
+
+    def _open(self) -> RunRecording:
+        self.path = segment_path(self.output)
+        self._opened = self._clock()
+        rec = RunRecording(self.path, self.recording_id, self.scenario, self.viewer_url)
+        if self._reference is not None:
+            rec.log_reference(*self._reference)
+        return rec
+
+    @property
+    def has_reference(self) -> bool:
+        return self._reference is not None
+
+    def log_reference(self, image: Image, keypoints_xy: np.ndarray | None = None) -> None:
+        """The desired view, in this segment and every later one."""
+        self._reference = (image, keypoints_xy)
+        self.current.log_reference(image, keypoints_xy)
+
+    def log(self, msg: Message) -> None:
+        self.current.log(msg)
+
+    @property
+    def last_seq(self) -> int:
+        return self.current.last_seq
+
+    def flush(self) -> bool:
+        """Flush; start the next segment when this one is ``segment_s`` old (True then)."""
+        if self._clock() - self._opened < self.segment_s:
+            self.current.flush()
+            return False
+        last = self.current.last_seq
+        self.current.close()
+        self.current = self._open()
+        self.current.last_seq = last
+        return True
+
+    def close(self) -> None:
+        self.current.close()
+
+
+class DiskGuard:
+    """Whether camera images are stored: not while the recording's disk has less than
+    ``min_free_mb`` free, again above twice that. The rest of a run (scalars, matches,
+    commands) is always recorded. ``check`` returns a line for the log when that changes."""
+
+    def __init__(self, folder: Path, min_free_mb: float) -> None:
+        self.folder, self.min_free_mb = folder, min_free_mb
+        self.images = True
+        self.skipped = 0
+        self.note: str | None = None  # the condition while images are not stored
+
+    def check(self) -> str | None:
+        try:
+            free_mb = shutil.disk_usage(self.folder).free / 1e6
+        except OSError as exc:  # the folder went away: nothing to decide on
+            return f"cannot read the free space of {self.folder}: {exc}"
+        if self.images and free_mb < self.min_free_mb:
+            self.images = False
+            self.note = f"low: {free_mb:.0f} MB free on {self.folder}, camera images not recorded"
+            return (
+                f"disk {self.note} (below recording.min_free_mb = {self.min_free_mb:.0f}); "
+                "scalars still are"
+            )
+        if not self.images and free_mb > 2 * self.min_free_mb:
+            self.images, self.note = True, None
+            return f"disk has {free_mb:.0f} MB free again: recording camera images"
+        return None
+
+    def keep(self, msg: Message) -> bool:
+        """Whether to record ``msg`` now (not a camera image while the disk is low)."""
+        if self.images or not isinstance(msg, Image):
+            return True
+        self.skipped += 1
+        return False

@@ -1,0 +1,57 @@
+"""The data flow, written once: which key each service subscribes to, publishes and serves,
+and the message type on each key. Services subscribe through it (``Service.inbox``), the
+simulator and replay wait for the consumers it names, the fuzz test feeds every input it
+lists, and ``docs/architecture.md`` shows it (a test keeps the two equal). The names are
+``Keys`` attributes; see ``shared.keys`` for the key expressions.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from shared.keys import Keys
+from shared.messages import Command, Image, Matches, Message, ServoError, State, Status
+
+MESSAGES: dict[str, type[Message]] = {
+    "state": State,
+    "image": Image,
+    "reference": Image,
+    "matches": Matches,
+    "servo_error": ServoError,
+    "command": Command,
+    "status_all": Status,
+}
+
+
+@dataclass(frozen=True)
+class Flow:
+    """A service's place in the data flow: ``inputs`` subscribed, ``outputs`` published,
+    ``serves`` answered as queryables."""
+
+    inputs: tuple[str, ...]
+    outputs: tuple[str, ...]
+    serves: tuple[str, ...] = ()
+
+
+# simulator -> camera -> features -> controller -> simulator; the recorder hears everything;
+# replay stands in for the simulator and the camera.
+FLOW: dict[str, Flow] = {
+    "simulator": Flow(inputs=("command",), outputs=("state",)),
+    "camera": Flow(inputs=("state",), outputs=("image",), serves=("reference",)),
+    "features": Flow(inputs=("image",), outputs=("matches",)),
+    "controller": Flow(inputs=("matches",), outputs=("servo_error", "command")),
+    "recorder": Flow(
+        inputs=("state", "image", "matches", "servo_error", "command", "status_all"), outputs=()
+    ),
+    "replay": Flow(inputs=("command",), outputs=("state", "image"), serves=("reference",)),
+}
+
+
+def inputs(keys: Keys, service: str) -> dict[str, type[Message]]:
+    """{key expression: message type} of everything ``service`` subscribes to."""
+    return {getattr(keys, name): MESSAGES[name] for name in FLOW[service].inputs}
+
+
+def consumers(name: str, among: tuple[str, ...]) -> list[str]:
+    """The services of ``among`` that subscribe to the key ``name`` (a ``Keys`` attribute)."""
+    return [s for s in among if name in FLOW[s].inputs]
