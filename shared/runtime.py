@@ -132,30 +132,30 @@ class SignalLatch:
 
     A signal handler must take no lock, because the code it interrupts may hold it:
     ``Event.set()`` and logging both lock, and a second SIGTERM arriving inside the first
-    handler's ``Event.set()`` once deadlocked a service for good. The Python handler here
-    only writes an attribute; the interpreter's own C handler writes a byte into a pipe
-    (``signal.set_wakeup_fd``, the self-pipe idiom), on which the watcher thread blocks, so
-    it wakes at once. A burst of signals nests Python handlers, so they must stay this small:
-    one that also wrote the pipe itself overflowed the stack under a thousand signals a
-    second. ``received`` is readable at any time. Install from the main thread."""
+    handler's ``Event.set()`` once deadlocked a service for good. The handler here writes an
+    attribute and, the first time only, one byte into a pipe (the self-pipe idiom) on which
+    the watcher thread blocks, so it wakes at once. Only the first time: a burst of signals
+    nests handlers, and one that wrote the pipe on every signal overflowed the stack under a
+    thousand signals a second. (The interpreter's own ``signal.set_wakeup_fd`` does not do:
+    it writes before the Python handler has run, and a watcher woken by it could find no
+    signal recorded yet and wait for good.) ``received`` is readable at any time."""
 
     def __init__(self, on_signal: Callable[[int], None]) -> None:
         self.received: int | None = None
         self._on_signal = on_signal
         self._read_fd, self._write_fd = os.pipe()
-        os.set_blocking(self._write_fd, False)
 
     def _handler(self, signum: int, _frame: object) -> None:
         if self.received is None:
             self.received = signum
+            os.write(self._write_fd, b"\0")
 
     def _watch(self) -> None:
-        while self.received is None:
-            os.read(self._read_fd, 1)  # a byte per signal, from the interpreter
+        os.read(self._read_fd, 1)  # written once the handler has recorded the signal
+        assert self.received is not None
         self._on_signal(self.received)
 
     def install(self) -> None:
-        signal.set_wakeup_fd(self._write_fd, warn_on_full_buffer=False)
         signal.signal(signal.SIGTERM, self._handler)
         signal.signal(signal.SIGINT, self._handler)
         threading.Thread(target=self._watch, name="signals", daemon=True).start()

@@ -138,7 +138,7 @@ def test_one_module_speaks_to_each_outside_system(library: str, home: str) -> No
 def test_services_are_thin(service: str) -> None:
     """A service translates between messages and library calls: no more than a screen."""
     lines = (REPO / "services" / service / "__main__.py").read_text().count("\n")
-    assert lines <= 95, f"services/{service} has {lines} lines"
+    assert lines <= 90, f"services/{service} has {lines} lines"
 
 
 def test_no_sleep_stands_in_for_an_event_in_services_or_deploy() -> None:

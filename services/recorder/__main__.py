@@ -38,15 +38,18 @@ def loop(svc: Service) -> None:
     def check_disk() -> None:
         if (line := guard.check()) is not None:
             svc.log.warning("%s", line)
-        svc.notes.pop("disk", None)
-        svc.notes.update({"disk": guard.note} if guard.note else {})
+        if guard.note:
+            svc.notes["disk"] = guard.note
+        else:
+            svc.notes.pop("disk", None)
 
     def record(msg: Message) -> None:
         if guard.keep(msg):
             rec.log(msg)
             svc.counters["recorded"] += 1
             svc.seq = max(rec.last_seq, 0)  # -1 until a frame: not a valid seq
-        svc.counters["images_skipped"] = guard.skipped
+        if guard.skipped:
+            svc.counters["images_skipped"] = guard.skipped
 
     def log_reference(ref: Image | None) -> None:
         if ref is not None and not rec.has_reference:

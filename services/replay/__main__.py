@@ -14,7 +14,7 @@ import argparse
 import numpy as np
 
 from shared.messages import Image, State
-from shared.recording import POSE_NAMES, TWIST_NAMES, RecordingError, entities, read_run
+from shared.recording import RecordingError, entities, read_run
 from shared.runtime import Service, service_main
 from shared.sim.ticking import Lockstep, RealTime
 
@@ -45,25 +45,18 @@ def loop(svc: Service) -> None:
     svc.log.info("replaying %d frames (%s) from %s", len(run.frames), mode, svc.args.input)
 
     def publish(frame: int) -> None:
-        stamp = run.stamps.get(frame, frame * sc.run.dt_s)
-
-        def value(name: str) -> float:
-            return run.series.get(name, {}).get(frame, 0.0)
-
-        pose = np.array([value(entities.pose(n)) for n in POSE_NAMES])
-        twist = np.array([value(entities.twist(n)) for n in TWIST_NAMES])
-        render_ms = value(entities.timing("render"))
-        state_pub.put(State(seq=frame, stamp=stamp, pose=pose, twist=twist, mode=mode))
-        image_pub.put(
-            Image(seq=frame, stamp=stamp, pose=pose, pixels=run.images[frame], render_ms=render_ms)
-        )
+        stamp, pose = run.stamps.get(frame, frame * sc.run.dt_s), run.pose(frame)
+        pixels, ms = run.images[frame], run.value(entities.timing("render"), frame)
+        state_pub.put(State(seq=frame, stamp=stamp, pose=pose, twist=run.twist(frame), mode=mode))
+        image_pub.put(Image(seq=frame, stamp=stamp, pose=pose, pixels=pixels, render_ms=ms))
         svc.seq = frame
         svc.counters["published"] += 1
 
     frames, k = run.frames, 0  # frames[k] is out, waiting for its command
     if frames:
         publish(frames[0])
-    lockstep, ticker = Lockstep(sc.run.resend_s), RealTime(1.0 / sc.run.rate_hz, 0.0, np.zeros(0))
+    lockstep = Lockstep(sc.run.resend_s)
+    ticker = RealTime(1.0 / sc.run.rate_hz, 0.0, np.zeros(0))  # its clock only: no commands
     timeout = lockstep.timeout if mode == "lockstep" else ticker.timeout
     for cmd in svc.each(commands, timeout) if frames else ():
         if mode == "realtime" and ticker.tick() is None:

@@ -73,13 +73,13 @@ def loop(svc: Service) -> None:
         return
     ticker = RealTime(dt, sc.run.stale_command_s, np.zeros(3))
     for cmd in svc.each(commands, ticker.timeout):
-        age = None if cmd is None else ticker.age_s(cmd.seq, ticks.seq)
-        if cmd is not None and age is None:
-            refuse(cmd, f"from a frame not rendered yet ({ticks.seq})")
-        elif cmd is not None and age is not None and ticker.is_stale(age):
-            svc.counters["stale_commands"] += 1
-        elif cmd is not None and age is not None and (twist := twist_of(cmd)) is not None:
-            ticker.hold(twist, age)
+        if cmd is not None:
+            if (age := ticker.age_s(cmd.seq, ticks.seq)) is None:
+                refuse(cmd, f"from a frame not rendered yet ({ticks.seq})")
+            elif ticker.is_stale(age):
+                svc.counters["stale_commands"] += 1
+            elif (twist := twist_of(cmd)) is not None:
+                ticker.hold(twist, age)
         if (tick := ticker.tick()) is not None:
             if not tick[1]:
                 svc.counters["stale_ticks"] += 1

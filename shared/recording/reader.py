@@ -112,6 +112,18 @@ class RecordedRun:
     def frames(self) -> list[int]:
         return sorted(self.images)
 
+    def value(self, name: str, frame: int, default: float = 0.0) -> float:
+        """One scalar series' value at ``frame`` (``default`` where it was not recorded)."""
+        return self.series.get(name, {}).get(frame, default)
+
+    def pose(self, frame: int) -> np.ndarray:
+        """The true pose (3,) (x_m, z_m, theta_rad) the simulator had at ``frame``."""
+        return np.array([self.value(E.pose(n), frame) for n in E.POSE_NAMES])
+
+    def twist(self, frame: int) -> np.ndarray:
+        """The camera twist (3,) (vx, vz, ωy) applied in the tick before ``frame``."""
+        return np.array([self.value(E.twist(n), frame) for n in E.TWIST_NAMES])
+
     def signal(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(frames, values) of one scalar series, sorted by frame."""
         d = self.series.get(name, {})
