@@ -90,3 +90,30 @@ def test_a_profile_folder_needs_both_files(tmp_path: Path) -> None:
     for name in ("multihost", "secure"):
         hub, service = profile_files(str(repo / name))
         assert hub and service
+
+
+def test_iterating_an_inbox_waits_for_each_message_and_ends_when_it_is_closed() -> None:
+    """``for msg in inbox`` is how loops read; closing the inbox (a stopping service) ends
+    the iteration at once, also while it waits, and later messages stay for ``drain``."""
+    import threading
+
+    inbox: Inbox[State] = Inbox({"s": State}, depth=8)
+    seen: list[int] = []
+    waiting = threading.Event()
+
+    def read() -> None:
+        for msg in inbox:
+            seen.append(msg.seq)
+            if msg.seq == 2:
+                waiting.set()
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    for k in range(3):
+        inbox._deliver("s", State, _state(k))
+    assert waiting.wait(10.0)
+    inbox.close()
+    reader.join(10.0)
+    assert not reader.is_alive() and seen == [0, 1, 2]
+    inbox._deliver("s", State, _state(3))
+    assert inbox.get(None) is None and [m.seq for m in inbox.drain()] == [3]
