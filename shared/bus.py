@@ -41,6 +41,10 @@ HUB_BLOCK_WAIT_US = 1_000_000  # see BusConfig.to_zenoh
 
 log = logging.getLogger("vservo.bus")
 MessageT = TypeVar("MessageT", bound=Message)
+T = TypeVar("T")
+# How a subscription turns a sample into a message: (the sample's key expression, payload,
+# attachment or None) -> message, raising MessageError for anything malformed.
+Decode = Callable[[str, bytes, bytes | None], T]
 
 
 class BusError(RuntimeError):
@@ -153,7 +157,7 @@ class _RateLimitedLog:
         log.warning("%s%s", text, suffix)
 
 
-class Inbox(Generic[MessageT]):
+class Inbox(Generic[T]):
     """A bounded queue of decoded messages from one or more keys.
 
     ``depth`` 1 keeps only the latest message. ``max_bytes`` also bounds the payload bytes
@@ -164,17 +168,14 @@ class Inbox(Generic[MessageT]):
     key) because the consumer was behind.
     """
 
-    def __init__(
-        self, decoders: Mapping[str, type[MessageT]], depth: int, max_bytes: int | None = None
-    ) -> None:
+    def __init__(self, depth: int, max_bytes: int | None = None) -> None:
         if depth < 1:
             raise ValueError("inbox depth must be at least 1")
         if max_bytes is not None and max_bytes < 1:
             raise ValueError("inbox max_bytes must be at least 1")
-        self._decoders = dict(decoders)
         self._depth = depth
         self._max_bytes = max_bytes
-        self._items: collections.deque[tuple[str, MessageT, int]] = collections.deque()
+        self._items: collections.deque[tuple[str, T, int]] = collections.deque()
         self._bytes = 0
         self._closed = False
         self._cond = threading.Condition()
@@ -183,9 +184,11 @@ class Inbox(Generic[MessageT]):
         self.overflow: collections.Counter[str] = collections.Counter()
         self._log = _RateLimitedLog()
 
-    def _deliver(self, key: str, msg_type: type[MessageT], payload: bytes) -> None:
+    def _deliver(
+        self, key: str, decode: Decode[T], sample_key: str, payload: bytes, attachment: bytes | None
+    ) -> None:
         try:
-            msg = msg_type.decode(payload)
+            msg = decode(sample_key, payload, attachment)
         except MessageError as exc:
             with self._cond:
                 self.rejected[key] += 1
@@ -205,7 +208,7 @@ class Inbox(Generic[MessageT]):
             self.received[key] += 1
             self._cond.notify_all()
 
-    def get(self, timeout: float | None) -> MessageT | None:
+    def get(self, timeout: float | None) -> T | None:
         """The oldest queued message, waiting at most ``timeout`` seconds (None: until one
         comes); None on timeout or once the inbox is closed."""
         with self._cond:
@@ -216,7 +219,7 @@ class Inbox(Generic[MessageT]):
             self._bytes -= size
             return msg
 
-    def __iter__(self) -> Iterator[MessageT]:
+    def __iter__(self) -> Iterator[T]:
         """Every message as it comes, until the inbox is closed."""
         while (msg := self.get(None)) is not None:
             yield msg
@@ -232,7 +235,7 @@ class Inbox(Generic[MessageT]):
     def closed(self) -> bool:
         return self._closed
 
-    def drain(self) -> list[MessageT]:
+    def drain(self) -> list[T]:
         """Everything queued now, oldest first, without waiting."""
         with self._cond:
             items = [msg for _, msg, _ in self._items]
@@ -280,9 +283,11 @@ class Publisher:
         self._session.put(self.key, msg.encode(), **self._qos)
         self.published += 1
 
-    def put_bytes(self, payload: bytes) -> None:
-        """Raw bytes, for tests and tools that must send what no encoder would make."""
-        self._session.put(self.key, payload, **self._qos)
+    def put_bytes(self, payload: bytes, attachment: bytes | None = None) -> None:
+        """Raw bytes with an optional attachment: another wire format (ROS 2's CDR), or what
+        no encoder would make (tests)."""
+        self._session.put(self.key, payload, attachment=attachment, **self._qos)
+        self.published += 1
 
     def _matching(self) -> Any:
         if self._matcher is None:
@@ -386,13 +391,31 @@ class Bus:
         self, decoders: Mapping[str, type[MessageT]], *, depth: int, max_bytes: int | None = None
     ) -> Inbox[MessageT]:
         """One inbox fed by every key in ``decoders`` ({key: message class})."""
-        inbox: Inbox[MessageT] = Inbox(decoders, depth, max_bytes)
-        for key, msg_type in decoders.items():
 
-            def deliver(
-                sample: zenoh.Sample, key: str = key, msg_type: type[MessageT] = msg_type
-            ) -> None:
-                inbox._deliver(key, msg_type, sample.payload.to_bytes())
+        def of(cls: type[MessageT]) -> Decode[MessageT]:
+            return lambda _key, payload, _attachment: cls.decode(payload)
+
+        return self.subscribe_raw(
+            {key: of(cls) for key, cls in decoders.items()}, depth=depth, max_bytes=max_bytes
+        )
+
+    def subscribe_raw(
+        self, decoders: Mapping[str, Decode[T]], *, depth: int, max_bytes: int | None = None
+    ) -> Inbox[T]:
+        """One inbox fed by every key expression in ``decoders`` ({key expression: decode}),
+        each sample decoded from its own key, payload and attachment (another wire format)."""
+        inbox: Inbox[T] = Inbox(depth, max_bytes)
+        for key, decode in decoders.items():
+
+            def deliver(sample: zenoh.Sample, key: str = key, decode: Decode[T] = decode) -> None:
+                attachment = sample.attachment
+                inbox._deliver(
+                    key,
+                    decode,
+                    str(sample.key_expr),
+                    sample.payload.to_bytes(),
+                    None if attachment is None else attachment.to_bytes(),
+                )
 
             sub = self.session.declare_subscriber(
                 key, zenoh.handlers.Callback(deliver, indirect=False)
@@ -400,6 +423,16 @@ class Bus:
             self._declared.append(sub)
         self._inboxes.append(inbox)
         return inbox
+
+    @property
+    def zid(self) -> str:
+        """This session's Zenoh id, as Zenoh prints it (lowercase hex)."""
+        return str(self.session.info.zid())
+
+    def declare_token(self, key: str) -> None:
+        """Declare a liveliness token on ``key`` for as long as the bus is open (another
+        protocol's graph: ROS 2's ``@ros2_lv/…``)."""
+        self._declared.append(self.session.liveliness().declare_token(key))
 
     def rejected(self) -> dict[str, int]:
         """Malformed payloads dropped so far, per key, over all inboxes."""
@@ -416,9 +449,14 @@ class Bus:
             "inbox_dropped": sum(i.overflow_total() for i in self._inboxes),
         }
 
+    def tokens(self, key: str, timeout: float) -> list[str]:
+        """The key expressions of the liveliness tokens alive now under ``key``."""
+        replies = self.session.liveliness().get(key, timeout=timeout)
+        return sorted(str(r.ok.key_expr) for r in replies if r.ok is not None)
+
     def declare_alive(self, name: str) -> None:
         """Declare this process's liveliness token ``vservo/<robot>/alive/<name>``."""
-        self._declared.append(self.session.liveliness().declare_token(self.keys.alive(name)))
+        self.declare_token(self.keys.alive(name))
 
     def watch_alive(self, on_change: Callable[[str, bool], None]) -> Any:
         """Call ``on_change(name, alive)`` for every token present now and every later change;

@@ -101,6 +101,13 @@ def bus_config_from(
     )
 
 
+def _summed(counts: Iterator[dict[str, int]]) -> dict[str, int]:
+    total: collections.Counter[str] = collections.Counter()
+    for c in counts:
+        total.update(c)
+    return dict(total)
+
+
 def setup_logging(name: str) -> logging.Logger:
     logging.basicConfig(
         level=os.environ.get("VSERVO_LOG_LEVEL", "INFO"),
@@ -200,6 +207,16 @@ class Service:
         self.state = "starting"
         self.scenario: Scenario | None = None
         self.bus = Bus(bus_config_from(self.args, name))
+        self._joined: list[Bus] = []  # further networks (a ROS 2 graph's router), see join
+
+    def join(self, endpoint: str) -> Bus:
+        """Open a second session, a client of the router at ``endpoint`` (another network:
+        a ROS 2 graph's ``rmw_zenohd``). Its rejected samples and inboxes count in this
+        service's status; it closes with the service."""
+        bus = Bus(BusConfig(robot=self.bus.config.robot, connect=(endpoint,), name=self.name))
+        bus.open()
+        self._joined.append(bus)
+        return bus
 
     def _on_signal(self, signum: int) -> None:
         self.log.info("received %s, stopping", signal.Signals(signum).name)
@@ -212,16 +229,14 @@ class Service:
             inbox.close()
 
     @overload
-    def each(self, inbox: Inbox[MessageT]) -> Iterator[MessageT]: ...
+    def each(self, inbox: Inbox[T]) -> Iterator[T]: ...
 
     @overload
-    def each(
-        self, inbox: Inbox[MessageT], timeout: Callable[[], float]
-    ) -> Iterator[MessageT | None]: ...
+    def each(self, inbox: Inbox[T], timeout: Callable[[], float]) -> Iterator[T | None]: ...
 
     def each(
-        self, inbox: Inbox[MessageT], timeout: Callable[[], float] | None = None
-    ) -> Iterator[MessageT | None]:
+        self, inbox: Inbox[T], timeout: Callable[[], float] | None = None
+    ) -> Iterator[T | None]:
         """The messages of ``inbox`` as they come, until the service stops (which closes the
         inbox). With ``timeout`` (seconds, asked before each wait), None comes whenever that
         long passes without a message: a loop with deadlines of its own (a tick, a flush)."""
@@ -287,14 +302,15 @@ class Service:
         self.log.info("ready")
 
     def _publish_status(self) -> None:
+        buses = [self.bus, *self._joined]
         status = Status(
             seq=self.seq,
             stamp=time.time(),
             service=self.name,
             pid=os.getpid(),
             state=self.state,
-            counters={**self.counters, **self.bus.inbox_stats()},
-            rejected=self.bus.rejected(),
+            counters={**self.counters, **_summed(b.inbox_stats() for b in buses)},
+            rejected=_summed(b.rejected() for b in buses),
             loop_age_s=self.loop_age_s(),
             notes=dict(self.notes),
         )
@@ -333,6 +349,8 @@ class Service:
                 try:
                     loop(self)
                 finally:
+                    for joined in self._joined:
+                        joined.close()
                     self._loop_thread = None
                     self.state = "stopping"
                     self.stop()

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -12,7 +13,12 @@ import pytest
 from deploy.supervisor import profile_files
 from shared.bus import BusConfig, BusError, Inbox, load_zenoh_file
 from shared.config import ConfigError
-from shared.messages import Image, State
+from shared.messages import Image, Message, State
+
+
+def _put(inbox: Inbox[Any], key: str, cls: type[Message], payload: bytes) -> None:
+    """What a subscription on ``key`` does with a sample: decode it as ``cls`` and queue it."""
+    inbox._deliver(key, lambda _k, p, _a: cls.decode(p), key, payload, None)
 
 
 def _state(k: int) -> bytes:
@@ -25,9 +31,9 @@ def _image(k: int, side: int = 64) -> bytes:
 
 
 def test_a_depth_one_inbox_keeps_the_latest_and_counts_the_rest() -> None:
-    inbox: Inbox[State] = Inbox({"s": State}, depth=1)
+    inbox: Inbox[State] = Inbox(depth=1)
     for k in range(5):
-        inbox._deliver("s", State, _state(k))
+        _put(inbox, "s", State, _state(k))
     assert inbox.queued() == 1 and inbox.overflow_total() == 4
     msg = inbox.get(0.0)
     assert msg is not None and msg.seq == 4 and inbox.get(0.0) is None
@@ -35,23 +41,23 @@ def test_a_depth_one_inbox_keeps_the_latest_and_counts_the_rest() -> None:
 
 def test_a_byte_bound_drops_the_oldest_under_their_own_key() -> None:
     size = len(_image(0))
-    inbox: Inbox[Image | State] = Inbox({"img": Image, "s": State}, depth=100, max_bytes=3 * size)
-    inbox._deliver("s", State, _state(0))
+    inbox: Inbox[Image | State] = Inbox(depth=100, max_bytes=3 * size)
+    _put(inbox, "s", State, _state(0))
     for k in range(1, 6):
-        inbox._deliver("img", Image, _image(k))
+        _put(inbox, "img", Image, _image(k))
     kept = inbox.drain()
     assert [m.seq for m in kept] == [3, 4, 5]  # three images fit; the state went first
     assert inbox.overflow == {"s": 1, "img": 2}
     # One message larger than the bound is still delivered, alone.
-    small = Inbox({"img": Image}, depth=10, max_bytes=10)
-    small._deliver("img", Image, _image(1))
-    small._deliver("img", Image, _image(2))
+    small: Inbox[Image] = Inbox(depth=10, max_bytes=10)
+    _put(small, "img", Image, _image(1))
+    _put(small, "img", Image, _image(2))
     assert [m.seq for m in small.drain()] == [2]
 
 
 def test_malformed_payloads_are_counted_not_queued() -> None:
-    inbox: Inbox[State] = Inbox({"s": State}, depth=4)
-    inbox._deliver("s", State, b"\xc1")
+    inbox: Inbox[State] = Inbox(depth=4)
+    _put(inbox, "s", State, b"\xc1")
     assert inbox.queued() == 0 and inbox.rejected_total() == {"s": 1}
 
 
@@ -97,7 +103,7 @@ def test_iterating_an_inbox_waits_for_each_message_and_ends_when_it_is_closed() 
     the iteration at once, also while it waits, and later messages stay for ``drain``."""
     import threading
 
-    inbox: Inbox[State] = Inbox({"s": State}, depth=8)
+    inbox: Inbox[State] = Inbox(depth=8)
     seen: list[int] = []
     waiting = threading.Event()
 
@@ -110,10 +116,10 @@ def test_iterating_an_inbox_waits_for_each_message_and_ends_when_it_is_closed() 
     reader = threading.Thread(target=read)
     reader.start()
     for k in range(3):
-        inbox._deliver("s", State, _state(k))
+        _put(inbox, "s", State, _state(k))
     assert waiting.wait(10.0)
     inbox.close()
     reader.join(10.0)
     assert not reader.is_alive() and seen == [0, 1, 2]
-    inbox._deliver("s", State, _state(3))
+    _put(inbox, "s", State, _state(3))
     assert inbox.get(None) is None and [m.seq for m in inbox.drain()] == [3]
