@@ -1,5 +1,5 @@
 """The ``vservo`` command: ``run``, ``up``, ``status``, ``replay``, ``view``, ``report``,
-``bench``."""
+``export``, ``ros2``, ``bench``."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import json
 import os
 import sys
 
-from deploy import bench, interrupt, replay, report, view
+from deploy import bench, export, interrupt, replay, report, ros2, view
 from deploy.catalogue import scenario_names
 from deploy.output import write_json
 from deploy.runner import RunFailed, RunOptions, format_summary, run
@@ -130,6 +130,8 @@ def build_parser() -> argparse.ArgumentParser:
     replay.add_parser(sub, robot_default, endpoint_default)
     view.add_parser(sub)
     report.add_parser(sub)
+    export.add_parser(sub)
+    ros2.add_parser(sub)
     return parser
 
 

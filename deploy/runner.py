@@ -205,8 +205,11 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
                 break
         loop_s = time.monotonic() - loop_started if loop_started else math.nan
         # Hold the robot: without the simulator no new frame starts, so the recording ends
-        # where the run did (a frame already on its way may still arrive).
-        supervisor.stop_service("simulator")
+        # where the run did (a frame already on its way may still arrive). A ROS 2 robot:
+        # the bridge sends its zero twist as it stops, then the simulated one stops.
+        for robot in ("simulator", "ros2", "ros2_robot"):
+            if robot in supervisor.stack.order:
+                supervisor.stop_service(robot)
         _wait_for_recorder(supervisor, last.seq)
     finally:
         supervisor.stop()

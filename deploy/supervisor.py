@@ -104,10 +104,10 @@ class Supervisor:
         log: Callable[[str], None] = print,
     ) -> None:
         self.scenario = scenario
-        load_scenario(scenario).with_overrides(**parse_overrides(overrides))  # fail fast
+        sc = load_scenario(scenario).with_overrides(**parse_overrides(overrides))  # fail fast
         self.robot = robot
         self.endpoint = join or endpoint
-        self.stack = stack or load_stack()
+        self.stack = (stack or load_stack()).for_scenario(sc)
         self.log = log
         hub_file, service_file = profile_files(profile)
         if join:

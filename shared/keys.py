@@ -12,8 +12,10 @@ from dataclasses import dataclass
 
 ROOT = "vservo"
 SERVICES = ("simulator", "camera", "features", "controller", "recorder")
-# replay stands in for the simulator and the camera when a recording is fed back.
-ALL_SERVICES = (*SERVICES, "replay")
+# replay stands in for the simulator and the camera when a recording is fed back; ros2 and
+# ros2_camera bridge to a ROS 2 graph (out and in), ros2_robot is a simulated robot that
+# speaks only ROS 2.
+ALL_SERVICES = (*SERVICES, "replay", "ros2", "ros2_camera", "ros2_robot")
 _CHUNK = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
@@ -94,3 +96,105 @@ class Keys:
     def service_of(key: str) -> str:
         """The last chunk of a status or liveliness key: the service name."""
         return key.rsplit("/", 1)[-1]
+
+
+# ROS 2 over rmw_zenoh (ros2/rmw_zenoh, docs/design.md: "Topic and Service name mapping to
+# Zenoh key expressions" and "Graph Cache"). Names follow ROS 2's rules: a topic name is
+# letters, digits, '_' and '/' separators, relative to the node's namespace unless it starts
+# with '/'.
+ROS2_GRAPH = "@ros2_lv"
+_ROS_NAME = re.compile(r"^/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
+_ROS_NODE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+ENTITY_KINDS = ("NN", "MP", "MS", "SS", "SC")  # node, publisher, subscription, server, client
+
+
+def check_ros_name(name: str, what: str) -> str:
+    """Return ``name`` if it is a valid ROS 2 topic or namespace name, else ``ValueError``."""
+    if not isinstance(name, str) or not _ROS_NAME.match(name):
+        raise ValueError(
+            f"{what} must be a ROS 2 name: letters, digits and '_' in '/'-separated tokens, "
+            f"none starting with a digit (got {name!r})"
+        )
+    return name
+
+
+def mangle(name: str) -> str:
+    """A name as one key chunk: every '/' becomes '%', and an empty name is '%'."""
+    return name.replace("/", "%") or "%"
+
+
+@dataclass(frozen=True)
+class Ros2Names:
+    """The key expressions of one ROS 2 node over rmw_zenoh.
+
+    ``domain_id``: ``ROS_DOMAIN_ID``. ``namespace``: the node's namespace, absolute
+    (``/robot1``) or empty. ``node``: the node name. ``zid``: the Zenoh session's id, which
+    prefixes every liveliness token of the session's entities. Data keys are
+    ``<domain>/<fully qualified topic without its leading '/'>/<DDS type>/<type hash>``; tokens
+    ``@ros2_lv/<domain>/<zid>/<node id>/<entity id>/<kind>/<enclave>/<namespace>/<node>``
+    and, for a publisher or subscription, ``/<topic>/<DDS type>/<type hash>/<QoS>``, with
+    names mangled (``mangle``).
+    """
+
+    domain_id: int = 0
+    namespace: str = ""
+    node: str = "vservo"
+    zid: str = "0"
+
+    def __post_init__(self) -> None:
+        if not 0 <= self.domain_id <= 232:
+            raise ValueError(f"ROS 2 domain id must be 0…232 (got {self.domain_id})")
+        if self.namespace:
+            check_ros_name(self.namespace, "the ROS 2 namespace")
+            if not self.namespace.startswith("/"):
+                raise ValueError(f"the ROS 2 namespace must start with '/' ({self.namespace!r})")
+        if not _ROS_NODE.match(self.node):
+            raise ValueError(f"a ROS 2 node name is letters, digits and '_' ({self.node!r})")
+
+    def qualified(self, topic: str) -> str:
+        """The fully qualified name of ``topic``: itself if absolute, else under the
+        namespace (``cmd_vel`` in ``/robot1`` is ``/robot1/cmd_vel``)."""
+        check_ros_name(topic, "a ROS 2 topic name")
+        return topic if topic.startswith("/") else f"{self.namespace}/{topic}"
+
+    def topic(self, topic: str, dds_type: str, type_hash: str) -> str:
+        """The data key of ``topic`` for one type, e.g.
+        ``0/cmd_vel/geometry_msgs::msg::dds_::Twist_/RIHS01_9c45…``."""
+        return f"{self.domain_id}/{self.qualified(topic)[1:]}/{dds_type}/{type_hash}"
+
+    def topic_any_type(self, topic: str) -> str:
+        """The data keys of ``topic`` for every type and hash: a subscription on it also
+        hears, and can count, samples of a wrong type or definition."""
+        return f"{self.domain_id}/{self.qualified(topic)[1:]}/*/*"
+
+    @property
+    def graph_all(self) -> str:
+        """Every liveliness token of the domain (what ``ros2 node list`` reads)."""
+        return f"{ROS2_GRAPH}/{self.domain_id}/**"
+
+    def _prefix(self, node_id: int, entity_id: int, kind: str) -> str:
+        if kind not in ENTITY_KINDS:
+            raise ValueError(f"unknown ROS 2 entity kind {kind!r}")
+        return (
+            f"{ROS2_GRAPH}/{self.domain_id}/{self.zid}/{node_id}/{entity_id}/{kind}/"
+            f"{mangle('')}/{mangle(self.namespace)}/{self.node}"
+        )
+
+    def node_token(self, node_id: int) -> str:
+        """The node's liveliness token (kind ``NN``; its entity id is its node id)."""
+        return self._prefix(node_id, node_id, "NN")
+
+    def entity_token(
+        self,
+        node_id: int,
+        entity_id: int,
+        kind: str,
+        topic: str,
+        dds_type: str,
+        type_hash: str,
+        qos: str,
+    ) -> str:
+        """The liveliness token of a publisher (``MP``) or subscription (``MS``) of the
+        node on ``topic``; ``qos`` as ``shared.ros2.wire.QoS.token``."""
+        name = mangle(self.qualified(topic))
+        return f"{self._prefix(node_id, entity_id, kind)}/{name}/{dds_type}/{type_hash}/{qos}"

@@ -224,11 +224,12 @@ class Image(Message):
     """A camera image for the state of tick ``seq``.
 
     ``pixels``: (H, W, 3) uint8 RGB, rows top to bottom. ``pose``: (3,) float64, the true pose
-    it was rendered at (see ``State``). ``render_ms``: time to render and perturb it.
+    it was rendered at (see ``State``), or None from a real camera (a ROS 2 one), which does
+    not know it. ``render_ms``: time to render and perturb it.
     """
 
     SCHEMA: ClassVar[str] = "vservo.image"
-    pose: np.ndarray = _array_spec("float64", (3,))
+    pose: np.ndarray | None = _array_spec("float64", (3,), optional=True)
     pixels: np.ndarray = _array_spec("uint8", (None, None, 3))
     render_ms: float = 0.0
 

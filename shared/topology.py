@@ -44,6 +44,11 @@ FLOW: dict[str, Flow] = {
         inputs=("state", "image", "matches", "servo_error", "command", "status_all"), outputs=()
     ),
     "replay": Flow(inputs=("command",), outputs=("state", "image"), serves=("reference",)),
+    # ROS 2: the bridge's other side is a ROS 2 graph (cmd_vel, servo_state, image_raw, …),
+    # and the simulated ROS 2 robot speaks only ROS 2 (docs/ros2.md).
+    "ros2": Flow(inputs=("servo_error", "command"), outputs=()),
+    "ros2_camera": Flow(inputs=(), outputs=("image",)),
+    "ros2_robot": Flow(inputs=(), outputs=()),
 }
 
 

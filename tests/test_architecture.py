@@ -27,6 +27,13 @@ ALLOWED = {
     "shared.control": {"shared.config", "shared.geometry"},
     "shared.sim": {"shared.config", "shared.geometry"},
     "shared.recording": {"shared.config", "shared.geometry", "shared.messages"},
+    "shared.ros2": {
+        "shared.bus",
+        "shared.config",
+        "shared.geometry",
+        "shared.keys",
+        "shared.messages",
+    },
 }
 
 

@@ -153,3 +153,35 @@ def test_only_the_controller_identity_moves_the_robot(profile: Path, robot_host:
     seen = _forge(profile, robot_host, "controller", 6)
     assert len({s.seq for s in seen}) >= 3, [s.seq for s in seen]
     assert seen[-1].pose[0] > seen[0].pose[0]  # it did drive sideways
+
+
+def _cmd_vel_heard(profile: Path, endpoint: str, forger: str) -> list[str]:
+    """What a ROS 2 robot (the ros2_robot identity) hears on cmd_vel when ``forger`` puts a
+    Twist there and then a status — allowed for everyone, on the same link, so it comes
+    after the Twist if the Twist passed the hub."""
+    from shared.ros2.wire import TWIST
+
+    key = f"0/cmd_vel/{TWIST.dds}/{TWIST.hash}"
+    heard: list[str] = []
+    with _client(profile, endpoint, "ros2_robot") as robot:
+        cmd = robot.subscribe_raw({key: lambda k, p, a: "cmd_vel"}, depth=100)
+        marks = robot.subscribe_raw({robot.keys.status(forger): lambda k, p, a: "mark"}, depth=100)
+        with _client(profile, endpoint, forger) as bus:
+            bus.publisher(key).put_bytes(b"\x00\x01\x00\x00" + bytes(48), bytes(33))
+            status = bus.publisher(bus.keys.status(forger))
+            seen: list[str] = []
+
+            def marked() -> list[str]:
+                status.put_bytes(b"mark")
+                return gather(seen, marks)
+
+            wait_for(marked, 20.0, 0.2)
+            assert seen, f"{forger}'s own status never came through"
+        heard = cmd.drain()
+    return heard
+
+
+def test_only_the_ros2_bridge_identity_publishes_cmd_vel(profile: Path, robot_host: str) -> None:
+    for forger in ("operator", "controller", "ros2_camera"):
+        assert _cmd_vel_heard(profile, robot_host, forger) == [], forger
+    assert _cmd_vel_heard(profile, robot_host, "ros2") == ["cmd_vel"]

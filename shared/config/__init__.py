@@ -1,6 +1,8 @@
 """Configuration, validated at load: the scenario (``scenario``), the stack (``stack``) and
-the TOML ↔ dataclass conversion they share (``toml``). The names are re-exported here."""
+the TOML ↔ dataclass conversion they share (``toml``), and the ``[ros2]`` section
+(``ros2``). The names are re-exported here."""
 
+from shared.config.ros2 import Ros2Config
 from shared.config.scenario import (
     ASSET_DIR,
     CameraConfig,
@@ -29,6 +31,7 @@ __all__ = [
     "PoseConfig",
     "RecordingConfig",
     "RobotConfig",
+    "Ros2Config",
     "RunConfig",
     "Scenario",
     "ServiceConfig",

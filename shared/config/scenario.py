@@ -12,6 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+from shared.config.ros2 import Ros2Config
 from shared.config.toml import ConfigError, FieldError, build, load_toml, require
 
 ASSET_DIR = Path(__file__).resolve().parent.parent / "assets"
@@ -39,8 +40,10 @@ class CameraConfig:
     """Pinhole intrinsics in pixels (principal point in the pixel-centre convention: the
     image centre of a 640×480 camera is (319.5, 239.5)); ``height_m`` above the floor;
     ``renderer``: ``auto`` (EGL when available, else the TinyRenderer), ``egl`` or ``tiny``
-    (see ``shared.sim.scene``)."""
+    (see ``shared.sim.scene``). ``source``: ``sim`` renders the simulated world; ``ros2``
+    takes the images of a ROS 2 camera (``[ros2]``), whose intrinsics must be these."""
 
+    source: Literal["sim", "ros2"] = "sim"
     renderer: Literal["auto", "egl", "tiny"] = "auto"
     width: int = 640
     height: int = 480
@@ -251,11 +254,22 @@ class Scenario:
     control: ControlConfig = field(default_factory=ControlConfig)
     run: RunConfig = field(default_factory=RunConfig)
     recording: RecordingConfig = field(default_factory=RecordingConfig)
+    ros2: Ros2Config = field(default_factory=Ros2Config)
     path: str = ""
 
     def __post_init__(self) -> None:
         require(bool(self.name.strip()), "name", "must not be empty")
         require(0 <= self.seed < 2**63, "seed", "must be a non-negative 64-bit integer")
+        if self.camera.source == "ros2":
+            why = "a ROS 2 camera (camera.source = 'ros2')"
+            require(self.ros2.enabled, "ros2.enabled", f"must be true for {why}")
+            require(self.run.mode == "realtime", "run.mode", f"must be 'realtime' for {why}")
+            require(bool(self.features.reference_image), "features.reference_image",
+                    f"must name the goal image for {why}: taken at the goal with "
+                    "'vservo ros2 capture'")  # fmt: skip
+        if self.ros2.simulate_robot:
+            require(self.camera.source == "ros2", "ros2.simulate_robot",
+                    "the simulated ROS 2 robot needs camera.source = 'ros2'")  # fmt: skip
 
     def resolve(self, relative: str) -> Path:
         """A file named in the scenario: relative to the scenario file, else a packaged asset."""
@@ -294,7 +308,10 @@ class Scenario:
                 values[name] = build(hints[name], merged, name)
             except FieldError as exc:
                 raise ConfigError(f"{where}: {exc.path}: {exc.reason}") from None
-        changed = dataclasses.replace(self, **values)
+        try:
+            changed = dataclasses.replace(self, **values)
+        except FieldError as exc:  # a rule between sections
+            raise ConfigError(f"{self.path or self.name}: {exc.path}: {exc.reason}") from None
         changed.check_files()
         return changed
 

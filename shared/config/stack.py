@@ -7,6 +7,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from shared.config.scenario import Scenario
 from shared.config.toml import load_toml, require
 from shared.keys import ALL_SERVICES
 
@@ -66,6 +67,27 @@ class StackConfig:
     @property
     def order(self) -> tuple[str, ...]:
         return tuple(name for stage in self.stages for name in stage)
+
+    def for_scenario(self, scenario: Scenario) -> StackConfig:
+        """The stack as ``scenario`` runs it. With a ROS 2 camera (``camera.source = "ros2"``)
+        there is no simulator and no camera of ours: ``ros2_camera`` brings its images.
+        With ``[ros2] enabled`` the bridge (``ros2``) starts beside the controller, whose
+        commands it sends; the simulated ROS 2 robot (``ros2_robot``) starts last, as the
+        simulator does, once everything that hears it is up. A stack without the controller
+        gets none of them."""
+        if "controller" not in self.order:
+            return self
+        drop = {"simulator", "camera"} if scenario.camera.source == "ros2" else set()
+        stages = [[n for n in stage if n not in drop] for stage in self.stages]
+        if drop and "ros2_camera" not in self.order:
+            stages[0].append("ros2_camera")
+        if scenario.ros2.enabled and "ros2" not in self.order:
+            next(stage for stage in stages if "controller" in stage).append("ros2")
+        if scenario.ros2.simulate_robot and "ros2_robot" not in self.order:
+            stages.append(["ros2_robot"])
+        kept = tuple(tuple(stage) for stage in stages if stage)
+        services = {n: c for n, c in self.services.items() if n not in drop}
+        return StackConfig(stages=kept, services=services, path=self.path)
 
     def policy(self, name: str) -> ServiceConfig:
         return self.services.get(name, ServiceConfig())

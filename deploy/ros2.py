@@ -1,0 +1,151 @@
+"""``vservo ros2 graph`` lists the ROS 2 graph as rmw_zenoh announces it (what ``ros2 node
+list`` and ``ros2 topic info -v`` show), and ``vservo ros2 capture OUT.png`` takes the goal
+image from a ROS 2 camera — both without a ROS installation."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections import defaultdict
+from typing import Any
+
+import cv2
+
+from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
+from shared.config import Ros2Config
+from shared.keys import ROS2_GRAPH, Ros2Names
+from shared.ros2 import convert
+from shared.ros2.node import Input, Ros2Node
+from shared.ros2.wire import CAMERA_INFO, IMAGE, SENSOR_QOS
+
+KINDS = {"NN": "node", "MP": "publisher", "MS": "subscription", "SS": "service", "SC": "client"}
+
+
+def parse_token(token: str) -> dict[str, str] | None:
+    """The parts of an rmw_zenoh liveliness token, names demangled; None if it is not one."""
+    parts = token.split("/")
+    if len(parts) < 9 or parts[0] != ROS2_GRAPH or parts[5] not in KINDS:
+        return None
+    out = {
+        "domain": parts[1],
+        "zid": parts[2],
+        "node_id": parts[3],
+        "id": parts[4],
+        "kind": KINDS[parts[5]],
+        "namespace": parts[7].replace("%", "/").rstrip("/"),
+        "node": parts[8],
+    }
+    if len(parts) >= 13:
+        out.update(topic=parts[9].replace("%", "/"), type=parts[10], hash=parts[11], qos=parts[12])
+    return out
+
+
+def graph(bus: Bus, domain_id: int, timeout: float = 1.0) -> dict[str, Any]:
+    """{"nodes": [fully qualified names], "topics": {topic: {"type", "publishers",
+    "subscriptions"}}} of the domain."""
+    nodes: set[str] = set()
+    topics: defaultdict[str, dict[str, Any]] = defaultdict(
+        lambda: {"type": "", "publishers": [], "subscriptions": []}
+    )
+    for token in bus.tokens(f"{ROS2_GRAPH}/{domain_id}/**", timeout):
+        p = parse_token(token)
+        if p is None:
+            continue
+        name = f"{p['namespace']}/{p['node']}"
+        if p["kind"] == "node":
+            nodes.add(name)
+        elif p["kind"] in ("publisher", "subscription"):
+            entry = topics[p["topic"]]
+            entry["type"] = p["type"]
+            entry[p["kind"] + "s"].append(name)
+    return {"nodes": sorted(nodes), "topics": dict(sorted(topics.items()))}
+
+
+def _bus(args: argparse.Namespace) -> Bus:
+    return Bus(BusConfig(connect=(args.router,), name="operator"))
+
+
+def cmd_graph(args: argparse.Namespace) -> int:
+    try:
+        with _bus(args) as bus:
+            g = graph(bus, args.domain_id, args.timeout)
+    except BusError as exc:
+        print(f"vservo ros2 graph: {exc}", file=sys.stderr)
+        return 1
+    print("nodes:")
+    for n in g["nodes"]:
+        print(f"  {n}")
+    print("topics:")
+    for topic, t in g["topics"].items():
+        print(
+            f"  {topic}  [{t['type']}]  publishers {len(t['publishers'])}, "
+            f"subscriptions {len(t['subscriptions'])}"
+        )
+    return 0
+
+
+def cmd_capture(args: argparse.Namespace) -> int:
+    cfg = Ros2Config(domain_id=args.domain_id, namespace=args.namespace)
+    try:
+        with _bus(args) as bus:
+            node = Ros2Node(bus, Ros2Names(cfg.domain_id, cfg.namespace, "vservo_capture", bus.zid))
+            inbox = node.subscribe(
+                {
+                    args.image: Input(IMAGE, convert.image_pixels, SENSOR_QOS),
+                    args.camera_info: Input(CAMERA_INFO, lambda m: m, SENSOR_QOS),
+                },
+                depth=8,
+            )
+            deadline, pixels, info = time.monotonic() + args.timeout, None, None
+            while pixels is None or info is None:
+                sample = inbox.get(max(0.0, deadline - time.monotonic()))
+                if sample is None:
+                    break
+                if sample.topic == args.image:
+                    pixels = sample.value
+                else:
+                    info = sample.value
+    except BusError as exc:
+        print(f"vservo ros2 capture: {exc}", file=sys.stderr)
+        return 1
+    if pixels is None:
+        print(
+            f"vservo ros2 capture: no image on {args.image} within {args.timeout:.0f} s "
+            f"(rejected: {bus.rejected() or 'none'})",
+            file=sys.stderr,
+        )
+        return 1
+    if not cv2.imwrite(args.out, cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR)):
+        print(f"vservo ros2 capture: cannot write {args.out}", file=sys.stderr)
+        return 1
+    print(f"wrote {args.out} ({pixels.shape[1]}×{pixels.shape[0]})")
+    if info is not None:
+        k = info.k
+        print("[camera]  # from camera_info")
+        print(f"width = {info.width}\nheight = {info.height}")
+        print(f"fx = {k[0]:.3f}\nfy = {k[4]:.3f}\ncx = {k[2]:.3f}\ncy = {k[5]:.3f}")
+    return 0
+
+
+def add_parser(sub: Any) -> None:
+    p = sub.add_parser("ros2", help="the ROS 2 graph, and the goal image from a ROS 2 camera")
+    rsub = p.add_subparsers(dest="ros2_command", required=True)
+    for name, func, what in (
+        ("graph", cmd_graph, "list the nodes and topics"),
+        ("capture", cmd_capture, "save one image of a ROS 2 camera"),
+    ):
+        q = rsub.add_parser(name, help=what)
+        q.add_argument(
+            "--router",
+            default=DEFAULT_ENDPOINT,
+            help="the ROS 2 graph's Zenoh router (rmw_zenohd, or the vservo hub)",
+        )
+        q.add_argument("--domain-id", type=int, default=0)
+        q.add_argument("--timeout", type=float, default=5.0, help="seconds to wait")
+        q.set_defaults(func=func)
+        if name == "capture":
+            q.add_argument("out", help="the PNG file to write")
+            q.add_argument("--namespace", default="")
+            q.add_argument("--image", default="image_raw")
+            q.add_argument("--camera-info", default="camera_info")

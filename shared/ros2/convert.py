@@ -1,0 +1,278 @@
+"""Conversions between ROS 2 messages (rosbags classes of ``shared.ros2.wire``) and vservo's
+arrays and messages. Each checks its input and raises ``Ros2Error``: a sample that cannot be
+converted is dropped and counted by the subscription that received it."""
+
+from __future__ import annotations
+
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from shared.config import CameraConfig
+from shared.geometry.frames import Frame, planar_pose_rep103, yaw_quaternion
+from shared.messages import ServoError
+from shared.ros2.wire import (
+    CAMERA_INFO,
+    DIAGNOSTIC,
+    FLOAT64_ARRAY,
+    IMAGE,
+    ODOMETRY,
+    POSE_STAMPED,
+    TWIST,
+    TWIST_STAMPED,
+    TYPESTORE,
+    Ros2Error,
+)
+
+CHANNELS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
+MAX_SIDE = 8192
+FOCAL_TOLERANCE = 0.005  # relative: a calibration's focal lengths agree to 0.5 %
+CENTRE_TOLERANCE_PX = 1.0
+
+
+def _types(name: str) -> Any:
+    return TYPESTORE.types[name]
+
+
+def stamp(ns: int | None = None) -> Any:
+    """A builtin_interfaces/Time of ``ns`` since the epoch (now when None)."""
+    ns = time.time_ns() if ns is None else ns
+    return _types("builtin_interfaces/msg/Time")(
+        sec=ns // 1_000_000_000, nanosec=ns % 1_000_000_000
+    )
+
+
+def header(frame_id: str, ns: int | None = None) -> Any:
+    return _types("std_msgs/msg/Header")(stamp=stamp(ns), frame_id=frame_id)
+
+
+def stamp_s(msg_header: Any) -> float:
+    """A header's time in seconds since the epoch."""
+    return float(msg_header.stamp.sec) + float(msg_header.stamp.nanosec) * 1e-9
+
+
+# ----------------------------------------------------------------------------- images
+def image_pixels(msg: Any) -> np.ndarray:
+    """(H, W, 3) uint8 RGB of a sensor_msgs/msg/Image in rgb8, bgr8 or mono8, rows of any
+    ``step`` (padding after each row is dropped). ``Ros2Error`` for another encoding, a size
+    out of 8…8192, a ``step`` shorter than a row, or data that is not ``step × height``."""
+    if msg.encoding not in CHANNELS:
+        raise Ros2Error(
+            f"image encoding {msg.encoding!r} is not one of {', '.join(CHANNELS)} "
+            "(use image_proc or a camera setting to publish one of them)"
+        )
+    h, w, c = int(msg.height), int(msg.width), CHANNELS[msg.encoding]
+    if not (8 <= h <= MAX_SIDE and 8 <= w <= MAX_SIDE):
+        raise Ros2Error(f"image of {w}×{h} pixels is not a plausible size")
+    step = int(msg.step)
+    if step < w * c:
+        raise Ros2Error(f"image step {step} is shorter than a row of {w}×{c} bytes")
+    data = np.asarray(msg.data, dtype=np.uint8)
+    if data.size != step * h:
+        raise Ros2Error(f"image data of {data.size} bytes, its fields say {step}×{h}")
+    rows = data.reshape(h, step)[:, : w * c].reshape(h, w, c)
+    if msg.encoding == "mono8":
+        return np.repeat(rows, 3, axis=2)
+    if msg.encoding == "bgr8":
+        return np.ascontiguousarray(rows[:, :, ::-1])
+    return np.ascontiguousarray(rows)
+
+
+def image_message(rgb: np.ndarray, frame_id: str, ns: int | None = None) -> Any:
+    """A sensor_msgs/msg/Image (rgb8, no padding) of (H, W, 3) uint8 ``rgb``."""
+    rgb = np.ascontiguousarray(rgb, dtype=np.uint8)
+    if rgb.ndim != 3 or rgb.shape[2] != 3:
+        raise ValueError(f"expected (H, W, 3) RGB, got {rgb.shape}")
+    h, w, _ = rgb.shape
+    return IMAGE.cls()(
+        header=header(frame_id, ns),
+        height=h,
+        width=w,
+        encoding="rgb8",
+        is_bigendian=0,
+        step=w * 3,
+        data=rgb.reshape(-1),
+    )
+
+
+def camera_info_message(cam: CameraConfig, frame_id: str, ns: int | None = None) -> Any:
+    """A sensor_msgs/msg/CameraInfo of the pinhole ``cam`` (no distortion)."""
+    k = np.array([cam.fx, 0.0, cam.cx, 0.0, cam.fy, cam.cy, 0.0, 0.0, 1.0])
+    p = np.array([cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0])
+    roi = _types("sensor_msgs/msg/RegionOfInterest")(
+        x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
+    )
+    return CAMERA_INFO.cls()(
+        header=header(frame_id, ns),
+        height=cam.height,
+        width=cam.width,
+        distortion_model="plumb_bob",
+        d=np.zeros(5),
+        k=k,
+        r=np.eye(3).reshape(-1),
+        p=p,
+        binning_x=0,
+        binning_y=0,
+        roi=roi,
+    )
+
+
+def camera_info_mismatch(msg: Any, cam: CameraConfig) -> str | None:
+    """Why a sensor_msgs/msg/CameraInfo disagrees with the scenario's camera, or None. The
+    law's interaction matrix is built from ``cam``: a camera that is not it is refused."""
+    k = np.asarray(msg.k, dtype=np.float64)
+    if k.shape != (9,) or not np.all(np.isfinite(k)):
+        return "camera_info K is not 9 finite numbers"
+    got = {
+        "width": float(msg.width),
+        "height": float(msg.height),
+        "fx": k[0],
+        "fy": k[4],
+        "cx": k[2],
+        "cy": k[5],
+    }
+    want = {
+        "width": cam.width,
+        "height": cam.height,
+        "fx": cam.fx,
+        "fy": cam.fy,
+        "cx": cam.cx,
+        "cy": cam.cy,
+    }
+    limits = {
+        "width": 0.0,
+        "height": 0.0,
+        "fx": FOCAL_TOLERANCE * cam.fx,
+        "fy": FOCAL_TOLERANCE * cam.fy,
+        "cx": CENTRE_TOLERANCE_PX,
+        "cy": CENTRE_TOLERANCE_PX,
+    }
+    bad = []
+    for name, value in got.items():
+        if abs(value - want[name]) > limits[name]:
+            bad.append(f"{name} {value:g} (scenario {want[name]:g})")
+    if bad:
+        return "camera_info disagrees with [camera]: " + ", ".join(bad)
+    return None
+
+
+# ----------------------------------------------------------------------------- twists
+def vector3(x: float, y: float, z: float) -> Any:
+    return _types("geometry_msgs/msg/Vector3")(x=float(x), y=float(y), z=float(z))
+
+
+def base_twist(model: str, values: np.ndarray, camera: Frame) -> tuple[np.ndarray, np.ndarray]:
+    """The base-frame twist (linear, angular; (3,) each, REP-103) of a vservo command.
+    planar3: the camera twist (vx, vz, ωy) moved to the base through ``camera`` (the camera
+    optical frame's pose in the base frame). unicycle: (v, ω) are the base's own inputs —
+    linear.x = v, angular.z = −ω (ω turns right about the camera's downward y)."""
+    values = np.asarray(values, dtype=np.float64)
+    if model == "unicycle":
+        return np.array([values[0], 0.0, 0.0]), np.array([0.0, 0.0, -values[1]])
+    if model == "planar3":
+        vx, vz, wy = values
+        return camera.twist_to_parent(np.array([vx, 0.0, vz]), np.array([0.0, wy, 0.0]))
+    raise ValueError(f"unknown robot model {model!r}")
+
+
+def command_values(
+    model: str, linear: np.ndarray, angular: np.ndarray, camera: Frame
+) -> np.ndarray:
+    """The inverse of ``base_twist``: a vservo command of ``model`` from a base twist (what a
+    simulated ROS 2 robot does with ``cmd_vel``); the parts the model cannot follow drop."""
+    if model == "unicycle":
+        return np.array([float(linear[0]), -float(angular[2])])
+    v, w = camera.twist_from_parent(linear, angular)
+    return np.array([v[0], v[2], w[1]])
+
+
+def twist_message(linear: np.ndarray, angular: np.ndarray, stamped: bool, frame_id: str) -> Any:
+    """geometry_msgs/msg/Twist, or TwistStamped in ``frame_id`` stamped now."""
+    twist = TWIST.cls()(linear=vector3(*linear), angular=vector3(*angular))
+    if not stamped:
+        return twist
+    return TWIST_STAMPED.cls()(header=header(frame_id), twist=twist)
+
+
+def twist_of(msg: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(linear, angular) of a Twist or TwistStamped; ``Ros2Error`` if not finite."""
+    twist = getattr(msg, "twist", msg)
+    lin = np.array([twist.linear.x, twist.linear.y, twist.linear.z], dtype=np.float64)
+    ang = np.array([twist.angular.x, twist.angular.y, twist.angular.z], dtype=np.float64)
+    if not (np.all(np.isfinite(lin)) and np.all(np.isfinite(ang))):
+        raise Ros2Error("a twist with NaN or Inf")
+    return lin, ang
+
+
+# ----------------------------------------------------------------------------- poses, state
+def pose_message(pose: np.ndarray, frame_id: str, ns: int | None = None) -> Any:
+    """geometry_msgs/msg/PoseStamped of a ground-plane camera pose (x_m, z_m, θ) in
+    ``frame_id``, REP-103 axes (``planar_pose_rep103``)."""
+    x, y, yaw = planar_pose_rep103(pose)
+    qx, qy, qz, qw = yaw_quaternion(yaw)
+    point = _types("geometry_msgs/msg/Point")(x=x, y=y, z=0.0)
+    quat = _types("geometry_msgs/msg/Quaternion")(x=qx, y=qy, z=qz, w=qw)
+    return POSE_STAMPED.cls()(
+        header=header(frame_id, ns),
+        pose=_types("geometry_msgs/msg/Pose")(position=point, orientation=quat),
+    )
+
+
+def odometry_message(
+    pose: np.ndarray, linear: np.ndarray, angular: np.ndarray, frame_id: str, child_frame_id: str
+) -> Any:
+    """nav_msgs/msg/Odometry: the camera's ground pose in ``frame_id`` (origin at the goal)
+    and the base twist, covariances unknown (zero)."""
+    ps = pose_message(pose, frame_id)
+    cov = _types("geometry_msgs/msg/PoseWithCovariance")(pose=ps.pose, covariance=np.zeros(36))
+    tw = _types("geometry_msgs/msg/TwistWithCovariance")(
+        twist=TWIST.cls()(linear=vector3(*linear), angular=vector3(*angular)),
+        covariance=np.zeros(36),
+    )
+    return ODOMETRY.cls()(header=ps.header, child_frame_id=child_frame_id, pose=cov, twist=tw)
+
+
+def planar_pose_of(msg: Any) -> np.ndarray:
+    """(x_m, z_m, θ) of an Odometry or PoseStamped written by ``pose_message``."""
+    pose = msg.pose.pose if hasattr(msg.pose, "pose") else msg.pose
+    q = pose.orientation
+    yaw = math.atan2(2 * (q.w * q.z + q.x * q.y), 1 - 2 * (q.y**2 + q.z**2))
+    return np.array([-pose.position.y, pose.position.x, -yaw])
+
+
+def servo_state_message(err: ServoError, node: str) -> Any:
+    """diagnostic_msgs/msg/DiagnosticStatus of a servo error: level OK while servoing or
+    converged, WARN when the target is lost; its figures as key-value pairs."""
+    kv = _types("diagnostic_msgs/msg/KeyValue")
+    message = (
+        "target lost" if err.status == "lost" else ("converged" if err.converged else "servoing")
+    )
+    values = {
+        "frame": str(err.seq),
+        "status": err.status,
+        "converged": str(err.converged).lower(),
+        "mean_error_px": f"{err.mean_px:.4f}",
+        "error_norm": f"{err.error_norm:.6g}",
+        "features": str(err.n_features),
+        "gain": f"{err.gain:.4g}",
+    }
+    return DIAGNOSTIC.cls()(
+        level=bytes([0 if err.status == "ok" else 1])[0],
+        name=f"{node}: visual servo",
+        message=message,
+        hardware_id=node,
+        values=[kv(key=k, value=v) for k, v in values.items()],
+    )
+
+
+def feature_error_message(err: ServoError) -> Any:
+    """std_msgs/msg/Float64MultiArray of e = s − s* (normalised coordinates, (x, y) per
+    feature)."""
+    dim = _types("std_msgs/msg/MultiArrayDimension")
+    n = int(err.error.shape[0])
+    layout = _types("std_msgs/msg/MultiArrayLayout")(
+        dim=[dim(label="feature_xy", size=n, stride=n)], data_offset=0
+    )
+    return FLOAT64_ARRAY.cls()(layout=layout, data=np.asarray(err.error, dtype=np.float64))

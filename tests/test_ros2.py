@@ -1,0 +1,433 @@
+"""vservo on a ROS 2 graph over rmw_zenoh, with real processes on a loopback hub. The ROS 2
+side of each test is written from the wire format (ros2/rmw_zenoh docs/design.md), with
+Zenoh and rosbags directly, not with vservo's own ROS 2 code: golden key expressions, the
+33-byte attachment packed by hand, payloads (de)serialised by rosbags."""
+
+from __future__ import annotations
+
+import struct
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import pytest
+import zenoh
+from rosbags.typesys import Stores, get_typestore
+
+from deploy.catalogue import SCENARIO_DIR
+from deploy.ros2 import graph, parse_token
+from shared.bus import Bus, BusConfig
+from shared.config import Scenario
+from shared.messages import Command, Matches, ServoError, Status
+from shared.sim.scene import Scene
+from tests.conftest import gather, wait_for
+
+TS: Any = get_typestore(Stores.ROS2_JAZZY)
+TWIST_KEY = "0/cmd_vel/geometry_msgs::msg::dds_::Twist_/" + (
+    "RIHS01_9c45bf16fe0983d80e3cfe750d6835843d265a9a6c46bd2e609fcddde6fb8d2a"
+)
+IMAGE_KEY = "0/image_raw/sensor_msgs::msg::dds_::Image_/" + (
+    "RIHS01_d31d41a9a4c4bc8eae9be757b0beed306564f7526c88ea6a4588fb9582527d47"
+)
+INFO_KEY = "0/camera_info/sensor_msgs::msg::dds_::CameraInfo_/" + (
+    "RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275"
+)
+GID = bytes(range(16))
+
+
+class Peer:
+    """A ROS 2 participant from the wire format: a raw Zenoh session joined to the hub, a
+    client, or a peer as rmw_zenoh's default session configuration makes one (peer mode,
+    listening on a loopback port of its own, gossip scouting, no multicast)."""
+
+    def __init__(self, endpoint: str, mode: str = "client") -> None:
+        conf = zenoh.Config()
+        conf.insert_json5("mode", f'"{mode}"')
+        conf.insert_json5("connect/endpoints", f'["{endpoint}"]')
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        if mode == "peer":
+            conf.insert_json5("listen/endpoints", '["tcp/127.0.0.1:0"]')
+            conf.insert_json5("scouting/gossip/enabled", "true")
+        self.session = zenoh.open(conf)
+        self.samples: list[tuple[str, bytes, bytes | None]] = []
+        self._cond = threading.Condition()
+        self.seq = 0
+
+    def hear(self, key: str) -> None:
+        def got(s: zenoh.Sample) -> None:
+            att = s.attachment.to_bytes() if s.attachment is not None else None
+            with self._cond:
+                self.samples.append((str(s.key_expr), s.payload.to_bytes(), att))
+                self._cond.notify_all()
+
+        self.session.declare_subscriber(key, zenoh.handlers.Callback(got, indirect=False))
+
+    def wait_token(self, fragment: str, timeout: float = 20.0) -> bool:
+        """Wait until this session has heard a liveliness token containing ``fragment``. A
+        subscriber is declared before its token, on the same link: once the token is here,
+        so is the subscription, and a put from this session reaches it (a client filters
+        its puts by the subscriptions it knows)."""
+        found = threading.Event()
+
+        def seen(s: zenoh.Sample) -> None:
+            if fragment in str(s.key_expr):
+                found.set()
+
+        sub = self.session.liveliness().declare_subscriber(
+            "@ros2_lv/**", zenoh.handlers.Callback(seen, indirect=False), history=True
+        )
+        try:
+            return found.wait(timeout)
+        finally:
+            sub.undeclare()
+
+    def put(self, key: str, payload: bytes, attachment: bytes | None = b"") -> None:
+        self.seq += 1
+        if attachment == b"":  # the 33 bytes of rmw_zenoh: seq, time (int64 LE), 16, GID
+            attachment = struct.pack("<qqB", self.seq, time.time_ns(), 16) + GID
+        self.session.put(key, payload, attachment=attachment)
+
+    def wait(self, predicate: Any, timeout: float) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: predicate(self.samples), timeout=timeout)
+
+    def close(self) -> None:
+        self.session.close()
+
+
+@pytest.fixture(params=["client", "peer"])
+def peer(endpoint: str, hub: Bus, request: pytest.FixtureRequest) -> Iterator[Peer]:
+    p = Peer(endpoint, request.param)
+    yield p
+    p.close()
+
+
+def twists(samples: list[tuple[str, bytes, bytes | None]]) -> list[tuple[float, ...]]:
+    out: list[tuple[float, ...]] = []
+    for key, payload, att in samples:
+        assert key == TWIST_KEY
+        assert att is not None and len(att) == 33 and att[16] == 16
+        msg = TS.deserialize_cdr(payload, "geometry_msgs/msg/Twist")
+        out.append(
+            (msg.linear.x, msg.linear.y, msg.linear.z, msg.angular.x, msg.angular.y, msg.angular.z)
+        )
+    return out
+
+
+def test_the_bridge_sends_cmd_vel_a_ros2_subscriber_decodes_and_holds_the_robot(
+    hub: Bus, peer: Peer, start_service: Any
+) -> None:
+    peer.hear(TWIST_KEY)
+    bridge = start_service("ros2", "--set", "ros2.enabled=true", "--set", "run.stale_command_s=0.3")
+    # the graph shows the node and its publisher as rmw_zenoh would announce them
+    g = graph(hub, 0)
+    assert "/vservo" in g["nodes"], g
+    assert g["topics"]["/cmd_vel"]["publishers"] == ["/vservo"], g
+    assert g["topics"]["/cmd_vel"]["type"] == "geometry_msgs::msg::dds_::Twist_"
+    tokens = [parse_token(t) for t in hub.tokens("@ros2_lv/0/**", 1.0)]
+    cmd = next(t for t in tokens if t and t.get("topic") == "/cmd_vel")
+    assert cmd["hash"] == TWIST_KEY.rsplit("/", 1)[1] and cmd["kind"] == "publisher"
+    errors, commands = hub.publisher(hub.keys.servo_error), hub.publisher(hub.keys.command)
+    errors.put(ServoError(seq=0, stamp=0.0, error=np.zeros(4), mean_px=3.0, status="ok"))
+    commands.put(Command(seq=0, stamp=0.0, model="planar3", values=np.array([0.1, 0.2, 0.3])))
+    # the command, then (no further one within 0.3 s) a zero twist: a stale command stops it
+    assert peer.wait(lambda s: len(s) >= 2, 10.0), bridge.output()
+    got = twists(peer.samples)
+    np.testing.assert_allclose(got[0], [0.2, -0.1, 0.0, 0.0, 0.0, -0.3], atol=1e-12)
+    assert got[1] == (0.0,) * 6
+    seqs = [int.from_bytes(a[:8], "little") for _, _, a in peer.samples if a]
+    assert seqs == [1, 2]
+    commands.put(Command(seq=1, stamp=0.1, model="planar3", values=np.array([0.05, 0.0, 0.0])))
+    errors.put(ServoError(seq=2, stamp=0.2, error=np.zeros(0), status="lost"))  # target lost
+    assert peer.wait(lambda s: len(s) >= 4, 10.0), bridge.output()
+    got = twists(peer.samples)
+    np.testing.assert_allclose(got[2], [0, -0.05, 0, 0, 0, 0], atol=1e-12)
+    assert got[3] == (0.0,) * 6  # the target is lost: hold still at once
+    bridge.stop()  # SIGTERM: one last zero twist on the way out
+    assert peer.wait(lambda s: len(s) >= 5, 10.0), twists(peer.samples)
+    assert twists(peer.samples)[4] == (0.0,) * 6
+    assert bridge.wait() == 0, bridge.output()
+
+
+def test_the_bridge_joins_a_ros2_graphs_own_router(
+    hub: Bus, robot: str, start_service: Any
+) -> None:
+    """``ros2.router``: the ROS 2 side goes to another router (a robot's rmw_zenohd) as a
+    client, while vservo's own messages stay on the hub."""
+    from deploy.bench.common import free_port
+
+    router = f"tcp/127.0.0.1:{free_port()}"
+    with Bus(BusConfig(robot="ros", listen=(router,), connect=())) as ros_router:
+        peer = Peer(router)
+        try:
+            peer.hear(TWIST_KEY)
+            start_service("ros2", "--set", "ros2.enabled=true", "--set", f'ros2.router="{router}"')
+            assert "/vservo" in graph(ros_router, 0)["nodes"]
+            assert graph(hub, 0)["nodes"] == []  # nothing of ROS 2 on vservo's hub
+            hub.publisher(hub.keys.command).put(
+                Command(seq=0, stamp=0.0, model="unicycle", values=np.array([0.2, 0.4]))
+            )
+            assert peer.wait(lambda s: len(s) >= 1, 10.0)
+            assert twists(peer.samples)[0] == (0.2, 0.0, 0.0, 0.0, 0.0, -0.4)
+        finally:
+            peer.close()
+
+
+def _info(width: int = 640, height: int = 480, fx: float = 600.0) -> bytes:
+    cls = TS.types
+    msg = cls["sensor_msgs/msg/CameraInfo"](
+        header=cls["std_msgs/msg/Header"](
+            stamp=cls["builtin_interfaces/msg/Time"](sec=1, nanosec=0), frame_id="cam"
+        ),
+        height=height,
+        width=width,
+        distortion_model="plumb_bob",
+        d=np.zeros(5),
+        k=np.array([fx, 0, 319.5, 0, fx, 239.5, 0, 0, 1.0]),
+        r=np.eye(3).reshape(-1),
+        p=np.zeros(12),
+        binning_x=0,
+        binning_y=0,
+        roi=cls["sensor_msgs/msg/RegionOfInterest"](
+            x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
+        ),
+    )
+    return bytes(TS.serialize_cdr(msg, "sensor_msgs/msg/CameraInfo"))
+
+
+def _image(rgb: np.ndarray, encoding: str = "bgr8", pad: int = 16, **change: Any) -> bytes:
+    h, w, _ = rgb.shape
+    rows = np.zeros((h, w * 3 + pad), np.uint8)
+    rows[:, : w * 3] = (rgb[:, :, ::-1] if encoding == "bgr8" else rgb).reshape(h, w * 3)
+    cls = TS.types
+    fields = dict(
+        header=cls["std_msgs/msg/Header"](
+            stamp=cls["builtin_interfaces/msg/Time"](sec=2, nanosec=5), frame_id="cam"
+        ),
+        height=h,
+        width=w,
+        encoding=encoding,
+        is_bigendian=0,
+        step=w * 3 + pad,
+        data=rows.reshape(-1),
+    )
+    fields.update(change)
+    return bytes(TS.serialize_cdr(cls["sensor_msgs/msg/Image"](**fields), "sensor_msgs/msg/Image"))
+
+
+@pytest.fixture(scope="module")
+def goal_view() -> np.ndarray:
+    """The view of paper-exp1's world from 5 cm beside the goal (what a camera would see)."""
+    sc = Scenario("view").with_overrides(camera={"renderer": "tiny"})
+    with Scene(sc) as scene:
+        return scene.render(np.array([0.05, 0.0, 0.02]))[0]
+
+
+def _statuses(hub: Bus) -> Any:
+    return hub.subscribe({hub.keys.status_all: Status}, depth=256)
+
+
+def test_a_ros2_camera_drives_the_features_service_and_bad_input_is_counted(
+    hub: Bus, peer: Peer, start_service: Any, goal_view: np.ndarray
+) -> None:
+    ros2 = [
+        "--set",
+        "ros2.enabled=true",
+        "--set",
+        'camera.source="ros2"',
+        "--set",
+        'run.mode="realtime"',
+        "--set",
+        f'features.reference_image="{SCENARIO_DIR / "ros2-loop-goal.png"}"',
+    ]
+    matches = hub.subscribe({hub.keys.matches: Matches}, depth=64)
+    statuses = _statuses(hub)
+    cam = start_service("ros2_camera", *ros2)
+    start_service("features", *ros2)
+    g = graph(hub, 0)
+    assert g["topics"]["/image_raw"]["subscriptions"] == ["/vservo_camera"], g
+    assert g["topics"]["/camera_info"]["subscriptions"] == ["/vservo_camera"], g
+    assert peer.wait_token("/MS/%/%/vservo_camera/%image_raw/")
+    assert peer.wait_token("/MS/%/%/vservo_camera/%camera_info/")
+    good = _image(goal_view)
+    seen: list[Status] = []
+
+    def status_with(**want: int) -> Status | None:
+        gather(seen, statuses)
+        for s in reversed(seen):
+            if s.service == "ros2_camera":
+                return s if all(s.counters.get(k, 0) == v for k, v in want.items()) else None
+        return None
+
+    peer.put(IMAGE_KEY, good)  # before any camera_info: held back, counted
+    assert wait_for(lambda: status_with(images_held=1), 20.0), cam.output()
+    peer.put(INFO_KEY, _info(fx=640.0))  # disagrees with [camera]: refused, and said why
+    assert wait_for(lambda: status_with(camera_info_refused=1), 20.0), cam.output()
+    assert "fx 640" in (status_with() or seen[-1]).notes["camera_info"]
+    peer.put(IMAGE_KEY, good)
+    assert wait_for(lambda: status_with(images_held=2), 20.0), cam.output()
+    bad = {
+        IMAGE_KEY: [
+            b"\x00\x01\x00\x00\xff\xff",
+            _image(goal_view, encoding="yuv422"),
+            _image(goal_view)[:-100],
+            _image(goal_view, height=100),
+        ],
+        INFO_KEY: [b"junk"],
+        IMAGE_KEY.rsplit("/", 1)[0] + "/RIHS01_" + "0" * 64: [good],  # another definition
+    }
+    for key, payloads in bad.items():
+        for payload in payloads:
+            peer.put(key, payload)
+    peer.put(IMAGE_KEY, good, attachment=None)  # rmw_zenoh's subscribers drop these too
+    peer.put(INFO_KEY, _info())
+    peer.put(IMAGE_KEY, good)
+    got: list[Matches] = []
+    assert wait_for(lambda: gather(got, matches), 60.0), cam.output()
+    assert got[0].seq == 0 and int(got[0].inlier.sum()) >= 20, got[0].inlier.sum()
+    want = {"0/image_raw/*/*": 6, "0/camera_info/*/*": 1}
+    assert wait_for(lambda: (s := status_with(published=1)) and s.rejected == want, 20.0), (
+        seen[-1] if seen else None
+    )
+    assert cam.proc.poll() is None
+
+
+def test_the_whole_loop_through_ros2_converges(tmp_path: Path, endpoint: str) -> None:
+    """``vservo up --scenario ros2-loop``: the simulated robot speaks only ROS 2, and vservo
+    servoes it through image_raw, camera_info and cmd_vel. A ROS 2 listener that joins the
+    hub hears the servo state say converged, the robot's odom at the goal, and a zero
+    cmd_vel once the stack stops."""
+    import signal
+    import subprocess
+    import sys
+
+    from deploy.status import query_status
+    from tests.conftest import REPO
+
+    up = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "deploy.cli",
+            "up",
+            "--scenario",
+            "ros2-loop",
+            "--endpoint",
+            endpoint,
+            "--record",
+            str(tmp_path / "loop.rrd"),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+        stdin=subprocess.DEVNULL,
+    )
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(up.stdout or []), daemon=True).start()
+    odom_key = f"0/odom/nav_msgs::msg::dds_::Odometry_/{TS.hash_rihs01('nav_msgs/msg/Odometry')}"
+    state_type = "diagnostic_msgs/msg/DiagnosticStatus"
+    state_key = (
+        f"0/servo_state/diagnostic_msgs::msg::dds_::DiagnosticStatus_/{TS.hash_rihs01(state_type)}"
+    )
+    peer = None
+    try:
+        assert wait_for(lambda: query_status("robot0", endpoint, timeout=1.0), 60.0, 0.5), lines
+        peer = Peer(endpoint)
+        for key in (odom_key, state_key, TWIST_KEY):
+            peer.hear(key)
+
+        def converged(samples: list[tuple[str, bytes, bytes | None]]) -> bool:
+            return any(
+                k == state_key and TS.deserialize_cdr(p, state_type).message == "converged"
+                for k, p, _ in samples
+            )
+
+        assert peer.wait(converged, 240.0), "".join(lines[-40:])
+        odom = [p for k, p, _ in peer.samples if k == odom_key][-1]
+        pose = TS.deserialize_cdr(odom, "nav_msgs/msg/Odometry").pose.pose.position
+        assert abs(pose.x) < 0.01 and abs(pose.y) < 0.01, (pose.x, pose.y)  # at the goal
+        up.send_signal(signal.SIGINT)
+        assert up.wait(timeout=60) == 130, "".join(lines[-40:])  # stopped by Ctrl-C
+        moves = [k for k, _, _ in peer.samples if k == TWIST_KEY]
+        assert len(moves) > 10
+        last = [s for s in peer.samples if s[0] == TWIST_KEY][-1:]
+        assert twists(last) == [(0.0,) * 6]
+    finally:
+        if peer is not None:
+            peer.close()
+        if up.poll() is None:
+            up.kill()
+            up.wait()
+
+
+def test_the_packaged_goal_image_is_the_simulators_view_of_the_goal() -> None:
+    from deploy.catalogue import load_scenario
+
+    sc = load_scenario("ros2-loop")
+    with Scene(sc) as scene:
+        fresh, _ = scene.render(np.zeros(3))
+    bgr = cv2.imread(str(sc.resolve(sc.features.reference_image)))
+    assert bgr is not None
+    packaged = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(packaged, fresh)
+
+
+def test_the_simulated_ros2_robot_refuses_bad_cmd_vel_and_follows_a_good_one(
+    hub: Bus, peer: Peer, start_service: Any
+) -> None:
+    odom_key = "0/odom/nav_msgs::msg::dds_::Odometry_/" + TS.hash_rihs01("nav_msgs/msg/Odometry")
+    peer.hear(odom_key)
+    statuses = _statuses(hub)
+    robot = start_service("ros2_robot", scenario="ros2-loop")
+    g = graph(hub, 0)
+    assert g["topics"]["/cmd_vel"]["subscriptions"] == ["/sim_robot"], g
+    assert g["topics"]["/image_raw"]["publishers"] == ["/sim_robot"], g
+    assert peer.wait_token("/MS/%/%/sim_robot/%cmd_vel/")
+    cls = TS.types
+
+    def twist(vx: float, wz: float = 0.0) -> bytes:
+        v3 = cls["geometry_msgs/msg/Vector3"]
+        msg = cls["geometry_msgs/msg/Twist"](
+            linear=v3(x=vx, y=0.0, z=0.0), angular=v3(x=0.0, y=0.0, z=wz)
+        )
+        return bytes(TS.serialize_cdr(msg, "geometry_msgs/msg/Twist"))
+
+    header = cls["std_msgs/msg/Header"](
+        stamp=cls["builtin_interfaces/msg/Time"](sec=0, nanosec=0), frame_id="b"
+    )
+    inner = TS.deserialize_cdr(twist(1.0), "geometry_msgs/msg/Twist")
+    stamped = cls["geometry_msgs/msg/TwistStamped"](header=header, twist=inner)
+    wrong_type = bytes(TS.serialize_cdr(stamped, "geometry_msgs/msg/TwistStamped"))
+    stamped_key = "0/cmd_vel/geometry_msgs::msg::dds_::TwistStamped_/" + TS.hash_rihs01(
+        "geometry_msgs/msg/TwistStamped"
+    )
+    bad = [(TWIST_KEY, b"\x00\x01\x00\x00\x01"), (TWIST_KEY, twist(1.0)[:-8]),
+           (TWIST_KEY, twist(float("nan"))), (stamped_key, wrong_type),
+           (TWIST_KEY.rsplit("/", 1)[0] + "/RIHS01_" + "1" * 64, twist(1.0))]  # fmt: skip
+    for key, payload in bad:
+        peer.put(key, payload)
+    peer.put(TWIST_KEY, twist(1.0), attachment=None)
+    want = {"0/cmd_vel/*/*": len(bad) + 1}
+    seen: list[Status] = []
+
+    def counted() -> bool:
+        gather(seen, statuses)
+        return any(s.service == "ros2_robot" and s.rejected == want for s in seen)
+
+    assert wait_for(counted, 20.0), (seen[-1].rejected if seen else None, robot.output())
+
+    def forward(samples: list[tuple[str, bytes, bytes | None]]) -> bool:
+        odom = [p for k, p, _ in samples if k == odom_key]
+        return (
+            bool(odom)
+            and TS.deserialize_cdr(odom[-1], "nav_msgs/msg/Odometry").pose.pose.position.x > 0.14
+        )
+
+    peer.put(TWIST_KEY, twist(0.2))  # start 13 cm ahead of the goal: drive on, forward
+    assert peer.wait(forward, 20.0), robot.output()
+    assert robot.proc.poll() is None
