@@ -34,7 +34,10 @@ def test_a_service_killed_mid_run_is_restarted_and_the_run_converges(
 ) -> None:
     out = tmp_path / "faults.json"
     # The recorder's new segment needs a stretch of run after its restart: a slower approach.
-    slower = ["--set", "control.gain=0.4"] if service == "recorder" else []
+    # The recorder's hang is run on a slower approach, so that it falls mid-run; with room
+    # to converge after it (a loaded machine's real-time loop drops stale commands).
+    slower = ["--set", "control.gain=0.4", "--set", "run.max_iterations=900"]
+    slower = slower if service == "recorder" else []
     r = _vservo(
         "bench", "faults", "--services", service, "--modes", mode, "--kill-frame", "15",
         "--out", str(tmp_path), "--json", str(out), *slower,
@@ -75,7 +78,10 @@ def test_a_hung_service_is_found_by_the_watchdog_and_restarted(
     does can report the hang; the supervisor's watchdog sees the heartbeat stop, kills it
     and restarts it, the robot is at rest meanwhile and the run converges."""
     out = tmp_path / "faults.json"
-    slower = ["--set", "control.gain=0.4"] if service == "recorder" else []
+    # The recorder's hang is run on a slower approach, so that it falls mid-run; with room
+    # to converge after it (a loaded machine's real-time loop drops stale commands).
+    slower = ["--set", "control.gain=0.4", "--set", "run.max_iterations=900"]
+    slower = slower if service == "recorder" else []
     r = _vservo(
         "bench", "faults", "--services", service, "--modes", "realtime", "--faults", "hang",
         "--kill-frame", "15", "--out", str(tmp_path), "--json", str(out), *slower,

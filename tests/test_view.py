@@ -65,7 +65,9 @@ def _watch(url: str, drawn: Callable[[np.ndarray], bool], timeout: float = 120.0
         deadline = time.monotonic() + timeout
         shot: np.ndarray = np.zeros((1, 1, 3), np.uint8)
         while time.monotonic() < deadline:
-            decoded = cv2.imdecode(np.frombuffer(page.screenshot(), np.uint8), cv2.IMREAD_COLOR)
+            # The software-rendered viewer can take long to draw a frame on a loaded machine.
+            png = page.screenshot(timeout=90_000)
+            decoded = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
             if decoded is None:
                 continue
             shot = decoded

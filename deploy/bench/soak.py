@@ -68,7 +68,7 @@ def soak(
         endpoint=endpoint,
         overrides=['run.mode="realtime"', f"run.rate_hz={rate_hz}", 'recording.images="jpeg"'],
         service_args=recording_args(recording),
-        log=lambda line: None,
+        log=lambda line: echo(line) if "[supervisor]" in line else None,  # restarts, kills
     )
     state_at: dict[int, float] = {}
     command_at: dict[int, float] = {}
