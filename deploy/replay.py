@@ -28,7 +28,7 @@ from typing import Any, Literal
 from deploy.catalogue import REPLAY_STACK, load_stack
 from deploy.supervisor import Supervisor, SupervisorError
 from shared.bus import DEFAULT_ENDPOINT, Inbox
-from shared.config import ASSET_DIR, ConfigError, scenario_from_toml, to_toml
+from shared.config import ASSET_DIR, ConfigError, Ros2Config, scenario_from_toml, to_toml
 from shared.messages import Command, ServoError
 from shared.recording import COMMAND_NAMES, RecordingError, read_run
 from shared.recording import entities as E
@@ -52,6 +52,10 @@ def _scenario_file(toml_text: str, mode: Literal["lockstep", "realtime"], folder
         target=dataclasses.replace(sc.target, texture=texture),
         features=dataclasses.replace(sc.features, reference_image=""),
         run=dataclasses.replace(sc.run, mode=mode),
+        # the recorded frames come from replay, whatever camera took them; nothing goes out
+        # to a ROS 2 graph
+        camera=dataclasses.replace(sc.camera, source="sim"),
+        ros2=Ros2Config(),
     )
     path = folder / "replayed-scenario.toml"
     path.write_text(to_toml(sc), encoding="utf-8")

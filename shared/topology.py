@@ -38,7 +38,9 @@ class Flow:
 FLOW: dict[str, Flow] = {
     "simulator": Flow(inputs=("command",), outputs=("state",)),
     "camera": Flow(inputs=("state",), outputs=("image",), serves=("reference",)),
-    "features": Flow(inputs=("image",), outputs=("matches",)),
+    # features serves the reference when it is a file (features.reference_image), the camera
+    # when it renders it.
+    "features": Flow(inputs=("image",), outputs=("matches",), serves=("reference",)),
     "controller": Flow(inputs=("matches",), outputs=("servo_error", "command")),
     "recorder": Flow(
         inputs=("state", "image", "matches", "servo_error", "command", "status_all"), outputs=()

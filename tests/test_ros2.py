@@ -357,6 +357,16 @@ def test_the_whole_loop_through_ros2_converges(tmp_path: Path, endpoint: str) ->
         assert len(moves) > 10
         last = [s for s in peer.samples if s[0] == TWIST_KEY][-1:]
         assert twists(last) == [(0.0,) * 6]
+        # The recording has the goal image (served by features from its file) and replays
+        # through vservo's own services, with nothing of ROS 2.
+        from deploy.replay import _scenario_file
+        from shared.config import load_scenario as load_file
+        from shared.recording import read_run
+
+        run = read_run(tmp_path / "loop.rrd")
+        assert run.reference is not None and run.scenario_toml is not None
+        replayed = load_file(_scenario_file(run.scenario_toml, "realtime", tmp_path))
+        assert replayed.camera.source == "sim" and not replayed.ros2.enabled
     finally:
         if peer is not None:
             peer.close()

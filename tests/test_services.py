@@ -94,6 +94,10 @@ def test_features_matches_a_rendered_view(hub: Bus, start_service, tmp_path: Pat
     c = m.current_xy[m.inlier].astype(np.float64)
     err = np.linalg.norm(cv2.perspectiveTransform(d[None], m.homography)[0] - c, axis=1)
     assert np.median(err) < 1.0
+    # The file is the reference: the service serves it (the recorder asks for it).
+    served = hub.query(hub.keys.reference, timeout=5.0)
+    assert served is not None
+    np.testing.assert_array_equal(Image.decode(served).pixels, ref)
 
 
 def _geometric_matches(seq: int, pose: np.ndarray, n_inliers: int | None = None) -> Matches:

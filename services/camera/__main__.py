@@ -23,7 +23,8 @@ def loop(svc: Service) -> None:
         desired = np.zeros(3)
         pixels, ms = scene.render(desired)
         reference = Image(seq=0, stamp=0.0, pose=desired, pixels=pixels, render_ms=ms).encode()
-        svc.bus.queryable(keys.reference, lambda: reference)
+        if not sc.features.reference_image:  # else the features service serves that file
+            svc.bus.queryable(keys.reference, lambda: reference)
         svc.log.info("rendering with the %s renderer", scene.renderer)
         states = svc.inbox(depth=1)
         image_pub = svc.bus.publisher(keys.image, latest=True)

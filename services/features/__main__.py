@@ -1,6 +1,7 @@
 """Features: reference features from the desired view (asked from the camera, or read from
-``features.reference_image``), then per image: detect and describe, ratio-test matching sorted
-best-first, robust homography; publish the matches with the inlier mask and timings."""
+``features.reference_image`` and then served to the recorder), then per image: detect and
+describe, ratio-test matching sorted best-first, robust homography; publish the matches with
+the inlier mask and timings."""
 
 from __future__ import annotations
 
@@ -37,6 +38,9 @@ def loop(svc: Service) -> None:
                 f"no reference image on {keys.reference} within {REFERENCE_TIMEOUT_S:.0f} s"
             )
         return
+    if sc.features.reference_image:  # the file is the reference: the recorder asks for it
+        served = reference.encode()
+        svc.bus.queryable(keys.reference, lambda: served)
     pipeline = FeaturePipeline(sc.features, reference.pixels)
     svc.log.info("%d reference features (%s)", len(pipeline.reference), sc.features.detector)
     images = svc.inbox(depth=1)

@@ -181,7 +181,9 @@ def read_run(path: str | Path) -> RecordedRun:
                 continue
             frames = batch.column(E.FRAME).to_pylist()
             sim = (
-                batch.column(E.SIM_TIME).to_pylist()
+                # as int64 ns: a duration of real (ROS 2 header) stamps is not whole µs, which
+                # a datetime.timedelta cannot hold
+                batch.column(E.SIM_TIME).cast("int64").to_pylist()
                 if E.SIM_TIME in names
                 else [None] * len(frames)
             )
@@ -192,7 +194,7 @@ def read_run(path: str | Path) -> RecordedRun:
                         images[int(fr)] = img
                         t = sim[row]
                         if t is not None:
-                            stamps[int(fr)] = t.total_seconds()
+                            stamps[int(fr)] = t / 1e9  # correctly rounded: 0.3 s is 0.3
             elif "Scalars:scalars" in names:
                 col = batch.column("Scalars:scalars").to_pylist()
                 for fr, v in zip(frames, col, strict=True):
