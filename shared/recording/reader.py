@@ -66,6 +66,10 @@ def _chunks(path: Path) -> tuple[list[Any], bool, str | None]:
     except (RuntimeError, ValueError, OSError) as first:
         data = path.read_bytes()
         cut = complete_prefix(data)
+        if cut >= len(data):
+            # Whole by the framing, yet unreadable: the writer was killed while it wrote the
+            # footer, whose index points past the end. Read what came before the footer.
+            cut = complete_prefix(data, drop_last=True)
         if cut >= len(data) or cut <= 12:
             raise RecordingError(f"{path}: corrupt recording ({first})") from None
         with tempfile.TemporaryDirectory() as tmp:
