@@ -21,7 +21,6 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from shared.config import ConfigError, Scenario, scenario_from_toml
-from shared.geometry.frames import Frame
 from shared.keys import Ros2Names
 from shared.messages import ServoError
 from shared.recording import RecordingError, read_run
@@ -90,7 +89,7 @@ def export_mcap(recording: str | Path, out: str | Path) -> dict[str, int]:
         t: names.qualified(getattr(sc.ros2, t))
         for t in ("image", "camera_info", "cmd_vel", "servo_state")
     }
-    camera = Frame.from_xyz_rpy(sc.ros2.camera_xyz_m, sc.ros2.camera_rpy_rad)
+    camera = convert.camera_frame(sc.ros2)
     command_names = E.COMMAND_NAMES[sc.robot.model]
     frames = sorted(set(run.images) | set(run.series.get(E.MEAN_PX, {})))
     tmp = Path(out).with_suffix(".mcap.partial")

@@ -212,7 +212,10 @@ class Service:
     def join(self, endpoint: str) -> Bus:
         """Open a second session, a client of the router at ``endpoint`` (another network:
         a ROS 2 graph's ``rmw_zenohd``). Its rejected samples and inboxes count in this
-        service's status; it closes with the service."""
+        service's status; it closes with the service. An empty ``endpoint`` is this
+        service's own network: its bus."""
+        if not endpoint:
+            return self.bus
         bus = Bus(BusConfig(robot=self.bus.config.robot, connect=(endpoint,), name=self.name))
         bus.open()
         self._joined.append(bus)

@@ -9,7 +9,6 @@ import time
 
 import numpy as np
 
-from shared.geometry.frames import Frame
 from shared.messages import Command, ServoError
 from shared.ros2 import convert
 from shared.ros2.node import Ros2Node
@@ -22,9 +21,8 @@ ZERO = np.zeros(3)
 def loop(svc: Service) -> None:
     sc = svc.require_scenario()
     cfg = sc.ros2
-    bus = svc.join(cfg.router) if cfg.router else svc.bus
-    node = Ros2Node(bus, cfg.names(bus.zid))
-    camera = Frame.from_xyz_rpy(cfg.camera_xyz_m, cfg.camera_rpy_rad)
+    node = Ros2Node.of(svc.join(cfg.router), cfg)
+    camera = convert.camera_frame(cfg)
     cmd_vel = node.publisher(cfg.cmd_vel, TWIST_STAMPED if cfg.cmd_vel_stamped else TWIST)
     state_pub = node.publisher(cfg.servo_state, DIAGNOSTIC)
     error_pub = node.publisher(cfg.feature_error, FLOAT64_ARRAY)

@@ -15,8 +15,7 @@ from shared.runtime import Service, service_main
 def loop(svc: Service) -> None:
     sc = svc.require_scenario()
     cfg, cam = sc.ros2, sc.camera
-    bus = svc.join(cfg.router) if cfg.router else svc.bus
-    node = Ros2Node(bus, cfg.names(bus.zid, f"{cfg.node_name}_camera"))
+    node = Ros2Node.of(svc.join(cfg.router), cfg, f"{cfg.node_name}_camera")
     image_bytes = cam.width * cam.height * 3
     inbox = node.subscribe(
         {

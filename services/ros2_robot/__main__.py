@@ -30,9 +30,8 @@ GROUND = Frame.from_xyz_rpy((0.0, 0.0, 0.0), OPTICAL_RPY)  # optical axes → RE
 def loop(svc: Service) -> None:
     sc = svc.require_scenario()
     cfg, model = sc.ros2, sc.robot.model
-    bus = svc.join(cfg.router) if cfg.router else svc.bus
-    node = Ros2Node(bus, cfg.names(bus.zid, "sim_robot"))
-    camera = Frame.from_xyz_rpy(cfg.camera_xyz_m, cfg.camera_rpy_rad)
+    node = Ros2Node.of(svc.join(cfg.router), cfg, "sim_robot")
+    camera = convert.camera_frame(cfg)
     robot = Robot(sc.robot, np.array([sc.start.x_m, sc.start.z_m, sc.start.theta_rad]))
     dt = 1.0 / sc.run.rate_hz
 

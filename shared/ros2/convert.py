@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from shared.config import CameraConfig
+from shared.config.ros2 import Ros2Config
 from shared.geometry.frames import Frame, planar_pose_rep103, yaw_quaternion
 from shared.messages import ServoError
 from shared.ros2.wire import (
@@ -159,6 +160,12 @@ def camera_info_mismatch(msg: Any, cam: CameraConfig) -> str | None:
 
 
 # ----------------------------------------------------------------------------- twists
+def camera_frame(cfg: Ros2Config) -> Frame:
+    """The camera optical frame in the robot's base frame (REP-103), from ``[ros2]``'s
+    ``camera_xyz_m`` (m) and ``camera_rpy_rad`` (rad, URDF fixed-axis roll, pitch, yaw)."""
+    return Frame.from_xyz_rpy(cfg.camera_xyz_m, cfg.camera_rpy_rad)
+
+
 def vector3(x: float, y: float, z: float) -> Any:
     return _types("geometry_msgs/msg/Vector3")(x=float(x), y=float(y), z=float(z))
 

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from shared.bus import Bus, Inbox
+from shared.config.ros2 import Ros2Config
 from shared.keys import Ros2Names
 from shared.ros2.wire import DEFAULT_QOS, Attachment, QoS, RosType, check_key, gid_of
 
@@ -70,6 +71,12 @@ class Ros2Node:
         self.tokens: list[str] = []
         self._ids = itertools.count(NODE_ID + 1)
         self._token(names.node_token(NODE_ID))
+
+    @classmethod
+    def of(cls, bus: Bus, cfg: Ros2Config, node: str | None = None) -> Ros2Node:
+        """The node ``node`` (default ``cfg.node_name``) of ``cfg``'s domain and namespace
+        on the session ``bus``."""
+        return cls(bus, cfg.names(bus.zid, node))
 
     def _token(self, key: str) -> str:
         self.bus.declare_token(key)
