@@ -14,7 +14,7 @@ import cv2
 
 from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
 from shared.config import Ros2Config
-from shared.keys import ROS2_GRAPH, Ros2Names
+from shared.keys import ROS2_GRAPH
 from shared.ros2 import convert
 from shared.ros2.node import Input, Ros2Node
 from shared.ros2.wire import CAMERA_INFO, IMAGE, SENSOR_QOS
@@ -89,7 +89,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
     cfg = Ros2Config(domain_id=args.domain_id, namespace=args.namespace)
     try:
         with _bus(args) as bus:
-            node = Ros2Node(bus, Ros2Names(cfg.domain_id, cfg.namespace, "vservo_capture", bus.zid))
+            node = Ros2Node.of(bus, cfg, "vservo_capture")
             inbox = node.subscribe(
                 {
                     args.image: Input(IMAGE, convert.image_pixels, SENSOR_QOS),
