@@ -68,8 +68,9 @@ def _chunks(path: Path) -> tuple[list[Any], bool, str | None]:
         cut = complete_prefix(data)
         if cut >= len(data):
             # Whole by the framing, yet unreadable: the writer was killed while it wrote the
-            # footer, whose index points past the end. Read what came before the footer.
-            cut = complete_prefix(data, drop_last=True)
+            # footer, whose index points past the end. Read what came before the footer:
+            # without its last byte the last message is partial, so this is where it starts.
+            cut = complete_prefix(data[:-1])
         if cut >= len(data) or cut <= 12:
             raise RecordingError(f"{path}: corrupt recording ({first})") from None
         with tempfile.TemporaryDirectory() as tmp:
