@@ -21,8 +21,8 @@ ASSET_DIR = Path(__file__).resolve().parent.parent / "assets"
 @dataclass(frozen=True)
 class RobotConfig:
     """``planar3``: the base follows the camera twist (vx, vz, ωy) — the paper's model.
-    ``unicycle``: inputs (v, ω), the camera ``camera_offset_m`` ahead of the wheel axis; lateral
-    errors are controllable only with an offset ≠ 0. Limits apply to the camera twist."""
+    ``unicycle``: a differential drive, inputs (v, ω), the camera ``camera_offset_m`` ahead of
+    the wheel axis (behind it when negative). Limits apply to the camera twist."""
 
     model: Literal["planar3", "unicycle"] = "planar3"
     camera_offset_m: float = 0.0
@@ -156,8 +156,13 @@ class ControlConfig:
     current image by the estimated homography (the same features every frame).
     ``weighting``: ``huber`` or ``tukey`` weights each inlier feature by its transfer residual
     under the homography (robust scale: 1.4826 × median residual), ``none`` the paper's;
-    it applies to ``inliers`` only (transferred points have no residual)."""
+    it applies to ``inliers`` only (transferred points have no residual).
+    ``law``: ``ibvs`` is V = −λ·L̂⁺·e (through the robot Jacobian for a unicycle); ``unicycle``
+    steers a differential-drive robot from the camera pose the homography gives, ``gain``
+    its rate (1/s; ``shared.control.unicycle``); ``auto`` is ``unicycle`` for a unicycle
+    robot and ``ibvs`` otherwise (``Scenario.law``)."""
 
+    law: Literal["auto", "ibvs", "unicycle"] = "auto"
     gain: float = 1.0
     # Defaults chosen by the campaign (docs/benchmarks.md, "Robustness campaign"): adaptive
     # gain and transferred features took fewer iterations than the paper's constant gain and
@@ -270,6 +275,16 @@ class Scenario:
         if self.ros2.simulate_robot:
             require(self.camera.source == "ros2", "ros2.simulate_robot",
                     "the simulated ROS 2 robot needs camera.source = 'ros2'")  # fmt: skip
+        if self.control.law == "unicycle":
+            require(self.robot.model == "unicycle", "control.law",
+                    "'unicycle' steers a unicycle robot (robot.model = 'unicycle')")  # fmt: skip
+
+    @property
+    def law(self) -> Literal["ibvs", "unicycle"]:
+        """The control law in use: ``control.law``, with ``auto`` resolved by the robot."""
+        if self.control.law != "auto":
+            return self.control.law
+        return "unicycle" if self.robot.model == "unicycle" else "ibvs"
 
     def resolve(self, relative: str) -> Path:
         """A file named in the scenario: relative to the scenario file, else a packaged asset."""

@@ -2,12 +2,14 @@
 interaction matrix L (ṡ = L·V); the law only stacks them (as ViSP's vpFeaturePoint and vpServo
 split the work: Marchand, Spindler and Chaumette, "ViSP for visual servoing", IEEE RAM 2005).
 
-A feature source turns one frame's matches into point features: ``InlierMatches`` takes every
-inlier match, the desired keypoint against its current match (the paper, Section 4), with
-optional M-estimator weights; ``TransferredGrid`` takes a fixed grid on the target in the
+A feature source turns one frame's matches into a tuple of features: ``InlierMatches`` takes
+every inlier match, the desired keypoint against its current match (the paper, Section 4),
+with optional M-estimator weights; ``TransferredGrid`` takes a fixed grid on the target in the
 desired image and its transfer through the estimated homography. Both take depths from the
 target plane (Z*) and, with ``depth = "homography"``, the current ones from the Euclidean
 homography (Malis and Chaumette, "2 1/2 D visual servoing", IEEE T-RA 1999).
+``HomographyPose`` adds to the transferred grid the camera's planar pose decomposed from the
+homography (``PlanarPose``), the feature of the unicycle law (``shared.control.unicycle``).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from shared.geometry.camera import normalise
 from shared.geometry.homography import (
     depths_from_homography,
     euclidean_homography,
+    planar_pose,
     plane_depths,
     transfer,
 )
@@ -101,11 +104,40 @@ class PointFeatures:
         current = point_interaction(self.s, self.z)
         return 0.5 * (current + point_interaction(self.s_star, self.z_star))
 
-    def mean_px(self) -> float:
-        """Mean distance in pixels between current and desired points."""
+    def pixel_errors(self) -> np.ndarray:
+        """Distances (N,) in pixels between current and desired points."""
         if self.px is None or self.px_star is None:
             raise ValueError("these features carry no pixel coordinates")
-        return float(np.mean(np.linalg.norm(self.px - self.px_star, axis=1)))
+        return np.linalg.norm(self.px - self.px_star, axis=1)
+
+
+@dataclass(frozen=True)
+class PlanarPose:
+    """The camera's planar pose as a feature: s = (x_m, z_m, theta_rad), the current camera in
+    the desired camera's ground frame (``shared.geometry.kinematics``), s* = 0, e = s. Its
+    interaction matrix (3, 3) maps the camera twist (vx, vz, ωy) to ṡ: the ground velocity
+    is the camera's rotated by θ, and θ̇ = ωy (a position-based feature, as ViSP's
+    vpFeatureTranslation and vpFeatureThetaU are in 3D)."""
+
+    pose: np.ndarray
+
+    def __post_init__(self) -> None:
+        pose = np.asarray(self.pose, dtype=np.float64)
+        if pose.shape != (3,) or not np.all(np.isfinite(pose)):
+            raise ValueError(f"a planar pose must be (3,) finite, got {pose.shape}")
+        object.__setattr__(self, "pose", pose)
+
+    def error(self) -> np.ndarray:
+        """e = s − s* = s, (3,): m, m, rad."""
+        return self.pose.copy()
+
+    def interaction(self) -> np.ndarray:
+        """L (3, 3), ṡ = L·(vx, vz, ωy)."""
+        c, s = np.cos(self.pose[2]), np.sin(self.pose[2])
+        return np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+Feature = PointFeatures | PlanarPose
 
 
 @dataclass(frozen=True)
@@ -155,14 +187,15 @@ class InlierMatches:
 
     def __call__(
         self, desired_xy: np.ndarray, current_xy: np.ndarray, inlier: np.ndarray, H: np.ndarray
-    ) -> PointFeatures | Lost:
+    ) -> tuple[Feature, ...] | Lost:
         des = np.asarray(desired_xy, np.float64)[inlier]
         cur = np.asarray(current_xy, np.float64)[inlier]
         weights = None
         if self.weighting != "none":
             residual = np.linalg.norm(transfer(H, des) - cur, axis=1)
             weights = m_estimator_weights(residual, self.weighting)
-        return self.camera.features(des, cur, H, weights)
+        features = self.camera.features(des, cur, H, weights)
+        return features if isinstance(features, Lost) else (features,)
 
 
 @dataclass(frozen=True)
@@ -175,8 +208,31 @@ class TransferredGrid:
 
     def __call__(
         self, desired_xy: np.ndarray, current_xy: np.ndarray, inlier: np.ndarray, H: np.ndarray
-    ) -> PointFeatures | Lost:
+    ) -> tuple[Feature, ...] | Lost:
         cur = transfer(H, self.grid_xy)
         if not np.all(np.isfinite(cur)):
             return Lost("the homography sends the target to infinity")
-        return self.camera.features(self.grid_xy, cur, H)
+        features = self.camera.features(self.grid_xy, cur, H)
+        return features if isinstance(features, Lost) else (features,)
+
+
+@dataclass(frozen=True)
+class HomographyPose:
+    """The transferred grid (for the image error and the convergence test) and the current
+    camera's ``PlanarPose``, decomposed from the homography with the target's known normal
+    and distance (``shared.geometry.homography.planar_pose``)."""
+
+    grid: TransferredGrid
+
+    def __call__(
+        self, desired_xy: np.ndarray, current_xy: np.ndarray, inlier: np.ndarray, H: np.ndarray
+    ) -> tuple[Feature, ...] | Lost:
+        points = self.grid(desired_xy, current_xy, inlier, H)
+        if isinstance(points, Lost):
+            return points
+        camera = self.grid.camera
+        He = euclidean_homography(H, camera.K)
+        pose = None if He is None else planar_pose(He, camera.distance_m)
+        if pose is None:
+            return Lost("the homography is not a planar motion's")
+        return (*points, PlanarPose(pose))

@@ -14,7 +14,7 @@ from typing import Literal
 
 import numpy as np
 
-from shared.control.features import Interaction, PointFeatures
+from shared.control.features import Feature, Interaction, PointFeatures
 from shared.control.interaction import PLANAR3_COLUMNS
 from shared.geometry.kinematics import saturate, unicycle_jacobian
 
@@ -111,6 +111,19 @@ def compute_command(
     else:
         values = values * scale
     return CommandResult(values, J @ values, e, lam, cond, scale, notes)
+
+
+@dataclass(frozen=True)
+class Ibvs:
+    """The law V = −λ·L̂⁺·e as a law of a frame's features: it stacks point features only."""
+
+    settings: LawSettings
+
+    def __call__(self, features: Sequence[Feature]) -> CommandResult:
+        points = [f for f in features if isinstance(f, PointFeatures)]
+        if len(points) != len(features):
+            raise TypeError("the IBVS law stacks point features only")
+        return compute_command(points, self.settings)
 
 
 class ConvergenceMonitor:

@@ -1,19 +1,31 @@
 """One servo iteration as a pure step: a frame's matches in, command and error out.
 
-The feature source (``shared.control.features``) turns the matches into point features;
-the law (``shared.control.law``) stacks them into V = −λ·L̂⁺·e.
+The feature source (``shared.control.features``) turns the matches into features; the law
+turns them into the command: ``ibvs`` (``shared.control.law``) stacks point features into
+V = −λ·L̂⁺·e, ``unicycle`` (``shared.control.unicycle``) steers a differential-drive robot
+from the camera's planar pose.
 """
 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
 from shared.config import Scenario
-from shared.control.features import Camera, InlierMatches, Lost, TransferredGrid
-from shared.control.law import ConvergenceMonitor, LawSettings, compute_command
+from shared.control.features import (
+    Camera,
+    Feature,
+    HomographyPose,
+    InlierMatches,
+    Lost,
+    PointFeatures,
+    TransferredGrid,
+)
+from shared.control.law import CommandResult, ConvergenceMonitor, Ibvs, LawSettings
+from shared.control.unicycle import FINAL_PX, UnicycleLaw, UnicycleSettings
 from shared.geometry.camera import intrinsic_matrix, project, target_corners
 
 
@@ -35,7 +47,8 @@ class ServoOutput:
 
 
 class ServoController:
-    """Stateful only in its convergence monitor; everything else is a function of the frame."""
+    """Stateful in its convergence monitor and its law (the unicycle law's leg); everything
+    else is a function of the frame."""
 
     def __init__(self, scenario: Scenario) -> None:
         c, r = scenario.control, scenario.robot
@@ -56,11 +69,28 @@ class ServoController:
         self.monitor = ConvergenceMonitor(c.convergence_px, c.convergence_frames)
         self.grid_xy = self._target_grid(scenario, c.grid)
         camera = Camera(self.K, scenario.target.distance_m, c.depth)
-        self.source = (
-            TransferredGrid(camera, self.grid_xy)
-            if c.features == "transferred"
-            else InlierMatches(camera, c.weighting)
-        )
+        self.law: Callable[[Sequence[Feature]], CommandResult]
+        self.source: Callable[..., tuple[Feature, ...] | Lost]
+        if scenario.law == "unicycle":
+            cam = scenario.camera
+            self.source = HomographyPose(TransferredGrid(camera, self.grid_xy))
+            self.law = UnicycleLaw(
+                UnicycleSettings(
+                    gain=c.gain,
+                    distance_m=scenario.target.distance_m,
+                    camera_offset_m=r.camera_offset_m,
+                    psi_max_rad=UnicycleSettings.field_of_view(cam.width, cam.cx, cam.fx),
+                    phi_tol_rad=FINAL_PX * c.convergence_px / cam.fx,
+                    limits=self.settings.limits,
+                )
+            )
+        else:
+            self.source = (
+                TransferredGrid(camera, self.grid_xy)
+                if c.features == "transferred"
+                else InlierMatches(camera, c.weighting)
+            )
+            self.law = Ibvs(self.settings)
 
     def _target_grid(self, scenario: Scenario, n: int) -> np.ndarray:
         """``features = "transferred"``: n×n points (n², 2) on the target in the desired image,
@@ -95,15 +125,16 @@ class ServoController:
         features = self.source(desired_xy, current_xy, inlier, H)
         if isinstance(features, Lost):
             return self._lost(features.reason, started)
-        result = compute_command(features, self.settings)
-        mean_px = features.mean_px()
+        result = self.law(features)
+        points = [f for f in features if isinstance(f, PointFeatures)]
+        mean_px = float(np.mean(np.concatenate([f.pixel_errors() for f in points])))
         converged = self.monitor.update(mean_px)
         ms = (time.perf_counter() - started) * 1e3
         return ServoOutput(
             result.values,
             result.error,
             mean_px,
-            len(features),
+            sum(len(f) for f in points),
             "ok",
             "; ".join(result.notes),
             converged,

@@ -66,3 +66,27 @@ def depths_from_homography(
     He·X* in the current one (since n*ᵀX* = d*), so Z = Z*·(He·(x*, y*, 1))₃."""
     rays = np.column_stack([xy_desired, np.ones(len(xy_desired))])
     return z_desired * (rays @ He[2])
+
+
+def planar_pose(He: np.ndarray, distance_m: float) -> np.ndarray | None:
+    """The current camera's ground pose (x_m, z_m, theta_rad) — in the desired camera's
+    ground frame (``shared.geometry.kinematics``) — from the Euclidean homography He (3, 3)
+    of a target plane whose normal is the desired optical axis, ``distance_m`` = d* ahead.
+
+    With n* = (0, 0, 1), He = R + t·n*ᵀ/d*: its first column is R's (cos θ, 0, sin θ) for a
+    rotation θ about y, and t = d*·(He[:, 2] − R[:, 2]); the camera sits at −Rᵀ·t. This is
+    the decomposition with a known normal of homography-based planar servoing (Fang, Dixon,
+    Dawson and Chawda, "Homography-based visual servo regulation of mobile robots", IEEE
+    T-SMC-B 2005), unique where the general one has two solutions. None when He is not a
+    planar motion's (|He[1, 1] − 1| > 0.2: the camera rolled, pitched or rose)."""
+    He = np.asarray(He, dtype=np.float64)
+    if He.shape != (3, 3):
+        raise ValueError(f"a homography must be (3, 3), got {He.shape}")
+    if not np.all(np.isfinite(He)) or abs(He[1, 1] - 1.0) > 0.2 or distance_m <= 0:
+        return None
+    theta = float(np.arctan2(He[2, 0], He[0, 0]))
+    c, s = np.cos(theta), np.sin(theta)
+    R = np.array([[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]])
+    t = distance_m * (He[:, 2] - R[:, 2])
+    p = -R.T @ t
+    return np.array([p[0], p[2], theta])

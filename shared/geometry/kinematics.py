@@ -51,6 +51,12 @@ def ground_to_camera(points_g: np.ndarray, pose: np.ndarray) -> np.ndarray:
     return np.column_stack([c * d[:, 0] - s * d[:, 2], d[:, 1], s * d[:, 0] + c * d[:, 2]])
 
 
+def path_length(poses: np.ndarray) -> float:
+    """Length (m) of the polyline through the ground positions of ``poses`` (N, 3)."""
+    xz = np.asarray(poses, dtype=np.float64).reshape(-1, 3)[:, :2]
+    return float(np.linalg.norm(np.diff(xz, axis=0), axis=1).sum())
+
+
 def pose_error(pose: np.ndarray) -> dict[str, float]:
     """Pose error (ΔTx, ΔTz, Δθy) with respect to the desired pose (0, 0, 0)."""
     return {"x_m": float(pose[0]), "z_m": float(pose[1]), "theta_rad": float(pose[2])}
