@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -10,11 +12,12 @@ import numpy as np
 import pytest
 
 from deploy.catalogue import load_scenario
-from shared.config import PerturbationConfig, Scenario
+from shared.config import PerturbationConfig, Scenario, to_toml
 from shared.geometry.camera import intrinsic_matrix, project
 from shared.geometry.kinematics import ground_to_camera
 from shared.sim.camera import perturb
 from shared.sim.scene import Scene, _load_egl
+from tests.conftest import REPO
 
 
 def _egl_missing() -> str | None:
@@ -93,6 +96,39 @@ def test_same_pose_renders_the_same_bytes(renderer: str) -> None:
         c, _ = scene.render(np.array([0.1, 0.1, 0.1]))
     assert np.array_equal(a, c) and not np.array_equal(a, b)
     assert a.shape == (480, 640, 3) and a.dtype == np.uint8
+
+
+def test_a_texture_of_any_width_is_drawn_straight_and_the_same_in_every_process(
+    tmp_path: Path, renderer: str
+) -> None:
+    # 451 px: rows of 1353 bytes, not a multiple of OpenGL's 4-byte unpack alignment.
+    img = np.zeros((300, 451, 3), np.uint8)
+    img[:, 225:] = 255
+    texture = tmp_path / "odd.png"
+    cv2.imwrite(str(texture), img)
+    sc = _with_renderer(load_scenario("paper-exp1"), renderer)
+    sc = dataclasses.replace(sc, target=dataclasses.replace(sc.target, texture=str(texture)))
+    scenario = tmp_path / "odd.toml"
+    scenario.write_text(to_toml(sc))
+    code = (
+        "import hashlib, sys, numpy as np\n"
+        "from shared.config import load_scenario\n"
+        "from shared.sim.scene import Scene\n"
+        "with Scene(load_scenario(sys.argv[1])) as s:\n"
+        "    print(hashlib.sha256(s.render(np.zeros(3))[0].tobytes()).hexdigest())\n"
+    )
+    digests = {
+        subprocess.run([sys.executable, "-c", code, str(scenario)], cwd=REPO, check=True,
+                       capture_output=True, text=True).stdout.split()[-1]
+        for _ in range(2)
+    }  # fmt: skip
+    assert len(digests) == 1
+    with Scene(sc) as scene:
+        rgb, _ = scene.render(np.zeros(3))
+    grey = rgb.mean(axis=2)
+    # The target spans u = 80…560; its black half ends at the middle, on every row: straight.
+    edges = [80 + int(np.argmax(row[80:560] > 128)) for row in grey[20:460:20]]
+    assert max(edges) - min(edges) <= 1 and abs(np.mean(edges) - 320) <= 2, edges
 
 
 def test_illumination_scales_and_saturates() -> None:

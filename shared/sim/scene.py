@@ -27,6 +27,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pybullet
 
@@ -161,7 +162,7 @@ class Scene:
             basePosition=[0.0, t.distance_m, sc.camera.height_m],
             physicsClientId=c,
         )
-        texture = pybullet.loadTexture(str(sc.texture_path()), physicsClientId=c)
+        texture = pybullet.loadTexture(str(self._texture_file()), physicsClientId=c)
         if texture < 0:
             raise RuntimeError(f"pybullet could not load the texture {sc.texture_path()}")
         pybullet.changeVisualShape(
@@ -175,6 +176,24 @@ class Scene:
             physicsClientId=c,
         )
         self.robot_id = pybullet.createMultiBody(baseVisualShapeIndex=body, physicsClientId=c)
+
+    def _texture_file(self) -> Path:
+        """The target's texture as both renderers take it. pybullet's OpenGL renderer uploads
+        RGB rows with OpenGL's default 4-byte unpack alignment: an image whose rows (3 bytes a
+        pixel) are not a multiple of 4 bytes long comes out sheared, its last rows read past
+        the end of the buffer (other bytes in every process: lockstep runs that differ). Such
+        an image is resampled to the next width that is a multiple of 4; the texture covers
+        the target whatever its size."""
+        path = self.scenario.texture_path()
+        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if img is None:
+            raise RuntimeError(f"cannot read the texture {path}")
+        h, w = img.shape[:2]
+        if w % 4 == 0:
+            return path
+        aligned = self._tmp / "texture.png"
+        cv2.imwrite(str(aligned), cv2.resize(img, (w + 4 - w % 4, h), interpolation=cv2.INTER_AREA))
+        return aligned
 
     def place_robot(self, pose: np.ndarray) -> None:
         """Put the robot body under the camera at ``pose`` (x_m, z_m, theta_rad)."""
