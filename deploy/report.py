@@ -5,6 +5,8 @@ Files written in DIR:
 - ``positioning_errors.png``: ΔTx, ΔTz (cm) and Δθy (rad) against the iteration (Fig. 7);
 - ``velocities.png``: the commanded velocity components against the iteration (Fig. 8);
 - ``feature_error.png``: mean feature error (px, log scale) against the iteration;
+- ``path.png``: the camera's path seen from above (x right, forward up, metres) with heading
+  arrows, the goal and the target;
 - ``summary.md``: one table row per run.
 """
 
@@ -18,6 +20,7 @@ from typing import Any
 import numpy as np
 
 from shared.config import ConfigError, scenario_from_toml
+from shared.geometry.kinematics import path_length
 from shared.recording import RecordedRun, RecordingError, read_run
 from shared.recording import entities as E
 
@@ -81,10 +84,61 @@ def _plot(runs: dict[str, RecordedRun], out: Path) -> list[Path]:
     written.append(out / "feature_error.png")
     fig.savefig(written[-1], dpi=110)
     plt.close(fig)
+
+    written.append(out / "path.png")
+    _plot_path(plt, runs, written[-1])
     return written
 
 
+ARROWS = 12  # heading arrows along each path
+
+
+def _poses(run: RecordedRun) -> np.ndarray:
+    """(frames, 3) the true poses a run recorded, in frame order (none for a robot that
+    reports no pose)."""
+    frames = sorted(run.series.get(E.pose("x_m"), {}))
+    return np.array([run.pose(f) for f in frames]).reshape(-1, 3)
+
+
+def _plot_path(plt: Any, runs: dict[str, RecordedRun], where: Path) -> None:
+    """The top-down view: each run's camera positions (x, z) in the desired camera's ground
+    frame, ``ARROWS`` heading arrows along it, the goal and the target's trace."""
+    fig, ax = plt.subplots(figsize=(6, 6))
+    targets = set()
+    for run_name, run in runs.items():
+        poses = _poses(run)
+        if not len(poses):
+            continue
+        (line,) = ax.plot(poses[:, 0], poses[:, 1], label=run_name, linewidth=1.2)
+        pick = poses[np.linspace(0, len(poses) - 1, min(ARROWS, len(poses))).astype(int)]
+        ax.quiver(pick[:, 0], pick[:, 1], np.sin(pick[:, 2]), np.cos(pick[:, 2]),
+                  color=line.get_color(), angles="xy", scale=25, width=0.004)  # fmt: skip
+        ax.plot(poses[0, 0], poses[0, 1], "o", color=line.get_color(), markersize=4)
+        if run.scenario_toml:
+            try:
+                t = scenario_from_toml(run.scenario_toml).target
+                targets.add((t.width_m, t.distance_m))
+            except ConfigError:
+                pass
+    for width, distance in targets:
+        ax.plot([-width / 2, width / 2], [distance, distance], color="goldenrod", linewidth=4,
+                label="target")  # fmt: skip
+    ax.quiver([0.0], [0.0], [0.0], [1.0], color="green", angles="xy", scale=25, width=0.006,
+              label="goal")  # fmt: skip
+    ax.set_xlabel("x (m, right)")
+    ax.set_ylabel("z (m, forward)")
+    ax.set_title("Path, seen from above")
+    ax.set_aspect("equal", adjustable="datalim")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(where, dpi=110)
+    plt.close(fig)
+
+
 def _row(name: str, run: RecordedRun) -> dict[str, Any]:
+    """A run's row: its final errors, and its path length against the straight line from
+    its start to the goal."""
     scenario = None
     threshold = None
     if run.scenario_toml:
@@ -95,6 +149,7 @@ def _row(name: str, run: RecordedRun) -> dict[str, Any]:
             scenario = "(unreadable scenario)"
     f, err = run.signal(E.MEAN_PX)
     final = {k: run.signal(E.pose(k))[1] for k in ("x_m", "z_m", "theta_rad")}
+    poses = _poses(run)
     hyp = run.signal(E.estimator("hypotheses"))[1]
     inl = run.signal(E.estimator("inliers"))[1]
     converged_at = None
@@ -108,6 +163,8 @@ def _row(name: str, run: RecordedRun) -> dict[str, Any]:
         "first_below_threshold": converged_at,
         "final_feature_error_px": float(err[-1]) if len(err) else None,
         "final_pose_error": {k: float(v[-1]) if len(v) else None for k, v in final.items()},
+        "path_length_m": path_length(poses) if len(poses) else None,
+        "straight_line_m": float(np.hypot(*poses[0, :2])) if len(poses) else None,
         "median_hypotheses": float(np.median(hyp)) if len(hyp) else None,
         "median_inliers": float(np.median(inl)) if len(inl) else None,
         "truncated": [str(p) for p in run.truncated],
@@ -137,8 +194,9 @@ def cmd_report(args: argparse.Namespace) -> int:
         "# vservo report",
         "",
         "| run | scenario | frames | first frame under the threshold | final feature error (px) "
-        "| final ΔTx (cm) | ΔTz (cm) | Δθy (rad) | median hypotheses | median inliers |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| final ΔTx (cm) | ΔTz (cm) | Δθy (rad) | path (m) | straight line (m) "
+        "| median hypotheses | median inliers |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
     ]
     for r in rows:
         pe = r["final_pose_error"]
@@ -148,7 +206,8 @@ def cmd_report(args: argparse.Namespace) -> int:
             f"| {_fmt(r['final_feature_error_px'], '.3f')} "
             f"| {_fmt(None if pe['x_m'] is None else pe['x_m'] * 100, '+.2f')} "
             f"| {_fmt(None if pe['z_m'] is None else pe['z_m'] * 100, '+.2f')} "
-            f"| {_fmt(pe['theta_rad'], '+.4f')} | {_fmt(r['median_hypotheses'], '.0f')} "
+            f"| {_fmt(pe['theta_rad'], '+.4f')} | {_fmt(r['path_length_m'], '.2f')} "
+            f"| {_fmt(r['straight_line_m'], '.2f')} | {_fmt(r['median_hypotheses'], '.0f')} "
             f"| {_fmt(r['median_inliers'], '.0f')} |"
         )
     for r in rows:

@@ -25,9 +25,9 @@ import numpy as np
 from deploy.catalogue import load_scenario
 from deploy.supervisor import Supervisor, SupervisorError, recording_args
 from shared.bus import DEFAULT_ENDPOINT
-from shared.geometry.camera import intrinsic_matrix, project, target_corners
+from shared.geometry.camera import intrinsic_matrix, project, target_corners, target_in_view
 from shared.geometry.homography import transfer
-from shared.geometry.kinematics import ground_to_camera, pose_error
+from shared.geometry.kinematics import ground_to_camera, path_length, pose_error
 from shared.messages import Command, Matches, ServoError, State
 from shared.runtime import parse_overrides
 
@@ -154,6 +154,7 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
     stage: dict[str, list[float]] = defaultdict(list)
     last: ServoError | None = None
     converged = False
+    lost_frames = 0
     peak: list[float] = []
     loop_started: float | None = None
     deadline = started + scenario.run.timeout_s
@@ -186,6 +187,7 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
                 loop_started = time.monotonic()
             progressed = time.monotonic()
             last = err
+            lost_frames += err.status == "lost"
             if opts.on_frame is not None:
                 opts.on_frame(err.seq, supervisor)
             stage["control"].append(err.control_ms)
@@ -220,12 +222,19 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
         poses[st.seq] = st.pose
     final_pose = poses.get(last.seq)
     iterations = last.seq + 1
+    path = np.array([poses[k] for k in sorted(poses)], dtype=np.float64).reshape(-1, 3)
     summary: dict[str, Any] = {
         "scenario": scenario.name,
         "converged": converged,
         "iterations": iterations,
         "final_feature_error_px": last.mean_px if last.status == "ok" else None,
         "final_pose_error": pose_error(final_pose) if final_pose is not None else None,
+        "lost_frames": lost_frames,
+        "path_length_m": path_length(path),
+        "straight_line_m": math.hypot(scenario.start.x_m, scenario.start.z_m),
+        "min_target_in_view": min(
+            (target_in_view(p, scenario.target, scenario.camera) for p in path), default=None
+        ),
         "recording": str(recording),
         "detector": scenario.features.detector,
         "estimator": scenario.features.estimator,
@@ -309,6 +318,14 @@ def format_summary(result: RunResult) -> str:
             if pe
             else "(unknown)"
         ),
+        f"path          {summary['path_length_m']:.2f} m for a start "
+        f"{summary['straight_line_m']:.2f} m away; target in view ≥ "
+        + (
+            f"{summary['min_target_in_view']:.0%}"
+            if summary["min_target_in_view"] is not None
+            else "–"
+        )
+        + f"; {summary['lost_frames']} frame(s) lost",
         "stages (median ms)  " + "  ".join(f"{k} {v:.1f}" for k, v in summary["stage_ms"].items()),
         f"wall time     {summary['wall_s']:.1f} s"
         + (f"   ({result.iterations_per_s:.1f} iterations/s)" if result.iterations_per_s else ""),

@@ -48,14 +48,19 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
     out = tmp_path / "campaign.json"
     r = _vservo(
         "bench", "campaign", "--trials", "2", "--seed", "5", "--workers", "2",
-        "--configs", "default,tukey", "--max-iterations", "120", "--out", str(tmp_path / "c"),
+        "--configs", "default,unicycle", "--max-iterations", "150", "--out", str(tmp_path / "c"),
         "--keep", "all", "--json", str(out),
     )  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
     result = json.loads(out.read_text())
     assert result["trials"] == 2 and result["seed"] == 5
-    assert set(result["configurations"]) == {"default", "tukey"}
+    assert set(result["configurations"]) == {"default", "unicycle"}
     default = result["configurations"]["default"]
+    for c in result["configurations"].values():  # the path's measures, from the poses
+        for row in c["trials"]:
+            if row["cause"] != "stack":
+                assert row["path_length_m"] > 0 and 0 < row["min_target_in_view"] <= 1
+        assert c["final_pose_error"]["x_cm"] is not None and c["path_ratio"] > 0
     assert len(default["trials"]) == 2 and 0.0 <= result["success_rate"] <= 1.0
     assert result["success_rate"] == default["success_rate"]
     for row in default["trials"]:

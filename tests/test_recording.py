@@ -160,7 +160,7 @@ def test_report_draws_the_paper_figures_and_a_summary(tmp_path: Path) -> None:
     out = tmp_path / "report"
     r = _vservo("report", str(GOLDEN), str(GOLDEN), "--out", str(out))
     assert r.returncode == 0, r.stderr
-    for name in ("positioning_errors.png", "velocities.png", "feature_error.png"):
+    for name in ("positioning_errors.png", "velocities.png", "feature_error.png", "path.png"):
         png = (out / name).read_bytes()
         assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
     summary = (out / "summary.md").read_text()

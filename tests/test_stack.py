@@ -17,10 +17,14 @@ import msgpack
 import numpy as np
 import pytest
 
+from deploy.catalogue import load_scenario
 from deploy.supervisor import Supervisor
 from shared.bus import Bus, BusConfig
+from shared.geometry.camera import target_in_view
 from shared.keys import SERVICES, Keys
 from shared.messages import State
+from shared.recording import entities as E
+from shared.recording import read_run
 from shared.topology import inputs
 from tests.conftest import REPO, free_port, gather, wait_for
 
@@ -290,26 +294,60 @@ def test_lockstep_robot_holds_still_while_the_controller_is_down(tmp_path: Path)
 
 
 @pytest.mark.slow
-def test_unicycle_robot_converges_on_depth_and_heading(tmp_path: Path) -> None:
-    out = tmp_path / "u.json"
+@pytest.mark.parametrize("name", ["unicycle-exp1", "unicycle-approach"])
+def test_a_unicycle_robot_reaches_the_pose_with_the_target_in_view(
+    tmp_path: Path, name: str
+) -> None:
+    out, rec = tmp_path / "u.json", tmp_path / "u.rrd"
     proc = _vservo(
         "run",
         "--scenario",
-        "unicycle-approach",
+        name,
         "--json",
         str(out),
         "--record",
-        str(tmp_path / "u.rrd"),
+        str(rec),
         "--endpoint",
         f"tcp/127.0.0.1:{free_port()}",
         "--robot",
         "unicycle",
     )
     assert proc.returncode == 0, proc.stdout + proc.stderr
-    pe = json.loads(out.read_text())["final_pose_error"]
-    # Depth is corrected fully; a lateral offset and a heading that cancel in the image remain
-    # (the non-holonomic limit the README describes), within these bounds.
-    assert abs(pe["z_m"]) < 0.01 and abs(pe["x_m"]) < 0.02 and abs(pe["theta_rad"]) < 0.02
+    summary = json.loads(out.read_text())
+    assert summary["converged"], summary
+    pe = summary["final_pose_error"]
+    assert abs(pe["z_m"]) < 0.01 and abs(pe["x_m"]) < 0.01 and abs(pe["theta_rad"]) < 0.01
+    sc = load_scenario(name)
+    start = np.array([sc.start.x_m, sc.start.z_m, sc.start.theta_rad])
+    assert summary["lost_frames"] == 0
+    assert summary["min_target_in_view"] >= min(target_in_view(start, sc.target, sc.camera), 0.5)
+    assert summary["path_length_m"] >= summary["straight_line_m"] > 0
+    # The recording shows the path from above and the camera in 3D, frame by frame, where the
+    # simulator put it (rerun's own reader).
+    from rerun.chunk import RrdReader
+
+    run = read_run(rec)
+    seen: dict[str, dict[int, list[float]]] = {E.TOP_PATH: {}, E.WORLD_CAMERA: {}}
+    for chunk in RrdReader(rec).stream().to_chunks():
+        entity = str(chunk.entity_path).lstrip("/")
+        if entity not in seen or chunk.is_static:
+            continue
+        batch = chunk.to_record_batch()
+        column = "Points2D:positions" if entity == E.TOP_PATH else "Transform3D:translation"
+        for frame, value in zip(batch.column(E.FRAME).to_pylist(),
+                                batch.column(column).to_pylist(), strict=True):  # fmt: skip
+            if value:
+                seen[entity][frame] = value[0]
+    frames = sorted(run.series[E.pose("x_m")])
+    assert len(frames) > 10 and sorted(seen[E.TOP_PATH]) == frames == sorted(seen[E.WORLD_CAMERA])
+    for f in frames:
+        x, z, _ = run.pose(f)
+        np.testing.assert_allclose(seen[E.TOP_PATH][f], [x, -z], atol=1e-6)
+        np.testing.assert_allclose(seen[E.WORLD_CAMERA][f], [x, 0.0, z], atol=1e-6)
+    if name == "unicycle-exp1":  # today's controller, legs and all, gives the recorded commands
+        again = _vservo("replay", str(rec), "--check", "--endpoint",
+                        f"tcp/127.0.0.1:{free_port()}")  # fmt: skip
+        assert again.returncode == 0, again.stdout + again.stderr
 
 
 @pytest.mark.slow

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from deploy.bench.common import free_endpoint, machine_info
+from deploy.bench.common import fmt, free_endpoint, machine_info
 from deploy.catalogue import load_scenario
 from deploy.interrupt import (
     EXIT_INTERRUPTED,
@@ -58,7 +58,15 @@ CONFIGURATIONS: dict[str, list[str]] = {
     "L-current": [*PAPER, 'control.interaction="current"'],
     "L-mean": [*PAPER, 'control.interaction="mean"'],
     "adaptive-gain": [*PAPER, 'control.gain_mode="adaptive"'],
-    "unicycle": [*PAPER, 'robot.model="unicycle"', "robot.camera_offset_m=0.2"],
+    # A differential-drive robot, camera 10 cm ahead of the wheel axis: its own law (the
+    # default for a unicycle), and the IBVS law through the robot Jacobian for comparison.
+    "unicycle": ['robot.model="unicycle"', "robot.camera_offset_m=0.1"],
+    "unicycle-ibvs": [
+        *PAPER,
+        'robot.model="unicycle"',
+        "robot.camera_offset_m=0.1",
+        'control.law="ibvs"',
+    ],
 }
 
 
@@ -151,6 +159,10 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
         "iterations": s["iterations"],
         "final_feature_error_px": s["final_feature_error_px"],
         "final_pose_error": s["final_pose_error"],
+        "lost_frames": s["lost_frames"],
+        "path_length_m": s["path_length_m"],
+        "straight_line_m": s["straight_line_m"],
+        "min_target_in_view": s["min_target_in_view"],
         "mismatches": r.mismatches,
     }
 
@@ -231,13 +243,24 @@ class Trials:
         self.pool.shutdown(wait=True, cancel_futures=True)
 
 
+def _median(values: list[float]) -> float | None:
+    return float(np.median(values)) if values else None
+
+
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
+    """Success, iterations (of the converged trials), failure causes and, over the trials that
+    ran: the final pose error (median |ΔTx|, |ΔTz| in cm, |Δθy| in rad), the path length
+    against the straight line to the goal (median ratio), the smallest share of the target
+    that stayed in view, and how many trials lost the target on some frame."""
     ok = [r for r in rows if r["converged"]]
     its = np.array([r["iterations"] for r in ok], dtype=float)
     causes: dict[str, int] = {}
     for r in rows:
         if not r["converged"]:
             causes[r["cause"]] = causes.get(r["cause"], 0) + 1
+    ran = [r for r in rows if r.get("final_pose_error")]
+    ratio = [r["path_length_m"] / r["straight_line_m"] for r in ran if r["straight_line_m"] > 0]
+    in_view = [r["min_target_in_view"] for r in ran if r["min_target_in_view"] is not None]
     return {
         "success_rate": len(ok) / len(rows) if rows else 0.0,
         "iterations": {
@@ -246,6 +269,14 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "max": float(its.max()) if len(its) else None,
         },
         "failures": causes,
+        "final_pose_error": {
+            "x_cm": _median([abs(r["final_pose_error"]["x_m"]) * 100 for r in ran]),
+            "z_cm": _median([abs(r["final_pose_error"]["z_m"]) * 100 for r in ran]),
+            "theta_rad": _median([abs(r["final_pose_error"]["theta_rad"]) for r in ran]),
+        },
+        "path_ratio": _median(ratio),
+        "min_target_in_view": min(in_view) if in_view else None,
+        "trials_with_lost_frames": sum(1 for r in ran if r["lost_frames"]),
         "trials": sorted(rows, key=lambda r: r["trial"]),
     }
 
@@ -304,13 +335,20 @@ def cmd_campaign(args: argparse.Namespace) -> int:
                 Path(r["log"]).unlink(missing_ok=True)
                 r["recording"] = r["log"] = None
     configs = {n: summarise([r for r in rows if r["config"] == n]) for n in names}
-    print(f"\n{'configuration':<15}{'success':>9}{'median it.':>12}{'p90 it.':>9}  failures")
+    print(
+        f"\n{'configuration':<15}{'success':>9}{'median it.':>12}{'p90 it.':>9}"
+        f"{'|ΔTx| cm':>10}{'|ΔTz| cm':>10}{'|Δθy| rad':>11}{'path/line':>11}{'in view':>9}"
+        f"{'lost':>6}  failures"
+    )
     for n, c in configs.items():
-        it = c["iterations"]
+        it, pe = c["iterations"], c["final_pose_error"]
         fails = ", ".join(f"{k} {v}" for k, v in sorted(c["failures"].items())) or "none"
-        med = "–" if it["median"] is None else f"{it['median']:.0f}"
-        p90 = "–" if it["p90"] is None else f"{it['p90']:.0f}"
-        print(f"{n:<15}{100 * c['success_rate']:>8.1f}%{med:>12}{p90:>9}  {fails}")
+        print(
+            f"{n:<15}{100 * c['success_rate']:>8.1f}%{fmt(it['median'], '.0f'):>12}"
+            f"{fmt(it['p90'], '.0f'):>9}{fmt(pe['x_cm'], '.2f'):>10}{fmt(pe['z_cm'], '.2f'):>10}"
+            f"{fmt(pe['theta_rad'], '.4f'):>11}{fmt(c['path_ratio'], '.2f'):>11}"
+            f"{fmt(c['min_target_in_view'], '.0%'):>9}{c['trials_with_lost_frames']:>6}  {fails}"
+        )
     for r in sorted(rows, key=lambda r: (r["config"], r["trial"])):
         if r["cause"] == "stack":  # the stack itself failed: say where to look
             print(f"\ntrial {r['trial']} {r['config']}: {r['error']}\n  services' log: {r['log']}")

@@ -19,6 +19,11 @@ Entity tree (pixels: x right, y down, origin at the centre of the top-left pixel
     command/<component>               velocity command (m/s, rad/s)
     pose/x_m, pose/z_m, pose/theta_rad  true pose = pose error (ΔTx, ΔTz, Δθy) from the simulator
     twist/<component>                 twist applied in the previous tick
+    top/target, top/goal              top-down view (x right, forward up: 2D (x, −z), metres)
+    top/path, top/heading             each frame's camera position and heading arrow
+    world                             3D, the desired camera's frame (RDF: x right, y down, z
+                                      forward, metres); world/target its outline,
+    world/goal, world/camera          the desired and the current camera (Transform3D + Pinhole)
     timing/<stage>_ms                 per-stage wall time
     estimator/<stat>, estimator/stop_reason   robust estimator telemetry
     services/<name>                   status changes and restarts (text log)
@@ -47,6 +52,14 @@ N_FEATURES = "servo/n_features"
 N_INLIERS = "servo/n_inliers"
 GAIN = "servo/gain"
 STOP_REASON = "estimator/stop_reason"
+TOP_TARGET = "top/target"
+TOP_GOAL = "top/goal"
+TOP_PATH = "top/path"
+TOP_HEADING = "top/heading"
+WORLD = "world"
+WORLD_TARGET = "world/target"
+WORLD_GOAL = "world/goal"
+WORLD_CAMERA = "world/camera"
 
 COMMAND_NAMES = {"planar3": ("vx_mps", "vz_mps", "wy_rps"), "unicycle": ("v_mps", "w_rps")}
 TWIST_NAMES = ("vx_mps", "vz_mps", "wy_rps")

@@ -26,9 +26,17 @@ TARGET_COLOUR = (255, 200, 0)
 GAP_PX = 16  # between the reference and the current image in the composite view
 
 
+HEADING_M = 0.08  # length of a heading arrow in the top-down view
+EVERY_FRAME_SO_FAR = rrb.VisibleTimeRange(
+    E.FRAME,
+    start=rrb.TimeRangeBoundary.infinite(),
+    end=rrb.TimeRangeBoundary.cursor_relative(),
+)
+
+
 def blueprint() -> rrb.Blueprint:
-    """The default layout: the camera and the matches composite on the left, the curves
-    on the right."""
+    """The default layout: the camera and the matches composite on the left, the path seen
+    from above and the cameras in 3D in the middle, the curves on the right."""
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
@@ -38,6 +46,12 @@ def blueprint() -> rrb.Blueprint:
                     origin="/",
                     contents=["/reference/**", "/camera/**", "/matches/**"],
                 ),
+            ),
+            rrb.Vertical(
+                rrb.Spatial2DView(
+                    name="path (top-down, m)", origin="/top", time_ranges=EVERY_FRAME_SO_FAR
+                ),
+                rrb.Spatial3DView(name="cameras and target", origin="/world"),
             ),
             rrb.Vertical(
                 rrb.TimeSeriesView(
@@ -50,7 +64,7 @@ def blueprint() -> rrb.Blueprint:
                 rrb.TimeSeriesView(name="timings (ms)", origin="/timing"),
                 rrb.TimeSeriesView(name="estimator", origin="/estimator"),
             ),
-            column_shares=[3, 2],
+            column_shares=[3, 2, 2],
         ),
         rrb.TimePanel(state="collapsed"),
     )
@@ -91,8 +105,39 @@ class RunRecording:
             E.CAMERA, rr.Transform3D(translation=[cam.width + GAP_PX, 0.0, 0.0]), static=True
         )
         self.target_ref = project(target_corners(scenario.target), self.K)  # (4, 2) pixels
+        self._log_world()
         self.last_seq = -1
         self._status: dict[str, tuple[str, int]] = {}
+
+    def _log_world(self) -> None:
+        """The static parts of the top-down and the 3D view: the target and the goal."""
+        rec, sc = self.stream, self.scenario
+        corners = target_corners(sc.target)
+        half, d = sc.target.width_m / 2, sc.target.distance_m
+        rec.log(E.TOP_TARGET, rr.LineStrips2D([[[-half, -d], [half, -d]]], colors=TARGET_COLOUR,
+                                              radii=0.01), static=True)  # fmt: skip
+        rec.log(E.TOP_GOAL, rr.Arrows2D(origins=[[0.0, 0.0]], vectors=[[0.0, -HEADING_M]],
+                                        colors=INLIER_COLOUR), static=True)  # fmt: skip
+        rec.log(E.WORLD, rr.ViewCoordinates.RDF, static=True)
+        rec.log(E.WORLD_TARGET, rr.LineStrips3D([np.vstack([corners, corners[:1]])],
+                                                colors=TARGET_COLOUR), static=True)  # fmt: skip
+        cam = sc.camera
+        for path in (E.WORLD_GOAL, E.WORLD_CAMERA):
+            rec.log(path, rr.Pinhole(image_from_camera=self.K, resolution=[cam.width, cam.height],
+                                     image_plane_distance=0.2), static=True)  # fmt: skip
+        rec.log(E.WORLD_GOAL, rr.Transform3D(translation=[0.0, 0.0, 0.0]), static=True)
+
+    def _log_pose(self, pose: np.ndarray) -> None:
+        """The camera at ``pose`` (x_m, z_m, theta_rad) in the top-down and the 3D view."""
+        x, z, theta = (float(v) for v in pose)
+        c, s = float(np.cos(theta)), float(np.sin(theta))
+        rec = self.stream
+        rec.log(E.TOP_PATH, rr.Points2D([[x, -z]], radii=0.004))
+        rec.log(E.TOP_HEADING, rr.Arrows2D(origins=[[x, -z]],
+                                           vectors=[[HEADING_M * s, -HEADING_M * c]]))  # fmt: skip
+        # Columns: the camera's axes in the desired camera's frame (a turn θ about y).
+        rotation = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+        rec.log(E.WORLD_CAMERA, rr.Transform3D(translation=[x, 0.0, z], mat3x3=rotation))
 
     def _set_time(self, msg: Message) -> None:
         self.stream.set_time(E.FRAME, sequence=msg.seq)
@@ -131,6 +176,7 @@ class RunRecording:
                 rec.log(E.pose(name), rr.Scalars(float(value)))
             for name, value in zip(E.TWIST_NAMES, msg.twist, strict=True):
                 rec.log(E.twist(name), rr.Scalars(float(value)))
+            self._log_pose(msg.pose)
         elif isinstance(msg, Image):
             rec.log(E.IMAGE, self._image(msg.pixels))
         elif isinstance(msg, Matches):
