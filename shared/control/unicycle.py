@@ -38,10 +38,12 @@ mobile robots with nonholonomic and field-of-view constraints", IEEE T-SMC-B 201
   from ψ_ref (turn first, then drive). Along the way dφ/dL = κ·φ/L, so φ
   shrinks as |L|^κ and reaches 0 with L (κ > 1), while ψ_ref ∝ |L|^(κ−1) reaches 0 too: the
   robot arrives at r = d* + l, φ = 0, ψ = 0, the desired pose. It applies while the target's
-  bearing it asks for stays inside the bound, κ·|φ| ≤ tan(ψ_max)·|L|.
+  bearing it asks for stays inside the bound, κ·|φ| ≤ tan(ψ_max)·|L|; ψ_ref is clipped to
+  ±ψ_max, and the leg ends only when it would need ``LEAVE`` times the bound.
 - **back off**: otherwise (too far to the side for the distance left) the robot backs away at
   full speed with ψ_ref = −ψ_max·sign φ, which already shrinks |φ| on the way out, until
-  κ·|φ| ≤ ``ROOM``·tan(ψ_max)·L (the hysteresis keeps the legs from chattering).
+  κ·|φ| ≤ ``ROOM``·tan(ψ_max)·L. The gap between ``ROOM`` and ``LEAVE`` keeps the legs
+  from chattering on the noise of a pose estimated from few matches.
 - **final**: once |φ| < φ_tol (and |ψ| < ``FINAL_PSI``) the lateral offset is below what
   the image error can tell from a turn; ψ_ref = 0 and v = k·(r − d* − l) finish depth and heading.
 
@@ -62,10 +64,11 @@ from shared.control.law import CommandResult
 from shared.geometry.kinematics import saturate, unicycle_jacobian
 
 KAPPA = 1.5  # φ ∝ |L|^κ on the approach
-ROOM = 0.8  # the back-off ends with this margin inside the approach's bound
+ROOM = 0.5  # the back-off ends with this margin inside the approach's bound
+LEAVE = 1.5  # the approach ends when it needs this much more than the bound
 PSI_GAIN = 3.0  # k_ψ = PSI_GAIN·k
 FOV_FRACTION = 0.8  # ψ_max puts the target centre within this fraction of the half-width
-FINAL_PX = 5.0  # φ_tol = FINAL_PX·convergence_px/fx
+FINAL_PX = 10.0  # φ_tol = FINAL_PX·convergence_px/fx
 FINAL_PSI = 0.05  # rad: the final leg starts with the target this close to the centre
 
 
@@ -116,7 +119,7 @@ class UnicycleLaw:
             self.leg = "approach"
         if self.leg != "final" and abs(phi) < st.phi_tol_rad and abs(psi) < FINAL_PSI:
             self.leg = "final"
-        if self.leg == "approach" and need > bound * abs(L):
+        if self.leg == "approach" and need > LEAVE * bound * abs(L):
             self.leg = "back off"
         if self.leg == "back off" and L > 0 and need <= ROOM * bound * L:
             self.leg = "approach"
