@@ -441,3 +441,44 @@ def test_the_simulated_ros2_robot_refuses_bad_cmd_vel_and_follows_a_good_one(
     peer.put(TWIST_KEY, twist(0.2))  # start 13 cm ahead of the goal: drive on, forward
     assert peer.wait(forward, 20.0), robot.output()
     assert robot.proc.poll() is None
+
+
+def test_ros2_capture_saves_a_ros2_cameras_image_and_prints_its_intrinsics(
+    hub: Bus, endpoint: str, tmp_path: Path, goal_view: np.ndarray
+) -> None:
+    """``vservo ros2 capture``: the goal image of a ROS 2 camera, taken without ROS. An image
+    it cannot read is passed over; the next good one is written as it was sent (bgr8 with
+    padded rows in, the same pixels out), with the [camera] block of its camera_info."""
+    import subprocess
+    import sys
+
+    from tests.conftest import REPO
+
+    out = tmp_path / "goal.png"
+    cli = [sys.executable, "-m", "deploy.cli", "ros2", "capture", str(out)]
+    proc = subprocess.Popen(
+        [*cli, "--router", endpoint, "--timeout", "120"],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        stdin=subprocess.DEVNULL,
+        text=True,
+    )
+    peer = Peer(endpoint)
+    try:
+        assert peer.wait_token("/MS/%/%/vservo_capture/%image_raw/")
+        assert peer.wait_token("/MS/%/%/vservo_capture/%camera_info/")
+        peer.put(IMAGE_KEY, _image(goal_view, encoding="yuv422"))
+        peer.put(INFO_KEY, _info(fx=612.5))
+        peer.put(IMAGE_KEY, _image(goal_view, pad=4))
+        text, _ = proc.communicate(timeout=120)
+    finally:
+        peer.close()
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, text
+    bgr = cv2.imread(str(out))
+    assert bgr is not None, text
+    np.testing.assert_array_equal(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), goal_view)
+    assert "width = 640\nheight = 480\nfx = 612.500" in text, text
