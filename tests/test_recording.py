@@ -85,10 +85,13 @@ def test_replay_check_reproduces_the_golden_run(tmp_path: Path) -> None:
     result = json.loads(out.read_text())
     assert result["within_tolerance"] and result["recomputed"] == 16 and not result["missing"]
     assert set(result["signals"]) >= {"command/vx_mps", "servo/mean_px", "servo/error_norm"}
-    # Record → replay gives the same commands back.
-    r = _vservo("replay", str(again), "--check", *_endpoint())
+    # Record → replay gives the same commands back, bit for bit, with the same code and
+    # libraries. (The golden run was recorded by an older build: another numpy or CPU may
+    # round its last bit differently, which is what --check's tolerance is for.)
+    twice = tmp_path / "twice.rrd"
+    r = _vservo("replay", str(again), "--check", "--record", str(twice), *_endpoint())
     assert r.returncode == 0, r.stdout + r.stderr
-    a, b = read_run(GOLDEN), read_run(again)
+    a, b = read_run(again), read_run(twice)
     for name in ("command/vx_mps", "command/vz_mps", "command/wy_rps", "servo/mean_px"):
         fa, va = a.signal(name)
         fb, vb = b.signal(name)
