@@ -12,6 +12,8 @@ import numpy as np
 
 # Columns of the 6-DOF twist kept by the paper's planar robot: vx, vz, ωy (eqs. 15–16).
 PLANAR3_COLUMNS = (0, 2, 4)
+# All six, for a camera that moves freely (an arm's flange).
+CAMERA6_COLUMNS = (0, 1, 2, 3, 4, 5)
 
 
 def _check_points(xy: np.ndarray, depth: np.ndarray | float) -> tuple[np.ndarray, np.ndarray]:

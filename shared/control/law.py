@@ -2,7 +2,8 @@
 pseudo-inverse, saturation, depth estimates and the convergence test.
 
 Everything here is a pure function of arrays: points in normalised image coordinates (N, 2),
-depths in metres (N,), twists in the current camera frame.
+depths in metres (N,), twists in the current camera frame. ``Ibvs`` adds the one state the
+law may have: task sequencing's first velocity.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from typing import Literal
 import numpy as np
 
 from shared.control.features import Feature, Interaction, PointFeatures
-from shared.control.interaction import PLANAR3_COLUMNS
+from shared.control.interaction import CAMERA6_COLUMNS, PLANAR3_COLUMNS
 from shared.geometry.kinematics import saturate, unicycle_jacobian
 
 
@@ -57,16 +58,27 @@ class LawSettings:
     gain_slope: float = 30.0
     interaction: Interaction = "desired"
     max_condition: float = 1e4
-    model: Literal["planar3", "unicycle"] = "planar3"
+    model: Literal["planar3", "unicycle", "camera6"] = "planar3"
     camera_offset_m: float = 0.0
-    limits: tuple[float, float, float] = (0.25, 0.25, 0.6)  # |vx|, |vz| m/s, |ωy| rad/s
+    # |component| limits of the camera twist the robot takes: planar3 and unicycle (vx, vz, ωy),
+    # camera6 (vx, vy, vz, ωx, ωy, ωz); m/s and rad/s.
+    limits: tuple[float, ...] = (0.25, 0.25, 0.6)
+    # Task sequencing's μ (1/s); 0: off.
+    sequencing_mu: float = 0.0
+
+    def __post_init__(self) -> None:
+        n = len(CAMERA6_COLUMNS if self.model == "camera6" else PLANAR3_COLUMNS)
+        if len(self.limits) != n:
+            raise ValueError(f"a {self.model} law takes {n} limits, got {len(self.limits)}")
 
 
 @dataclass
 class CommandResult:
-    """``values``: planar3 (vx, vz, ωy) or unicycle (v, ω) after saturation; ``twist`` the
-    camera twist (vx, vz, ωy) they produce; ``error`` e = s − s* (2N,); ``gain`` λ used;
-    ``condition`` of L̂; ``saturation`` the scale applied (1 = none)."""
+    """``values``: planar3 (vx, vz, ωy), unicycle (v, ω) or camera6 (vx, vy, vz, ωx, ωy, ωz)
+    after saturation; ``twist`` the camera twist they produce (planar: (vx, vz, ωy));
+    ``error`` e = s − s* (2N,); ``gain`` λ used; ``condition`` of L̂; ``saturation`` the scale
+    applied (1 = none); ``direction`` L̂⁺·e before gain, sequencing and saturation (ViSP's
+    e1)."""
 
     values: np.ndarray
     twist: np.ndarray
@@ -75,20 +87,34 @@ class CommandResult:
     condition: float
     saturation: float
     notes: list[str] = field(default_factory=list)
+    direction: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def compute_command(
-    features: PointFeatures | Sequence[PointFeatures], settings: LawSettings
+    features: PointFeatures | Sequence[PointFeatures],
+    settings: LawSettings,
+    sequencing: tuple[np.ndarray, float] | None = None,
 ) -> CommandResult:
     """V = −λ·L̂⁺·e over the stacked features (the paper's eqs. 5–6), or V = −λ·(W·L̂)⁺·W·e
     when features carry weights (the M-estimator option; W repeats each weight for x and y;
     a feature set without weights counts 1). L̂ (2N, 6) comes from the features at
-    ``settings.interaction``; the robot keeps its columns (vx, vz, ωy) and, for the unicycle,
-    L̂·J (2N, 2). The returned ``error`` is the unweighted e (2N,)."""
+    ``settings.interaction``; the robot keeps its columns (planar: vx, vz, ωy; camera6: all
+    six) and, for the unicycle, L̂·J (2N, 2). The returned ``error`` is the unweighted e (2N,).
+
+    ``sequencing`` = (d0, t): task sequencing, V = −λ·L̂⁺·e + λ·d0·exp(−μ·t) with d0 the
+    ``direction`` L̂⁺·e at t = 0 s and μ = ``settings.sequencing_mu``, so that the command
+    starts from zero instead of jumping (Mansard and Chaumette, "Task sequencing for
+    high-level sensor-based control", IEEE T-RO 2007, eq. 17; ViSP's
+    vpServo::computeControlLaw(t))."""
     sets = [features] if isinstance(features, PointFeatures) else list(features)
     e = np.concatenate([f.error() for f in sets])
-    L = np.vstack([f.interaction(settings.interaction) for f in sets])[:, PLANAR3_COLUMNS]
-    J = unicycle_jacobian(settings.camera_offset_m) if settings.model == "unicycle" else np.eye(3)
+    columns = CAMERA6_COLUMNS if settings.model == "camera6" else PLANAR3_COLUMNS
+    L = np.vstack([f.interaction(settings.interaction) for f in sets])[:, columns]
+    J = (
+        unicycle_jacobian(settings.camera_offset_m)
+        if settings.model == "unicycle"
+        else np.eye(len(columns))
+    )
     LJ = L @ J
     e_used = e
     if any(f.weights is not None for f in sets):
@@ -101,7 +127,13 @@ def compute_command(
         lam = adaptive_gain(e_norm, settings.gain_zero, settings.gain, settings.gain_slope)
     else:
         lam = settings.gain
-    values = -lam * (pinv @ e_used)
+    direction = pinv @ e_used
+    values = -lam * direction
+    if sequencing is not None:
+        d0, t_s = sequencing
+        if np.shape(d0) != direction.shape:
+            raise ValueError(f"sequencing's d0 must be {direction.shape}, got {np.shape(d0)}")
+        values = values + lam * np.asarray(d0) * math.exp(-settings.sequencing_mu * t_s)
     notes = [] if cond <= settings.max_condition else [f"damped (condition {cond:.3g})"]
     # Saturate in the camera-twist space so the robot's limits hold, keeping the direction.
     _, scale = saturate(J @ values, np.asarray(settings.limits))
@@ -110,20 +142,40 @@ def compute_command(
         values = np.zeros_like(values)
     else:
         values = values * scale
-    return CommandResult(values, J @ values, e, lam, cond, scale, notes)
+    return CommandResult(values, J @ values, e, lam, cond, scale, notes, direction)
 
 
-@dataclass(frozen=True)
 class Ibvs:
-    """The law V = −λ·L̂⁺·e as a law of a frame's features: it stacks point features only."""
+    """The law V = −λ·L̂⁺·e as a law of a frame's features: it stacks point features only.
 
-    settings: LawSettings
+    With ``settings.sequencing_mu`` > 0 it sequences the task: the first frame it sees is
+    t = 0, and frame k is t = k·``period_s`` (frames since the first, lost ones included:
+    the robot's clock, not the image's).
+    """
+
+    def __init__(self, settings: LawSettings, period_s: float = 0.1) -> None:
+        self.settings = settings
+        self.period_s = period_s
+        self._d0: np.ndarray | None = None
+        self._frames = 0
 
     def __call__(self, features: Sequence[Feature]) -> CommandResult:
         points = [f for f in features if isinstance(f, PointFeatures)]
         if len(points) != len(features):
             raise TypeError("the IBVS law stacks point features only")
-        return compute_command(points, self.settings)
+        if self.settings.sequencing_mu <= 0:
+            return compute_command(points, self.settings)
+        if self._d0 is None:
+            first = compute_command(points, self.settings)
+            self._d0 = first.direction
+        t_s = self._frames * self.period_s
+        self._frames += 1
+        return compute_command(points, self.settings, (self._d0, t_s))
+
+    def lost(self) -> None:
+        """A frame without features: time goes on."""
+        if self._d0 is not None:
+            self._frames += 1
 
 
 class ConvergenceMonitor:

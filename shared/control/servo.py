@@ -55,6 +55,7 @@ class ServoController:
         self.control = c
         self.model = r.model
         self.K = intrinsic_matrix(scenario.camera)
+        planar_limits = (r.max_linear_mps, r.max_linear_mps, r.max_angular_rps)
         self.settings = LawSettings(
             gain=c.gain,
             gain_mode=c.gain_mode,
@@ -64,7 +65,7 @@ class ServoController:
             max_condition=c.max_condition,
             model=r.model,
             camera_offset_m=r.camera_offset_m,
-            limits=(r.max_linear_mps, r.max_linear_mps, r.max_angular_rps),
+            limits=planar_limits,
         )
         self.monitor = ConvergenceMonitor(c.convergence_px, c.convergence_frames)
         self.grid_xy = self._target_grid(scenario, c.grid)
@@ -81,7 +82,7 @@ class ServoController:
                     camera_offset_m=r.camera_offset_m,
                     psi_max_rad=UnicycleSettings.field_of_view(cam.width, cam.cx, cam.fx),
                     phi_tol_rad=FINAL_PX * c.convergence_px / cam.fx,
-                    limits=self.settings.limits,
+                    limits=planar_limits,
                 )
             )
         else:

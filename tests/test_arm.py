@@ -1,0 +1,108 @@
+"""The simulated arm (shared.sim.arm): a camera twist moves the flange camera as commanded, the
+joint limits hold along any command, and the inverse stays bounded at a singularity."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import cv2
+import numpy as np
+import pytest
+
+from shared.sim.arm import ARM_JOINTS, Arm, damped_least_squares, twist_transform
+
+# A camera 5 cm ahead of the flange along its z axis, its axes the flange's.
+EMC = np.eye(4)
+EMC[2, 3] = 0.05
+
+
+@pytest.fixture
+def arm() -> Iterator[Arm]:
+    with Arm(EMC) as a:
+        yield a
+
+
+def _relative(bTc0: np.ndarray, bTc1: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The motion c0 → c1 in c0's frame: translation (3,) and rotation vector (3,)."""
+    T = np.linalg.inv(bTc0) @ bTc1
+    rvec, _ = cv2.Rodrigues(T[:3, :3])
+    return T[:3, 3], rvec.ravel()
+
+
+def test_a_camera_twist_moves_the_camera_so(arm: Arm) -> None:
+    rng = np.random.default_rng(6)
+    dt = 1e-3
+    for _ in range(20):
+        v = np.concatenate([rng.uniform(-0.05, 0.05, 3), rng.uniform(-0.2, 0.2, 3)])
+        before = arm.camera_pose()
+        cmd = arm.joint_velocities(v, dt)
+        assert cmd.scale == 1.0 and not cmd.blocked
+        arm.step(cmd.qdot, dt)
+        t, r = _relative(before, arm.camera_pose())
+        # First order in dt: the twist integrated over the step, to 1 % of its size.
+        np.testing.assert_allclose(
+            t, v[:3] * dt, atol=float(0.01 * np.linalg.norm(v[:3]) * dt + 1e-9)
+        )
+        np.testing.assert_allclose(
+            r, v[3:] * dt, atol=float(0.01 * np.linalg.norm(v[3:]) * dt + 1e-9)
+        )
+
+
+def test_the_twist_transform_moves_a_twist_between_frames() -> None:
+    """A rigid body's point velocities agree, whichever frame expresses its twist."""
+    rng = np.random.default_rng(2)
+    R, _ = cv2.Rodrigues(rng.uniform(-1, 1, 3))
+    aTb = np.eye(4)
+    aTb[:3, :3], aTb[:3, 3] = R, rng.uniform(-1, 1, 3)
+    v_b = rng.uniform(-1, 1, 6)
+    v_a = twist_transform(aTb) @ v_b
+    point_b = rng.uniform(-1, 1, 3)  # a point of the body, in b
+    velocity_b = v_b[:3] + np.cross(v_b[3:], point_b)
+    point_a = R @ point_b + aTb[:3, 3]
+    velocity_a = v_a[:3] + np.cross(v_a[3:], point_a)
+    np.testing.assert_allclose(velocity_a, R @ velocity_b, atol=1e-12)
+    with pytest.raises(ValueError, match=r"\(4, 4\)"):
+        twist_transform(np.eye(3))
+
+
+def test_joint_limits_hold_along_any_command(arm: Arm) -> None:
+    """Commands that drive the arm against its limits for a long time: every step stays
+    inside the position limits and under the velocity limits."""
+    rng = np.random.default_rng(11)
+    dt = 0.05
+    blocked = 0
+    for k in range(1200):
+        if k % 100 == 0:
+            v = np.concatenate([rng.uniform(-0.3, 0.3, 3), rng.uniform(-1.0, 1.0, 3)])
+        cmd = arm.joint_velocities(v, dt)
+        assert np.all(np.abs(cmd.qdot) <= arm.limits.velocity * (1 + 1e-12))
+        arm.step(cmd.qdot, dt)
+        assert np.all(arm.q >= arm.limits.lower) and np.all(arm.q <= arm.limits.upper)
+        blocked += bool(cmd.blocked)
+    assert blocked > 0  # the commands did reach the limits
+
+
+def test_bad_commands_are_refused_or_stop_the_arm(arm: Arm) -> None:
+    with pytest.raises(ValueError, match=r"\(6,\)"):
+        arm.joint_velocities(np.zeros(3), 0.1)
+    cmd = arm.joint_velocities(np.array([np.nan, 0, 0, 0, 0, 0]), 0.1)
+    assert cmd.scale == 0.0 and not cmd.qdot.any()
+    with pytest.raises(ValueError, match="limits"):
+        arm.set_q(arm.limits.upper + 0.1)
+    with pytest.raises(ValueError, match=rf"\({ARM_JOINTS},\)"):
+        arm.set_q(np.zeros(6))
+
+
+def test_the_inverse_is_damped_at_a_singularity() -> None:
+    """A Jacobian that lost a direction: the damped inverse stays bounded where the
+    pseudo-inverse of a nearly singular one explodes."""
+    rng = np.random.default_rng(4)
+    J = rng.normal(size=(6, 7))
+    U, s, Vt = np.linalg.svd(J, full_matrices=False)
+    s[-1] = 1e-9
+    J = (U * s) @ Vt
+    xdot = U[:, -1]  # asks for motion along the lost direction
+    qdot, w = damped_least_squares(J, xdot)
+    assert w < 1e-6
+    assert np.linalg.norm(qdot) < 1.0 / (2 * 0.05) + 1e-9  # ≤ 1/(2λ) for a unit ẋ
+    assert np.linalg.norm(np.linalg.pinv(J) @ xdot) > 1e8
