@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 
 from shared.config import ConfigError, scenario_from_toml
-from shared.geometry.kinematics import path_length
+from shared.geometry.frames import thetau_rotation
+from shared.geometry.kinematics import camera_position, path_length, pose_error
 from shared.recording import RecordedRun, RecordingError, read_run
 from shared.recording import entities as E
 
@@ -32,12 +33,21 @@ def _plot(runs: dict[str, RecordedRun], out: Path) -> list[Path]:
     import matplotlib.pyplot as plt
 
     written = []
-    panels = [
-        (E.pose("x_m"), "ΔTx (cm)", 100.0),
-        (E.pose("z_m"), "ΔTz (cm)", 100.0),
-        (E.pose("theta_rad"), "Δθy (rad)", 1.0),
-    ]
-    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    panels = []
+    if any(not r.arm for r in runs.values()):
+        panels += [
+            (E.pose("x_m"), "ΔTx (cm)", 100.0),
+            (E.pose("z_m"), "ΔTz (cm)", 100.0),
+            (E.pose("theta_rad"), "Δθy (rad)", 1.0),
+        ]
+    if any(r.arm for r in runs.values()):  # cdMc: translation in cm, θu in degrees
+        panels += [
+            (E.pose(n), f"{label} ({'cm' if n.endswith('_m') else '°'})",
+             100.0 if n.endswith("_m") else 180.0 / np.pi)
+            for n, label in zip(E.ARM_POSE_NAMES, ("Δtx", "Δty", "Δtz", "θux", "θuy", "θuz"),
+                                strict=True)
+        ]  # fmt: skip
+    fig, axes = plt.subplots(len(panels), 1, figsize=(7, 2.3 * len(panels)), sharex=True)
     for ax, (name, label, scale) in zip(axes, panels, strict=True):
         for run_name, run in runs.items():
             f, v = run.signal(name)
@@ -87,17 +97,55 @@ def _plot(runs: dict[str, RecordedRun], out: Path) -> list[Path]:
 
     written.append(out / "path.png")
     _plot_path(plt, runs, written[-1])
+    if any(r.arm for r in runs.values()):
+        written.append(out / "joints.png")
+        _plot_joints(plt, runs, written[-1])
     return written
+
+
+def _plot_joints(plt: Any, runs: dict[str, RecordedRun], where: Path) -> None:
+    """An arm's joint positions and velocities, one line per joint and run."""
+    fig, axes = plt.subplots(2, 1, figsize=(7, 6), sharex=True)
+    panels = (
+        (axes[0], E.JOINT_NAMES, "joint positions (rad)"),
+        (axes[1], E.JOINT_VELOCITY_NAMES, "joint velocities (rad/s)"),
+    )
+    for ax, names, label in panels:
+        for run_name, run in runs.items():
+            for i, name in enumerate(names):
+                f, v = run.signal(E.joint(name))
+                ax.plot(
+                    f,
+                    v,
+                    linewidth=1,
+                    label=f"{run_name} q{i + 1}" if len(runs) > 1 else f"q{i + 1}",
+                )
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].set_title("Joints")
+    axes[-1].set_xlabel("iteration")
+    axes[0].legend(fontsize=7, ncol=4)
+    fig.tight_layout()
+    fig.savefig(where, dpi=110)
+    plt.close(fig)
 
 
 ARROWS = 12  # heading arrows along each path
 
 
 def _poses(run: RecordedRun) -> np.ndarray:
-    """(frames, 3) the true poses a run recorded, in frame order (none for a robot that
-    reports no pose)."""
-    frames = sorted(run.series.get(E.pose("x_m"), {}))
-    return np.array([run.pose(f) for f in frames]).reshape(-1, 3)
+    """(frames, 3) or (frames, 6) the true poses a run recorded, in frame order (none for a
+    robot that reports no pose)."""
+    names = E.pose_names(6 if run.arm else 3)
+    frames = sorted(run.series.get(E.pose(names[0]), {}))
+    return np.array([run.pose(f) for f in frames]).reshape(-1, len(names))
+
+
+def _headings(poses: np.ndarray) -> np.ndarray:
+    """The optical axis's (x, z) direction (N, 2) at each pose, seen from above."""
+    if poses.shape[1] == 3:
+        return np.column_stack([np.sin(poses[:, 2]), np.cos(poses[:, 2])])
+    return np.array([thetau_rotation(p[3:])[[0, 2], 2] for p in poses])
 
 
 def _plot_path(plt: Any, runs: dict[str, RecordedRun], where: Path) -> None:
@@ -109,11 +157,13 @@ def _plot_path(plt: Any, runs: dict[str, RecordedRun], where: Path) -> None:
         poses = _poses(run)
         if not len(poses):
             continue
-        (line,) = ax.plot(poses[:, 0], poses[:, 1], label=run_name, linewidth=1.2)
-        pick = poses[np.linspace(0, len(poses) - 1, min(ARROWS, len(poses))).astype(int)]
-        ax.quiver(pick[:, 0], pick[:, 1], np.sin(pick[:, 2]), np.cos(pick[:, 2]),
+        xz = camera_position(poses)[:, [0, 2]]
+        (line,) = ax.plot(xz[:, 0], xz[:, 1], label=run_name, linewidth=1.2)
+        pick = np.linspace(0, len(poses) - 1, min(ARROWS, len(poses))).astype(int)
+        heading = _headings(poses[pick])
+        ax.quiver(xz[pick, 0], xz[pick, 1], heading[:, 0], heading[:, 1],
                   color=line.get_color(), angles="xy", scale=25, width=0.004)  # fmt: skip
-        ax.plot(poses[0, 0], poses[0, 1], "o", color=line.get_color(), markersize=4)
+        ax.plot(xz[0, 0], xz[0, 1], "o", color=line.get_color(), markersize=4)
         if run.scenario_toml:
             try:
                 t = scenario_from_toml(run.scenario_toml).target
@@ -148,8 +198,8 @@ def _row(name: str, run: RecordedRun) -> dict[str, Any]:
         except ConfigError:
             scenario = "(unreadable scenario)"
     f, err = run.signal(E.MEAN_PX)
-    final = {k: run.signal(E.pose(k))[1] for k in ("x_m", "z_m", "theta_rad")}
     poses = _poses(run)
+    final = pose_error(poses[-1]) if len(poses) else {}
     hyp = run.signal(E.estimator("hypotheses"))[1]
     inl = run.signal(E.estimator("inliers"))[1]
     converged_at = None
@@ -162,9 +212,11 @@ def _row(name: str, run: RecordedRun) -> dict[str, Any]:
         "frames": len(run.frames),
         "first_below_threshold": converged_at,
         "final_feature_error_px": float(err[-1]) if len(err) else None,
-        "final_pose_error": {k: float(v[-1]) if len(v) else None for k, v in final.items()},
+        "final_pose_error": final,
         "path_length_m": path_length(poses) if len(poses) else None,
-        "straight_line_m": float(np.hypot(*poses[0, :2])) if len(poses) else None,
+        "straight_line_m": float(np.linalg.norm(camera_position(poses[:1])))
+        if len(poses)
+        else None,
         "median_hypotheses": float(np.median(hyp)) if len(hyp) else None,
         "median_inliers": float(np.median(inl)) if len(inl) else None,
         "truncated": [str(p) for p in run.truncated],
@@ -194,19 +246,25 @@ def cmd_report(args: argparse.Namespace) -> int:
         "# vservo report",
         "",
         "| run | scenario | frames | first frame under the threshold | final feature error (px) "
-        "| final ΔTx (cm) | ΔTz (cm) | Δθy (rad) | path (m) | straight line (m) "
-        "| median hypotheses | median inliers |",
-        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |",
+        "| final ΔTx (cm) | ΔTz (cm) | Δθy (rad) | arm: \\|Δt\\| (mm) | \\|θu\\| (°) "
+        "| path (m) | straight line (m) | median hypotheses | median inliers |",
+        "| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: "
+        "| ---: | ---: |",
     ]
     for r in rows:
-        pe = r["final_pose_error"]
+        pe = {"x_m": None, "z_m": None, "theta_rad": None, "translation_m": None,
+              "rotation_rad": None, **r["final_pose_error"]}  # fmt: skip
+        t_mm = None if pe["translation_m"] is None else pe["translation_m"] * 1e3
+        r_deg = None if pe["rotation_rad"] is None else float(np.degrees(pe["rotation_rad"]))
         lines.append(
             f"| {r['run']} | {r['scenario']} | {r['frames']} "
             f"| {_fmt(r['first_below_threshold'], 'd')} "
             f"| {_fmt(r['final_feature_error_px'], '.3f')} "
             f"| {_fmt(None if pe['x_m'] is None else pe['x_m'] * 100, '+.2f')} "
             f"| {_fmt(None if pe['z_m'] is None else pe['z_m'] * 100, '+.2f')} "
-            f"| {_fmt(pe['theta_rad'], '+.4f')} | {_fmt(r['path_length_m'], '.2f')} "
+            f"| {_fmt(pe['theta_rad'], '+.4f')} "
+            f"| {_fmt(t_mm, '.2f')} | {_fmt(r_deg, '.3f')} "
+            f"| {_fmt(r['path_length_m'], '.2f')} "
             f"| {_fmt(r['straight_line_m'], '.2f')} | {_fmt(r['median_hypotheses'], '.0f')} "
             f"| {_fmt(r['median_inliers'], '.0f')} |"
         )

@@ -27,7 +27,7 @@ from deploy.supervisor import Supervisor, SupervisorError, recording_args
 from shared.bus import DEFAULT_ENDPOINT
 from shared.geometry.camera import intrinsic_matrix, project, target_corners, target_in_view
 from shared.geometry.homography import transfer
-from shared.geometry.kinematics import ground_to_camera, path_length, pose_error
+from shared.geometry.kinematics import camera_position, ground_to_camera, path_length, pose_error
 from shared.messages import Command, Matches, ServoError, State
 from shared.runtime import parse_overrides
 
@@ -222,7 +222,7 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
         poses[st.seq] = st.pose
     final_pose = poses.get(last.seq)
     iterations = last.seq + 1
-    path = np.array([poses[k] for k in sorted(poses)], dtype=np.float64).reshape(-1, 3)
+    path = np.array([poses[k] for k in sorted(poses)], dtype=np.float64)
     summary: dict[str, Any] = {
         "scenario": scenario.name,
         "converged": converged,
@@ -231,7 +231,7 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
         "final_pose_error": pose_error(final_pose) if final_pose is not None else None,
         "lost_frames": lost_frames,
         "path_length_m": path_length(path),
-        "straight_line_m": math.hypot(scenario.start.x_m, scenario.start.z_m),
+        "straight_line_m": float(np.linalg.norm(camera_position(path[:1]))) if len(path) else 0.0,
         "min_target_in_view": min(
             (target_in_view(p, scenario.target, scenario.camera) for p in path), default=None
         ),

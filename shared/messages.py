@@ -30,6 +30,8 @@ class MessageError(ValueError):
 
 
 def _array_spec(dtype: str, shape: tuple[int | None, ...], *, optional: bool = False) -> Any:
+    if optional:  # None unless given
+        return field(default=None, metadata={"array": (np.dtype(dtype), shape, optional)})
     return field(metadata={"array": (np.dtype(dtype), shape, optional)})
 
 
@@ -206,30 +208,50 @@ class Message:
 class State(Message):
     """Simulator state at tick ``seq``.
 
-    ``pose``: (3,) float64, the true camera pose in the ground frame of the desired pose —
-    (x_m, z_m, theta_rad): lateral, forward, heading about the camera's y axis (down).
-    The desired pose is (0, 0, 0), so ``pose`` is also the pose error (ΔTx, ΔTz, Δθy).
-    ``twist``: (3,) float64, the camera twist (vx m/s, vz m/s, ωy rad/s) applied during the
-    previous tick, after saturation. ``mode``: ``lockstep`` or ``realtime``.
+    Planar robots: ``pose`` (3,) float64, the true camera pose in the ground frame of the
+    desired pose — (x_m, z_m, theta_rad): lateral, forward, heading about the camera's y axis
+    (down); ``twist`` (3,), the camera twist (vx m/s, vz m/s, ωy rad/s) applied during the
+    previous tick, after saturation. An arm: ``pose`` (6,), the current camera in the desired
+    camera's frame, cdMc as (tx, ty, tz) m and θu rad; ``twist`` (6,) (vx, vy, vz m/s,
+    ωx, ωy, ωz rad/s) in the camera frame; ``joints`` and ``joint_velocities`` (7,) in rad and
+    rad/s. The desired pose is zero, so ``pose`` is also the pose error. ``mode``:
+    ``lockstep`` or ``realtime``.
     """
 
     SCHEMA: ClassVar[str] = "vservo.state"
-    pose: np.ndarray = _array_spec("float64", (3,))
-    twist: np.ndarray = _array_spec("float64", (3,))
+    pose: np.ndarray = _array_spec("float64", (None,))
+    twist: np.ndarray = _array_spec("float64", (None,))
     mode: str = _choice("lockstep", "realtime")
+    joints: np.ndarray | None = _array_spec("float64", (None,), optional=True)
+    joint_velocities: np.ndarray | None = _array_spec("float64", (None,), optional=True)
+
+    def validate(self) -> None:
+        super().validate()
+        n = self.pose.shape[0]
+        if n not in (3, 6) or self.twist.shape != (n,):
+            raise MessageError(
+                f"{self.SCHEMA}: pose and twist must both be (3,) or (6,), got "
+                f"{self.pose.shape} and {self.twist.shape}"
+            )
+        arm = (self.joints is not None, self.joint_velocities is not None)
+        if arm != (n == 6, n == 6):
+            raise MessageError(f"{self.SCHEMA}: joints and joint velocities go with a (6,) pose")
+        if self.joints is not None and self.joint_velocities is not None:
+            if self.joints.shape != (7,) or self.joint_velocities.shape != (7,):
+                raise MessageError(f"{self.SCHEMA}: an arm's joints must be (7,)")
 
 
 @dataclass(kw_only=True)
 class Image(Message):
     """A camera image for the state of tick ``seq``.
 
-    ``pixels``: (H, W, 3) uint8 RGB, rows top to bottom. ``pose``: (3,) float64, the true pose
-    it was rendered at (see ``State``), or None from a real camera (a ROS 2 one), which does
-    not know it. ``render_ms``: time to render and perturb it.
+    ``pixels``: (H, W, 3) uint8 RGB, rows top to bottom. ``pose``: (3,) or (6,) float64, the
+    true pose it was rendered at (see ``State``), or None from a real camera (a ROS 2 one),
+    which does not know it. ``render_ms``: time to render and perturb it.
     """
 
     SCHEMA: ClassVar[str] = "vservo.image"
-    pose: np.ndarray | None = _array_spec("float64", (3,), optional=True)
+    pose: np.ndarray | None = _array_spec("float64", (None,), optional=True)
     pixels: np.ndarray = _array_spec("uint8", (None, None, 3))
     render_ms: float = 0.0
 
@@ -307,16 +329,17 @@ class Command(Message):
 
     ``model`` ``planar3``: ``values`` (3,) = camera twist (vx m/s, vz m/s, ωy rad/s) in the
     camera frame. ``unicycle``: ``values`` (2,) = (v m/s forward, ω rad/s about the camera's
-    y axis, positive turning right).
+    y axis, positive turning right). ``camera6``: ``values`` (6,) = the camera twist
+    (vx, vy, vz m/s, ωx, ωy, ωz rad/s) in the camera frame (an arm's flange camera).
     """
 
     SCHEMA: ClassVar[str] = "vservo.command"
-    model: str = _choice("planar3", "unicycle")
+    model: str = _choice("planar3", "unicycle", "camera6")
     values: np.ndarray = _array_spec("float64", (None,))
 
     def validate(self) -> None:
         super().validate()
-        want = {"planar3": 3, "unicycle": 2}[self.model]
+        want = {"planar3": 3, "unicycle": 2, "camera6": 6}[self.model]
         if self.values.shape != (want,):
             raise MessageError(
                 f"{self.SCHEMA}.values: {self.model} takes {want} values, "

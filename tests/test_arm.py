@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.sim.arm import ARM_JOINTS, Arm, damped_least_squares, twist_transform
+from shared.sim.arm import ARM_JOINTS, Arm, damped_least_squares
 
 # A camera 5 cm ahead of the flange along its z axis, its axes the flange's.
 EMC = np.eye(4)
@@ -46,23 +46,6 @@ def test_a_camera_twist_moves_the_camera_so(arm: Arm) -> None:
         np.testing.assert_allclose(
             r, v[3:] * dt, atol=float(0.01 * np.linalg.norm(v[3:]) * dt + 1e-9)
         )
-
-
-def test_the_twist_transform_moves_a_twist_between_frames() -> None:
-    """A rigid body's point velocities agree, whichever frame expresses its twist."""
-    rng = np.random.default_rng(2)
-    R, _ = cv2.Rodrigues(rng.uniform(-1, 1, 3))
-    aTb = np.eye(4)
-    aTb[:3, :3], aTb[:3, 3] = R, rng.uniform(-1, 1, 3)
-    v_b = rng.uniform(-1, 1, 6)
-    v_a = twist_transform(aTb) @ v_b
-    point_b = rng.uniform(-1, 1, 3)  # a point of the body, in b
-    velocity_b = v_b[:3] + np.cross(v_b[3:], point_b)
-    point_a = R @ point_b + aTb[:3, 3]
-    velocity_a = v_a[:3] + np.cross(v_a[3:], point_a)
-    np.testing.assert_allclose(velocity_a, R @ velocity_b, atol=1e-12)
-    with pytest.raises(ValueError, match=r"\(4, 4\)"):
-        twist_transform(np.eye(3))
 
 
 def test_joint_limits_hold_along_any_command(arm: Arm) -> None:
@@ -106,3 +89,42 @@ def test_the_inverse_is_damped_at_a_singularity() -> None:
     assert w < 1e-6
     assert np.linalg.norm(qdot) < 1.0 / (2 * 0.05) + 1e-9  # ≤ 1/(2λ) for a unit ẋ
     assert np.linalg.norm(np.linalg.pinv(J) @ xdot) > 1e8
+
+
+def test_the_arm_servoes_from_visps_tutorial_start_in_process() -> None:
+    """The whole loop without the services: pybullet renders the flange camera, SURF and
+    PROSAC match it against the goal image, the 6-DOF law commands the camera, the arm turns
+    it into joint velocities. From ViSP's tutorial start it reaches the goal."""
+    from deploy.catalogue import load_scenario
+    from shared.control.servo import ServoController
+    from shared.geometry.frames import pose_vector
+    from shared.sim.arm import camera_start
+    from shared.sim.scene import Scene
+    from shared.vision.pipeline import FeaturePipeline
+
+    sc = load_scenario("arm-visp-tutorial")
+    with Scene(sc) as scene:
+        arm = scene.arm
+        assert arm is not None
+        goal, _ = scene.render_arm(arm.q)
+        wTcd = arm.camera_pose()
+        arm.reach(camera_start(wTcd, sc.target.distance_m, sc.start.cMo))
+        start_error = pose_vector(np.linalg.inv(wTcd) @ arm.camera_pose())
+        assert (
+            np.linalg.norm(start_error[:3]) > 0.3
+            and np.degrees(np.linalg.norm(start_error[3:])) > 45
+        )
+        pipeline, servo = FeaturePipeline(sc.features, goal), ServoController(sc)
+        for _ in range(sc.run.max_iterations):
+            image, _ = scene.render_arm(arm.q)
+            m = pipeline.process(image)
+            out = servo.step(m.desired_xy, m.current_xy, m.inlier, m.H)
+            assert out.status == "ok", out.reason
+            if out.converged:
+                break
+            cmd = arm.joint_velocities(out.values, sc.run.dt_s)
+            arm.step(cmd.qdot, sc.run.dt_s)
+        assert out.converged and out.mean_px is not None and out.mean_px < sc.control.convergence_px
+        error = pose_vector(np.linalg.inv(wTcd) @ arm.camera_pose())
+        assert np.linalg.norm(error[:3]) < 0.003, error
+        assert np.degrees(np.linalg.norm(error[3:])) < 0.3, error

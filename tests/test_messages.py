@@ -81,6 +81,16 @@ def samples() -> list[Message]:
             counters={"published": 3},
             rejected={"vservo/r/sim/state": 1},
         ),
+        State(
+            seq=11,
+            stamp=1.1,
+            pose=np.array([0.1, -0.2, 0.05, 0.01, 0.02, 0.3]),
+            twist=np.arange(6.0),
+            mode="lockstep",
+            joints=np.linspace(-1, 1, 7),
+            joint_velocities=np.zeros(7),
+        ),
+        Command(seq=12, stamp=1.2, model="camera6", values=np.arange(6.0) / 10),
     ]
 
 
@@ -122,7 +132,9 @@ def _state_body() -> dict:
         (lambda b: b.update(seq=-1), "seq: -1 is negative"),
         (lambda b: b.update(stamp=float("nan")), "stamp: nan is not finite"),
         (lambda b: b.update(mode="warp"), "mode: 'warp' is not one of"),
-        (lambda b: b["pose"].update(shape=[4]), "pose: shape [4], expected [3]"),
+        (lambda b: b["pose"].update(shape=[4], data=np.zeros(4).tobytes()), "must both be"),
+        (lambda b: b["pose"].update(shape=[3, 1]), "pose: shape [3, 1], expected 1 dimensions"),
+        (lambda b: b.update(joints=_body(samples()[0])["pose"]), "joints and joint velocities"),
         (lambda b: b["pose"].update(dtype="float32"), "pose: dtype 'float32'"),
         (lambda b: b["pose"].update(data=b"\0" * 5), "5 data bytes"),
         (lambda b: b["pose"].update(data=np.array([np.nan, 0, 0]).tobytes()), "NaN or Inf"),

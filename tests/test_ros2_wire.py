@@ -302,6 +302,13 @@ def test_twists_change_frame_as_rigid_bodies_do() -> None:
     ):
         back = convert.command_values(model, *convert.base_twist(model, values, ahead), ahead)
         np.testing.assert_allclose(back, values, atol=1e-12)
+    # An arm's camera twist: unchanged in the camera's own frame (MoveIt Servo's
+    # delta_twist_cmds in the camera link), and moved as a rigid body's to another frame.
+    v6 = np.array([0.01, -0.02, 0.03, 0.1, -0.2, 0.3])
+    same = Frame.from_xyz_rpy((0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    np.testing.assert_array_equal(np.r_[convert.base_twist("camera6", v6, same)], v6)
+    lin, ang = convert.base_twist("camera6", v6, ahead)
+    np.testing.assert_allclose(np.r_[ahead.twist_from_parent(lin, ang)], v6, atol=1e-12)
 
 
 def test_poses_go_out_in_rep103_axes_and_come_back() -> None:

@@ -355,6 +355,48 @@ def test_a_unicycle_robot_reaches_the_pose_with_the_target_in_view(
 
 
 @pytest.mark.slow
+def test_an_arm_reaches_visps_tutorial_goal_through_the_stack(tmp_path: Path) -> None:
+    """The Panda with its flange camera, through every service: it converges from ViSP's
+    tutorial start, no joint leaves its limits, the recording holds the joints and the camera
+    in 3D (rerun's own reader), and today's code replays the commands it recorded."""
+    from rerun.chunk import RrdReader
+
+    from shared.sim.arm import Arm
+
+    out, rec = tmp_path / "arm.json", tmp_path / "arm.rrd"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = _vservo("run", "--scenario", "arm-visp-tutorial", "--json", str(out), "--record",
+                   str(rec), "--endpoint", endpoint, "--robot", "arm")  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads(out.read_text())
+    assert summary["converged"] and summary["final_feature_error_px"] < 0.5, summary
+    pe = summary["final_pose_error"]
+    assert pe["translation_m"] < 0.003 and np.degrees(pe["rotation_rad"]) < 0.3, pe
+    assert summary["lost_frames"] == 0 and summary["min_target_in_view"] > 0.5
+    run = read_run(rec)
+    assert run.arm
+    frames = sorted(run.series[E.joint(E.JOINT_NAMES[0])])
+    assert len(frames) == summary["iterations"]
+    with Arm(np.eye(4)) as arm:
+        lower, upper = arm.limits.lower, arm.limits.upper
+    for f in frames:
+        q = run.joints(f)
+        assert q is not None and np.all(q >= lower) and np.all(q <= upper), (f, q)
+    cameras = 0
+    for chunk in RrdReader(rec).stream().to_chunks():
+        if str(chunk.entity_path).lstrip("/") == E.WORLD_CAMERA and not chunk.is_static:
+            batch = chunk.to_record_batch()
+            translations = batch.column("Transform3D:translation").to_pylist()
+            for frame, t in zip(batch.column(E.FRAME).to_pylist(), translations, strict=True):
+                if t:
+                    np.testing.assert_allclose(t[0], run.pose(frame)[:3], atol=1e-6)
+                    cameras += 1
+    assert cameras == len(frames)
+    again = _vservo("replay", str(rec), "--check", "--endpoint", f"tcp/127.0.0.1:{free_port()}")
+    assert again.returncode == 0, again.stdout + again.stderr
+
+
+@pytest.mark.slow
 def test_services_stop_when_the_supervisor_is_killed(tmp_path: Path) -> None:
     endpoint, robot = f"tcp/127.0.0.1:{free_port()}", "orphans"
     up = _start(

@@ -63,15 +63,20 @@ def _points(rng: np.random.Generator, n: int, motion: float = 1.0) -> PointFeatu
     return PointFeatures(Xc[:, :2] / Xc[:, 2:], xy_star, Xc[:, 2], z_star)
 
 
+def _num(v: float) -> str:
+    """A float as the shortest text that reads back to the same double."""
+    return repr(float(v))
+
+
 def _problem(
     kind: str, gain: float, mu: float, dof: str, frames: list[tuple[float, PointFeatures]]
 ) -> str:
     n = len(frames[0][1])
-    lines = [f"{kind} {gain!r} {mu!r} {dof} {len(frames)} {n}"]
+    lines = [f"{kind} {_num(gain)} {_num(mu)} {dof} {len(frames)} {n}"]
     for t, f in frames:
-        lines.append(repr(t))
-        for (x, y), z, (xd, yd), zd in zip(f.s, f.z, f.s_star, f.z_star, strict=True):
-            lines.append(f"{x!r} {y!r} {z!r} {xd!r} {yd!r} {zd!r}")
+        lines.append(_num(t))
+        rows = np.column_stack([f.s, f.z, f.s_star, f.z_star])
+        lines.extend(" ".join(_num(v) for v in row) for row in rows)
     return "\n".join(lines) + "\n"
 
 
@@ -116,7 +121,7 @@ def test_the_planar_law_is_vpservo_with_three_camera_dof(
         )
     )
     for c, v in zip(ours, theirs, strict=True):
-        assert np.all(v[[1, 3, 5]] == 0.0)
+        assert np.all(np.abs(v[[1, 3, 5]]) < 1e-12 * np.linalg.norm(v))  # ViSP's projection
         assert _close(c.values, v[[0, 2, 4]]) < RELATIVE
 
 
@@ -138,7 +143,7 @@ def test_task_sequencing_is_vpservos_computecontrollaw_of_t(visp: Reference) -> 
     settings = LawSettings(gain=0.8, model="camera6", limits=(1e9,) * 6, sequencing_mu=4.0)
     law = Ibvs(settings, period_s=0.1)
     ours = [law([f]).values for _, f in frames]
-    theirs = visp(_problem("current", 0.8, 4.0, "1 1 1 1 1 1", frames))
+    theirs = visp(_problem(settings.interaction, 0.8, 4.0, "1 1 1 1 1 1", frames))
     assert np.linalg.norm(ours[0]) < 1e-12 and np.linalg.norm(theirs[0]) < 1e-12
     for k, (a, b) in enumerate(zip(ours[1:], theirs[1:], strict=True)):
         assert _close(a, b) < RELATIVE, k
@@ -150,6 +155,6 @@ def test_the_adaptive_gain_is_vpadaptivegain(visp: Reference) -> None:
         (rng.uniform(1, 4), rng.uniform(0.1, 1), rng.uniform(1, 50), rng.uniform(0, 0.5))
         for _ in range(50)
     ]
-    theirs = visp("".join(f"gain {a!r} {b!r} {c!r} {x!r}\n" for a, b, c, x in cases))
+    theirs = visp("".join(f"gain {' '.join(_num(v) for v in case)}\n" for case in cases))
     for (l0, linf, slope, x), v in zip(cases, theirs, strict=True):
         assert abs(adaptive_gain(x, l0, linf, slope) - v[0]) <= RELATIVE * abs(v[0])

@@ -20,8 +20,7 @@ def loop(svc: Service) -> None:
     sc = svc.require_scenario()
     keys = svc.bus.keys
     with Scene(sc) as scene:
-        desired = np.zeros(3)
-        pixels, ms = scene.render(desired)
+        desired, pixels, ms = scene.render_goal()
         reference = Image(seq=0, stamp=0.0, pose=desired, pixels=pixels, render_ms=ms).encode()
         if not sc.features.reference_image:  # else the features service serves that file
             svc.bus.queryable(keys.reference, lambda: reference)
@@ -30,7 +29,7 @@ def loop(svc: Service) -> None:
         image_pub = svc.bus.publisher(keys.image, latest=True)
         svc.ready()
         for state in svc.each(states):
-            rgb, render_ms = scene.render(state.pose)
+            rgb, render_ms = scene.render_state(state.pose, state.joints)
             rng = np.random.default_rng([sc.seed, state.seq])
             rgb = perturb(rgb, sc.perturbations, rng)
             image_pub.put(

@@ -34,7 +34,8 @@ def loop(svc: Service) -> None:
                 control_ms=out.control_ms,
             )
         )
-        command_pub.put(Command(seq=m.seq, stamp=m.stamp, model=sc.robot.model, values=out.values))
+        model = servo.settings.model
+        command_pub.put(Command(seq=m.seq, stamp=m.stamp, model=model, values=out.values))
         svc.seq = m.seq
         svc.counters["published"] += 1
 

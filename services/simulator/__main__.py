@@ -12,7 +12,7 @@ from shared.keys import SERVICES
 from shared.messages import Command, State
 from shared.runtime import Service, service_main
 from shared.sim.persist import Ticks
-from shared.sim.robot import Robot
+from shared.sim.robot import make_robot
 from shared.sim.ticking import Lockstep, RealTime
 
 
@@ -22,26 +22,25 @@ def _arguments(parser: argparse.ArgumentParser) -> None:
 
 def loop(svc: Service) -> None:
     sc = svc.require_scenario()
-    path = Path(svc.args.state_file) if svc.args.state_file else None
-    ticks = Ticks(path, np.array([sc.start.x_m, sc.start.z_m, sc.start.theta_rad]))
+    ticks = Ticks(Path(svc.args.state_file) if svc.args.state_file else None)
     if ticks.resumed:
-        svc.log.info("resumed at tick %d from %s", ticks.seq, path)
-    robot, mode = Robot(sc.robot, ticks.start_pose), sc.run.mode
+        svc.log.info("resumed at tick %d from %s", ticks.seq, ticks.path)
+    robot, mode = make_robot(sc, ticks.resumed_state), sc.run.mode
+    ticks.start(robot.state, len(robot.limits))
     dt = sc.run.dt_s if mode == "lockstep" else 1.0 / sc.run.rate_hz
-    state_pub = svc.bus.publisher(svc.bus.keys.state)
+    pub = svc.bus.publisher(svc.bus.keys.state)
     commands = svc.inbox(depth=16)
     svc.ready()
     svc.wait_for_consumers("state", SERVICES)
 
     def publish() -> None:
-        pose, twist, seq = robot.pose, ticks.applied, ticks.seq
-        state_pub.put(State(seq=seq, stamp=seq * dt, pose=pose, twist=twist, mode=mode))
-        svc.seq = seq
+        seq = svc.seq = ticks.seq
+        pub.put(State(seq=seq, stamp=seq * dt, mode=mode, twist=ticks.applied, **robot.reading()))
         svc.counters["published"] += 1
 
     def step(twist: np.ndarray) -> None:
         robot.step(twist, dt)
-        ticks.advance(twist, robot.pose)
+        ticks.advance(twist, robot.state)
         publish()
 
     def refuse(cmd: Command, why: object) -> None:
@@ -53,7 +52,7 @@ def loop(svc: Service) -> None:
             return robot.twist_for(cmd.model, cmd.values)
         except ValueError as exc:
             refuse(cmd, exc)
-            return None
+        return None
 
     publish()
     if mode == "lockstep":
@@ -71,7 +70,7 @@ def loop(svc: Service) -> None:
                 publish()
                 lockstep.sent_again()
         return
-    ticker = RealTime(dt, sc.run.stale_command_s, np.zeros(3))
+    ticker = RealTime(dt, sc.run.stale_command_s, np.zeros(len(robot.limits)))
     for cmd in svc.each(commands, ticker.timeout):
         if cmd is not None:
             if (age := ticker.age_s(cmd.seq, ticks.seq)) is None:

@@ -22,10 +22,16 @@ ASSET_DIR = Path(__file__).resolve().parent.parent / "assets"
 class RobotConfig:
     """``planar3``: the base follows the camera twist (vx, vz, ωy) — the paper's model.
     ``unicycle``: a differential drive, inputs (v, ω), the camera ``camera_offset_m`` ahead of
-    the wheel axis (behind it when negative). Limits apply to the camera twist."""
+    the wheel axis (behind it when negative). ``panda``: a Franka Panda arm with the camera on
+    its flange at ``camera_xyz_m`` and ``camera_rpy_rad`` (eMc, as a URDF joint flange →
+    camera optical frame: roll, pitch, yaw about fixed x, y, z), taking the 6-DOF camera twist
+    (``shared.sim.arm``). Limits apply to the camera twist: every linear component to
+    ``max_linear_mps``, every angular one to ``max_angular_rps``."""
 
-    model: Literal["planar3", "unicycle"] = "planar3"
+    model: Literal["planar3", "unicycle", "panda"] = "planar3"
     camera_offset_m: float = 0.0
+    camera_xyz_m: tuple[float, float, float] = (0.0, 0.0, 0.05)
+    camera_rpy_rad: tuple[float, float, float] = (0.0, 0.0, 0.0)
     max_linear_mps: float = 0.25
     max_angular_rps: float = 0.6
 
@@ -33,6 +39,10 @@ class RobotConfig:
         require(self.max_linear_mps > 0, "max_linear_mps", "must be > 0")
         require(self.max_angular_rps > 0, "max_angular_rps", "must be > 0")
         require(abs(self.camera_offset_m) <= 2.0, "camera_offset_m", "must be within ±2 m")
+        require(all(abs(v) <= 0.5 for v in self.camera_xyz_m), "camera_xyz_m",
+                "the camera must be within 0.5 m of the flange")  # fmt: skip
+        require(all(abs(v) <= 2 * math.pi for v in self.camera_rpy_rad), "camera_rpy_rad",
+                "angles must be within ±2π")  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -82,17 +92,28 @@ class TargetConfig:
 
 @dataclass(frozen=True)
 class PoseConfig:
-    """A camera pose relative to the desired one: lateral ``x_m``, forward ``z_m`` (toward the
-    target), heading ``theta_rad`` about the camera's y axis (down; positive turns right)."""
+    """A camera pose relative to the desired one. Planar robots: lateral ``x_m``, forward
+    ``z_m`` (toward the target), heading ``theta_rad`` about the camera's y axis (down;
+    positive turns right). An arm (``robot.model = "panda"``): ``cMo``, the target's pose in
+    the start camera frame as ViSP writes it — (tx, ty, tz) in metres and the θu rotation
+    vector in degrees; the target's frame is the desired camera's moved ``distance_m`` along
+    its optical axis, so the goal is cMo = (0, 0, distance_m, 0, 0, 0). Empty: start at the
+    goal."""
 
     x_m: float = 0.0
     z_m: float = 0.0
     theta_rad: float = 0.0
+    cMo: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         require(abs(self.x_m) <= 5, "x_m", "must be within ±5 m")
         require(abs(self.z_m) <= 5, "z_m", "must be within ±5 m")
         require(abs(self.theta_rad) <= math.pi / 2, "theta_rad", "must be within ±π/2")
+        require(len(self.cMo) in (0, 6), "cMo", "must be [tx, ty, tz, θux, θuy, θuz] (m, deg)")
+        if self.cMo:
+            require(0.1 <= self.cMo[2] <= 20, "cMo", "the target must be 0.1…20 m ahead (tz)")
+            angle = math.sqrt(sum(v * v for v in self.cMo[3:]))
+            require(angle < 180, "cMo", "the rotation must be below 180°")
 
 
 @dataclass(frozen=True)
@@ -160,7 +181,9 @@ class ControlConfig:
     ``law``: ``ibvs`` is V = −λ·L̂⁺·e (through the robot Jacobian for a unicycle); ``unicycle``
     steers a differential-drive robot from the camera pose the homography gives, ``gain``
     its rate (1/s; ``shared.control.unicycle``); ``auto`` is ``unicycle`` for a unicycle
-    robot and ``ibvs`` otherwise (``Scenario.law``)."""
+    robot and ``ibvs`` otherwise (``Scenario.law``). ``sequencing_mu`` > 0: task sequencing,
+    V = −λ·L̂⁺·e + λ·(L̂⁺·e)(0)·exp(−μt), so that the first command is zero instead of a jump
+    (``shared.control.law.compute_command``)."""
 
     law: Literal["auto", "ibvs", "unicycle"] = "auto"
     gain: float = 1.0
@@ -179,9 +202,11 @@ class ControlConfig:
     features: Literal["inliers", "transferred"] = "transferred"
     grid: int = 5
     weighting: Literal["none", "huber", "tukey"] = "none"
+    sequencing_mu: float = 0.0
 
     def __post_init__(self) -> None:
         require(0 < self.gain <= 20, "gain", "must be in (0, 20]")
+        require(0 <= self.sequencing_mu <= 100, "sequencing_mu", "must be 0 (off) … 100 (1/s)")
         require(2 <= self.grid <= 20, "grid", "must be 2…20 points a side")
         require(self.gain_zero >= self.gain, "gain_zero", "λ0 must be ≥ gain (λ∞)")
         require(self.gain_slope > 0, "gain_slope", "must be > 0")
@@ -278,6 +303,12 @@ class Scenario:
         if self.control.law == "unicycle":
             require(self.robot.model == "unicycle", "control.law",
                     "'unicycle' steers a unicycle robot (robot.model = 'unicycle')")  # fmt: skip
+        if self.robot.model == "panda":
+            require((self.start.x_m, self.start.z_m, self.start.theta_rad) == (0, 0, 0),
+                    "start", "an arm's start is start.cMo, not x_m, z_m, theta_rad")  # fmt: skip
+        else:
+            require(self.start.cMo == (), "start.cMo",
+                    "is an arm's start (robot.model = 'panda')")  # fmt: skip
 
     @property
     def law(self) -> Literal["ibvs", "unicycle"]:

@@ -56,6 +56,7 @@ class ServoController:
         self.model = r.model
         self.K = intrinsic_matrix(scenario.camera)
         planar_limits = (r.max_linear_mps, r.max_linear_mps, r.max_angular_rps)
+        arm = r.model == "panda"
         self.settings = LawSettings(
             gain=c.gain,
             gain_mode=c.gain_mode,
@@ -63,9 +64,10 @@ class ServoController:
             gain_slope=c.gain_slope,
             interaction=c.interaction,
             max_condition=c.max_condition,
-            model=r.model,
+            model="camera6" if r.model == "panda" else r.model,
             camera_offset_m=r.camera_offset_m,
-            limits=planar_limits,
+            limits=(r.max_linear_mps,) * 3 + (r.max_angular_rps,) * 3 if arm else planar_limits,
+            sequencing_mu=c.sequencing_mu,
         )
         self.monitor = ConvergenceMonitor(c.convergence_px, c.convergence_frames)
         self.grid_xy = self._target_grid(scenario, c.grid)
@@ -91,7 +93,10 @@ class ServoController:
                 if c.features == "transferred"
                 else InlierMatches(camera, c.weighting)
             )
-            self.law = Ibvs(self.settings)
+            period = (
+                scenario.run.dt_s if scenario.run.mode == "lockstep" else 1 / scenario.run.rate_hz
+            )
+            self.law = Ibvs(self.settings, period)
 
     def _target_grid(self, scenario: Scenario, n: int) -> np.ndarray:
         """``features = "transferred"``: n×n points (n², 2) on the target in the desired image,
@@ -104,10 +109,12 @@ class ServoController:
         return (1 - a) * (1 - b) * tl + a * (1 - b) * tr + a * b * br + (1 - a) * b * bl
 
     def zero(self) -> np.ndarray:
-        return np.zeros(3 if self.model == "planar3" else 2)
+        return np.zeros(len(self.settings.limits) if self.model != "unicycle" else 2)
 
     def _lost(self, reason: str, started: float) -> ServoOutput:
         self.monitor.update(None)
+        if isinstance(self.law, Ibvs):
+            self.law.lost()
         ms = (time.perf_counter() - started) * 1e3
         return ServoOutput(self.zero(), np.zeros(0), None, 0, "lost", reason, False, 0.0, ms)
 

@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+import numpy.typing as npt
 
 
 def rotation_rpy(roll: float, pitch: float, yaw: float) -> np.ndarray:
@@ -51,6 +52,49 @@ class Frame:
         w_p = np.asarray(w, dtype=np.float64).reshape(3)
         v_p = np.asarray(v, dtype=np.float64).reshape(3) - np.cross(self.translation, w_p)
         return self.rotation.T @ v_p, self.rotation.T @ w_p
+
+
+def thetau_rotation(thetau: npt.ArrayLike) -> np.ndarray:
+    """(3, 3) rotation of the rotation vector θu (3,) in rad (Rodrigues' formula; ViSP's
+    vpThetaUVector)."""
+    r = np.asarray(thetau, dtype=np.float64).reshape(3)
+    angle = float(np.linalg.norm(r))
+    if angle < 1e-12:
+        return np.eye(3)
+    k = r / angle
+    K = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * (K @ K)
+
+
+def rotation_thetau(R: np.ndarray) -> np.ndarray:
+    """θu (3,) in rad of a rotation (3, 3), the angle in [0, π]; the inverse of
+    ``thetau_rotation``."""
+    R = np.asarray(R, dtype=np.float64)
+    c = max(-1.0, min(1.0, (float(np.trace(R)) - 1) / 2))
+    angle = math.acos(c)
+    axis = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    if angle < 1e-9:
+        return 0.5 * axis  # first order: R ≈ I + [θu]×
+    if math.pi - angle < 1e-6:  # near π the antisymmetric part vanishes: from R + I
+        B = (R + np.eye(3)) / 2
+        k = B[:, int(np.argmax(np.diag(B)))]
+        return angle * k / np.linalg.norm(k)
+    return angle * axis / (2 * math.sin(angle))
+
+
+def homogeneous(rotation: npt.ArrayLike, translation: npt.ArrayLike) -> np.ndarray:
+    """The (4, 4) transform aTb of b's rotation (3, 3) and origin (3,) in a."""
+    T = np.eye(4)
+    T[:3, :3] = rotation
+    T[:3, 3] = np.asarray(translation, dtype=np.float64).reshape(3)
+    return T
+
+
+def pose_vector(T: np.ndarray) -> np.ndarray:
+    """(tx, ty, tz, θux, θuy, θuz) (6,), m and rad, of a (4, 4) transform (ViSP's
+    vpPoseVector)."""
+    T = np.asarray(T, dtype=np.float64)
+    return np.concatenate([T[:3, 3], rotation_thetau(T[:3, :3])])
 
 
 def planar_pose_rep103(pose: np.ndarray) -> tuple[float, float, float]:

@@ -13,6 +13,8 @@ import math
 
 import numpy as np
 
+from shared.geometry.frames import thetau_rotation
+
 
 def integrate_planar(pose: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarray:
     """Exact pose after holding the camera twist (vx, vz, ωy) — camera frame, m/s and rad/s —
@@ -43,22 +45,44 @@ def camera_twist(model: str, values: np.ndarray, camera_offset_m: float) -> np.n
 
 
 def ground_to_camera(points_g: np.ndarray, pose: np.ndarray) -> np.ndarray:
-    """Points (N, 3) in the ground frame (x, y down, z) expressed in the camera frame of
-    ``pose`` (the camera is at height y = 0 of the ground frame)."""
+    """Points (N, 3) in the ground frame (x, y down, z) — the desired camera's — expressed in
+    the camera frame of ``pose``: a planar (x_m, z_m, theta_rad) (the camera at height y = 0
+    of the ground frame) or an arm's (6,) cdMc (t m, θu rad): X_c = Rᵀ·(X − t)."""
+    if len(pose) == 6:
+        R = thetau_rotation(pose[3:])
+        return (np.asarray(points_g, dtype=np.float64) - np.asarray(pose[:3])) @ R
     x, z, th = (float(v) for v in pose)
     c, s = math.cos(th), math.sin(th)
     d = np.asarray(points_g, dtype=np.float64) - np.array([x, 0.0, z])
     return np.column_stack([c * d[:, 0] - s * d[:, 2], d[:, 1], s * d[:, 0] + c * d[:, 2]])
 
 
+def camera_position(poses: np.ndarray) -> np.ndarray:
+    """The camera positions (N, 3) in the desired camera's frame of planar poses (N, 3) or an
+    arm's (N, 6)."""
+    p = np.atleast_2d(np.asarray(poses, dtype=np.float64))
+    if p.shape[1] == 6:
+        return p[:, :3]
+    return np.column_stack([p[:, 0], np.zeros(len(p)), p[:, 1]])
+
+
 def path_length(poses: np.ndarray) -> float:
-    """Length (m) of the polyline through the ground positions of ``poses`` (N, 3)."""
-    xz = np.asarray(poses, dtype=np.float64).reshape(-1, 3)[:, :2]
-    return float(np.linalg.norm(np.diff(xz, axis=0), axis=1).sum())
+    """Length (m) of the polyline through the camera positions of ``poses`` (N, 3) or (N, 6)."""
+    if len(poses) < 2:
+        return 0.0
+    return float(np.linalg.norm(np.diff(camera_position(poses), axis=0), axis=1).sum())
 
 
 def pose_error(pose: np.ndarray) -> dict[str, float]:
-    """Pose error (ΔTx, ΔTz, Δθy) with respect to the desired pose (0, 0, 0)."""
+    """Pose error with respect to the desired pose (zero): (ΔTx, ΔTz, Δθy) of a planar pose
+    (3,); of an arm's (6,) cdMc (t m, θu rad), its components and the translation's length
+    (m) and rotation's angle (rad)."""
+    if len(pose) == 6:
+        names = ("tx_m", "ty_m", "tz_m", "tux_rad", "tuy_rad", "tuz_rad")
+        out = {n: float(v) for n, v in zip(names, pose, strict=True)}
+        out["translation_m"] = float(np.linalg.norm(pose[:3]))
+        out["rotation_rad"] = float(np.linalg.norm(pose[3:]))
+        return out
     return {"x_m": float(pose[0]), "z_m": float(pose[1]), "theta_rad": float(pose[2])}
 
 

@@ -18,7 +18,9 @@ Entity tree (pixels: x right, y down, origin at the centre of the top-left pixel
     servo/error_norm, servo/mean_px, servo/n_features, servo/n_inliers, servo/gain
     command/<component>               velocity command (m/s, rad/s)
     pose/x_m, pose/z_m, pose/theta_rad  true pose = pose error (ΔTx, ΔTz, Δθy) from the simulator
+                                      (an arm: pose/tx_m … pose/tuz_rad, cdMc as t and θu)
     twist/<component>                 twist applied in the previous tick
+    joints/q<i>_rad, joints/dq<i>_rps an arm's joint positions and velocities (i = 1…7)
     top/target, top/goal              top-down view (x right, forward up: 2D (x, −z), metres)
     top/path, top/heading             each frame's camera position and heading arrow
     world                             3D, the desired camera's frame (RDF: x right, y down, z
@@ -61,9 +63,33 @@ WORLD_TARGET = "world/target"
 WORLD_GOAL = "world/goal"
 WORLD_CAMERA = "world/camera"
 
-COMMAND_NAMES = {"planar3": ("vx_mps", "vz_mps", "wy_rps"), "unicycle": ("v_mps", "w_rps")}
+CAMERA6_NAMES = ("vx_mps", "vy_mps", "vz_mps", "wx_rps", "wy_rps", "wz_rps")
+COMMAND_NAMES = {
+    "planar3": ("vx_mps", "vz_mps", "wy_rps"),
+    "unicycle": ("v_mps", "w_rps"),
+    "camera6": CAMERA6_NAMES,
+}
 TWIST_NAMES = ("vx_mps", "vz_mps", "wy_rps")
 POSE_NAMES = ("x_m", "z_m", "theta_rad")
+ARM_POSE_NAMES = ("tx_m", "ty_m", "tz_m", "tux_rad", "tuy_rad", "tuz_rad")
+JOINT_NAMES = tuple(f"q{i}_rad" for i in range(1, 8))
+JOINT_VELOCITY_NAMES = tuple(f"dq{i}_rps" for i in range(1, 8))
+
+
+def pose_names(size: int) -> tuple[str, ...]:
+    """The pose components of a state whose pose has ``size`` values (3 planar, 6 an arm)."""
+    return POSE_NAMES if size == 3 else ARM_POSE_NAMES
+
+
+def twist_names(size: int) -> tuple[str, ...]:
+    """The twist components of a state whose twist has ``size`` values."""
+    return TWIST_NAMES if size == 3 else CAMERA6_NAMES
+
+
+def joint(component: str) -> str:
+    """``joints/<component>``: an arm's joint position or velocity (``JOINT_NAMES``,
+    ``JOINT_VELOCITY_NAMES``)."""
+    return f"joints/{component}"
 
 
 def command(component: str) -> str:

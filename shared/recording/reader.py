@@ -121,13 +121,28 @@ class RecordedRun:
         """One scalar series' value at ``frame`` (``default`` where it was not recorded)."""
         return self.series.get(name, {}).get(frame, default)
 
+    @property
+    def arm(self) -> bool:
+        """Whether an arm ran: its pose is 6-DOF, and it has joints."""
+        return E.pose(E.ARM_POSE_NAMES[0]) in self.series
+
     def pose(self, frame: int) -> np.ndarray:
-        """The true pose (3,) (x_m, z_m, theta_rad) the simulator had at ``frame``."""
-        return np.array([self.value(E.pose(n), frame) for n in E.POSE_NAMES])
+        """The true pose the simulator had at ``frame``: (3,) (x_m, z_m, theta_rad) of a planar
+        robot, (6,) cdMc (t m, θu rad) of an arm."""
+        names = E.pose_names(6 if self.arm else 3)
+        return np.array([self.value(E.pose(n), frame) for n in names])
 
     def twist(self, frame: int) -> np.ndarray:
-        """The camera twist (3,) (vx, vz, ωy) applied in the tick before ``frame``."""
-        return np.array([self.value(E.twist(n), frame) for n in E.TWIST_NAMES])
+        """The camera twist applied in the tick before ``frame``: (3,) (vx, vz, ωy), or (6,)
+        for an arm."""
+        names = E.twist_names(6 if self.arm else 3)
+        return np.array([self.value(E.twist(n), frame) for n in names])
+
+    def joints(self, frame: int) -> np.ndarray | None:
+        """An arm's joint positions (7,) at ``frame``; None for a planar robot."""
+        if not self.arm:
+            return None
+        return np.array([self.value(E.joint(n), frame) for n in E.JOINT_NAMES])
 
     def signal(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(frames, values) of one scalar series, sorted by frame."""

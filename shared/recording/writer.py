@@ -139,6 +139,17 @@ class RunRecording:
         rotation = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
         rec.log(E.WORLD_CAMERA, rr.Transform3D(translation=[x, 0.0, z], mat3x3=rotation))
 
+    def _log_camera(self, pose: np.ndarray) -> None:
+        """An arm's camera at ``pose`` (6,) (cdMc: t m, θu rad) in the 3D view, and its path
+        seen from above (the desired camera's x–z plane, as for planar robots)."""
+        t, thetau = pose[:3], pose[3:]
+        angle = float(np.linalg.norm(thetau))
+        axis = thetau / angle if angle > 0 else np.array([0.0, 0.0, 1.0])
+        rotation = rr.RotationAxisAngle(axis=axis, radians=angle)
+        rec = self.stream
+        rec.log(E.WORLD_CAMERA, rr.Transform3D(translation=t, rotation=rotation))
+        rec.log(E.TOP_PATH, rr.Points2D([[float(t[0]), -float(t[2])]], radii=0.004))
+
     def _set_time(self, msg: Message) -> None:
         self.stream.set_time(E.FRAME, sequence=msg.seq)
         self.stream.set_time(E.SIM_TIME, duration=msg.stamp)
@@ -172,11 +183,18 @@ class RunRecording:
         self._set_time(msg)
         rec = self.stream
         if isinstance(msg, State):
-            for name, value in zip(E.POSE_NAMES, msg.pose, strict=True):
+            for name, value in zip(E.pose_names(len(msg.pose)), msg.pose, strict=True):
                 rec.log(E.pose(name), rr.Scalars(float(value)))
-            for name, value in zip(E.TWIST_NAMES, msg.twist, strict=True):
+            for name, value in zip(E.twist_names(len(msg.twist)), msg.twist, strict=True):
                 rec.log(E.twist(name), rr.Scalars(float(value)))
-            self._log_pose(msg.pose)
+            if msg.joints is not None and msg.joint_velocities is not None:
+                for names, values in ((E.JOINT_NAMES, msg.joints),
+                                      (E.JOINT_VELOCITY_NAMES, msg.joint_velocities)):  # fmt: skip
+                    for name, value in zip(names, values, strict=True):
+                        rec.log(E.joint(name), rr.Scalars(float(value)))
+                self._log_camera(msg.pose)
+            else:
+                self._log_pose(msg.pose)
         elif isinstance(msg, Image):
             rec.log(E.IMAGE, self._image(msg.pixels))
         elif isinstance(msg, Matches):

@@ -174,8 +174,12 @@ def base_twist(model: str, values: np.ndarray, camera: Frame) -> tuple[np.ndarra
     """The base-frame twist (linear, angular; (3,) each, REP-103) of a vservo command.
     planar3: the camera twist (vx, vz, ωy) moved to the base through ``camera`` (the camera
     optical frame's pose in the base frame). unicycle: (v, ω) are the base's own inputs —
-    linear.x = v, angular.z = −ω (ω turns right about the camera's downward y)."""
+    linear.x = v, angular.z = −ω (ω turns right about the camera's downward y). camera6: the
+    camera twist (vx, vy, vz, ωx, ωy, ωz) moved the same way — with an identity ``camera``
+    frame it stays the camera's, as MoveIt Servo takes it in the camera's frame."""
     values = np.asarray(values, dtype=np.float64)
+    if model == "camera6":
+        return camera.twist_to_parent(values[:3], values[3:])
     if model == "unicycle":
         return np.array([values[0], 0.0, 0.0]), np.array([0.0, 0.0, -values[1]])
     if model == "planar3":

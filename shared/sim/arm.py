@@ -10,11 +10,12 @@ the IBVS law gives it (ViSP's EYEINHAND_CAMERA). Joint positions q (7,) in rad, 
 
 The twist becomes joint velocities through the flange's geometric Jacobian (pybullet's
 ``calculateJacobian``, base frame, at the flange origin) and the camera's velocity twist
-transformation: ω_b = R_bc·ω_c, v_e = R_bc·v_c + ω_b × (p_e − p_c). The inverse is damped
-least squares, q̇ = Jᵀ(J·Jᵀ + λ²·I)⁻¹·ẋ, with λ² = λ_max²·(1 − w/w₀)² when the
-manipulability w = √det(J·Jᵀ) falls below w₀ (Nakamura and Hanafusa, "Inverse kinematic
-solutions with singularity robustness for robot manipulator control", 1986), so the arm slows
-down near a singularity instead of whipping its joints. Then the limits hold, in this order:
+transformation (ViSP's vpVelocityTwistMatrix): ω_b = R_bc·ω_c,
+v_e = R_bc·v_c + ω_b × (p_e − p_c). The inverse is damped least squares,
+q̇ = Jᵀ(J·Jᵀ + λ²·I)⁻¹·ẋ, with λ² = λ_max²·(1 − w/w₀)² when the manipulability
+w = √det(J·Jᵀ) falls below w₀ (Nakamura and Hanafusa, "Inverse kinematic solutions with
+singularity robustness for robot manipulator control", 1986), so the arm slows down near a
+singularity instead of whipping its joints. Then the limits hold, in this order:
 a joint that would leave its position range within the step is taken out of the solution
 (its column of J is dropped and the rest solved again, as a clamping loop does), and all joint
 velocities are scaled together to their velocity limits, which keeps the motion's direction.
@@ -30,11 +31,27 @@ import numpy as np
 import pybullet
 import pybullet_data
 
+from shared.config import RobotConfig
+from shared.geometry.frames import (
+    Frame,
+    homogeneous,
+    pose_vector,
+    rotation_rpy,
+    thetau_rotation,
+)
+
 URDF = "franka_panda/panda.urdf"
 FLANGE_LINK = 7  # panda_link8
 ARM_JOINTS = 7
 # A ready pose of Franka's own examples: elbow up, flange pointing down (rad).
 READY_Q = (0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4)
+# The goal camera of the simulated arm's scenarios (base frame): 0.4 m ahead of the base and
+# 0.35 m up, looking straight down (the target lies below it, as on a table under a mounted
+# arm); image right along the base's −y, image down toward the base. The arm stays above the
+# camera, out of its view.
+GOAL_CAMERA = np.array(
+    [[0.0, -1.0, 0.0, 0.4], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 0.35], [0.0, 0.0, 0.0, 1.0]]
+)
 LIMIT_MARGIN_RAD = 0.02  # joints stop this far inside their position limits
 W0 = 0.02  # manipulability below which damping starts
 LAMBDA_MAX = 0.05  # the damping at a singularity
@@ -50,20 +67,20 @@ class JointLimits:
     velocity: np.ndarray
 
 
-def twist_transform(T: np.ndarray) -> np.ndarray:
-    """The velocity twist transformation (6, 6) of a homogeneous transform aTb (4, 4): it maps a
-    twist (v, ω) expressed at b's origin in b's axes to the same motion at a's origin in a's
-    axes, [[R, [t]×·R], [0, R]] (ViSP's vpVelocityTwistMatrix)."""
-    T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4):
-        raise ValueError(f"a homogeneous transform must be (4, 4), got {T.shape}")
-    R, t = T[:3, :3], T[:3, 3]
-    tx = np.array([[0.0, -t[2], t[1]], [t[2], 0.0, -t[0]], [-t[1], t[0], 0.0]])
-    V = np.zeros((6, 6))
-    V[:3, :3] = R
-    V[:3, 3:] = tx @ R
-    V[3:, 3:] = R
-    return V
+def flange_camera(robot: RobotConfig) -> np.ndarray:
+    """eMc (4, 4): the camera on the flange, from ``camera_xyz_m`` and ``camera_rpy_rad``."""
+    return homogeneous(rotation_rpy(*robot.camera_rpy_rad), robot.camera_xyz_m)
+
+
+def camera_start(wTcd: np.ndarray, distance_m: float, cMo: tuple[float, ...]) -> np.ndarray:
+    """wTc (4, 4) of the start camera: the target frame o is the desired camera ``wTcd``
+    (4, 4) moved ``distance_m`` along its optical axis, and ``cMo`` (tx, ty, tz m, θu deg) is
+    o in the start camera (``shared.config.PoseConfig``); empty: the goal."""
+    wTo = wTcd @ homogeneous(np.eye(3), [0.0, 0.0, distance_m])
+    if not cMo:
+        return wTcd.copy()
+    cTo = homogeneous(thetau_rotation(np.radians(cMo[3:])), cMo[:3])
+    return wTo @ np.linalg.inv(cTo)
 
 
 def damped_least_squares(J: np.ndarray, xdot: np.ndarray) -> tuple[np.ndarray, float]:
@@ -168,13 +185,10 @@ class Arm:
         if not np.all(np.isfinite(v)):
             return JointCommand(np.zeros(ARM_JOINTS), 0.0, 0.0, ())
         bTc, bTe = self.camera_pose(), self.flange_pose()
-        # The camera's motion at the flange origin, in base axes: bVc moves it to the base's
-        # axes at the camera origin, then the lever arm to the flange origin.
-        rotation = np.eye(4)
-        rotation[:3, :3] = bTc[:3, :3]
-        at_camera = twist_transform(rotation) @ v
-        lever = bTe[:3, 3] - bTc[:3, 3]
-        xdot = np.concatenate([at_camera[:3] + np.cross(at_camera[3:], lever), at_camera[3:]])
+        # The camera's motion at the flange origin, in base axes: the camera seen from a
+        # frame with the base's axes at the flange origin.
+        camera = Frame(bTc[:3, :3], bTc[:3, 3] - bTe[:3, 3])
+        xdot = np.concatenate(camera.twist_to_parent(v[:3], v[3:]))
         J = self.jacobian()
         free = np.ones(ARM_JOINTS, dtype=bool)
         lo = self.limits.lower + LIMIT_MARGIN_RAD
@@ -194,6 +208,21 @@ class Arm:
         scale = 1.0 if ratio <= 1.0 else 1.0 / ratio
         blocked = tuple(int(j) for j in np.flatnonzero(~free))
         return JointCommand(qdot * scale, scale, w, blocked)
+
+    def reach(self, wTc: np.ndarray, tolerance: float = 1e-7, steps: int = 4000) -> None:
+        """Move the joints until the camera is at ``wTc`` (4, 4), within ``tolerance`` (m and
+        rad), through the limits as a command would: the camera twist toward the goal,
+        (t, θu) of cTc* per second, in steps of 0.1 s. Raises ``ValueError`` when the arm cannot
+        get there (out of reach, or past its limits)."""
+        error = np.inf
+        for _ in range(steps):
+            cTg = np.linalg.inv(self.camera_pose()) @ wTc
+            twist = pose_vector(cTg)
+            error = float(np.max(np.abs(twist)))
+            if error < tolerance:
+                return
+            self.step(self.joint_velocities(twist, 0.1).qdot, 0.1)
+        raise ValueError(f"the arm cannot reach the camera pose (left {error:.3g} m or rad)")
 
     def step(self, qdot: np.ndarray, dt: float) -> None:
         """Hold ``qdot`` (7,) for ``dt`` s; positions stay inside the limits."""

@@ -1,5 +1,6 @@
 """The simulated robot's state kept in a file, so that it survives a restart of the
-simulator: ``{"seq": tick, "pose": [x_m, z_m, theta_rad]}`` in msgpack, written atomically."""
+simulator: ``{"seq": tick, "pose": [...]}`` in msgpack, written atomically — the robot's
+``state``: a planar robot's pose (x_m, z_m, theta_rad), an arm's joint positions (rad)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import numpy as np
 
 
 def load_state(path: Path | None) -> tuple[int, np.ndarray] | None:
-    """(tick, pose (3,)) from ``path``, or None when there is no file (yet)."""
+    """(tick, state) from ``path``, or None when there is no file (yet)."""
     if path is None or not path.exists():
         return None
     data = msgpack.unpackb(path.read_bytes())
@@ -31,16 +32,21 @@ class Ticks:
     """The robot's tick ``seq`` and the twist applied in the last one (``applied``), kept in
     ``path`` (if given) after every tick, so that a restarted simulator resumes there."""
 
-    def __init__(self, path: Path | None, start_pose: np.ndarray) -> None:
+    def __init__(self, path: Path | None) -> None:
         self.path = path
         resumed = load_state(path)
         self.resumed = resumed is not None
-        self.seq, self.start_pose = resumed or (0, np.asarray(start_pose, dtype=np.float64))
-        self.applied = np.zeros(3)
-        save_state(path, self.seq, self.start_pose)
+        self.seq = resumed[0] if resumed else 0
+        self.resumed_state: np.ndarray | None = resumed[1] if resumed else None
+        self.applied = np.zeros(0)
 
-    def advance(self, twist: np.ndarray, pose_after: np.ndarray) -> None:
-        """One tick done with ``twist``, ending at ``pose_after``; saved."""
+    def start(self, state: np.ndarray, twist_size: int) -> None:
+        """The robot is at ``state`` (its start, or the resumed one); saved."""
+        self.applied = np.zeros(twist_size)
+        save_state(self.path, self.seq, state)
+
+    def advance(self, twist: np.ndarray, state_after: np.ndarray) -> None:
+        """One tick done with ``twist``, ending at ``state_after``; saved."""
         self.applied = twist
         self.seq += 1
-        save_state(self.path, self.seq, pose_after)
+        save_state(self.path, self.seq, state_after)

@@ -1,16 +1,30 @@
-"""The simulated robot: pose state, command validation, limits and integration."""
+"""The simulated robots: pose state, command validation, limits and integration — a planar
+robot's kinematics, and an arm's through ``shared.sim.arm``."""
 
 from __future__ import annotations
 
+from typing import TypedDict
+
 import numpy as np
 
-from shared.config import RobotConfig
+from shared.config import RobotConfig, Scenario
+from shared.geometry.frames import pose_vector
 from shared.geometry.kinematics import camera_twist, integrate_planar, saturate
+from shared.sim.arm import ARM_JOINTS, GOAL_CAMERA, Arm, camera_start, flange_camera
+
+
+class Reading(TypedDict):
+    """What the simulator's ``State`` says of a robot besides its tick and twist."""
+
+    pose: np.ndarray
+    joints: np.ndarray | None
+    joint_velocities: np.ndarray | None
 
 
 class Robot:
     """A planar robot carrying the camera. ``pose`` (3,) = (x_m, z_m, theta_rad) in the
-    ground frame of the desired pose (see ``shared.sim.kinematics``)."""
+    ground frame of the desired pose (see ``shared.sim.kinematics``); it is also the ``state``
+    a restart resumes from."""
 
     def __init__(self, config: RobotConfig, pose: np.ndarray) -> None:
         self.config = config
@@ -28,6 +42,79 @@ class Robot:
         twist, _ = saturate(camera_twist(model, values, self.config.camera_offset_m), self.limits)
         return twist
 
+    @property
+    def state(self) -> np.ndarray:
+        return self.pose.copy()
+
+    def reading(self) -> Reading:
+        """What the simulator's ``State`` says of the robot: its pose (no joints)."""
+        return {"pose": self.pose.copy(), "joints": None, "joint_velocities": None}
+
+    def close(self) -> None:
+        pass
+
     def step(self, twist: np.ndarray, dt: float) -> None:
         """Hold the camera twist for ``dt`` seconds (exact integration)."""
         self.pose = integrate_planar(self.pose, twist, dt)
+
+
+class ArmRobot:
+    """The simulator's arm (the interface of ``shared.sim.robot.Robot``): the Panda in a
+    pybullet client of its own, at the scenario's start (``start.cMo``) or at ``joints``
+    (7,) when resuming. ``pose`` (6,) is cdMc as (t m, θu rad), the pose error; ``state``
+    the joint positions that a restart resumes from."""
+
+    def __init__(self, scenario: Scenario, joints: np.ndarray | None = None) -> None:
+        r = scenario.robot
+        self.arm = Arm(flange_camera(r))
+        self.arm.reach(GOAL_CAMERA)
+        self.goal_q = self.arm.q.copy()
+        self.wTcd = self.arm.camera_pose()
+        if joints is None:
+            self.arm.reach(camera_start(self.wTcd, scenario.target.distance_m, scenario.start.cMo))
+        else:
+            self.arm.set_q(joints)
+        self.limits = np.array([r.max_linear_mps] * 3 + [r.max_angular_rps] * 3)
+        self.joint_velocities = np.zeros(ARM_JOINTS)
+
+    def close(self) -> None:
+        self.arm.close()
+
+    @property
+    def pose(self) -> np.ndarray:
+        return pose_vector(np.linalg.inv(self.wTcd) @ self.arm.camera_pose())
+
+    @property
+    def state(self) -> np.ndarray:
+        return self.arm.q.copy()
+
+    def reading(self) -> Reading:
+        """What the simulator's ``State`` says of the arm: the camera's pose error, the joint
+        positions and the joint velocities of the last step."""
+        return {
+            "pose": self.pose,
+            "joints": self.arm.q.copy(),
+            "joint_velocities": self.joint_velocities.copy(),
+        }
+
+    def twist_for(self, model: str, values: np.ndarray) -> np.ndarray:
+        """The camera twist (6,) of a ``camera6`` command, saturated to the limits with its
+        direction kept; ``ValueError`` for another model's command, zero if not finite."""
+        if model != "camera6":
+            raise ValueError(f"command for a {model} robot, this robot is an arm (camera6)")
+        twist, _ = saturate(np.asarray(values, dtype=np.float64), self.limits)
+        return twist
+
+    def step(self, twist: np.ndarray, dt: float) -> None:
+        """Hold the camera twist for ``dt`` seconds through the joints, within their limits."""
+        cmd = self.arm.joint_velocities(twist, dt)
+        self.arm.step(cmd.qdot, dt)
+        self.joint_velocities = cmd.qdot
+
+
+def make_robot(scenario: Scenario, state: np.ndarray | None = None) -> Robot | ArmRobot:
+    """The scenario's simulated robot at its start, or at ``state`` (a restart's)."""
+    if scenario.robot.model == "panda":
+        return ArmRobot(scenario, state)
+    s = scenario.start
+    return Robot(scenario.robot, np.array([s.x_m, s.z_m, s.theta_rad]) if state is None else state)

@@ -33,6 +33,8 @@ import pybullet
 
 from shared.config import Scenario
 from shared.geometry.camera import target_corners
+from shared.geometry.frames import homogeneous, rotation_thetau
+from shared.sim.arm import GOAL_CAMERA, Arm, flange_camera
 from shared.sim.camera import gl_projection
 
 NEAR_M, FAR_M = 0.05, 30.0
@@ -81,6 +83,23 @@ def _load_egl(client: int) -> str | None:
     with _quiet_stdout(1, 2):
         plugin = pybullet.loadPlugin(spec.origin, "_eglRendererPlugin", physicsClientId=client)
     return None if plugin >= 0 else "the EGL plugin did not load (no libEGL or no Mesa driver?)"
+
+
+# The desired camera of planar robots in the world: x_w, −z_w, y_w (OpenCV axes).
+_PLANAR_CAMERA_AXES = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+# The quad's axes in the target frame o (x right, y down, z away from the camera): its x is
+# o's x, its normal −y faces the camera (−z), its texture's up +z is −y.
+_QUAD_IN_TARGET = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
+
+
+def _quaternion(R: np.ndarray) -> list[float]:
+    """pybullet's (x, y, z, w) of a rotation (3, 3)."""
+    angle_axis = rotation_thetau(R)
+    angle = float(np.linalg.norm(angle_axis))
+    if angle < 1e-12:
+        return [0.0, 0.0, 0.0, 1.0]
+    k = angle_axis / angle
+    return [*(k * math.sin(angle / 2)).tolist(), math.cos(angle / 2)]
 
 
 _QUAD_OBJ = """# the target: a unit quad in the x–z plane, normal −y, texture v = 0 at the bottom
@@ -147,6 +166,26 @@ class Scene:
     def _build(self) -> None:
         sc, c = self.scenario, self._client
         t = sc.target
+        # The target's frame o is the desired camera's moved distance_m along its optical
+        # axis. Planar robots: the desired camera is at the height of the camera, looking
+        # along the world's y (o's axes: x_w, −z_w, y_w; the quad's are the world's). The arm:
+        # the camera on its flange at the goal joint positions.
+        self.arm: Arm | None = None
+        # Textures first: pybullet's OpenGL renderer gives a texture loaded after a URDF's
+        # meshes one of the URDF's.
+        texture = pybullet.loadTexture(str(self._texture_file()), physicsClientId=c)
+        if texture < 0:
+            raise RuntimeError(f"pybullet could not load the texture {sc.texture_path()}")
+        if sc.robot.model == "panda":
+            self.arm = Arm(flange_camera(sc.robot), client=c)
+            self.arm.reach(GOAL_CAMERA)
+            self.goal_q = self.arm.q.copy()
+            wTcd = self.arm.camera_pose()
+        else:
+            wTcd = homogeneous(_PLANAR_CAMERA_AXES, [0.0, 0.0, sc.camera.height_m])
+        self.desired_camera = wTcd
+        wTo = wTcd @ homogeneous(np.eye(3), [0.0, 0.0, t.distance_m])
+        quad_axes = wTo[:3, :3] @ _QUAD_IN_TARGET
         # Both renderers take the quad from a mesh file (the EGL one only from a file). It is
         # wound counter-clockwise as the camera sees it, else it would be culled.
         obj = self._tmp / "target.obj"
@@ -159,15 +198,15 @@ class Scene:
         )
         self.target_id = pybullet.createMultiBody(
             baseVisualShapeIndex=quad,
-            basePosition=[0.0, t.distance_m, sc.camera.height_m],
+            basePosition=wTo[:3, 3].tolist(),
+            baseOrientation=_quaternion(quad_axes),
             physicsClientId=c,
         )
-        texture = pybullet.loadTexture(str(self._texture_file()), physicsClientId=c)
-        if texture < 0:
-            raise RuntimeError(f"pybullet could not load the texture {sc.texture_path()}")
         pybullet.changeVisualShape(
             self.target_id, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1], physicsClientId=c
         )
+        if self.arm is not None:
+            return
         # The robot: a body behind the camera, placed kinematically (never simulated).
         body = pybullet.createVisualShape(
             pybullet.GEOM_BOX,
@@ -214,7 +253,38 @@ class Scene:
         x, z, th = (float(v) for v in pose)
         eye = [x, z, cam.height_m]
         ahead = [x + math.sin(th), z + math.cos(th), cam.height_m]
-        view = pybullet.computeViewMatrix(eye, ahead, [0, 0, 1], physicsClientId=self._client)
+        return self._image(eye, ahead, [0, 0, 1], started)
+
+    def render_goal(self) -> tuple[np.ndarray, np.ndarray, float]:
+        """The desired view: its pose (zeros: (3,) planar, (6,) arm), the image and the time
+        in ms."""
+        if self.arm is None:
+            return np.zeros(3), *self.render(np.zeros(3))
+        return np.zeros(6), *self.render_arm(self.goal_q)
+
+    def render_state(self, pose: np.ndarray, joints: np.ndarray | None) -> tuple[np.ndarray, float]:
+        """The view of a simulator state: an arm's from its ``joints``, else from ``pose``."""
+        return self.render(pose) if joints is None else self.render_arm(joints)
+
+    def render_arm(self, q: np.ndarray) -> tuple[np.ndarray, float]:
+        """The flange camera's image with the arm at joint positions ``q`` (7,) rad, as
+        ``render``."""
+        started = time.perf_counter()
+        if self.arm is None:
+            raise ValueError(f"this scene's robot is a {self.scenario.robot.model}, not an arm")
+        self.arm.set_q(q)
+        wTc = self.arm.camera_pose()
+        eye = wTc[:3, 3]
+        # OpenCV axes: the optical axis is z, the image's up is −y.
+        return self._image(
+            eye.tolist(), (eye + wTc[:3, 2]).tolist(), (-wTc[:3, 1]).tolist(), started
+        )
+
+    def _image(
+        self, eye: list[float], ahead: list[float], up: list[float], started: float
+    ) -> tuple[np.ndarray, float]:
+        cam = self.scenario.camera
+        view = pybullet.computeViewMatrix(eye, ahead, up, physicsClientId=self._client)
         # Every light parameter is passed every time: pybullet keeps them between calls.
         with _quiet_stdout():
             _, _, rgba, _, _ = pybullet.getCameraImage(
