@@ -300,6 +300,23 @@ def _vservo_command() -> str:
         return str(beside)
 
 
+def _pose_text(pe: dict[str, float]) -> str:
+    """A final pose error as the summary prints it: a planar robot's x, z, θ; an arm's
+    translation (mm) and rotation (degrees), with their components."""
+    if not pe:
+        return "(unknown)"
+    if "translation_m" in pe:
+        t = "  ".join(f"{pe[k] * 1e3:+.2f}" for k in ("tx_m", "ty_m", "tz_m"))
+        r = "  ".join(f"{math.degrees(pe[k]):+.3f}" for k in ("tux_rad", "tuy_rad", "tuz_rad"))
+        return (
+            f"{pe['translation_m'] * 1e3:.2f} mm ({t})   "
+            f"{math.degrees(pe['rotation_rad']):.3f}° (θu {r})"
+        )
+    return (
+        f"x {pe['x_m'] * 100:+.2f} cm   z {pe['z_m'] * 100:+.2f} cm   θ {pe['theta_rad']:+.4f} rad"
+    )
+
+
 def format_summary(result: RunResult) -> str:
     """The one-screen summary printed after a run."""
     summary = result.summary
@@ -311,13 +328,7 @@ def format_summary(result: RunResult) -> str:
         f"converged     {'yes' if summary['converged'] else 'NO'} after "
         f"{summary['iterations']} iterations",
         f"feature error {fe:.3f} px" if fe is not None else "feature error (target lost)",
-        "pose error    "
-        + (
-            f"x {pe['x_m'] * 100:+.2f} cm   z {pe['z_m'] * 100:+.2f} cm   "
-            f"θ {pe['theta_rad']:+.4f} rad"
-            if pe
-            else "(unknown)"
-        ),
+        "pose error    " + _pose_text(pe),
         f"path          {summary['path_length_m']:.2f} m for a start "
         f"{summary['straight_line_m']:.2f} m away; target in view ≥ "
         + (
