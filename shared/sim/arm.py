@@ -209,7 +209,7 @@ class Arm:
         blocked = tuple(int(j) for j in np.flatnonzero(~free))
         return JointCommand(qdot * scale, scale, w, blocked)
 
-    def reach(self, wTc: np.ndarray, tolerance: float = 1e-7, steps: int = 4000) -> None:
+    def reach(self, wTc: np.ndarray, tolerance: float = 1e-6, steps: int = 4000) -> None:
         """Move the joints until the camera is at ``wTc`` (4, 4), within ``tolerance`` (m and
         rad), through the limits as a command would: the camera twist toward the goal,
         (t, θu) of cTc* per second, in steps of 0.1 s. Raises ``ValueError`` when the arm cannot
