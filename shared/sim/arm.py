@@ -76,9 +76,9 @@ def camera_start(wTcd: np.ndarray, distance_m: float, cMo: tuple[float, ...]) ->
     """wTc (4, 4) of the start camera: the target frame o is the desired camera ``wTcd``
     (4, 4) moved ``distance_m`` along its optical axis, and ``cMo`` (tx, ty, tz m, θu deg) is
     o in the start camera (``shared.config.PoseConfig``); empty: the goal."""
-    wTo = wTcd @ homogeneous(np.eye(3), [0.0, 0.0, distance_m])
     if not cMo:
         return wTcd.copy()
+    wTo = wTcd @ homogeneous(np.eye(3), [0.0, 0.0, distance_m])
     cTo = homogeneous(thetau_rotation(np.radians(cMo[3:])), cMo[:3])
     return wTo @ np.linalg.inv(cTo)
 
