@@ -4,17 +4,20 @@ campaign's trial generator."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
 import tomllib
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from deploy.bench.campaign import trial_scenario
 from deploy.cli import build_parser
 from shared.config import scenario_from_toml
+from shared.geometry.frames import homogeneous, rotation_thetau, thetau_rotation
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -24,6 +27,25 @@ def _vservo(*args: str, timeout: float = 600.0) -> subprocess.CompletedProcess[s
         [sys.executable, "-m", "deploy.cli", *args],
         cwd=REPO, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL,
     )  # fmt: skip
+
+
+def test_arm_trials_start_within_15_cm_and_20_degrees_of_the_goal() -> None:
+    textures = ["astronaut.png"]
+    angles = []
+    for k in range(60):
+        arm = scenario_from_toml(trial_scenario(1, k, textures, 300, arm=True))
+        planar = scenario_from_toml(trial_scenario(1, k, textures, 300))
+        assert arm.robot.model == "panda" and arm.perturbations == planar.perturbations
+        assert arm.target.texture == planar.target.texture
+        d = arm.target.distance_m
+        cTo = homogeneous(thetau_rotation(np.radians(arm.start.cMo[3:])), arm.start.cMo[:3])
+        cdTc = homogeneous(np.eye(3), [0.0, 0.0, d]) @ np.linalg.inv(cTo)  # cdMo·(cMo)⁻¹
+        assert np.all(np.abs(cdTc[:3, 3]) <= 0.15 + 1e-12)
+        angles.append(math.degrees(float(np.linalg.norm(rotation_thetau(cdTc[:3, :3])))))
+    assert max(angles) <= 20 + 1e-9 and min(angles) < 5 and max(angles) > 15
+    assert trial_scenario(1, 3, textures, 300, arm=True) != trial_scenario(
+        1, 4, textures, 300, True
+    )
 
 
 def test_trials_are_seeded_and_inside_the_papers_ranges() -> None:
@@ -48,19 +70,28 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
     out = tmp_path / "campaign.json"
     r = _vservo(
         "bench", "campaign", "--trials", "2", "--seed", "5", "--workers", "2",
-        "--configs", "default,unicycle", "--max-iterations", "150", "--out", str(tmp_path / "c"),
-        "--keep", "all", "--json", str(out),
+        "--configs", "default,unicycle,arm", "--max-iterations", "150",
+        "--out", str(tmp_path / "c"), "--keep", "all", "--json", str(out),
     )  # fmt: skip
+    print(r.stdout)  # the table, kept in the test's log
     assert r.returncode == 0, r.stdout + r.stderr
     result = json.loads(out.read_text())
     assert result["trials"] == 2 and result["seed"] == 5
-    assert set(result["configurations"]) == {"default", "unicycle"}
+    assert set(result["configurations"]) == {"default", "unicycle", "arm"}
+    for c in result["configurations"].values():  # every trial's stack ran to its end
+        assert all(row["cause"] != "stack" for row in c["trials"]), c["trials"]
+    arm = result["configurations"]["arm"]
+    assert {"translation_mm", "rotation_deg"} == set(arm["final_pose_error"])
+    assert "|Δt| mm" in r.stdout and "|θu| °" in r.stdout
+    assert tomllib.loads((tmp_path / "c" / "trial-1-arm.toml").read_text())["robot"]["model"] == (
+        "panda"
+    )
     default = result["configurations"]["default"]
     for c in result["configurations"].values():  # the path's measures, from the poses
         for row in c["trials"]:
             if row["cause"] != "stack":
                 assert row["path_length_m"] > 0 and 0 < row["min_target_in_view"] <= 1
-        assert c["final_pose_error"]["x_cm"] is not None and c["path_ratio"] > 0
+        assert None not in c["final_pose_error"].values() and c["path_ratio"] > 0
     assert len(default["trials"]) == 2 and 0.0 <= result["success_rate"] <= 1.0
     assert result["success_rate"] == default["success_rate"]
     for row in default["trials"]:
@@ -69,7 +100,7 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
     assert toml["name"] == "campaign-5-0"
     # The campaign's recordings overlay in one report, a row and a curve per run.
     recordings = sorted(str(p) for p in (tmp_path / "c").glob("trial-*.rrd"))
-    assert len(recordings) == 4
+    assert len(recordings) == 6
     for rec in recordings:  # each trial's services' log, beside its recording
         log = Path(rec).with_suffix(".log").read_text()
         assert "[features] INFO vservo.features: ready" in log, log

@@ -2,7 +2,9 @@
 controller configuration.
 
 Trial k draws, from ``numpy.random.default_rng([seed, k])``: the start (lateral ±25 cm,
-depth −50…+20 cm, heading ±0.3 rad — the paper's ranges), illumination ×0.5–×1.5, with
+depth −50…+20 cm, heading ±0.3 rad — the paper's ranges; for the arm, from
+``default_rng([seed, k, 1])``, the start camera within ±15 cm of the goal camera along each of
+its axes and turned up to 20° about a uniformly random axis), illumination ×0.5–×1.5, with
 probability ½ an occlusion of up to 30 % of the target, camera noise σ 0–4 grey levels, blur
 σ 0–1.5 px, and a target texture among real photographs (the packaged astronaut and four
 scikit-image photos). Every configuration runs the same trials, each a lockstep
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import dataclasses
 import io
 import json
 import math
@@ -40,8 +43,10 @@ from deploy.interrupt import (
 )
 from deploy.output import write_json
 from shared.config import ConfigError, to_toml
+from shared.geometry.frames import homogeneous, pose_vector, thetau_rotation
 
 BASE_SCENARIO = "paper-exp1"
+ARM_SCENARIO = "arm-visp-tutorial"
 PHOTOS = ("coffee", "chelsea", "rocket", "camera")
 # Controller choices, as scenario overrides of the product's defaults
 # ("default": adaptive gain, transferred features, L̂ at the desired pose, no weighting).
@@ -67,7 +72,11 @@ CONFIGURATIONS: dict[str, list[str]] = {
         "robot.camera_offset_m=0.1",
         'control.law="ibvs"',
     ],
+    # A Franka Panda with the camera on its flange (6-DOF law), on its own trials: starts
+    # around ViSP's tutorial goal, the same perturbations and textures as the planar trials.
+    "arm": [],
 }
+ARM_CONFIGURATIONS = frozenset({"arm"})
 
 
 def textures(folder: Path) -> list[str]:
@@ -91,11 +100,31 @@ def textures(folder: Path) -> list[str]:
     return out
 
 
-def trial_scenario(seed: int, k: int, texture_list: list[str], max_iterations: int) -> str:
-    """Scenario TOML of trial k (the same for every configuration)."""
+def arm_start(seed: int, k: int, distance_m: float) -> tuple[float, ...]:
+    """cMo (tx, ty, tz m, θu deg) of trial k's arm start: the camera displaced by up to
+    ±15 cm along each axis of the goal camera cd and turned by up to 20° about a uniformly
+    random axis, cMo = (cdTc)⁻¹·cdMo with cdMo = (0, 0, ``distance_m``, 0, 0, 0)."""
+    g = np.random.default_rng([seed, k, 1])
+    t = g.uniform(-0.15, 0.15, 3)
+    axis = g.normal(size=3)
+    thetau = axis / np.linalg.norm(axis) * math.radians(g.uniform(0.0, 20.0))
+    cdTc = homogeneous(thetau_rotation(thetau), t)
+    cMo = pose_vector(np.linalg.inv(cdTc) @ homogeneous(np.eye(3), [0.0, 0.0, distance_m]))
+    return (*(float(v) for v in cMo[:3]), *(float(math.degrees(v)) for v in cMo[3:]))
+
+
+def trial_scenario(
+    seed: int, k: int, texture_list: list[str], max_iterations: int, arm: bool = False
+) -> str:
+    """Scenario TOML of trial k: the same perturbations and texture for every configuration,
+    the start of a planar robot or (``arm``) of an arm."""
     g = np.random.default_rng([seed, k])
-    sc = load_scenario(BASE_SCENARIO)
+    sc = load_scenario(ARM_SCENARIO if arm else BASE_SCENARIO)
     x, z, th = g.uniform(-0.25, 0.25), g.uniform(-0.5, 0.2), g.uniform(-0.3, 0.3)
+    if arm:
+        start = dataclasses.replace(sc.start, cMo=arm_start(seed, k, sc.target.distance_m))
+    else:
+        start = dataclasses.replace(sc.start, x_m=float(x), z_m=float(z), theta_rad=float(th))
     occlusions: tuple[tuple[float, float, float, float], ...] = ()
     if g.random() < 0.5:
         # The desired view of the target spans about u, v ∈ [0.125, 0.875]: a rectangle of up
@@ -105,13 +134,11 @@ def trial_scenario(seed: int, k: int, texture_list: list[str], max_iterations: i
         w, h = min(0.75, math.sqrt(area * aspect)), min(0.75, math.sqrt(area / aspect))
         u0, v0 = g.uniform(0.125, 0.875 - w), g.uniform(0.125, 0.875 - h)
         occlusions = ((float(u0), float(v0), float(u0 + w), float(v0 + h)),)
-    import dataclasses
-
     sc = dataclasses.replace(
         sc,
         name=f"campaign-{seed}-{k}",
         seed=int(seed * 1000 + k),
-        start=dataclasses.replace(sc.start, x_m=float(x), z_m=float(z), theta_rad=float(th)),
+        start=start,
         target=dataclasses.replace(
             sc.target, texture=texture_list[int(g.integers(len(texture_list)))]
         ),
@@ -136,7 +163,7 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
 
     row = _row(job)
     opts = RunOptions(
-        scenario=str(Path(job["folder"]) / f"trial-{job['trial']}.toml"),
+        scenario=str(_trial_file(Path(job["folder"]), job["trial"], job["config"])),
         record=row["recording"],
         robot=f"camp{job['trial']}x{job['config_index']}",
         endpoint=free_endpoint(),
@@ -165,6 +192,11 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
         "min_target_in_view": s["min_target_in_view"],
         "mismatches": r.mismatches,
     }
+
+
+def _trial_file(folder: Path, k: int, config: str) -> Path:
+    """Trial k's scenario file: one per trial for the planar robots, one for the arm."""
+    return folder / (f"trial-{k}-arm.toml" if config in ARM_CONFIGURATIONS else f"trial-{k}.toml")
 
 
 def _row(job: dict[str, Any]) -> dict[str, Any]:
@@ -247,9 +279,25 @@ def _median(values: list[float]) -> float | None:
     return float(np.median(values)) if values else None
 
 
+def _pose_medians(ran: list[dict[str, Any]]) -> dict[str, float | None]:
+    """Median final pose errors: |ΔTx|, |ΔTz| (cm) and |Δθy| (rad) of planar robots; the
+    translation's length (mm) and the rotation's angle (deg) of an arm."""
+    errors = [r["final_pose_error"] for r in ran]
+    if errors and "translation_m" in errors[0]:
+        return {
+            "translation_mm": _median([e["translation_m"] * 1000 for e in errors]),
+            "rotation_deg": _median([math.degrees(e["rotation_rad"]) for e in errors]),
+        }
+    return {
+        "x_cm": _median([abs(e["x_m"]) * 100 for e in errors]),
+        "z_cm": _median([abs(e["z_m"]) * 100 for e in errors]),
+        "theta_rad": _median([abs(e["theta_rad"]) for e in errors]),
+    }
+
+
 def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Success, iterations (of the converged trials), failure causes and, over the trials that
-    ran: the final pose error (median |ΔTx|, |ΔTz| in cm, |Δθy| in rad), the path length
+    ran: the final pose error (``_pose_medians``), the path length
     against the straight line to the goal (median ratio), the smallest share of the target
     that stayed in view, and how many trials lost the target on some frame."""
     ok = [r for r in rows if r["converged"]]
@@ -269,16 +317,33 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
             "max": float(its.max()) if len(its) else None,
         },
         "failures": causes,
-        "final_pose_error": {
-            "x_cm": _median([abs(r["final_pose_error"]["x_m"]) * 100 for r in ran]),
-            "z_cm": _median([abs(r["final_pose_error"]["z_m"]) * 100 for r in ran]),
-            "theta_rad": _median([abs(r["final_pose_error"]["theta_rad"]) for r in ran]),
-        },
+        "final_pose_error": _pose_medians(ran),
         "path_ratio": _median(ratio),
         "min_target_in_view": min(in_view) if in_view else None,
         "trials_with_lost_frames": sum(1 for r in ran if r["lost_frames"]),
         "trials": sorted(rows, key=lambda r: r["trial"]),
     }
+
+
+def _print_table(configs: dict[str, dict[str, Any]]) -> None:
+    """One row per configuration; the final pose error in the planar robots' columns or the
+    arm's (|Δt| mm, |θu| °), "–" in the others."""
+    print(
+        f"\n{'configuration':<15}{'success':>9}{'median it.':>12}{'p90 it.':>9}"
+        f"{'|ΔTx| cm':>10}{'|ΔTz| cm':>10}{'|Δθy| rad':>11}{'|Δt| mm':>9}{'|θu| °':>8}"
+        f"{'path/line':>11}{'in view':>9}{'lost':>6}  failures"
+    )
+    for n, c in configs.items():
+        it, pe = c["iterations"], c["final_pose_error"]
+        fails = ", ".join(f"{k} {v}" for k, v in sorted(c["failures"].items())) or "none"
+        print(
+            f"{n:<15}{100 * c['success_rate']:>8.1f}%{fmt(it['median'], '.0f'):>12}"
+            f"{fmt(it['p90'], '.0f'):>9}{fmt(pe.get('x_cm'), '.2f'):>10}"
+            f"{fmt(pe.get('z_cm'), '.2f'):>10}{fmt(pe.get('theta_rad'), '.4f'):>11}"
+            f"{fmt(pe.get('translation_mm'), '.2f'):>9}{fmt(pe.get('rotation_deg'), '.3f'):>8}"
+            f"{fmt(c['path_ratio'], '.2f'):>11}{fmt(c['min_target_in_view'], '.0%'):>9}"
+            f"{c['trials_with_lost_frames']:>6}  {fails}"
+        )
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:
@@ -300,9 +365,10 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     tex = textures(out_dir)
     for k in range(args.trials):
-        (out_dir / f"trial-{k}.toml").write_text(
-            trial_scenario(args.seed, k, tex, args.max_iterations), encoding="utf-8"
-        )
+        for arm in sorted({n in ARM_CONFIGURATIONS for n in names}):
+            _trial_file(out_dir, k, "arm" if arm else "default").write_text(
+                trial_scenario(args.seed, k, tex, args.max_iterations, arm), encoding="utf-8"
+            )
     jobs = [
         {"folder": str(out_dir), "trial": k, "config": name, "config_index": i,
          "overrides": CONFIGURATIONS[name]}
@@ -335,20 +401,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
                 Path(r["log"]).unlink(missing_ok=True)
                 r["recording"] = r["log"] = None
     configs = {n: summarise([r for r in rows if r["config"] == n]) for n in names}
-    print(
-        f"\n{'configuration':<15}{'success':>9}{'median it.':>12}{'p90 it.':>9}"
-        f"{'|ΔTx| cm':>10}{'|ΔTz| cm':>10}{'|Δθy| rad':>11}{'path/line':>11}{'in view':>9}"
-        f"{'lost':>6}  failures"
-    )
-    for n, c in configs.items():
-        it, pe = c["iterations"], c["final_pose_error"]
-        fails = ", ".join(f"{k} {v}" for k, v in sorted(c["failures"].items())) or "none"
-        print(
-            f"{n:<15}{100 * c['success_rate']:>8.1f}%{fmt(it['median'], '.0f'):>12}"
-            f"{fmt(it['p90'], '.0f'):>9}{fmt(pe['x_cm'], '.2f'):>10}{fmt(pe['z_cm'], '.2f'):>10}"
-            f"{fmt(pe['theta_rad'], '.4f'):>11}{fmt(c['path_ratio'], '.2f'):>11}"
-            f"{fmt(c['min_target_in_view'], '.0%'):>9}{c['trials_with_lost_frames']:>6}  {fails}"
-        )
+    _print_table(configs)
     for r in sorted(rows, key=lambda r: (r["config"], r["trial"])):
         if r["cause"] == "stack":  # the stack itself failed: say where to look
             print(f"\ntrial {r['trial']} {r['config']}: {r['error']}\n  services' log: {r['log']}")
