@@ -30,7 +30,7 @@ from deploy.catalogue import PROFILES, load_scenario, load_stack, scenario_file
 from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
 from shared.config import ConfigError, StackConfig
 from shared.messages import Status
-from shared.runtime import parse_overrides
+from shared.runtime import EXIT_CONFIG, parse_overrides
 
 STOP_TIMEOUT_S = 10.0
 
@@ -68,6 +68,9 @@ class Child:
     restart_at: float | None = None
     status: dict[str, Any] = field(default_factory=dict)
     last_line: str = ""  # the last line it logged: what it was doing
+    error_line: str = ""  # the last error it logged
+    forwarder: threading.Thread | None = None  # copies its output to the log, until EOF
+    drain_until: float | None = None  # after its exit: how long to wait for its last lines
     last_beat: float | None = None  # monotonic time of its last status (or of becoming ready)
     loop_age_s: float = 0.0  # from its last status
     hung: str | None = None  # why the watchdog killed the current process
@@ -298,18 +301,21 @@ class Supervisor:
         child.state = "starting"
         child.restart_at = None
         child.last_beat, child.loop_age_s, child.hung = None, 0.0, None
-        threading.Thread(
+        child.forwarder = threading.Thread(
             target=self._forward,
             args=(child.name, child.proc),
             daemon=True,
             name=f"log-{child.name}",
-        ).start()
+        )
+        child.forwarder.start()
 
     def _forward(self, name: str, proc: subprocess.Popen[str]) -> None:
         assert proc.stdout is not None
         for line in proc.stdout:
             line = line.rstrip()
             self.children[name].last_line = line
+            if line.startswith("ERROR "):  # shared.runtime's format: LEVEL logger: message
+                self.children[name].error_line = line
             self.log(f"[{name}] {line}")
 
     def _on_alive(self, name: str, alive: bool) -> None:
@@ -363,11 +369,22 @@ class Supervisor:
         if code is None:
             self._watchdog(child, now)
             return
+        if child.forwarder is not None and child.forwarder.is_alive():  # lines still in the pipe
+            child.drain_until = child.drain_until or now + 1.0
+            if now < child.drain_until:
+                return
+        child.drain_until = None
         child.exit_code = code
         self._alive.discard(child.name)
         policy = self.stack.policy(child.name)
         wants = policy.restart == "always" or (policy.restart == "on-failure" and code != 0)
         how = f"hung: {child.hung}; killed" if child.hung else _exit_text(code)
+        if code == EXIT_CONFIG and not child.hung:  # a restart would refuse it again
+            child.state = "failed"
+            said = child.error_line.partition(": ")[2] or how
+            self.failure = f"{child.name} refused the configuration: {said}"
+            self.log(f"[supervisor] {self.failure}")
+            return
         if not wants:
             child.state = "exited"
             self.log(f"[supervisor] {child.name} exited ({how})")

@@ -340,9 +340,9 @@ class Service:
             return EXIT_CONFIG
         try:
             self.bus.open()
-        except BusError as exc:
+        except BusError as exc:  # the hub may be down for a moment: worth a restart
             self.log.error("%s", exc)
-            return EXIT_CONFIG
+            return EXIT_CRASH
         try:
             with self.bus:
                 self._status_pub = self.bus.publisher(self.bus.keys.status(self.name))
@@ -362,6 +362,9 @@ class Service:
                     except Exception:  # shutting down: the status is best effort
                         pass
                     beat.join(timeout=2 * HEARTBEAT_S)
+        except ConfigError as exc:  # the scenario asks for what cannot be: no restart helps
+            self.log.error("%s", exc)
+            return EXIT_CONFIG
         except Exception:
             self.log.exception("crashed")
             return EXIT_CRASH

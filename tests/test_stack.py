@@ -17,7 +17,7 @@ import msgpack
 import numpy as np
 import pytest
 
-from deploy.catalogue import load_scenario
+from deploy.catalogue import load_scenario, scenario_file
 from deploy.supervisor import Supervisor
 from shared.bus import Bus, BusConfig
 from shared.geometry.camera import target_in_view
@@ -394,6 +394,20 @@ def test_an_arm_reaches_visps_tutorial_goal_through_the_stack(tmp_path: Path) ->
     assert cameras == len(frames)
     again = _vservo("replay", str(rec), "--check", "--endpoint", f"tcp/127.0.0.1:{free_port()}")
     assert again.returncode == 0, again.stdout + again.stderr
+
+
+def test_an_arm_start_out_of_reach_is_one_clear_error_not_a_restart_loop(tmp_path: Path) -> None:
+    """2.25 m behind the goal camera is beyond the Panda's reach: the simulator says so once,
+    the supervisor does not restart it, and ``vservo run`` names the field."""
+    bad = tmp_path / "far.toml"
+    text = Path(scenario_file("arm-visp-tutorial")).read_text()
+    bad.write_text(text.replace("cMo = [0.15, -0.1, 1.0,", "cMo = [0.15, -0.1, 3.0,"))
+    proc = _vservo("run", "--scenario", str(bad), "--endpoint", f"tcp/127.0.0.1:{free_port()}")
+    assert proc.returncode == 3, proc.stdout + proc.stderr
+    said = [line for line in proc.stderr.splitlines() if line.startswith("vservo run:")]
+    assert len(said) == 1 and "simulator refused the configuration: start.cMo" in said[0], said
+    assert "cannot reach the camera pose" in said[0] and "choose a start nearer" in said[0]
+    assert "restarting simulator" not in proc.stdout + proc.stderr
 
 
 @pytest.mark.slow

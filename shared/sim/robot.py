@@ -7,7 +7,7 @@ from typing import TypedDict
 
 import numpy as np
 
-from shared.config import RobotConfig, Scenario
+from shared.config import ConfigError, RobotConfig, Scenario
 from shared.geometry.frames import pose_vector
 from shared.geometry.kinematics import camera_twist, integrate_planar, saturate
 from shared.sim.arm import ARM_JOINTS, GOAL_CAMERA, Arm, camera_start, flange_camera
@@ -71,7 +71,14 @@ class ArmRobot:
         self.goal_q = self.arm.q.copy()
         self.wTcd = self.arm.camera_pose()
         if joints is None:
-            self.arm.reach(camera_start(self.wTcd, scenario.target.distance_m, scenario.start.cMo))
+            start = camera_start(self.wTcd, scenario.target.distance_m, scenario.start.cMo)
+            try:
+                self.arm.reach(start)
+            except ValueError as exc:
+                self.close()
+                raise ConfigError(
+                    f"start.cMo = {list(scenario.start.cMo)}: {exc}; choose a start nearer the goal"
+                ) from None
         else:
             self.arm.set_q(joints)
         self.limits = np.array([r.max_linear_mps] * 3 + [r.max_angular_rps] * 3)
