@@ -33,7 +33,7 @@ def loop(svc: Service) -> None:
     rec_id = svc.args.recording_id or str(uuid.uuid4())
     rec = SegmentedRecording(output, rec_id, sc, segment_s=SEGMENT_S, viewer_url=svc.args.viewer)
     guard = DiskGuard(output.parent, sc.recording.min_free_mb)
-    detector = Detector(sc.features.detector, sc.features.max_features)
+    detector = Detector.of(sc.features)
 
     def check_disk() -> None:
         if (line := guard.check()) is not None:

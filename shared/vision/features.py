@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from shared.config import FeaturesConfig
 from shared.vision import surf
 
 DETECTORS = ("surf", "sift", "orb")
@@ -55,12 +56,13 @@ def to_gray(image: np.ndarray) -> np.ndarray:
 
 class Detector:
     """Detect and describe with ``surf`` (ours), ``sift`` or ``orb`` (OpenCV), at most
-    ``max_features`` keypoints, the strongest."""
+    ``max_features`` keypoints, the strongest; ``surf_initial_step``: SURF's sampling step in
+    its first octave (``shared.vision.surf.SurfParams``)."""
 
-    def __init__(self, name: str, max_features: int = 1500) -> None:
+    def __init__(self, name: str, max_features: int = 1500, surf_initial_step: int = 2) -> None:
         self._impl: cv2.Feature2D | None = None
         if name == "surf":
-            self._surf = surf.SurfParams(max_features=max_features)
+            self._surf = surf.SurfParams(max_features=max_features, initial_step=surf_initial_step)
             surf.warm_up()  # load the compiled kernels now, not on the first frame
         elif name == "sift":
             self._impl = cv2.SIFT.create(nfeatures=max_features)
@@ -69,6 +71,11 @@ class Detector:
         else:
             raise ValueError(f"unknown detector {name!r} (available: {', '.join(DETECTORS)})")
         self.name = name
+
+    @classmethod
+    def of(cls, config: FeaturesConfig) -> Detector:
+        """The detector a scenario's ``[features]`` asks for."""
+        return cls(config.detector, config.max_features, config.surf_initial_step)
 
     def detect_and_describe(self, image: np.ndarray) -> Features:
         gray = to_gray(image)

@@ -40,7 +40,7 @@ class FeaturePipeline:
     def __init__(self, config: FeaturesConfig, reference_image: np.ndarray) -> None:
         self.config = config
         robust.warm_up()  # load the estimator kernels now, not on the first frame
-        self.detector = Detector(config.detector, config.max_features)
+        self.detector = Detector.of(config)
         self.reference: Features = self.detector.detect_and_describe(reference_image)
 
     def process(self, image: np.ndarray) -> FrameMatches:
