@@ -214,8 +214,9 @@ class State(Message):
     previous tick, after saturation. An arm: ``pose`` (6,), the current camera in the desired
     camera's frame, cdMc as (tx, ty, tz) m and θu rad; ``twist`` (6,) (vx, vy, vz m/s,
     ωx, ωy, ωz rad/s) in the camera frame; ``joints`` and ``joint_velocities`` (7,) in rad and
-    rad/s. The desired pose is zero, so ``pose`` is also the pose error. ``mode``:
-    ``lockstep`` or ``realtime``.
+    rad/s; ``links`` (K, 3), optional, the arm drawn as a polyline in the desired camera's
+    frame (m): its base, each joint's origin, the flange and the camera. The desired pose is
+    zero, so ``pose`` is also the pose error. ``mode``: ``lockstep`` or ``realtime``.
     """
 
     SCHEMA: ClassVar[str] = "vservo.state"
@@ -224,6 +225,7 @@ class State(Message):
     mode: str = _choice("lockstep", "realtime")
     joints: np.ndarray | None = _array_spec("float64", (None,), optional=True)
     joint_velocities: np.ndarray | None = _array_spec("float64", (None,), optional=True)
+    links: np.ndarray | None = _array_spec("float64", (None, 3), optional=True)
 
     def validate(self) -> None:
         super().validate()
@@ -239,6 +241,9 @@ class State(Message):
         if self.joints is not None and self.joint_velocities is not None:
             if self.joints.shape != (7,) or self.joint_velocities.shape != (7,):
                 raise MessageError(f"{self.SCHEMA}: an arm's joints must be (7,)")
+        if self.links is not None:
+            if self.joints is None or len(self.links) < 2:
+                raise MessageError(f"{self.SCHEMA}: links are an arm's, at least 2 points")
 
 
 @dataclass(kw_only=True)

@@ -48,6 +48,22 @@ def test_a_camera_twist_moves_the_camera_so(arm: Arm) -> None:
         )
 
 
+def test_the_skeleton_runs_from_the_base_to_the_camera_on_rigid_links(arm: Arm) -> None:
+    rng = np.random.default_rng(11)
+    first = arm.skeleton()
+    lengths = np.linalg.norm(np.diff(first, axis=0), axis=1)
+    assert first.shape == (10, 3) and np.all(first[0] == 0) and lengths.sum() > 0.8
+    for _ in range(10):
+        arm.set_q(rng.uniform(arm.limits.lower, arm.limits.upper))
+        points = arm.skeleton()
+        np.testing.assert_allclose(points[-1], arm.camera_pose()[:3, 3], atol=1e-12)
+        np.testing.assert_allclose(points[-2], arm.flange_pose()[:3, 3], atol=1e-12)
+        # pybullet's link states are single precision: the links' lengths hold to 1e-6 m.
+        np.testing.assert_allclose(
+            np.linalg.norm(np.diff(points, axis=0), axis=1), lengths, atol=1e-6
+        )
+
+
 def test_joint_limits_hold_along_any_command(arm: Arm) -> None:
     """Commands that drive the arm against its limits for a long time: every step stays
     inside the position limits and under the velocity limits."""

@@ -89,6 +89,7 @@ def samples() -> list[Message]:
             mode="lockstep",
             joints=np.linspace(-1, 1, 7),
             joint_velocities=np.zeros(7),
+            links=np.arange(30.0).reshape(10, 3) / 30,
         ),
         Command(seq=12, stamp=1.2, model="camera6", values=np.arange(6.0) / 10),
     ]
@@ -135,6 +136,7 @@ def _state_body() -> dict:
         (lambda b: b["pose"].update(shape=[4], data=np.zeros(4).tobytes()), "must both be"),
         (lambda b: b["pose"].update(shape=[3, 1]), "pose: shape [3, 1], expected 1 dimensions"),
         (lambda b: b.update(joints=_body(samples()[0])["pose"]), "joints and joint velocities"),
+        (lambda b: b.update(links=_body(samples()[-2])["links"]), "links are an arm's"),
         (lambda b: b["pose"].update(dtype="float32"), "pose: dtype 'float32'"),
         (lambda b: b["pose"].update(data=b"\0" * 5), "5 data bytes"),
         (lambda b: b["pose"].update(data=np.array([np.nan, 0, 0]).tobytes()), "NaN or Inf"),

@@ -382,18 +382,33 @@ def test_an_arm_reaches_visps_tutorial_goal_through_the_stack(tmp_path: Path) ->
     for f in frames:
         q = run.joints(f)
         assert q is not None and np.all(q >= lower) and np.all(q <= upper), (f, q)
-    cameras = 0
+    cameras, skeletons = 0, 0
     for chunk in RrdReader(rec).stream().to_chunks():
-        if str(chunk.entity_path).lstrip("/") == E.WORLD_CAMERA and not chunk.is_static:
+        path = str(chunk.entity_path).lstrip("/")
+        if path == E.WORLD_CAMERA and not chunk.is_static:
             batch = chunk.to_record_batch()
             translations = batch.column("Transform3D:translation").to_pylist()
             for frame, t in zip(batch.column(E.FRAME).to_pylist(), translations, strict=True):
                 if t:
                     np.testing.assert_allclose(t[0], run.pose(frame)[:3], atol=1e-6)
                     cameras += 1
-    assert cameras == len(frames)
-    again = _vservo("replay", str(rec), "--check", "--endpoint", f"tcp/127.0.0.1:{free_port()}")
+        if path == E.WORLD_ARM:  # the arm in 3D: from its base to the camera it carries
+            batch = chunk.to_record_batch()
+            strips = batch.column("LineStrips3D:strips").to_pylist()
+            for frame, strip in zip(batch.column(E.FRAME).to_pylist(), strips, strict=True):
+                points = np.array(strip[0])
+                assert points.shape == (10, 3)
+                np.testing.assert_allclose(points[-1], run.pose(frame)[:3], atol=1e-5)
+                skeletons += 1
+    assert cameras == skeletons == len(frames)
+    replayed = tmp_path / "replayed.rrd"
+    again = _vservo("replay", str(rec), "--check", "--record", str(replayed),
+                    "--endpoint", f"tcp/127.0.0.1:{free_port()}")  # fmt: skip
     assert again.returncode == 0, again.stdout + again.stderr
+    run_again = read_run(replayed)  # the replayed states are an arm's, joints and all
+    assert run_again.arm and sorted(run_again.series[E.joint(E.JOINT_NAMES[0])]) == frames
+    for f in frames:
+        np.testing.assert_array_equal(run_again.joints(f), run.joints(f))
 
 
 def test_an_arm_start_out_of_reach_is_one_clear_error_not_a_restart_loop(tmp_path: Path) -> None:

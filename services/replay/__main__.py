@@ -13,7 +13,7 @@ import argparse
 
 import numpy as np
 
-from shared.messages import Image, State
+from shared.messages import Image
 from shared.recording import RecordingError, entities, read_run
 from shared.runtime import Service, service_main
 from shared.sim.ticking import Lockstep, RealTime
@@ -45,10 +45,11 @@ def loop(svc: Service) -> None:
     svc.log.info("replaying %d frames (%s) from %s", len(run.frames), mode, svc.args.input)
 
     def publish(frame: int) -> None:
-        stamp, pose = run.stamps.get(frame, frame * sc.run.dt_s), run.pose(frame)
+        state = run.state(frame, mode, sc.run.dt_s)
         pixels, ms = run.images[frame], run.value(entities.timing("render"), frame)
-        state_pub.put(State(seq=frame, stamp=stamp, pose=pose, twist=run.twist(frame), mode=mode))
-        image_pub.put(Image(seq=frame, stamp=stamp, pose=pose, pixels=pixels, render_ms=ms))
+        state_pub.put(state)
+        image_pub.put(Image(seq=frame, stamp=state.stamp, pose=state.pose, pixels=pixels,
+                            render_ms=ms))  # fmt: skip
         svc.seq = frame
         svc.counters["published"] += 1
 

@@ -140,7 +140,8 @@ class PerturbationConfig:
 @dataclass(frozen=True)
 class FeaturesConfig:
     """Detector, Lowe ratio, robust estimator and its reprojection threshold (pixels).
-    ``surf_initial_step``: SURF's sampling step in its first octave (1 or 2). ``reference_image``: optional image file for the desired view (relative to the scenario
+    ``surf_initial_step``: SURF's sampling step in its first octave (1 or 2).
+    ``reference_image``: optional image file for the desired view (relative to the scenario
     file); empty means the camera renders it at the desired pose."""
 
     detector: Literal["surf", "sift", "orb"] = "surf"

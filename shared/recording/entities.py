@@ -26,6 +26,7 @@ Entity tree (pixels: x right, y down, origin at the centre of the top-left pixel
     world                             3D, the desired camera's frame (RDF: x right, y down, z
                                       forward, metres); world/target its outline,
     world/goal, world/camera          the desired and the current camera (Transform3D + Pinhole)
+    world/arm                         an arm's links: base, joints, flange, camera (LineStrips3D)
     timing/<stage>_ms                 per-stage wall time
     estimator/<stat>, estimator/stop_reason   robust estimator telemetry
     services/<name>                   status changes and restarts (text log)
@@ -62,6 +63,7 @@ WORLD = "world"
 WORLD_TARGET = "world/target"
 WORLD_GOAL = "world/goal"
 WORLD_CAMERA = "world/camera"
+WORLD_ARM = "world/arm"
 
 CAMERA6_NAMES = ("vx_mps", "vy_mps", "vz_mps", "wx_rps", "wy_rps", "wz_rps")
 COMMAND_NAMES = {

@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import rerun as rr
 
+from shared.messages import State
 from shared.recording import entities as E
 from shared.recording.salvage import complete_prefix
 
@@ -143,6 +144,16 @@ class RecordedRun:
         if not self.arm:
             return None
         return np.array([self.value(E.joint(n), frame) for n in E.JOINT_NAMES])
+
+    def state(self, frame: int, mode: str, dt_s: float) -> State:
+        """The simulator's state at ``frame`` as recorded (an arm's joints too, not its
+        skeleton), stamped as recorded or at ``frame`` × ``dt_s``."""
+        velocities = None
+        if self.arm:
+            velocities = np.array([self.value(E.joint(n), frame) for n in E.JOINT_VELOCITY_NAMES])
+        return State(seq=frame, stamp=self.stamps.get(frame, frame * dt_s), pose=self.pose(frame),
+                     twist=self.twist(frame), mode=mode, joints=self.joints(frame),
+                     joint_velocities=velocities)  # fmt: skip
 
     def signal(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(frames, values) of one scalar series, sorted by frame."""

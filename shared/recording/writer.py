@@ -23,6 +23,7 @@ from shared.recording import entities as E
 INLIER_COLOUR = (40, 220, 60)
 OUTLIER_COLOUR = (230, 40, 40)
 TARGET_COLOUR = (255, 200, 0)
+ARM_COLOUR = (200, 200, 210)
 GAP_PX = 16  # between the reference and the current image in the composite view
 
 
@@ -51,7 +52,7 @@ def blueprint() -> rrb.Blueprint:
                 rrb.Spatial2DView(
                     name="path (top-down, m)", origin="/top", time_ranges=EVERY_FRAME_SO_FAR
                 ),
-                rrb.Spatial3DView(name="cameras and target", origin="/world"),
+                rrb.Spatial3DView(name="cameras, arm and target", origin="/world"),
             ),
             rrb.Vertical(
                 rrb.TimeSeriesView(
@@ -193,6 +194,9 @@ class RunRecording:
                     for name, value in zip(names, values, strict=True):
                         rec.log(E.joint(name), rr.Scalars(float(value)))
                 self._log_camera(msg.pose)
+                if msg.links is not None:
+                    rec.log(E.WORLD_ARM, rr.LineStrips3D([msg.links], colors=ARM_COLOUR,
+                                                         radii=0.012))  # fmt: skip
             else:
                 self._log_pose(msg.pose)
         elif isinstance(msg, Image):

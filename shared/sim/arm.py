@@ -153,6 +153,18 @@ class Arm:
         T[:3, 3] = state[4]
         return T
 
+    def skeleton(self) -> np.ndarray:
+        """(10, 3) points of the arm in its base frame (m): the base, the origin of each
+        joint's child link (7), the flange and the camera."""
+        points = [np.zeros(3)]
+        for link in range(FLANGE_LINK + 1):
+            state = pybullet.getLinkState(
+                self.body, link, computeForwardKinematics=True, physicsClientId=self._client
+            )
+            points.append(np.array(state[4]))
+        points.append(self.camera_pose()[:3, 3])
+        return np.array(points)
+
     def camera_pose(self) -> np.ndarray:
         """bTc (4, 4) = bTe·eMc."""
         return self.flange_pose() @ self.eMc

@@ -19,6 +19,7 @@ class Reading(TypedDict):
     pose: np.ndarray
     joints: np.ndarray | None
     joint_velocities: np.ndarray | None
+    links: np.ndarray | None
 
 
 class Robot:
@@ -48,7 +49,7 @@ class Robot:
 
     def reading(self) -> Reading:
         """What the simulator's ``State`` says of the robot: its pose (no joints)."""
-        return {"pose": self.pose.copy(), "joints": None, "joint_velocities": None}
+        return {"pose": self.pose.copy(), "joints": None, "joint_velocities": None, "links": None}
 
     def close(self) -> None:
         pass
@@ -97,11 +98,14 @@ class ArmRobot:
 
     def reading(self) -> Reading:
         """What the simulator's ``State`` says of the arm: the camera's pose error, the joint
-        positions and the joint velocities of the last step."""
+        positions and the joint velocities of the last step, the arm's skeleton in the desired
+        camera's frame."""
+        points = np.column_stack([self.arm.skeleton(), np.ones(10)])
         return {
             "pose": self.pose,
             "joints": self.arm.q.copy(),
             "joint_velocities": self.joint_velocities.copy(),
+            "links": (points @ np.linalg.inv(self.wTcd).T)[:, :3],
         }
 
     def twist_for(self, model: str, values: np.ndarray) -> np.ndarray:
