@@ -153,6 +153,49 @@ def test_the_bridge_sends_cmd_vel_a_ros2_subscriber_decodes_and_holds_the_robot(
     assert bridge.wait() == 0, bridge.output()
 
 
+SERVO_KEY = "0/servo_node/delta_twist_cmds/geometry_msgs::msg::dds_::TwistStamped_/" + (
+    "RIHS01_5f0fcd4f81d5d06ad9b4c4c63e3ea51b82d6ae4d0558f1d475229b1121db6f64"
+)
+
+
+def test_an_arms_camera_twist_goes_to_moveit_servo_as_twist_stamped(
+    hub: Bus, peer: Peer, start_service: Any
+) -> None:
+    """docs/arm.md's MoveIt Servo settings: the arm's camera twist, unchanged, as
+    TwistStamped in the camera's optical frame on ``/servo_node/delta_twist_cmds``."""
+    assert SERVO_KEY.endswith(TS.hash_rihs01("geometry_msgs/msg/TwistStamped"))
+    peer.hear(SERVO_KEY)
+    bridge = start_service(
+        "ros2", "--set", "ros2.enabled=true", "--set", "ros2.cmd_vel_stamped=true",
+        "--set", 'ros2.cmd_vel="/servo_node/delta_twist_cmds"',
+        "--set", 'ros2.frame_id="camera_color_optical_frame"',
+        "--set", "ros2.camera_xyz_m=[0.0, 0.0, 0.0]",
+        "--set", "ros2.camera_rpy_rad=[0.0, 0.0, 0.0]",
+        scenario="arm-visp-tutorial",
+    )  # fmt: skip
+    topic = graph(hub, 0)["topics"]["/servo_node/delta_twist_cmds"]
+    assert topic["publishers"] == ["/vservo"] and topic["type"].endswith("TwistStamped_")
+    values = np.array([0.01, -0.02, 0.03, 0.1, -0.2, 0.3])
+    hub.publisher(hub.keys.servo_error).put(
+        ServoError(seq=0, stamp=0.0, error=np.zeros(4), mean_px=3.0, status="ok")
+    )
+    hub.publisher(hub.keys.command).put(Command(seq=0, stamp=0.0, model="camera6", values=values))
+    assert peer.wait(lambda s: len(s) >= 1, 10.0), bridge.output()
+    key, payload, att = peer.samples[0]
+    assert key == SERVO_KEY and att is not None and len(att) == 33
+    msg = TS.deserialize_cdr(payload, "geometry_msgs/msg/TwistStamped")
+    assert msg.header.frame_id == "camera_color_optical_frame" and msg.header.stamp.sec > 0
+    t = msg.twist
+    got = [t.linear.x, t.linear.y, t.linear.z, t.angular.x, t.angular.y, t.angular.z]
+    np.testing.assert_allclose(got, values, atol=1e-12)
+    bridge.stop()  # and on the way out, a zero twist: the arm holds still
+    assert peer.wait(lambda s: len(s) >= 2, 10.0)
+    last = TS.deserialize_cdr(peer.samples[-1][1], "geometry_msgs/msg/TwistStamped").twist
+    assert (last.linear.x, last.linear.y, last.linear.z) == (0.0, 0.0, 0.0)
+    assert (last.angular.x, last.angular.y, last.angular.z) == (0.0, 0.0, 0.0)
+    assert bridge.wait() == 0, bridge.output()
+
+
 def test_the_bridge_joins_a_ros2_graphs_own_router(
     hub: Bus, robot: str, start_service: Any
 ) -> None:
