@@ -107,18 +107,22 @@ def test_the_inverse_is_damped_at_a_singularity() -> None:
     assert np.linalg.norm(np.linalg.pinv(J) @ xdot) > 1e8
 
 
-def test_the_arm_servoes_from_visps_tutorial_start_in_process() -> None:
-    """The whole loop without the services: pybullet renders the flange camera, SURF and
-    PROSAC match it against the goal image, the 6-DOF law commands the camera, the arm turns
-    it into joint velocities. From ViSP's tutorial start it reaches the goal."""
+@pytest.mark.parametrize("name", ["arm-visp-tutorial", "arm-illumination", "arm-occlusion"])
+def test_the_arm_servoes_from_visps_tutorial_start_in_process(name: str) -> None:
+    """The whole loop without the services: pybullet renders the flange camera, the
+    scenario's perturbations apply as the camera service applies them, SURF and PROSAC match
+    it against the goal image, the 6-DOF law commands the camera, the arm turns it into joint
+    velocities. From ViSP's tutorial start it reaches the goal, in the dark and behind an
+    occluder too."""
     from deploy.catalogue import load_scenario
     from shared.control.servo import ServoController
     from shared.geometry.frames import pose_vector
     from shared.sim.arm import camera_start
+    from shared.sim.camera import perturb
     from shared.sim.scene import Scene
     from shared.vision.pipeline import FeaturePipeline
 
-    sc = load_scenario("arm-visp-tutorial")
+    sc = load_scenario(name)
     with Scene(sc) as scene:
         arm = scene.arm
         assert arm is not None
@@ -131,8 +135,9 @@ def test_the_arm_servoes_from_visps_tutorial_start_in_process() -> None:
             and np.degrees(np.linalg.norm(start_error[3:])) > 45
         )
         pipeline, servo = FeaturePipeline(sc.features, goal), ServoController(sc)
-        for _ in range(sc.run.max_iterations):
+        for k in range(sc.run.max_iterations):
             image, _ = scene.render_arm(arm.q)
+            image = perturb(image, sc.perturbations, np.random.default_rng([sc.seed, k]))
             m = pipeline.process(image)
             out = servo.step(m.desired_xy, m.current_xy, m.inlier, m.H)
             assert out.status == "ok", out.reason
