@@ -43,7 +43,7 @@ from deploy.interrupt import (
 )
 from deploy.output import write_json
 from shared.config import ConfigError, to_toml
-from shared.geometry.frames import homogeneous, pose_vector, thetau_rotation
+from shared.geometry.frames import homogeneous, pose_vector, target_frame, thetau_rotation
 
 BASE_SCENARIO = "paper-exp1"
 ARM_SCENARIO = "arm-visp-tutorial"
@@ -109,7 +109,7 @@ def arm_start(seed: int, k: int, distance_m: float) -> tuple[float, ...]:
     axis = g.normal(size=3)
     thetau = axis / np.linalg.norm(axis) * math.radians(g.uniform(0.0, 20.0))
     cdTc = homogeneous(thetau_rotation(thetau), t)
-    cMo = pose_vector(np.linalg.inv(cdTc) @ homogeneous(np.eye(3), [0.0, 0.0, distance_m]))
+    cMo = pose_vector(np.linalg.inv(cdTc) @ target_frame(np.eye(4), distance_m))
     return (*(float(v) for v in cMo[:3]), *(float(math.degrees(v)) for v in cMo[3:]))
 
 

@@ -27,7 +27,7 @@ def loop(svc: Service) -> None:
         svc.log.info("resumed at tick %d from %s", ticks.seq, ticks.path)
     robot, mode = make_robot(sc, ticks.resumed_state), sc.run.mode
     ticks.start(robot.state, len(robot.limits))
-    dt = sc.run.dt_s if mode == "lockstep" else 1.0 / sc.run.rate_hz
+    dt = sc.run.period_s
     pub = svc.bus.publisher(svc.bus.keys.state)
     commands = svc.inbox(depth=16)
     svc.ready()

@@ -238,6 +238,12 @@ class RunConfig:
     timeout_s: float = 600.0
     stall_timeout_s: float = 30.0
 
+    @property
+    def period_s(self) -> float:
+        """Seconds per tick in this run's mode: ``dt_s`` in lockstep, 1 / ``rate_hz`` in real
+        time."""
+        return self.dt_s if self.mode == "lockstep" else 1.0 / self.rate_hz
+
     def __post_init__(self) -> None:
         require(self.stall_timeout_s > self.resend_s, "stall_timeout_s", "must exceed resend_s")
         require(1 <= self.max_iterations <= 1_000_000, "max_iterations", "must be 1…1e6")

@@ -93,10 +93,7 @@ class ServoController:
                 if c.features == "transferred"
                 else InlierMatches(camera, c.weighting)
             )
-            period = (
-                scenario.run.dt_s if scenario.run.mode == "lockstep" else 1 / scenario.run.rate_hz
-            )
-            self.law = Ibvs(self.settings, period)
+            self.law = Ibvs(self.settings, scenario.run.period_s)
 
     def _target_grid(self, scenario: Scenario, n: int) -> np.ndarray:
         """``features = "transferred"``: n×n points (n², 2) on the target in the desired image,

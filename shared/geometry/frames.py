@@ -90,6 +90,12 @@ def homogeneous(rotation: npt.ArrayLike, translation: npt.ArrayLike) -> np.ndarr
     return T
 
 
+def target_frame(camera: np.ndarray, distance_m: float) -> np.ndarray:
+    """aTo (4, 4) of the target frame o: the desired camera's ``camera`` (aTcd, (4, 4)) moved
+    ``distance_m`` along its optical axis, so that cdMo = (0, 0, distance_m, 0, 0, 0)."""
+    return np.asarray(camera, dtype=np.float64) @ homogeneous(np.eye(3), [0.0, 0.0, distance_m])
+
+
 def pose_vector(T: np.ndarray) -> np.ndarray:
     """(tx, ty, tz, θux, θuy, θuz) (6,), m and rad, of a (4, 4) transform (ViSP's
     vpPoseVector)."""

@@ -37,6 +37,7 @@ from shared.geometry.frames import (
     homogeneous,
     pose_vector,
     rotation_rpy,
+    target_frame,
     thetau_rotation,
 )
 
@@ -78,9 +79,17 @@ def camera_start(wTcd: np.ndarray, distance_m: float, cMo: tuple[float, ...]) ->
     o in the start camera (``shared.config.PoseConfig``); empty: the goal."""
     if not cMo:
         return wTcd.copy()
-    wTo = wTcd @ homogeneous(np.eye(3), [0.0, 0.0, distance_m])
+    wTo = target_frame(wTcd, distance_m)
     cTo = homogeneous(thetau_rotation(np.radians(cMo[3:])), cMo[:3])
     return wTo @ np.linalg.inv(cTo)
+
+
+def arm_at_goal(robot: RobotConfig, client: int | None = None) -> Arm:
+    """The arm of ``robot`` (its camera on the flange) in ``client`` (or a pybullet client of
+    its own), its camera at ``GOAL_CAMERA``."""
+    arm = Arm(flange_camera(robot), client=client)
+    arm.reach(GOAL_CAMERA)
+    return arm
 
 
 def damped_least_squares(J: np.ndarray, xdot: np.ndarray) -> tuple[np.ndarray, float]:

@@ -10,7 +10,7 @@ import numpy as np
 from shared.config import ConfigError, RobotConfig, Scenario
 from shared.geometry.frames import pose_vector
 from shared.geometry.kinematics import camera_twist, integrate_planar, saturate
-from shared.sim.arm import ARM_JOINTS, GOAL_CAMERA, Arm, camera_start, flange_camera
+from shared.sim.arm import ARM_JOINTS, arm_at_goal, camera_start
 
 
 class Reading(TypedDict):
@@ -67,8 +67,7 @@ class ArmRobot:
 
     def __init__(self, scenario: Scenario, joints: np.ndarray | None = None) -> None:
         r = scenario.robot
-        self.arm = Arm(flange_camera(r))
-        self.arm.reach(GOAL_CAMERA)
+        self.arm = arm_at_goal(r)
         self.goal_q = self.arm.q.copy()
         self.wTcd = self.arm.camera_pose()
         if joints is None:

@@ -33,8 +33,8 @@ import pybullet
 
 from shared.config import Scenario
 from shared.geometry.camera import target_corners
-from shared.geometry.frames import homogeneous, rotation_thetau
-from shared.sim.arm import GOAL_CAMERA, Arm, flange_camera
+from shared.geometry.frames import homogeneous, rotation_thetau, target_frame
+from shared.sim.arm import Arm, arm_at_goal
 from shared.sim.camera import gl_projection
 
 NEAR_M, FAR_M = 0.05, 30.0
@@ -177,14 +177,13 @@ class Scene:
         if texture < 0:
             raise RuntimeError(f"pybullet could not load the texture {sc.texture_path()}")
         if sc.robot.model == "panda":
-            self.arm = Arm(flange_camera(sc.robot), client=c)
-            self.arm.reach(GOAL_CAMERA)
+            self.arm = arm_at_goal(sc.robot, client=c)
             self.goal_q = self.arm.q.copy()
             wTcd = self.arm.camera_pose()
         else:
             wTcd = homogeneous(_PLANAR_CAMERA_AXES, [0.0, 0.0, sc.camera.height_m])
         self.desired_camera = wTcd
-        wTo = wTcd @ homogeneous(np.eye(3), [0.0, 0.0, t.distance_m])
+        wTo = target_frame(wTcd, t.distance_m)
         quad_axes = wTo[:3, :3] @ _QUAD_IN_TARGET
         # Both renderers take the quad from a mesh file (the EGL one only from a file). It is
         # wound counter-clockwise as the camera sees it, else it would be culled.
