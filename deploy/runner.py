@@ -30,6 +30,7 @@ from shared.geometry.homography import transfer
 from shared.geometry.kinematics import camera_position, ground_to_camera, path_length, pose_error
 from shared.messages import Command, Matches, ServoError, State
 from shared.runtime import parse_overrides
+from shared.sim.arm import limit_margin
 
 RECORDER_CATCH_UP_S = 15.0
 
@@ -150,6 +151,7 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
         supervisor.stop()
         raise
     poses: dict[int, Any] = {}
+    joints: dict[int, np.ndarray] = {}  # an arm's
     kept_matches: list[Matches] = []
     stage: dict[str, list[float]] = defaultdict(list)
     last: ServoError | None = None
@@ -173,8 +175,7 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
                     + _table_text(supervisor.table())
                 )
             err = errors.get(timeout=0.5)
-            for st in states.drain():
-                poses[st.seq] = st.pose
+            _keep(states, poses, joints)
             for m in matches.drain():
                 for name, ms in m.timings_ms.items():
                     stage[name].append(ms)
@@ -218,8 +219,7 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
         state_file.unlink(missing_ok=True)
     if tty:
         out.write("\n")
-    for st in states.drain():
-        poses[st.seq] = st.pose
+    _keep(states, poses, joints)
     final_pose = poses.get(last.seq)
     iterations = last.seq + 1
     path = np.array([poses[k] for k in sorted(poses)], dtype=np.float64)
@@ -235,6 +235,8 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
         "min_target_in_view": min(
             (target_in_view(p, scenario.target, scenario.camera) for p in path), default=None
         ),
+        # An arm: how close any joint came to its limits, on any frame (rad).
+        "joint_limit_margin_rad": limit_margin(np.array(list(joints.values()))) if joints else None,
         "recording": str(recording),
         "detector": scenario.features.detector,
         "estimator": scenario.features.estimator,
@@ -317,6 +319,14 @@ def _pose_text(pe: dict[str, float]) -> str:
     )
 
 
+def _keep(states: Any, poses: dict[int, Any], joints: dict[int, np.ndarray]) -> None:
+    """The states received so far: each frame's true pose and an arm's joint positions."""
+    for st in states.drain():
+        poses[st.seq] = st.pose
+        if st.joints is not None:
+            joints[st.seq] = st.joints
+
+
 def format_summary(result: RunResult) -> str:
     """The one-screen summary printed after a run."""
     summary = result.summary
@@ -336,7 +346,12 @@ def format_summary(result: RunResult) -> str:
             if summary["min_target_in_view"] is not None
             else "–"
         )
-        + f"; {summary['lost_frames']} frame(s) lost",
+        + f"; {summary['lost_frames']} frame(s) lost"
+        + (
+            f"; joints ≥ {summary['joint_limit_margin_rad']:.2f} rad inside their limits"
+            if summary.get("joint_limit_margin_rad") is not None
+            else ""
+        ),
         "stages (median ms)  " + "  ".join(f"{k} {v:.1f}" for k, v in summary["stage_ms"].items()),
         f"wall time     {summary['wall_s']:.1f} s"
         + (f"   ({result.iterations_per_s:.1f} iterations/s)" if result.iterations_per_s else ""),

@@ -82,6 +82,8 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
         assert all(row["cause"] != "stack" for row in c["trials"]), c["trials"]
     arm = result["configurations"]["arm"]
     assert {"translation_mm", "rotation_deg"} == set(arm["final_pose_error"])
+    assert 0 < arm["joint_limit_margin_rad"] < 3 and "inside its limits" in r.stdout
+    assert result["configurations"]["default"]["joint_limit_margin_rad"] is None
     assert "|Δt| mm" in r.stdout and "|θu| °" in r.stdout
     assert tomllib.loads((tmp_path / "c" / "trial-1-arm.toml").read_text())["robot"]["model"] == (
         "panda"

@@ -382,6 +382,11 @@ def test_an_arm_reaches_visps_tutorial_goal_through_the_stack(tmp_path: Path) ->
     for f in frames:
         q = run.joints(f)
         assert q is not None and np.all(q >= lower) and np.all(q <= upper), (f, q)
+    recorded = np.array([run.joints(f) for f in frames])
+    margin = np.min(np.minimum(recorded - lower, upper - recorded))
+    # The run's own figure covers every state it received, the recorded frames among them.
+    assert 0 < summary["joint_limit_margin_rad"] <= margin + 1e-12, (summary, margin)
+    assert "rad inside their limits" in proc.stdout
     cameras, skeletons = 0, 0
     for chunk in RrdReader(rec).stream().to_chunks():
         path = str(chunk.entity_path).lstrip("/")

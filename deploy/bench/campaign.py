@@ -190,6 +190,7 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
         "path_length_m": s["path_length_m"],
         "straight_line_m": s["straight_line_m"],
         "min_target_in_view": s["min_target_in_view"],
+        "joint_limit_margin_rad": s["joint_limit_margin_rad"],
         "mismatches": r.mismatches,
     }
 
@@ -299,7 +300,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Success, iterations (of the converged trials), failure causes and, over the trials that
     ran: the final pose error (``_pose_medians``), the path length
     against the straight line to the goal (median ratio), the smallest share of the target
-    that stayed in view, and how many trials lost the target on some frame."""
+    that stayed in view, how many trials lost the target on some frame, and (an arm) how close
+    any joint came to its limits."""
     ok = [r for r in rows if r["converged"]]
     its = np.array([r["iterations"] for r in ok], dtype=float)
     causes: dict[str, int] = {}
@@ -309,6 +311,9 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     ran = [r for r in rows if r.get("final_pose_error")]
     ratio = [r["path_length_m"] / r["straight_line_m"] for r in ran if r["straight_line_m"] > 0]
     in_view = [r["min_target_in_view"] for r in ran if r["min_target_in_view"] is not None]
+    margins = [
+        r["joint_limit_margin_rad"] for r in ran if r.get("joint_limit_margin_rad") is not None
+    ]
     return {
         "success_rate": len(ok) / len(rows) if rows else 0.0,
         "iterations": {
@@ -320,6 +325,7 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "final_pose_error": _pose_medians(ran),
         "path_ratio": _median(ratio),
         "min_target_in_view": min(in_view) if in_view else None,
+        "joint_limit_margin_rad": min(margins) if margins else None,  # an arm's, least
         "trials_with_lost_frames": sum(1 for r in ran if r["lost_frames"]),
         "trials": sorted(rows, key=lambda r: r["trial"]),
     }
@@ -344,6 +350,10 @@ def _print_table(configs: dict[str, dict[str, Any]]) -> None:
             f"{fmt(c['path_ratio'], '.2f'):>11}{fmt(c['min_target_in_view'], '.0%'):>9}"
             f"{c['trials_with_lost_frames']:>6}  {fails}"
         )
+    for n, c in configs.items():
+        if c["joint_limit_margin_rad"] is not None:
+            print(f"{n}: every joint stayed at least {c['joint_limit_margin_rad']:.3f} rad inside "
+                  "its limits, on every frame of every trial")  # fmt: skip
 
 
 def cmd_campaign(args: argparse.Namespace) -> int:

@@ -24,6 +24,7 @@ velocities are scaled together to their velocity limits, which keeps the motion'
 from __future__ import annotations
 
 import contextlib
+import functools
 import math
 from dataclasses import dataclass
 
@@ -66,6 +67,22 @@ class JointLimits:
     lower: np.ndarray
     upper: np.ndarray
     velocity: np.ndarray
+
+
+@functools.cache
+def joint_limits() -> JointLimits:
+    """The Panda's joint limits, as its URDF gives them."""
+    with Arm(np.eye(4)) as arm:
+        return arm.limits
+
+
+def limit_margin(joints: np.ndarray) -> float:
+    """How close (rad) joint positions (N, 7) came to the limits: the least distance of any
+    joint, at any of the N, to its lower or upper limit (negative: past it)."""
+    q, lim = np.atleast_2d(np.asarray(joints, dtype=np.float64)), joint_limits()
+    if q.shape[1:] != (ARM_JOINTS,):
+        raise ValueError(f"joint positions must be (N, {ARM_JOINTS}), got {q.shape}")
+    return float(np.min(np.minimum(q - lim.lower, lim.upper - q)))
 
 
 def flange_camera(robot: RobotConfig) -> np.ndarray:
