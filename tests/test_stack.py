@@ -38,6 +38,7 @@ SUMMARY_FIELDS = {
     "min_target_in_view",
     "path_length_m",
     "straight_line_m",
+    "joint_limit_margin_rad",
     "recording",
     "detector",
     "estimator",
