@@ -5,9 +5,11 @@
 Per recorded frame, stamped with the recording's time of that frame: the camera image
 (sensor_msgs/msg/Image, rgb8) and its camera_info, the command as ``cmd_vel``
 (geometry_msgs/msg/Twist in the base frame, as the ROS 2 bridge sends it), the robot's pose
-(geometry_msgs/msg/PoseStamped: the camera's ground pose in the frame ``goal``, REP-103 axes,
-where the simulator recorded it) and the servo state (diagnostic_msgs/msg/DiagnosticStatus).
-Topic names are the scenario's ``[ros2]`` ones.
+(geometry_msgs/msg/PoseStamped in the frame ``goal``, where the simulator recorded it: a
+planar robot's camera ground pose in REP-103 axes; an arm's camera pose cdMc, ``goal`` being
+the desired camera's optical frame), an arm's ``joint_states`` (sensor_msgs/msg/JointState,
+the URDF's joint names) and the servo state (diagnostic_msgs/msg/DiagnosticStatus). Topic
+names are the scenario's ``[ros2]`` ones.
 """
 
 from __future__ import annotations
@@ -26,11 +28,21 @@ from shared.messages import ServoError
 from shared.recording import RecordingError, read_run
 from shared.recording import entities as E
 from shared.ros2 import convert
-from shared.ros2.wire import CAMERA_INFO, DIAGNOSTIC, IMAGE, POSE_STAMPED, TWIST, RosType
+from shared.ros2.wire import (
+    CAMERA_INFO,
+    DIAGNOSTIC,
+    IMAGE,
+    JOINT_STATE,
+    POSE_STAMPED,
+    TWIST,
+    RosType,
+)
+from shared.sim.arm import URDF_JOINT_NAMES
 
 CAMERA_FRAME = "camera_optical_frame"
 POSE_FRAME = "goal"
 POSE_TOPIC = "pose"
+JOINTS_TOPIC = "joint_states"
 
 
 class ExportError(RuntimeError):
@@ -90,7 +102,7 @@ def export_mcap(recording: str | Path, out: str | Path) -> dict[str, int]:
         for t in ("image", "camera_info", "cmd_vel", "servo_state")
     }
     camera = convert.camera_frame(sc.ros2)
-    command_names = E.COMMAND_NAMES[sc.robot.model]
+    command_names = E.COMMAND_NAMES[sc.robot.command_model]
     frames = sorted(set(run.images) | set(run.series.get(E.MEAN_PX, {})))
     tmp = Path(out).with_suffix(".mcap.partial")
     with open(tmp, "wb") as stream:
@@ -106,14 +118,20 @@ def export_mcap(recording: str | Path, out: str | Path) -> dict[str, int]:
             if all(frame in run.series.get(E.command(n), {}) for n in command_names):
                 values = np.array([run.value(E.command(n), frame) for n in command_names])
                 twist = convert.twist_message(
-                    *convert.base_twist(sc.robot.model, values, camera),
+                    *convert.base_twist(sc.robot.command_model, values, camera),
                     stamped=False,
                     frame_id=sc.ros2.frame_id,
                 )
                 mcap.write(topic["cmd_vel"], TWIST, twist, ns)
-            if frame in run.series.get(E.pose("x_m"), {}):
+            if frame in run.series.get(E.pose(E.pose_names(6 if run.arm else 3)[0]), {}):
                 pose = convert.pose_message(run.pose(frame), POSE_FRAME, ns)
                 mcap.write(names.qualified(POSE_TOPIC), POSE_STAMPED, pose, ns)
+                state = run.state(frame, sc.run.mode, sc.run.dt_s)
+                if state.joints is not None and state.joint_velocities is not None:  # an arm
+                    joints = convert.joint_state_message(
+                        URDF_JOINT_NAMES, state.joints, state.joint_velocities, ns
+                    )
+                    mcap.write(names.qualified(JOINTS_TOPIC), JOINT_STATE, joints, ns)
             if frame in run.series.get(E.MEAN_PX, {}):
                 mcap.write(topic["servo_state"], DIAGNOSTIC, _servo_state(run, frame, sc), ns)
         mcap.finish()

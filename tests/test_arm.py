@@ -7,9 +7,10 @@ from collections.abc import Iterator
 
 import cv2
 import numpy as np
+import pybullet
 import pytest
 
-from shared.sim.arm import ARM_JOINTS, Arm, damped_least_squares
+from shared.sim.arm import ARM_JOINTS, URDF_JOINT_NAMES, Arm, damped_least_squares
 
 # A camera 5 cm ahead of the flange along its z axis, its axes the flange's.
 EMC = np.eye(4)
@@ -62,6 +63,12 @@ def test_the_skeleton_runs_from_the_base_to_the_camera_on_rigid_links(arm: Arm) 
         np.testing.assert_allclose(
             np.linalg.norm(np.diff(points, axis=0), axis=1), lengths, atol=1e-6
         )
+
+
+def test_the_urdf_joint_names_are_the_arms(arm: Arm) -> None:
+    info = [pybullet.getJointInfo(arm.body, j, physicsClientId=arm._client) for j in range(7)]
+    names = [i[1].decode() for i in info]
+    assert tuple(names) == URDF_JOINT_NAMES
 
 
 def test_joint_limits_hold_along_any_command(arm: Arm) -> None:

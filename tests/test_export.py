@@ -9,25 +9,29 @@ import subprocess
 import sys
 from pathlib import Path
 
+import cv2
 import numpy as np
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
+from deploy.catalogue import load_scenario
 from shared.config import scenario_from_toml
 from shared.geometry.frames import Frame
+from shared.messages import Command, Image, ServoError, State
 from shared.recording import entities as E
 from shared.recording import read_run
 from shared.recording.reader import _decode_image, _read
+from shared.recording.writer import RunRecording
 from shared.ros2 import convert
 from tests.conftest import REPO
 
 GOLDEN = REPO / "tests" / "data" / "golden.rrd"
 
 
-def _export(tmp_path: Path) -> Path:
-    out = tmp_path / "golden.mcap"
+def _export(tmp_path: Path, recording: Path = GOLDEN) -> Path:
+    out = tmp_path / f"{recording.stem}.mcap"
     r = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "export", str(GOLDEN), "--mcap", str(out)],
+        [sys.executable, "-m", "deploy.cli", "export", str(recording), "--mcap", str(out)],
         cwd=REPO, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL,
     )  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
@@ -115,3 +119,58 @@ def test_a_file_that_is_not_a_recording_is_refused_clearly(tmp_path: Path) -> No
     )  # fmt: skip
     assert r.returncode == 1 and "vservo export:" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "o.mcap").exists()
+
+
+def _decoded(path: Path) -> dict[str, list]:
+    with open(path, "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        by_topic: dict[str, list] = {}
+        for _, channel, _, decoded in reader.iter_decoded_messages():
+            by_topic.setdefault(channel.topic, []).append(decoded)
+    return by_topic
+
+
+def test_an_arms_run_exports_its_camera_pose_and_joint_states(tmp_path: Path) -> None:
+    """An arm's recording (written by the recorder's writer): ``/pose`` is cdMc with its
+    rotation as a quaternion, ``/joint_states`` the URDF's joints, ``/cmd_vel`` the camera
+    twist; decoded by mcap-ros2-support, rotations checked against OpenCV's Rodrigues."""
+    sc = load_scenario("arm-visp-tutorial")
+    rng = np.random.default_rng(8)
+    rec = RunRecording(tmp_path / "arm.rrd", "arm-export", sc)
+    sent = []
+    for k in range(4):
+        pose = np.concatenate([rng.uniform(-0.1, 0.1, 3), rng.uniform(-0.5, 0.5, 3)])
+        q, dq, v = rng.uniform(-1, 1, 7), rng.uniform(-0.2, 0.2, 7), rng.uniform(-0.1, 0.1, 6)
+        pixels = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
+        rec.log(State(seq=k, stamp=0.1 * k, pose=pose, twist=np.zeros(6), joints=q,
+                      joint_velocities=dq))  # fmt: skip
+        rec.log(Image(seq=k, stamp=0.1 * k, pose=pose, pixels=pixels))
+        rec.log(Command(seq=k, stamp=0.1 * k, model="camera6", values=v))
+        rec.log(ServoError(seq=k, stamp=0.1 * k, error=np.zeros(4), mean_px=1.0, status="ok"))
+        sent.append((pose, q, dq, v))
+    rec.close()
+    by_topic = _decoded(_export(tmp_path, tmp_path / "arm.rrd"))
+    assert {t: len(m) for t, m in by_topic.items() if t in ("/pose", "/joint_states")} == {
+        "/pose": 4,
+        "/joint_states": 4,
+    }
+    camera = Frame.from_xyz_rpy(sc.ros2.camera_xyz_m, sc.ros2.camera_rpy_rad)
+    for (pose, q, dq, v), p, js, tw in zip(
+        sent, by_topic["/pose"], by_topic["/joint_states"], by_topic["/cmd_vel"], strict=True
+    ):
+        assert p.header.frame_id == "goal"
+        position, o = p.pose.position, p.pose.orientation
+        np.testing.assert_allclose([position.x, position.y, position.z], pose[:3], atol=1e-12)
+        x, y, z, w = o.x, o.y, o.z, o.w
+        R = np.array([
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ])  # fmt: skip
+        np.testing.assert_allclose(R, cv2.Rodrigues(pose[3:])[0], atol=1e-12)
+        assert list(js.name) == [f"panda_joint{i}" for i in range(1, 8)]
+        np.testing.assert_array_equal(js.position, q)
+        np.testing.assert_array_equal(js.velocity, dq)
+        lin, ang = convert.base_twist("camera6", v, camera)
+        got = [tw.linear.x, tw.linear.y, tw.linear.z, tw.angular.x, tw.angular.y, tw.angular.z]
+        np.testing.assert_allclose(got, [*lin, *ang], atol=1e-12)

@@ -35,6 +35,11 @@ class RobotConfig:
     max_linear_mps: float = 0.25
     max_angular_rps: float = 0.6
 
+    @property
+    def command_model(self) -> Literal["planar3", "unicycle", "camera6"]:
+        """The command this robot takes: an arm's is the camera twist (``camera6``)."""
+        return "camera6" if self.model == "panda" else self.model
+
     def __post_init__(self) -> None:
         require(self.max_linear_mps > 0, "max_linear_mps", "must be > 0")
         require(self.max_angular_rps > 0, "max_angular_rps", "must be > 0")

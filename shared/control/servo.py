@@ -64,7 +64,7 @@ class ServoController:
             gain_slope=c.gain_slope,
             interaction=c.interaction,
             max_condition=c.max_condition,
-            model="camera6" if r.model == "panda" else r.model,
+            model=r.command_model,
             camera_offset_m=r.camera_offset_m,
             limits=(r.max_linear_mps,) * 3 + (r.max_angular_rps,) * 3 if arm else planar_limits,
             sequencing_mu=c.sequencing_mu,

@@ -110,6 +110,16 @@ def planar_pose_rep103(pose: np.ndarray) -> tuple[float, float, float]:
     return z, -x, -theta
 
 
+def thetau_quaternion(thetau: npt.ArrayLike) -> tuple[float, float, float, float]:
+    """The unit quaternion (x, y, z, w) of the rotation vector θu (3,) in rad."""
+    r = np.asarray(thetau, dtype=np.float64).reshape(3)
+    angle = float(np.linalg.norm(r))
+    if angle < 1e-12:
+        return 0.0, 0.0, 0.0, 1.0
+    x, y, z = (r / angle * math.sin(angle / 2)).tolist()
+    return x, y, z, math.cos(angle / 2)
+
+
 def yaw_quaternion(yaw: float) -> tuple[float, float, float, float]:
     """(x, y, z, w) of a rotation by ``yaw`` rad about z."""
     return 0.0, 0.0, math.sin(yaw / 2), math.cos(yaw / 2)

@@ -12,13 +12,14 @@ import numpy as np
 
 from shared.config import CameraConfig
 from shared.config.ros2 import Ros2Config
-from shared.geometry.frames import Frame, planar_pose_rep103, yaw_quaternion
+from shared.geometry.frames import Frame, planar_pose_rep103, thetau_quaternion, yaw_quaternion
 from shared.messages import ServoError
 from shared.ros2.wire import (
     CAMERA_INFO,
     DIAGNOSTIC,
     FLOAT64_ARRAY,
     IMAGE,
+    JOINT_STATE,
     ODOMETRY,
     POSE_STAMPED,
     TWIST,
@@ -219,16 +220,34 @@ def twist_of(msg: Any) -> tuple[np.ndarray, np.ndarray]:
 
 # ----------------------------------------------------------------------------- poses, state
 def pose_message(pose: np.ndarray, frame_id: str, ns: int | None = None) -> Any:
-    """geometry_msgs/msg/PoseStamped of a ground-plane camera pose (x_m, z_m, θ) in
-    ``frame_id``, REP-103 axes (``planar_pose_rep103``)."""
-    x, y, yaw = planar_pose_rep103(pose)
-    qx, qy, qz, qw = yaw_quaternion(yaw)
-    point = _types("geometry_msgs/msg/Point")(x=x, y=y, z=0.0)
+    """geometry_msgs/msg/PoseStamped in ``frame_id`` of a ground-plane camera pose (x_m, z_m,
+    θ) (3,), in REP-103 axes (``planar_pose_rep103``); or of an arm's camera pose cdMc (6,)
+    (t m, θu rad) as it is, ``frame_id`` being the desired camera's optical frame."""
+    pose = np.asarray(pose, dtype=np.float64)
+    if pose.shape == (6,):
+        x, y, z = (float(v) for v in pose[:3])
+        qx, qy, qz, qw = thetau_quaternion(pose[3:])
+    else:
+        x, y, yaw = planar_pose_rep103(pose)
+        z, (qx, qy, qz, qw) = 0.0, yaw_quaternion(yaw)
+    point = _types("geometry_msgs/msg/Point")(x=x, y=y, z=z)
     quat = _types("geometry_msgs/msg/Quaternion")(x=qx, y=qy, z=qz, w=qw)
     return POSE_STAMPED.cls()(
         header=header(frame_id, ns),
         pose=_types("geometry_msgs/msg/Pose")(position=point, orientation=quat),
     )
+
+
+def joint_state_message(
+    names: tuple[str, ...], position: np.ndarray, velocity: np.ndarray, ns: int | None = None
+) -> Any:
+    """sensor_msgs/msg/JointState of joint ``names`` at ``position`` (rad) and ``velocity``
+    (rad/s), each (len(names),); no efforts."""
+    position, velocity = np.asarray(position, np.float64), np.asarray(velocity, np.float64)
+    if position.shape != (len(names),) or velocity.shape != (len(names),):
+        raise ValueError(f"joint state: {len(names)} names, {position.shape} and {velocity.shape}")
+    return JOINT_STATE.cls()(header=header("", ns), name=list(names), position=position,
+                             velocity=velocity, effort=np.zeros(0))  # fmt: skip
 
 
 def odometry_message(

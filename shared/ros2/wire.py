@@ -91,6 +91,7 @@ CAMERA_INFO = RosType("sensor_msgs/msg/CameraInfo")
 ODOMETRY = RosType("nav_msgs/msg/Odometry")
 DIAGNOSTIC = RosType("diagnostic_msgs/msg/DiagnosticStatus")
 FLOAT64_ARRAY = RosType("std_msgs/msg/Float64MultiArray")
+JOINT_STATE = RosType("sensor_msgs/msg/JointState")
 
 
 @dataclass(frozen=True)

@@ -45,6 +45,7 @@ from shared.geometry.frames import (
 URDF = "franka_panda/panda.urdf"
 FLANGE_LINK = 7  # panda_link8
 ARM_JOINTS = 7
+URDF_JOINT_NAMES = tuple(f"panda_joint{i}" for i in range(1, ARM_JOINTS + 1))
 # A ready pose of Franka's own examples: elbow up, flange pointing down (rad).
 READY_Q = (0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4)
 # The goal camera of the simulated arm's scenarios (base frame): 0.4 m ahead of the base and

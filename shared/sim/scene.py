@@ -33,7 +33,7 @@ import pybullet
 
 from shared.config import Scenario
 from shared.geometry.camera import target_corners
-from shared.geometry.frames import homogeneous, rotation_thetau, target_frame
+from shared.geometry.frames import homogeneous, rotation_thetau, target_frame, thetau_quaternion
 from shared.sim.arm import Arm, arm_at_goal
 from shared.sim.camera import gl_projection
 
@@ -94,12 +94,7 @@ _QUAD_IN_TARGET = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])
 
 def _quaternion(R: np.ndarray) -> list[float]:
     """pybullet's (x, y, z, w) of a rotation (3, 3)."""
-    angle_axis = rotation_thetau(R)
-    angle = float(np.linalg.norm(angle_axis))
-    if angle < 1e-12:
-        return [0.0, 0.0, 0.0, 1.0]
-    k = angle_axis / angle
-    return [*(k * math.sin(angle / 2)).tolist(), math.cos(angle / 2)]
+    return list(thetau_quaternion(rotation_thetau(R)))
 
 
 _QUAD_OBJ = """# the target: a unit quad in the x–z plane, normal −y, texture v = 0 at the bottom
