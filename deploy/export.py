@@ -37,7 +37,7 @@ from shared.ros2.wire import (
     TWIST,
     RosType,
 )
-from shared.sim.arm import URDF_JOINT_NAMES
+from shared.sim.urdf import arm_joints
 
 CAMERA_FRAME = "camera_optical_frame"
 POSE_FRAME = "goal"
@@ -129,7 +129,7 @@ def export_mcap(recording: str | Path, out: str | Path) -> dict[str, int]:
                 state = run.state(frame, sc.run.mode, sc.run.dt_s)
                 if state.joints is not None and state.joint_velocities is not None:  # an arm
                     joints = convert.joint_state_message(
-                        URDF_JOINT_NAMES, state.joints, state.joint_velocities, ns
+                        arm_joints()[0], state.joints, state.joint_velocities, ns
                     )
                     mcap.write(names.qualified(JOINTS_TOPIC), JOINT_STATE, joints, ns)
             if frame in run.series.get(E.MEAN_PX, {}):

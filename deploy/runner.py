@@ -30,7 +30,7 @@ from shared.geometry.homography import transfer
 from shared.geometry.kinematics import camera_position, ground_to_camera, path_length, pose_error
 from shared.messages import Command, Matches, ServoError, State
 from shared.runtime import parse_overrides
-from shared.sim.arm import limit_margin
+from shared.sim.urdf import limit_margin
 
 RECORDER_CATCH_UP_S = 15.0
 

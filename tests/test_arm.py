@@ -10,7 +10,8 @@ import numpy as np
 import pybullet
 import pytest
 
-from shared.sim.arm import ARM_JOINTS, URDF_JOINT_NAMES, Arm, damped_least_squares
+from shared.sim.arm import ARM_JOINTS, Arm, damped_least_squares
+from shared.sim.urdf import arm_joints
 
 # A camera 5 cm ahead of the flange along its z axis, its axes the flange's.
 EMC = np.eye(4)
@@ -65,10 +66,27 @@ def test_the_skeleton_runs_from_the_base_to_the_camera_on_rigid_links(arm: Arm) 
         )
 
 
-def test_the_urdf_joint_names_are_the_arms(arm: Arm) -> None:
+def test_the_joints_read_from_the_urdf_are_pybullets(arm: Arm) -> None:
+    names, limits = arm_joints()
     info = [pybullet.getJointInfo(arm.body, j, physicsClientId=arm._client) for j in range(7)]
-    names = [i[1].decode() for i in info]
-    assert tuple(names) == URDF_JOINT_NAMES
+    assert (
+        names == tuple(i[1].decode() for i in info) == tuple(f"panda_joint{k}" for k in range(1, 8))
+    )
+    np.testing.assert_array_equal(limits.lower, [i[8] for i in info])
+    np.testing.assert_array_equal(limits.upper, [i[9] for i in info])
+    np.testing.assert_array_equal(limits.velocity, [i[11] for i in info])
+
+
+def test_the_cli_does_not_print_pybullets_banner() -> None:
+    """pybullet prints a line when imported: the command line's modules must not import it,
+    or that line would open the output that programs read (``vservo status --json``, the
+    URL of ``vservo view --web``). The arm's joints come from the URDF without it."""
+    import subprocess
+    import sys
+
+    code = "import deploy.cli, deploy.export, deploy.runner, shared.sim.urdf"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout == "", out.stdout
 
 
 def test_joint_limits_hold_along_any_command(arm: Arm) -> None:

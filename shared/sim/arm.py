@@ -24,13 +24,11 @@ velocities are scaled together to their velocity limits, which keeps the motion'
 from __future__ import annotations
 
 import contextlib
-import functools
 import math
 from dataclasses import dataclass
 
 import numpy as np
 import pybullet
-import pybullet_data
 
 from shared.config import RobotConfig
 from shared.geometry.frames import (
@@ -41,11 +39,9 @@ from shared.geometry.frames import (
     target_frame,
     thetau_rotation,
 )
+from shared.sim.urdf import ARM_JOINTS, arm_joints, urdf_path
 
-URDF = "franka_panda/panda.urdf"
 FLANGE_LINK = 7  # panda_link8
-ARM_JOINTS = 7
-URDF_JOINT_NAMES = tuple(f"panda_joint{i}" for i in range(1, ARM_JOINTS + 1))
 # A ready pose of Franka's own examples: elbow up, flange pointing down (rad).
 READY_Q = (0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4)
 # The goal camera of the simulated arm's scenarios (base frame): 0.4 m ahead of the base and
@@ -58,32 +54,6 @@ GOAL_CAMERA = np.array(
 LIMIT_MARGIN_RAD = 0.02  # joints stop this far inside their position limits
 W0 = 0.02  # manipulability below which damping starts
 LAMBDA_MAX = 0.05  # the damping at a singularity
-
-
-@dataclass(frozen=True)
-class JointLimits:
-    """Position limits ``lower``, ``upper`` (7,) rad and velocity limits ``velocity`` (7,)
-    rad/s, as the URDF gives them."""
-
-    lower: np.ndarray
-    upper: np.ndarray
-    velocity: np.ndarray
-
-
-@functools.cache
-def joint_limits() -> JointLimits:
-    """The Panda's joint limits, as its URDF gives them."""
-    with Arm(np.eye(4)) as arm:
-        return arm.limits
-
-
-def limit_margin(joints: np.ndarray) -> float:
-    """How close (rad) joint positions (N, 7) came to the limits: the least distance of any
-    joint, at any of the N, to its lower or upper limit (negative: past it)."""
-    q, lim = np.atleast_2d(np.asarray(joints, dtype=np.float64)), joint_limits()
-    if q.shape[1:] != (ARM_JOINTS,):
-        raise ValueError(f"joint positions must be (N, {ARM_JOINTS}), got {q.shape}")
-    return float(np.min(np.minimum(q - lim.lower, lim.upper - q)))
 
 
 def flange_camera(robot: RobotConfig) -> np.ndarray:
@@ -132,14 +102,8 @@ class Arm:
         self.eMc = eMc
         self._own = client is None
         self._client = pybullet.connect(pybullet.DIRECT) if client is None else client
-        path = f"{pybullet_data.getDataPath()}/{URDF}"
-        self.body = pybullet.loadURDF(path, useFixedBase=True, physicsClientId=self._client)
-        info = [pybullet.getJointInfo(self.body, j, self._client) for j in range(ARM_JOINTS)]
-        self.limits = JointLimits(
-            np.array([i[8] for i in info]),
-            np.array([i[9] for i in info]),
-            np.array([i[11] for i in info]),
-        )
+        self.body = pybullet.loadURDF(urdf_path(), useFixedBase=True, physicsClientId=self._client)
+        self.limits = arm_joints()[1]
         # Every movable joint (the fingers too) enters calculateJacobian.
         self._movable = [
             j
