@@ -377,15 +377,18 @@ def test_an_arm_reaches_visps_tutorial_goal_through_the_stack(tmp_path: Path) ->
     run = read_run(rec)
     assert run.arm
     frames = sorted(run.series[E.joint(E.JOINT_NAMES[0])])
-    assert len(frames) == summary["iterations"]
+    # Every frame of the run, and maybe one more: the state the last command produced before
+    # the runner stopped the simulator ("a frame already on its way may still arrive").
+    assert frames == list(range(len(frames))), frames
+    assert len(frames) - summary["iterations"] in (0, 1), (len(frames), summary["iterations"])
     with Arm(np.eye(4)) as arm:
         lower, upper = arm.limits.lower, arm.limits.upper
     for f in frames:
         q = run.joints(f)
         assert q is not None and np.all(q >= lower) and np.all(q <= upper), (f, q)
-    recorded = np.array([run.joints(f) for f in frames])
+    recorded = np.array([run.joints(f) for f in frames[: summary["iterations"]]])
     margin = np.min(np.minimum(recorded - lower, upper - recorded))
-    # The run's own figure covers every state it received, the recorded frames among them.
+    # The run's own figure covers every state it received, the run's frames among them.
     assert 0 < summary["joint_limit_margin_rad"] <= margin + 1e-12, (summary, margin)
     assert "rad inside their limits" in proc.stdout
     cameras, skeletons = 0, 0
@@ -412,8 +415,8 @@ def test_an_arm_reaches_visps_tutorial_goal_through_the_stack(tmp_path: Path) ->
                     "--endpoint", f"tcp/127.0.0.1:{free_port()}")  # fmt: skip
     assert again.returncode == 0, again.stdout + again.stderr
     run_again = read_run(replayed)  # the replayed states are an arm's, joints and all
-    assert run_again.arm and sorted(run_again.series[E.joint(E.JOINT_NAMES[0])]) == frames
-    for f in frames:
+    assert run_again.arm and sorted(run_again.series[E.joint(E.JOINT_NAMES[0])]) == run.frames
+    for f in run.frames:  # the frames replayed: those with an image
         np.testing.assert_array_equal(run_again.joints(f), run.joints(f))
 
 
