@@ -139,32 +139,39 @@ class SignalLatch:
 
     A signal handler must take no lock, because the code it interrupts may hold it:
     ``Event.set()`` and logging both lock, and a second SIGTERM arriving inside the first
-    handler's ``Event.set()`` once deadlocked a service for good. The handler here writes an
-    attribute and, the first time only, one byte into a pipe (the self-pipe idiom) on which
-    the watcher thread blocks, so it wakes at once. Only the first time: a burst of signals
-    nests handlers, and one that wrote the pipe on every signal overflowed the stack under a
-    thousand signals a second. (The interpreter's own ``signal.set_wakeup_fd`` does not do:
-    it writes before the Python handler has run, and a watcher woken by it could find no
-    signal recorded yet and wait for good.) ``received`` is readable at any time."""
+    handler's ``Event.set()`` once deadlocked a service for good. The Python handler here only
+    writes an attribute. The watcher thread blocks on a pipe into which the interpreter's
+    C-level handler writes each signal's number (``signal.set_wakeup_fd``, the self-pipe
+    idiom), so it wakes at once even when the main thread is parked in native code, where the
+    Python handler would not run until it returns: a service whose supervisor was SIGKILLed
+    (its Zenoh router gone with it) once missed the parent-death SIGTERM that way and lived
+    on. The signal's number comes from the byte itself, so the watcher never waits for the
+    Python handler; a burst of signals fills the pipe and the rest are dropped, not nested.
+    ``received`` is readable at any time."""
 
     def __init__(self, on_signal: Callable[[int], None]) -> None:
         self.received: int | None = None
         self._on_signal = on_signal
         self._read_fd, self._write_fd = os.pipe()
+        os.set_blocking(self._write_fd, False)
 
     def _handler(self, signum: int, _frame: object) -> None:
         if self.received is None:
             self.received = signum
-            os.write(self._write_fd, b"\0")
 
     def _watch(self) -> None:
-        os.read(self._read_fd, 1)  # written once the handler has recorded the signal
-        assert self.received is not None
+        # The interpreter's C-level handler writes the signal's number here at once
+        # (set_wakeup_fd), even while the main thread is parked in native code and the
+        # Python handler cannot run yet.
+        signum = os.read(self._read_fd, 1)[0]
+        if self.received is None:
+            self.received = signum
         self._on_signal(self.received)
 
     def install(self) -> None:
         signal.signal(signal.SIGTERM, self._handler)
         signal.signal(signal.SIGINT, self._handler)
+        signal.set_wakeup_fd(self._write_fd, warn_on_full_buffer=False)
         threading.Thread(target=self._watch, name="signals", daemon=True).start()
 
 
