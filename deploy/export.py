@@ -124,9 +124,9 @@ def export_mcap(recording: str | Path, out: str | Path) -> dict[str, int]:
                 )
                 mcap.write(topic["cmd_vel"], TWIST, twist, ns)
             if frame in run.series.get(E.pose(E.pose_names(6 if run.arm else 3)[0]), {}):
-                pose = convert.pose_message(run.pose(frame), POSE_FRAME, ns)
-                mcap.write(names.qualified(POSE_TOPIC), POSE_STAMPED, pose, ns)
                 state = run.state(frame, sc.run.mode, sc.run.dt_s)
+                pose = convert.pose_message(state.pose, POSE_FRAME, ns)
+                mcap.write(names.qualified(POSE_TOPIC), POSE_STAMPED, pose, ns)
                 if state.joints is not None and state.joint_velocities is not None:  # an arm
                     joints = convert.joint_state_message(
                         arm_joints()[0], state.joints, state.joint_velocities, ns

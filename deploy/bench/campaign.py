@@ -163,7 +163,9 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
 
     row = _row(job)
     opts = RunOptions(
-        scenario=str(_trial_file(Path(job["folder"]), job["trial"], job["config"])),
+        scenario=str(
+            _trial_file(Path(job["folder"]), job["trial"], job["config"] in ARM_CONFIGURATIONS)
+        ),
         record=row["recording"],
         robot=f"camp{job['trial']}x{job['config_index']}",
         endpoint=free_endpoint(),
@@ -195,9 +197,9 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _trial_file(folder: Path, k: int, config: str) -> Path:
+def _trial_file(folder: Path, k: int, arm: bool) -> Path:
     """Trial k's scenario file: one per trial for the planar robots, one for the arm."""
-    return folder / (f"trial-{k}-arm.toml" if config in ARM_CONFIGURATIONS else f"trial-{k}.toml")
+    return folder / (f"trial-{k}-arm.toml" if arm else f"trial-{k}.toml")
 
 
 def _row(job: dict[str, Any]) -> dict[str, Any]:
@@ -376,7 +378,7 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     tex = textures(out_dir)
     for k in range(args.trials):
         for arm in sorted({n in ARM_CONFIGURATIONS for n in names}):
-            _trial_file(out_dir, k, "arm" if arm else "default").write_text(
+            _trial_file(out_dir, k, arm).write_text(
                 trial_scenario(args.seed, k, tex, args.max_iterations, arm), encoding="utf-8"
             )
     jobs = [

@@ -70,6 +70,7 @@ class ArmRobot:
         self.arm = arm_at_goal(r)
         self.goal_q = self.arm.q.copy()
         self.wTcd = self.arm.camera_pose()
+        self.cdTw = np.linalg.inv(self.wTcd)  # the desired camera's view of the base frame
         if joints is None:
             start = camera_start(self.wTcd, scenario.target.distance_m, scenario.start.cMo)
             try:
@@ -89,7 +90,7 @@ class ArmRobot:
 
     @property
     def pose(self) -> np.ndarray:
-        return pose_vector(np.linalg.inv(self.wTcd) @ self.arm.camera_pose())
+        return pose_vector(self.cdTw @ self.arm.camera_pose())
 
     @property
     def state(self) -> np.ndarray:
@@ -99,12 +100,13 @@ class ArmRobot:
         """What the simulator's ``State`` says of the arm: the camera's pose error, the joint
         positions and the joint velocities of the last step, the arm's skeleton in the desired
         camera's frame."""
-        points = np.column_stack([self.arm.skeleton(), np.ones(10)])
+        skeleton = self.arm.skeleton()
+        points = np.column_stack([skeleton, np.ones(len(skeleton))])
         return {
             "pose": self.pose,
             "joints": self.arm.q.copy(),
             "joint_velocities": self.joint_velocities.copy(),
-            "links": (points @ np.linalg.inv(self.wTcd).T)[:, :3],
+            "links": (points @ self.cdTw.T)[:, :3],
         }
 
     def twist_for(self, model: str, values: np.ndarray) -> np.ndarray:
