@@ -1,16 +1,38 @@
-"""Numbers a command saves for later: its ``--json`` file."""
+"""Files a command saves for later: its ``--json`` file, a campaign's per-trial results.
+Every one is written atomically (a temporary file beside it, then renamed over it), so that a
+command killed at any moment leaves either the old file or the new one, never half of one."""
 
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 from pathlib import Path
 from typing import Any
 
 
-def write_json(path: str | None, data: Any, *, say: bool = True) -> None:
+def write_atomic(path: str | Path, data: bytes) -> None:
+    """``data`` at ``path`` in one step: written to a temporary file in the same folder,
+    flushed to disk, then renamed over ``path`` (``os.replace`` is atomic on one file
+    system)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.chmod(tmp, 0o644)  # as an ordinary file, not mkstemp's private 0600
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def write_json(path: str | Path | None, data: Any, *, say: bool = True) -> None:
     """Save numbers at ``--json PATH`` (if given), and say where unless ``say`` is false."""
     if path:
-        Path(path).parent.mkdir(parents=True, exist_ok=True)
-        Path(path).write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
+        write_atomic(path, (json.dumps(data, indent=2) + "\n").encode())
         if say:
             print(f"\nwrote {path}")

@@ -4,6 +4,7 @@ processes, and real photographs from scikit-image."""
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -168,3 +169,90 @@ def photos() -> dict[str, np.ndarray]:
         out[name] = (rgb2gray(img) * 255).round().astype(np.uint8)
     out["camera"] = skimage.data.camera()
     return out
+
+
+def alive(pids: set[int]) -> set[int]:
+    """The processes of ``pids`` that still run (a zombie is gone: it only waits for its
+    parent to read its exit code)."""
+    out = set()
+    for p in pids:
+        try:
+            state = Path(f"/proc/{p}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            out.add(p)
+    return out
+
+
+def descendants(pid: int) -> set[int]:
+    """Every living descendant of ``pid`` (from /proc)."""
+    parent: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                stat = (entry / "stat").read_text()
+            except OSError:
+                continue
+            parent[int(entry.name)] = int(stat.rsplit(")", 1)[1].split()[1])
+    out: set[int] = set()
+    frontier = {pid}
+    while frontier:
+        frontier = {c for c, p in parent.items() if p in frontier} - out
+        out |= frontier
+    return out
+
+
+def cmdline(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
+class VservoProcess:
+    """``vservo ARGS`` in a process group of its own, as a terminal starts it; its output is
+    collected and its descendants remembered while it runs."""
+
+    def __init__(self, args: list[str], cwd: Path) -> None:
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "deploy.cli", *args],
+            cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            stdin=subprocess.DEVNULL, start_new_session=True,
+            env=dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(REPO)),
+        )  # fmt: skip
+        self.out: list[str] = []
+        self.err: list[str] = []
+        self.seen: set[int] = set()
+        assert self.proc.stdout is not None and self.proc.stderr is not None
+        self._readers = [
+            threading.Thread(target=self.out.extend, args=(self.proc.stdout,), daemon=True),
+            threading.Thread(target=self.err.extend, args=(self.proc.stderr,), daemon=True),
+        ]
+        for t in self._readers:
+            t.start()
+
+    def running(self, what: str) -> bool:
+        """True once a descendant whose command line holds ``what`` runs (remembering all)."""
+        kids = descendants(self.proc.pid)
+        self.seen |= kids
+        return any(what in cmdline(k) for k in kids)
+
+    def said(self, text: str) -> bool:
+        self.seen |= descendants(self.proc.pid)
+        return any(text in line for line in self.out + self.err)
+
+    def ctrl_c(self) -> int:
+        self.seen |= descendants(self.proc.pid)
+        os.killpg(self.proc.pid, signal.SIGINT)
+        code = self.proc.wait(timeout=10.0)  # raises if it has not stopped within 10 s
+        for t in self._readers:
+            t.join(timeout=10.0)
+        return code
+
+    def left(self) -> set[int]:
+        """The descendants seen that still run."""
+        return alive(self.seen)
+
+    def told(self) -> str:
+        return "".join(self.out) + "".join(self.err)

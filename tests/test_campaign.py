@@ -100,6 +100,14 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
         assert row["converged"] or row["cause"] in ("lost", "not-converged", "stack")
     toml = tomllib.loads((tmp_path / "c" / "trial-0.toml").read_text())
     assert toml["name"] == "campaign-5-0"
+    # Each run's result beside its recording, as the table has it (file names relative).
+    for c in result["configurations"].values():
+        for row in c["trials"]:
+            stored = json.loads((tmp_path / "c" / f"trial-{row['trial']}-{row['config']}.json")
+                                .read_text())  # fmt: skip
+            assert stored == {**row, "recording": Path(row["recording"]).name,
+                              "log": Path(row["log"]).name}  # fmt: skip
+    assert result["runs_per_hour"] > 0 and "runs per hour" in r.stdout
     # The campaign's recordings overlay in one report, a row and a curve per run.
     recordings = sorted(str(p) for p in (tmp_path / "c").glob("trial-*.rrd"))
     assert len(recordings) == 6
@@ -117,7 +125,7 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
     again = _vservo("bench", "campaign", "--trials", "2", "--seed", "5", "--out",
                     str(tmp_path / "c"))  # fmt: skip
     assert again.returncode == 2, again.stdout + again.stderr
-    assert "already holds a campaign's results" in again.stderr and "--out" in again.stderr
+    assert "already holds a campaign's results" in again.stderr and "--resume" in again.stderr
     assert sorted(p.name for p in (tmp_path / "c").iterdir()) == before
 
 

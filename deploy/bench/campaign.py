@@ -8,7 +8,15 @@ its axes and turned up to 20° about a uniformly random axis), illumination ×0.
 probability ½ an occlusion of up to 30 % of the target, camera noise σ 0–4 grey levels, blur
 σ 0–1.5 px, and a target texture among real photographs (the packaged astronaut and four
 scikit-image photos). Every configuration runs the same trials, each a lockstep
-``vservo run`` in its own Zenoh namespace and port, ``--workers`` at a time.
+``vservo run`` in its own Zenoh namespace and port. Lockstep runs are deterministic, so a run
+gives the same result wherever it runs.
+
+Every run is a task of a Dask cluster (``distributed``): by default one in this process,
+``--workers`` runs at a time; with ``--scheduler`` an existing cluster's, one run per worker
+thread. A worker that dies takes its runs' stacks with it, and the scheduler runs them again
+elsewhere. Each run's result is written atomically as ``trial-K-CONFIG.json`` in the
+campaign's folder, so ``--resume`` continues a campaign stopped at any moment without doing a
+run twice or losing one.
 
 Failure causes: ``lost`` (the target was lost on the last frame), ``not-converged`` (the
 iteration limit came first), ``stack`` (the stack failed or stalled).
@@ -17,17 +25,21 @@ iteration limit came first), ``stack`` (the stack failed or stalled).
 from __future__ import annotations
 
 import argparse
-import concurrent.futures as cf
+import contextlib
 import dataclasses
 import io
 import json
+import logging
 import math
 import os
+import shutil
 import signal
 import subprocess
 import sys
-import threading
+import tempfile
 import time
+import uuid
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -41,9 +53,10 @@ from deploy.interrupt import (
     exit_interrupted,
     exit_quietly_on_interrupt,
 )
-from deploy.output import write_json
+from deploy.output import write_atomic, write_json
 from shared.config import ConfigError, to_toml
 from shared.geometry.frames import homogeneous, pose_vector, target_frame, thetau_rotation
+from shared.runtime import die_with_parent
 
 BASE_SCENARIO = "paper-exp1"
 ARM_SCENARIO = "arm-visp-tutorial"
@@ -80,24 +93,21 @@ ARM_CONFIGURATIONS = frozenset({"arm"})
 
 
 def textures(folder: Path) -> list[str]:
-    """Absolute paths of the campaign's target textures (written once into ``folder``)."""
+    """The campaign's target textures, as a trial's scenario names them: the packaged
+    astronaut and four scikit-image photographs, written into ``folder`` (atomically, once),
+    beside the trial scenarios that name them, so that a campaign's folder is complete."""
     import cv2
+    import skimage.data
 
-    out = ["astronaut.png"]
-    try:
-        import skimage.data
-    except ImportError:
-        print("scikit-image missing: the campaign uses the astronaut texture only", file=sys.stderr)
-        return out
     for name in PHOTOS:
         path = folder / f"{name}.png"
         if not path.exists():
             img = getattr(skimage.data, name)()
             if img.ndim == 2:
                 img = np.dstack([img] * 3)
-            cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-        out.append(str(path.resolve()))  # absolute: the trial files live elsewhere
-    return out
+            ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+            write_atomic(path, png.tobytes())
+    return ["astronaut.png", *(f"{name}.png" for name in PHOTOS)]
 
 
 def arm_start(seed: int, k: int, distance_m: float) -> tuple[float, ...]:
@@ -155,23 +165,22 @@ def trial_scenario(
     return to_toml(sc)
 
 
-def run_trial(job: dict[str, Any]) -> dict[str, Any]:
-    """One trial of one configuration, in this process: its stack runs under a supervisor
-    here, its services' log lines go to ``trial-K-CONFIG.log`` beside the recording."""
+def run_trial(trial: dict[str, Any]) -> dict[str, Any]:
+    """One trial of one configuration, in this process (``python -m deploy.bench.campaign
+    TRIAL``): its stack runs under a supervisor here, its recording and its services' log go
+    where ``trial`` says. Returns the trial's row."""
     from deploy.runner import RunFailed, RunOptions, run
     from deploy.supervisor import SupervisorError
 
-    row = _row(job)
+    row = {"trial": trial["trial"], "config": trial["config"]}
     opts = RunOptions(
-        scenario=str(
-            _trial_file(Path(job["folder"]), job["trial"], job["config"] in ARM_CONFIGURATIONS)
-        ),
-        record=row["recording"],
-        robot=f"camp{job['trial']}x{job['config_index']}",
+        scenario=trial["scenario"],
+        record=trial["record"],
+        robot=trial["robot"],
         endpoint=free_endpoint(),
-        overrides=job["overrides"],
+        overrides=trial["overrides"],
         quiet_services=True,
-        service_log=row["log"],
+        service_log=trial["log"],
     )
     try:
         r = run(opts, out=io.StringIO())
@@ -197,85 +206,105 @@ def run_trial(job: dict[str, Any]) -> dict[str, Any]:
     }
 
 
-def _trial_file(folder: Path, k: int, arm: bool) -> Path:
+def _trial_file(k: int, arm: bool) -> str:
     """Trial k's scenario file: one per trial for the planar robots, one for the arm."""
-    return folder / (f"trial-{k}-arm.toml" if arm else f"trial-{k}.toml")
+    return f"trial-{k}-arm.toml" if arm else f"trial-{k}.toml"
 
 
-def _row(job: dict[str, Any]) -> dict[str, Any]:
-    """The fields of a trial's row that are known before it runs: which trial, and where
-    its recording and its services' log go."""
-    record = Path(job["folder"]) / f"trial-{job['trial']}-{job['config']}.rrd"
-    return {
-        "trial": job["trial"],
-        "config": job["config"],
-        "recording": str(record),
-        "log": str(record.with_suffix(".log")),
-    }
+def _stem(k: int, config: str) -> str:
+    """The name shared by a run's recording, its services' log and its result."""
+    return f"trial-{k}-{config}"
 
 
-class Trials:
-    """Runs trials, ``workers`` at a time, each as its own process (``python -m
-    deploy.bench.campaign JOB``): a trial that crashes or is interrupted takes nothing else with
-    it. ``interrupt`` stops the running ones the way Ctrl-C stops ``vservo run`` (each stops
-    its stack) and starts no more."""
+POLL_S = 1.0  # how often a running trial's task looks whether the campaign was interrupted
 
-    def __init__(self, workers: int) -> None:
-        self.pool = cf.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="trial")
-        self._running: set[subprocess.Popen[str]] = set()
-        self._lock = threading.Lock()
-        self._stopping = False
 
-    def submit(self, job: dict[str, Any]) -> cf.Future[dict[str, Any] | None]:
-        return self.pool.submit(self._run, job)
+def campaign_task(job: dict[str, Any], stop: str) -> dict[str, Any] | None:
+    """One run, as a Dask task: on whichever worker the scheduler chose, the trial runs as a
+    process of its own (it dies with this worker: a killed worker leaves no stack behind), in
+    a private folder, with a Zenoh network of its own on this host.
 
-    def _run(self, job: dict[str, Any]) -> dict[str, Any] | None:
-        with self._lock:
-            if self._stopping:
-                return None
-            proc = subprocess.Popen(
-                [sys.executable, "-m", "deploy.bench.campaign", json.dumps(job)],
-                stdin=subprocess.DEVNULL,
-                stdout=subprocess.PIPE,
-                stderr=subprocess.PIPE,
-                text=True,
-            )
-            self._running.add(proc)
-        try:
-            stdout, stderr = proc.communicate()
-        finally:
-            with self._lock:
-                self._running.discard(proc)
-        if proc.returncode == EXIT_INTERRUPTED or self._stopping:
-            return None
-        lines = stdout.strip().splitlines()
-        try:
-            row: dict[str, Any] = json.loads(lines[-1])
-            return row
-        except (IndexError, json.JSONDecodeError):
-            return {
-                **_row(job),
-                "converged": False,
-                "cause": "stack",
-                "iterations": None,
-                "error": f"the trial process ended with code {proc.returncode}: "
-                + (stderr.strip().splitlines() or ["(no output)"])[-1],
-            }
+    With ``job["folder"]`` (a folder every worker can write, at the same path), the files the
+    run keeps (``job["keep"]``: its recording and log, all or those of failures) are moved
+    there and its result written there atomically, as ``trial-K-CONFIG.json``, before the
+    task returns: a client that dies loses nothing a worker finished. Without it, the task
+    returns those files' bytes in the row (``files``) and the client writes them.
+    Returns the row, with file names relative to the campaign's folder; None if the campaign
+    was interrupted (the Dask event named ``stop``) before the run ended."""
+    from distributed import Event
 
-    def interrupt(self, timeout: float = 10.0) -> None:
-        with self._lock:
-            self._stopping = True
-            running = list(self._running)
-        for proc in running:
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGINT)
-        deadline = time.monotonic() + timeout
-        for proc in running:
+    interrupted = Event(stop)
+    if interrupted.is_set():  # the campaign was interrupted before this run began
+        return None
+    stem = _stem(job["trial"], job["config"])
+    folder = Path(job["folder"]) if job["folder"] else None
+    work = Path(tempfile.mkdtemp(prefix=f"{stem}.", dir=_running(folder) if folder else None))
+    try:
+        if folder is None:  # the scenario and its textures, on this host
+            textures(work)
+            (work / job["scenario_file"]).write_text(job["scenario"], encoding="utf-8")
+        trial = {
+            "trial": job["trial"],
+            "config": job["config"],
+            "scenario": str((folder or work) / job["scenario_file"]),
+            "record": str(work / f"{stem}.rrd"),
+            "log": str(work / f"{stem}.log"),
+            "robot": f"camp{job['trial']}x{job['config_index']}",
+            "overrides": job["overrides"],
+        }
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "deploy.bench.campaign", json.dumps(trial)],
+            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )  # fmt: skip
+        while True:
             try:
-                proc.wait(timeout=max(0.1, deadline - time.monotonic()))
+                stdout, stderr = proc.communicate(timeout=POLL_S)
+                break
             except subprocess.TimeoutExpired:
-                proc.kill()
-        self.pool.shutdown(wait=True, cancel_futures=True)
+                if interrupted.is_set():  # as Ctrl-C stops a run: it stops its stack
+                    proc.send_signal(signal.SIGINT)
+        if proc.returncode == EXIT_INTERRUPTED:  # stopped before its end: nothing to keep
+            return None
+        row = _trial_row(job, proc.returncode, stdout, stderr)
+        kept = [f"{stem}.rrd", f"{stem}.log"]
+        if row["converged"] and job["keep"] == "failures":
+            kept = []
+        kept = [name for name in kept if (work / name).exists()]
+        row["recording"] = f"{stem}.rrd" if f"{stem}.rrd" in kept else None
+        row["log"] = f"{stem}.log" if f"{stem}.log" in kept else None
+        if folder is None:
+            row["files"] = {name: (work / name).read_bytes() for name in kept}
+            return row
+        for name in kept:
+            os.replace(work / name, folder / name)
+        write_json(folder / f"{stem}.json", row, say=False)
+        return row
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def _running(folder: Path) -> Path:
+    """Where the runs in progress of a campaign in ``folder`` keep their files."""
+    path = folder / ".running"
+    path.mkdir(parents=True, exist_ok=True)
+    return path
+
+
+def _trial_row(job: dict[str, Any], code: int, stdout: str, stderr: str) -> dict[str, Any]:
+    """The row a trial process printed last, or (it printed none) a stack failure saying how
+    the process ended."""
+    try:
+        row: dict[str, Any] = json.loads(stdout.strip().splitlines()[-1])
+        return row
+    except (IndexError, json.JSONDecodeError):
+        said = (stderr.strip().splitlines() or ["(no output)"])[-1]
+        return _stack_failure(job, f"the trial process ended with code {code}: {said}")
+
+
+def _stack_failure(job: dict[str, Any], error: str) -> dict[str, Any]:
+    """The row of a run whose stack did not run to its end."""
+    return {"trial": job["trial"], "config": job["config"], "converged": False, "cause": "stack",
+            "iterations": None, "recording": None, "log": None, "error": error}  # fmt: skip
 
 
 def _median(values: list[float]) -> float | None:
@@ -358,6 +387,98 @@ def _print_table(configs: dict[str, dict[str, Any]]) -> None:
                   "its limits, on every frame of every trial")  # fmt: skip
 
 
+MANIFEST = "campaign.json"  # what a campaign's folder holds results of: seed, limits, keep
+INTERRUPT_WAIT_S = 30.0  # how long an interrupted campaign waits for its runs to stop
+
+
+def _manifest(args: argparse.Namespace) -> dict[str, Any]:
+    return {"seed": args.seed, "max_iterations": args.max_iterations, "keep": args.keep}
+
+
+def _results_done(out_dir: Path, args: argparse.Namespace) -> dict[tuple[int, str], Any]:
+    """The results already in ``out_dir``, by (trial, configuration): none for a new campaign
+    (a folder holding one is refused), those of the same campaign with ``--resume`` (one run
+    with another seed, iteration limit or keep is refused: its results would not mix)."""
+    manifest = out_dir / MANIFEST
+    if not args.resume:
+        taken = sorted(out_dir.glob("trial-*.rrd")) + sorted(out_dir.glob("trial-*.json"))
+        taken += sorted(out_dir.glob("trial-*.log")) + [manifest] * manifest.exists()
+        if taken:
+            raise ConfigError(
+                f"{out_dir} already holds a campaign's results ({taken[0].name} and "
+                f"{len(taken) - 1} more): continue it with --resume, choose another folder "
+                "with --out, or remove it"
+            )
+        return {}
+    if not manifest.exists():
+        raise ConfigError(f"--resume: {out_dir} holds no campaign (no {MANIFEST})")
+    was = json.loads(manifest.read_text(encoding="utf-8"))
+    differ = [f"--{k.replace('_', '-')} {was.get(k)}" for k, v in _manifest(args).items()
+              if was.get(k) != v]  # fmt: skip
+    if differ:
+        raise ConfigError(
+            f"--resume: the campaign in {out_dir} ran with {', '.join(differ)}: resume it with "
+            "the same options, or start another with --out"
+        )
+    done = {}
+    for path in out_dir.glob("trial-*.json"):
+        row = json.loads(path.read_text(encoding="utf-8"))
+        done[(row["trial"], row["config"])] = row
+    return done
+
+
+@contextlib.contextmanager
+def _dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
+    """A Dask client of the cluster at ``scheduler``, or of a cluster in this process with
+    ``workers`` threads (each thread runs one trial's process at a time)."""
+    from distributed import Client, LocalCluster
+
+    if scheduler is None:
+        with (
+            LocalCluster(n_workers=1, threads_per_worker=workers, processes=False,
+                         dashboard_address=None, memory_limit=0,
+                         silence_logs=logging.ERROR) as cluster,
+            Client(cluster) as client,
+        ):  # fmt: skip
+            yield client
+        return
+    try:
+        client = Client(scheduler, timeout="15s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ConfigError(f"--scheduler {scheduler}: no Dask scheduler answered ({exc})") from None
+    with client:
+        yield client
+
+
+def _finished(fut: Any) -> tuple[dict[str, Any] | None, str | None]:
+    """A run's row from its future, and why it failed if the task itself did (its worker
+    died too often, the worker could not import vservo)."""
+    try:
+        return fut.result(), None
+    except Exception as exc:  # the task's own failure, not the trial's: a row says it
+        return None, f"the Dask task failed: {type(exc).__name__}: {exc}"
+
+
+def _failures(configs: dict[str, dict[str, Any]]) -> None:
+    """The failed runs grouped by configuration and cause, with their recordings and the
+    command that overlays them."""
+    lines = []
+    for n, c in configs.items():
+        by_cause: dict[str, list[dict[str, Any]]] = {}
+        for r in c["trials"]:
+            if not r["converged"]:
+                by_cause.setdefault(r["cause"], []).append(r)
+        for cause, rows in sorted(by_cause.items()):
+            trials = ", ".join(str(r["trial"]) for r in rows)
+            lines.append(f"  {n} {cause} ({len(rows)}): trial(s) {trials}")
+            recordings = [r["recording"] for r in rows if r.get("recording")]
+            if recordings:
+                lines.append(f"    vservo report {' '.join(recordings)}")
+    if lines:
+        print("\nfailures (each run's recording and services' log kept beside its result):")
+        print("\n".join(lines))
+
+
 def cmd_campaign(args: argparse.Namespace) -> int:
     names = list(CONFIGURATIONS) if args.configs == "all" else args.configs.split(",")
     if args.workers < 1 or args.trials < 1:
@@ -367,63 +488,109 @@ def cmd_campaign(args: argparse.Namespace) -> int:
         raise ConfigError(
             f"unknown configuration(s) {unknown} (known: {', '.join(CONFIGURATIONS)}, all)"
         )
-    out_dir = Path(args.out or Path("runs") / f"campaign-{args.seed}")
-    taken = sorted(out_dir.glob("trial-*.rrd")) + sorted(out_dir.glob("trial-*.log"))
-    if taken:
-        raise ConfigError(
-            f"{out_dir} already holds a campaign's results ({taken[0].name} and "
-            f"{len(taken) - 1} more): choose another folder with --out, or remove it"
-        )
+    out_dir = Path(args.out or Path("runs") / f"campaign-{args.seed}").resolve()
+    done = _results_done(out_dir, args) if out_dir.exists() or args.resume else {}
     out_dir.mkdir(parents=True, exist_ok=True)
+    write_json(out_dir / MANIFEST, _manifest(args), say=False)
     tex = textures(out_dir)
+    scenarios = {}
     for k in range(args.trials):
         for arm in sorted({n in ARM_CONFIGURATIONS for n in names}):
-            _trial_file(out_dir, k, arm).write_text(
-                trial_scenario(args.seed, k, tex, args.max_iterations, arm), encoding="utf-8"
-            )
+            scenarios[k, arm] = trial_scenario(args.seed, k, tex, args.max_iterations, arm)
+            write_atomic(out_dir / _trial_file(k, arm), scenarios[k, arm].encode())
+    shared = args.files == "shared"
     jobs = [
-        {"folder": str(out_dir), "trial": k, "config": name, "config_index": i,
-         "overrides": CONFIGURATIONS[name]}
+        {"trial": k, "config": name, "config_index": i, "overrides": CONFIGURATIONS[name],
+         "keep": args.keep, "scenario_file": _trial_file(k, name in ARM_CONFIGURATIONS),
+         "scenario": scenarios[k, name in ARM_CONFIGURATIONS],
+         "folder": str(out_dir) if shared else None}
         for i, name in enumerate(names)
         for k in range(args.trials)
+        if (k, name) not in done
     ]  # fmt: skip
+    where = args.scheduler or f"this machine, {args.workers} at a time"
     print(
         f"campaign: {args.trials} trials × {len(names)} configuration(s), seed {args.seed}, "
-        f"{args.workers} worker(s); scenarios and recordings in {out_dir}",
+        f"on {where}; scenarios and recordings in {out_dir}"
+        + (f"; {len(done)} run(s) done already, {len(jobs)} to run" if args.resume else ""),
         flush=True,
     )
-    rows: list[dict[str, Any]] = []
-    trials = Trials(args.workers)
+    rows = [r for (k, name), r in done.items() if k < args.trials and name in names]
+    resumed = len(rows)
     interrupted = False
-    with Progress(len(jobs), "run") as progress:
+    started = time.monotonic()
+    with _dask_client(args.scheduler, args.workers) as client, Progress(len(jobs), "run") as bar:
+        from distributed import Event, as_completed, wait
+
+        stop = Event(f"vservo-campaign-stop-{uuid.uuid4().hex}", client=client)
+        futures = [
+            client.submit(campaign_task, job, stop.name, pure=False,
+                          key=f"campaign-{args.seed}-{_stem(job['trial'], job['config'])}-"
+                              f"{uuid.uuid4().hex[:8]}")
+            for job in jobs
+        ]  # fmt: skip
+        by_future = dict(zip(futures, jobs, strict=True))
+        taken: set[Any] = set()
+
+        def take(fut: Any) -> None:
+            taken.add(fut)
+            row, failed = _finished(fut)
+            if failed is not None:
+                row = _stack_failure(by_future[fut], failed)
+            if row is None:  # interrupted
+                return
+            for name, data in row.pop("files", {}).items():  # the client keeps them
+                write_atomic(out_dir / name, data)
+            if not shared or failed is not None:
+                write_json(out_dir / f"{_stem(row['trial'], row['config'])}.json", row,
+                           say=False)  # fmt: skip
+            rows.append(row)
+            bar.advance()
+
         try:
-            for fut in cf.as_completed([trials.submit(j) for j in jobs]):
-                row = fut.result()
-                if row is not None:
-                    rows.append(row)
-                    progress.advance()
+            for fut in as_completed(futures):
+                take(fut)
         except KeyboardInterrupt:
             interrupted = True
-            trials.interrupt()
-    trials.pool.shutdown(wait=True)
-    if args.keep == "failures":
-        for r in rows:
-            if r["converged"]:
-                Path(r["recording"]).unlink(missing_ok=True)
-                Path(r["log"]).unlink(missing_ok=True)
-                r["recording"] = r["log"] = None
+            stop.set()  # every running trial stops its stack; the runs not begun never will
+            left = [f for f in futures if f not in taken]
+            try:
+                wait(left, timeout=INTERRUPT_WAIT_S)
+            except TimeoutError:
+                client.cancel(left)
+            for fut in left:
+                if fut.status in ("finished", "error"):
+                    take(fut)
+    wall_s = time.monotonic() - started
+    if not interrupted:
+        shutil.rmtree(out_dir / ".running", ignore_errors=True)
+    for r in rows:  # file names relative to the folder, as results store them
+        for field in ("recording", "log"):
+            if r.get(field):
+                r[field] = str(out_dir / Path(r[field]).name)
     configs = {n: summarise([r for r in rows if r["config"] == n]) for n in names}
     _print_table(configs)
+    _failures(configs)
     for r in sorted(rows, key=lambda r: (r["config"], r["trial"])):
         if r["cause"] == "stack":  # the stack itself failed: say where to look
-            print(f"\ntrial {r['trial']} {r['config']}: {r['error']}\n  services' log: {r['log']}")
+            print(f"\ntrial {r['trial']} {r['config']}: {r['error']}")
+            if r.get("log"):
+                print(f"  services' log: {r['log']}")
+    ran = len(rows) - resumed
+    per_hour = ran / wall_s * 3600 if ran and wall_s > 0 else None
+    print(f"\n{ran} run(s) in {wall_s:.0f} s: {fmt(per_hour, '.0f')} runs per hour on {where}")
     result = {
         "benchmark": "campaign",
         "machine": machine_info(),
+        "scheduler": args.scheduler,
+        "workers": None if args.scheduler else args.workers,
         "trials": args.trials,
         "seed": args.seed,
         "runs_done": len(rows),
-        "runs_planned": len(jobs),
+        "runs_planned": len(jobs) + resumed,
+        "runs_resumed": resumed,
+        "wall_s": wall_s,
+        "runs_per_hour": per_hour,
         "interrupted": interrupted,
         "success_rate": configs[names[0]]["success_rate"],
         "configurations": configs,
@@ -431,9 +598,10 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     write_json(args.json, result)
     if interrupted:
         print(
-            f"vservo bench campaign: interrupted after {len(rows)} of {len(jobs)} runs; every "
-            "trial's stack is stopped"
-            + (f", the runs done are in {args.json}" if args.json else ""),
+            f"vservo bench campaign: interrupted after {len(rows)} of {len(jobs) + resumed} "
+            "runs; every trial's stack is stopped"
+            + (f", the runs done are in {args.json}" if args.json else "")
+            + f"; continue with --resume --out {out_dir}",
             file=sys.stderr,
         )
         exit_interrupted()
@@ -450,8 +618,23 @@ def add_parser(bsub: Any) -> None:
         "--workers",
         type=int,
         default=os.cpu_count() or 1,
-        help="trials at once (default: the number of cores)",
+        help="trials at once on this machine (default: the number of cores; without --scheduler)",
     )
+    p.add_argument(
+        "--scheduler",
+        default=None,
+        metavar="tcp://HOST:PORT",
+        help="run the trials on this Dask cluster (default: on this machine)",
+    )
+    p.add_argument(
+        "--files",
+        choices=("shared", "client"),
+        default="shared",
+        help="shared: every worker writes recordings and results into --out, a path they all "
+        "see (default); client: they come back to this machine with each result",
+    )
+    p.add_argument("--resume", action="store_true",
+                   help="continue the campaign in --out, skipping the runs done")  # fmt: skip
     p.add_argument(
         "--configs",
         default="default",
@@ -465,6 +648,7 @@ def add_parser(bsub: Any) -> None:
     p.set_defaults(func=cmd_campaign)
 
 
-if __name__ == "__main__":  # one trial: the job as JSON in, its row as JSON out
+if __name__ == "__main__":  # one trial: its description as JSON in, its row as JSON out
     with exit_quietly_on_interrupt():
+        die_with_parent()  # its worker gone (killed, its host lost): stop the stack
         print(json.dumps(run_trial(json.loads(sys.argv[1]))), flush=True)
