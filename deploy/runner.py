@@ -220,6 +220,11 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
     if tty:
         out.write("\n")
     _keep(states, poses, joints)
+    # The run is frames 0…last.seq: a state the simulator published after it (its step on
+    # the last command, before it was stopped) may or may not have arrived, so it counts in
+    # nothing — the summary of a lockstep run is the same every time.
+    poses = {k: v for k, v in poses.items() if k <= last.seq}
+    joints = {k: v for k, v in joints.items() if k <= last.seq}
     final_pose = poses.get(last.seq)
     iterations = last.seq + 1
     path = np.array([poses[k] for k in sorted(poses)], dtype=np.float64)
