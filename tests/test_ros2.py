@@ -55,6 +55,7 @@ class Peer:
         self.session = zenoh.open(conf)
         self.samples: list[tuple[str, bytes, bytes | None]] = []
         self._cond = threading.Condition()
+        self._publishers: dict[str, zenoh.Publisher] = {}
         self.seq = 0
 
     def hear(self, key: str) -> None:
@@ -86,10 +87,22 @@ class Peer:
             sub.undeclare()
 
     def put(self, key: str, payload: bytes, attachment: bytes | None = b"") -> None:
+        """Publish as rmw_zenoh does for a reliable topic: through a publisher of ``key``
+        with congestion control BLOCK, its first sample once the publisher matches a
+        subscriber. The tests count every sample they send, and Zenoh's default (DROP: a
+        message whose batches are not free within a millisecond is dropped) lost a 0.9 MB
+        image under load once — the camera bridge then never saw it."""
         self.seq += 1
         if attachment == b"":  # the 33 bytes of rmw_zenoh: seq, time (int64 LE), 16, GID
             attachment = struct.pack("<qqB", self.seq, time.time_ns(), 16) + GID
-        self.session.put(key, payload, attachment=attachment)
+        if key not in self._publishers:
+            pub = self.session.declare_publisher(
+                key, congestion_control=zenoh.CongestionControl.BLOCK
+            )
+            status = lambda: getattr(pub.matching_status, "matching", pub.matching_status)  # noqa: E731
+            assert wait_for(status, 20.0), f"nobody hears {key}"
+            self._publishers[key] = pub
+        self._publishers[key].put(payload, attachment=attachment)
 
     def wait(self, predicate: Any, timeout: float) -> bool:
         with self._cond:
