@@ -16,6 +16,7 @@ import pytest
 
 from deploy.bench.campaign import trial_scenario
 from deploy.cli import build_parser
+from deploy.output import write_atomic
 from shared.config import scenario_from_toml
 from shared.geometry.frames import homogeneous, rotation_thetau, thetau_rotation
 
@@ -127,6 +128,23 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
     assert again.returncode == 2, again.stdout + again.stderr
     assert "already holds a campaign's results" in again.stderr and "--resume" in again.stderr
     assert sorted(p.name for p in (tmp_path / "c").iterdir()) == before
+
+
+def test_a_result_is_written_whole_or_not_at_all(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    path = tmp_path / "trial-0-default.json"
+    write_atomic(path, b'{"old": 1}')
+    assert path.read_bytes() == b'{"old": 1}' and oct(path.stat().st_mode & 0o777) == "0o644"
+
+    def killed(*_: object) -> None:  # the process dies between writing and renaming
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(os, "replace", killed)
+    with pytest.raises(KeyboardInterrupt):
+        write_atomic(path, b'{"new": 2}')
+    assert path.read_bytes() == b'{"old": 1}'  # the old result, whole
+    assert sorted(p.name for p in tmp_path.iterdir()) == [path.name]  # no temporary left
 
 
 def test_the_campaign_defaults_fit_the_common_question() -> None:

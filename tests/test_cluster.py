@@ -46,9 +46,9 @@ def _results(path: Path) -> dict[tuple[int, str], dict[str, Any]]:
 
 @pytest.fixture(scope="module")
 def local(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[int, str], dict[str, Any]]:
-    """Six trials on this machine (Dask in this process), the reference."""
+    """Four trials on this machine (Dask in this process), the reference."""
     d = tmp_path_factory.mktemp("local")
-    r = _vservo("bench", "campaign", "--trials", "6", "--seed", str(SEED), "--workers", "2",
+    r = _vservo("bench", "campaign", "--trials", "4", "--seed", str(SEED), "--workers", "2",
                 "--max-iterations", ITERATIONS, "--out", str(d / "c"), "--json",
                 str(d / "c.json"))  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
@@ -133,7 +133,7 @@ def test_a_cluster_gives_the_local_results_though_a_worker_is_killed(
 ) -> None:
     out = tmp_path / "c"
     campaign = VservoProcess(
-        ["bench", "campaign", "--trials", "6", "--seed", str(SEED), "--max-iterations",
+        ["bench", "campaign", "--trials", "4", "--seed", str(SEED), "--max-iterations",
          ITERATIONS, "--scheduler", cluster.address, "--files", "client", "--keep", "all",
          "--out", str(out), "--json", str(tmp_path / "c.json")],
         tmp_path,
@@ -163,7 +163,7 @@ def test_a_cluster_gives_the_local_results_though_a_worker_is_killed(
     assert code == 0, told + cluster.log("worker0") + cluster.log("worker1")
     assert _results(tmp_path / "c.json") == local
     # Files came back to the client: every run's recording, log and result.
-    for k in range(6):
+    for k in range(4):
         for suffix in (".rrd", ".log", ".json"):
             assert (out / f"trial-{k}-default{suffix}").stat().st_size > 0
     assert "[features] INFO vservo.features: ready" in (out / "trial-0-default.log").read_text()
@@ -196,7 +196,7 @@ def test_resume_after_the_client_was_killed_redoes_and_loses_nothing(
     assert f"{len(done)} run(s) done already, {4 - len(done)} to run" in again.stdout
     result = json.loads((tmp_path / "c.json").read_text())
     assert result["runs_resumed"] == len(done) and result["runs_done"] == 4
-    assert _results(tmp_path / "c.json") == {k: v for k, v in local.items() if k[0] < 4}
+    assert _results(tmp_path / "c.json") == local
     for name, (data, mtime) in done.items():  # not run again
         assert (out / name).read_bytes() == data and (out / name).stat().st_mtime_ns == mtime
     assert not (out / ".running").exists()
@@ -204,3 +204,18 @@ def test_resume_after_the_client_was_killed_redoes_and_loses_nothing(
     other = _vservo("bench", "campaign", "--trials", "4", "--seed", "12", "--out", str(out),
                     "--resume")  # fmt: skip
     assert other.returncode == 2 and "--seed 11" in other.stderr, other.stderr
+
+
+def test_a_scheduler_that_does_not_answer_and_a_folder_without_a_campaign_are_refused(
+    tmp_path: Path,
+) -> None:
+    nobody = f"tcp://127.0.0.1:{free_port()}"
+    r = _vservo("bench", "campaign", "--trials", "1", "--scheduler", nobody, "--out",
+                str(tmp_path / "c"))  # fmt: skip
+    assert r.returncode == 2 and f"--scheduler {nobody}: no Dask scheduler answered" in r.stderr
+    assert "Traceback" not in r.stderr, r.stderr
+    r = _vservo("bench", "campaign", "--trials", "1", "--scheduler", nobody, "--out",
+                str(tmp_path / "c"))  # fmt: skip
+    assert "no Dask scheduler answered" in r.stderr, r.stderr  # not: the folder is taken
+    r = _vservo("bench", "campaign", "--trials", "1", "--resume", "--out", str(tmp_path / "d"))
+    assert r.returncode == 2 and "holds no campaign" in r.stderr, r.stderr

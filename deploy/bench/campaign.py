@@ -34,6 +34,7 @@ import math
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -402,7 +403,7 @@ def _results_done(out_dir: Path, args: argparse.Namespace) -> dict[tuple[int, st
     manifest = out_dir / MANIFEST
     if not args.resume:
         taken = sorted(out_dir.glob("trial-*.rrd")) + sorted(out_dir.glob("trial-*.json"))
-        taken += sorted(out_dir.glob("trial-*.log")) + [manifest] * manifest.exists()
+        taken += sorted(out_dir.glob("trial-*.log"))  # a manifest alone: nothing ran
         if taken:
             raise ConfigError(
                 f"{out_dir} already holds a campaign's results ({taken[0].name} and "
@@ -430,19 +431,22 @@ def _results_done(out_dir: Path, args: argparse.Namespace) -> dict[tuple[int, st
 @contextlib.contextmanager
 def _dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
     """A Dask client of the cluster at ``scheduler``, or of a cluster in this process with
-    ``workers`` threads (each thread runs one trial's process at a time)."""
+    ``workers`` threads (each thread runs one trial's process at a time; its HTTP server on a
+    free loopback port, so that campaigns side by side do not compete for Dask's 8787)."""
     from distributed import Client, LocalCluster
 
     if scheduler is None:
         with (
             LocalCluster(n_workers=1, threads_per_worker=workers, processes=False,
-                         dashboard_address=None, memory_limit=0,
+                         dashboard_address="127.0.0.1:0", memory_limit=0,
                          silence_logs=logging.ERROR) as cluster,
             Client(cluster) as client,
         ):  # fmt: skip
             yield client
         return
     try:
+        host, _, port = scheduler.partition("://")[2].rpartition(":")
+        socket.create_connection((host.strip("[]"), int(port)), timeout=10).close()  # at once
         client = Client(scheduler, timeout="15s")
     except (OSError, TimeoutError, ValueError) as exc:
         raise ConfigError(f"--scheduler {scheduler}: no Dask scheduler answered ({exc})") from None
@@ -473,7 +477,8 @@ def _failures(configs: dict[str, dict[str, Any]]) -> None:
             lines.append(f"  {n} {cause} ({len(rows)}): trial(s) {trials}")
             recordings = [r["recording"] for r in rows if r.get("recording")]
             if recordings:
-                lines.append(f"    vservo report {' '.join(recordings)}")
+                more = f"  (and {len(recordings) - 12} more)" if len(recordings) > 12 else ""
+                lines.append(f"    vservo report {' '.join(recordings[:12])}{more}")
     if lines:
         print("\nfailures (each run's recording and services' log kept beside its result):")
         print("\n".join(lines))
