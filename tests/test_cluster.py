@@ -46,9 +46,9 @@ def _results(path: Path) -> dict[tuple[int, str], dict[str, Any]]:
 
 @pytest.fixture(scope="module")
 def local(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[int, str], dict[str, Any]]:
-    """Four trials on this machine (Dask in this process), the reference."""
+    """Six trials on this machine (Dask in this process), the reference."""
     d = tmp_path_factory.mktemp("local")
-    r = _vservo("bench", "campaign", "--trials", "4", "--seed", str(SEED), "--workers", "2",
+    r = _vservo("bench", "campaign", "--trials", "6", "--seed", str(SEED), "--workers", "2",
                 "--max-iterations", ITERATIONS, "--out", str(d / "c"), "--json",
                 str(d / "c.json"))  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
@@ -133,7 +133,7 @@ def test_a_cluster_gives_the_local_results_though_a_worker_is_killed(
 ) -> None:
     out = tmp_path / "c"
     campaign = VservoProcess(
-        ["bench", "campaign", "--trials", "4", "--seed", str(SEED), "--max-iterations",
+        ["bench", "campaign", "--trials", "6", "--seed", str(SEED), "--max-iterations",
          ITERATIONS, "--scheduler", cluster.address, "--files", "client", "--keep", "all",
          "--out", str(out), "--json", str(tmp_path / "c.json")],
         tmp_path,
@@ -163,7 +163,7 @@ def test_a_cluster_gives_the_local_results_though_a_worker_is_killed(
     assert code == 0, told + cluster.log("worker0") + cluster.log("worker1")
     assert _results(tmp_path / "c.json") == local
     # Files came back to the client: every run's recording, log and result.
-    for k in range(4):
+    for k in range(6):
         for suffix in (".rrd", ".log", ".json"):
             assert (out / f"trial-{k}-default{suffix}").stat().st_size > 0
     assert "[features] INFO vservo.features: ready" in (out / "trial-0-default.log").read_text()
@@ -190,13 +190,19 @@ def test_resume_after_the_client_was_killed_redoes_and_loses_nothing(
     assert wait_for(lambda: not first.left(), 30), {p: cmdline(p) for p in first.left()}
     done = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.glob("trial-*.json")}
     assert 1 <= len(done) < 4, done
+    # A run whose stack failed is no result: resuming runs it again.
+    failed = next(out / f"trial-{k}-default.json" for k in range(4)
+                  if f"trial-{k}-default.json" not in done)  # fmt: skip
+    stack = {"trial": int(failed.name.split("-")[1]), "config": "default", "converged": False,
+             "cause": "stack", "error": "the stack did not start"}  # fmt: skip
+    failed.write_text(json.dumps(stack))
 
     again = _vservo(*args, "--resume", "--json", str(tmp_path / "c.json"))
     assert again.returncode == 0, again.stdout + again.stderr
     assert f"{len(done)} run(s) done already, {4 - len(done)} to run" in again.stdout
     result = json.loads((tmp_path / "c.json").read_text())
     assert result["runs_resumed"] == len(done) and result["runs_done"] == 4
-    assert _results(tmp_path / "c.json") == local
+    assert _results(tmp_path / "c.json") == {k: v for k, v in local.items() if k[0] < 4}
     for name, (data, mtime) in done.items():  # not run again
         assert (out / name).read_bytes() == data and (out / name).stat().st_mtime_ns == mtime
     assert not (out / ".running").exists()

@@ -413,7 +413,10 @@ def _results_done(out_dir: Path, args: argparse.Namespace) -> dict[tuple[int, st
         return {}
     if not manifest.exists():
         raise ConfigError(f"--resume: {out_dir} holds no campaign (no {MANIFEST})")
-    was = json.loads(manifest.read_text(encoding="utf-8"))
+    try:
+        was = json.loads(manifest.read_text(encoding="utf-8"))
+    except ValueError as exc:
+        raise ConfigError(f"--resume: {manifest} is not a campaign's manifest ({exc})") from None
     differ = [f"--{k.replace('_', '-')} {was.get(k)}" for k, v in _manifest(args).items()
               if was.get(k) != v]  # fmt: skip
     if differ:
@@ -422,9 +425,16 @@ def _results_done(out_dir: Path, args: argparse.Namespace) -> dict[tuple[int, st
             "the same options, or start another with --out"
         )
     done = {}
-    for path in out_dir.glob("trial-*.json"):
-        row = json.loads(path.read_text(encoding="utf-8"))
-        done[(row["trial"], row["config"])] = row
+    for path in sorted(out_dir.glob("trial-*.json")):
+        try:
+            row = json.loads(path.read_text(encoding="utf-8"))
+            key = (int(row["trial"]), str(row["config"]))
+        except (ValueError, KeyError, TypeError) as exc:  # not written by a campaign
+            print(f"--resume: {path.name} is not a result ({exc}); that run is run again",
+                  file=sys.stderr)  # fmt: skip
+            continue
+        if row.get("cause") != "stack":  # a stack that failed is no result: run it again
+            done[key] = row
     return done
 
 
@@ -444,8 +454,10 @@ def _dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
         ):  # fmt: skip
             yield client
         return
+    host, _, port = scheduler.partition("://")[2].rpartition(":")
+    if not host or not port.isdigit():
+        raise ConfigError(f"--scheduler {scheduler}: expected tcp://HOST:PORT")
     try:
-        host, _, port = scheduler.partition("://")[2].rpartition(":")
         socket.create_connection((host.strip("[]"), int(port)), timeout=10).close()  # at once
         client = Client(scheduler, timeout="15s")
     except (OSError, TimeoutError, ValueError) as exc:
