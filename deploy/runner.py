@@ -77,8 +77,13 @@ class RunResult:
     max_velocity: tuple[float, ...] = ()  # largest |component| commanded, per component
 
 
-def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
-    """Run a scenario to convergence or its iteration limit."""
+def run(
+    opts: RunOptions, out: TextIO = sys.stdout, supervisor: Supervisor | None = None
+) -> RunResult:
+    """Run a scenario to convergence or its iteration limit: on a stack of its own, started
+    and stopped here, or as the next episode of ``supervisor``'s started stack (its robot and
+    endpoint, not those of ``opts``), which is left serving, its services idle. A served stack
+    that fails on the way is stopped (``RunFailed``)."""
     log_file = open(opts.service_log, "a", encoding="utf-8") if opts.service_log else None
     log_lock = threading.Lock()
     tty = out.isatty()
@@ -94,7 +99,7 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
         out.flush()
 
     try:
-        return _run(opts, out, log)
+        return _run(opts, out, log, supervisor)
     finally:
         if log_file is not None:
             with log_lock:
@@ -102,7 +107,9 @@ def run(opts: RunOptions, out: TextIO = sys.stdout) -> RunResult:
                 log_file = None
 
 
-def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult:
+def _run(
+    opts: RunOptions, out: TextIO, log: Callable[[str], None], served: Supervisor | None
+) -> RunResult:
     tty = out.isatty()
     overrides = list(opts.overrides)
     if opts.max_iterations is not None:
@@ -126,19 +133,26 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
         _, viewer_url, where = start_live_viewer()
         service_args["recorder"] += ["--viewer", viewer_url]
         out.write(where + "\n")
-    supervisor = Supervisor(
-        opts.scenario,
-        robot=opts.robot,
-        endpoint=opts.endpoint,
-        overrides=overrides,
-        service_args=service_args,
-        profile=opts.profile,
-        log=log,
-    )
+    if served is None:
+        supervisor = Supervisor(
+            opts.scenario,
+            robot=opts.robot,
+            endpoint=opts.endpoint,
+            overrides=overrides,
+            service_args=service_args,
+            profile=opts.profile,
+            log=log,
+        )
+    else:
+        supervisor, supervisor.log = served, log
     started = time.monotonic()
     bus = supervisor.bus
+    ok = False
     try:
         supervisor.open()
+        if served is not None:
+            supervisor.begin_episode(opts.scenario, overrides, service_args)
+        mark = bus.mark()  # a served stack's bus keeps nothing of this run
         keys = bus.keys  # subscribed before any service starts: no frame is missed
         errors = bus.subscribe({keys.servo_error: ServoError}, depth=4096)
         matches = bus.subscribe({keys.matches: Matches}, depth=4096)
@@ -146,6 +160,7 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
         commands = bus.subscribe({keys.command: Command}, depth=4096)
         supervisor.start()
     except SupervisorError as exc:
+        supervisor.stop()
         raise RunFailed(str(exc)) from None
     except BaseException:
         supervisor.stop()
@@ -212,10 +227,21 @@ def _run(opts: RunOptions, out: TextIO, log: Callable[[str], None]) -> RunResult
         # the bridge sends its zero twist as it stops, then the simulated one stops.
         for robot in ("simulator", "ros2", "ros2_robot"):
             if robot in supervisor.stack.order:
-                supervisor.stop_service(robot)
+                if served is None:
+                    supervisor.stop_service(robot)
+                else:
+                    supervisor.hold([robot])
         _wait_for_recorder(supervisor, last.seq)
+        if served is not None:
+            supervisor.hold()  # every loop ended: the recording is closed
+        ok = True
+    except SupervisorError as exc:
+        raise RunFailed(str(exc)) from None
     finally:
-        supervisor.stop()
+        if served is None or not ok:
+            supervisor.stop()
+        else:
+            bus.release(mark)
         state_file.unlink(missing_ok=True)
     if tty:
         out.write("\n")

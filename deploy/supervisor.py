@@ -7,12 +7,20 @@ in-process; ``deploy.status`` asks a running one for its table. The supervisor's
 listens on the stack's endpoint; services connect to it. Children get SIGTERM if the
 supervisor dies (Linux parent-death signal) and run in their own session, so a terminal's
 Ctrl-C reaches only the supervisor, which then stops them in order.
+
+A started stack can serve one run after another (``begin_episode``, then ``start`` again):
+instead of new processes, each stage is announced an ``Episode`` with its services' command
+lines for the next run, and every service runs its loop again from the start on that
+episode's keys (``shared.runtime``); ``hold`` ends the loops of some services without stopping
+them, ``end_episode`` those of all. Starting ten processes, importing their libraries and
+loading their compiled kernels is most of a short run's time.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import shlex
 import signal
 import subprocess
 import sys
@@ -26,13 +34,24 @@ from typing import Any
 
 import msgpack
 
+from deploy import THREADS
 from deploy.catalogue import PROFILES, load_scenario, load_stack, scenario_file
 from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
 from shared.config import ConfigError, StackConfig
-from shared.messages import Status
+from shared.messages import Episode, Status
 from shared.runtime import EXIT_CONFIG, parse_overrides
 
 STOP_TIMEOUT_S = 10.0
+# The environment of every service (an environment that sets these itself wins): one thread
+# for BLAS and OpenCV (``deploy.THREADS``), and large freed blocks kept — glibc's allocator
+# hands a large freed block back to the kernel at once (above its mmap threshold, or by
+# trimming the heap), and the next frame's block of the same size faults its pages in again:
+# a camera frame's 7 MB temporaries cost more in page faults than in arithmetic.
+SERVICE_ENV = {
+    **THREADS,
+    "MALLOC_MMAP_THRESHOLD_": str(64 << 20),
+    "MALLOC_TRIM_THRESHOLD_": str(256 << 20),
+}
 
 
 class SupervisorError(RuntimeError):
@@ -110,7 +129,8 @@ class Supervisor:
         sc = load_scenario(scenario).with_overrides(**parse_overrides(overrides))  # fail fast
         self.robot = robot
         self.endpoint = join or endpoint
-        self.stack = (stack or load_stack()).for_scenario(sc)
+        self._stack_config = stack or load_stack()
+        self.stack = self._stack_config.for_scenario(sc)
         self.log = log
         hub_file, service_file = profile_files(profile)
         if join:
@@ -120,25 +140,13 @@ class Supervisor:
             conf = BusConfig(robot=robot, listen=(endpoint,), connect=(), config_file=hub_file,
                              name="supervisor")  # fmt: skip
         self.bus = Bus(conf)
-        common = [
-            "--scenario",
-            str(scenario_file(scenario)),
-            "--robot",
-            robot,
-            "--connect",
-            self.endpoint,
-        ]
-        for item in overrides:
-            common += ["--set", item]
-        if service_file:
-            common += ["--zenoh-config", service_file]
-        extra = service_args or {}
-        self.children = {
-            name: Child(
-                name, [sys.executable, "-m", f"services.{name}", *common, *extra.get(name, [])]
-            )
-            for name in self.stack.order
-        }
+        self._service_file = service_file
+        self.children = {name: Child(name, []) for name in self.stack.order}
+        self._set_argv(scenario, overrides, service_args or {})
+        self.episode = 0  # the run the stack serves (begin_episode)
+        self._announced = {name: self._line(c) for name, c in self.children.items()}
+        self._spawned = False
+        self._alive_watch: Any = None
         self.failure: str | None = None
         self._alive: set[str] = set()
         self._cond = threading.Condition()
@@ -156,7 +164,9 @@ class Supervisor:
         except BusError as exc:
             raise SupervisorError(f"on {self.endpoint}: {exc}") from None
         self.bus.declare_alive("supervisor")
-        self.bus.watch_alive(self._on_alive)
+        self._alive_watch = self.bus.watch_alive(self._on_alive_in(0))
+        self._episode_pub = self.bus.publisher(self.bus.keys.episodes)
+        self.bus.queryable(self.bus.keys.episodes, self._answer_episode)
         status_inbox = self.bus.subscribe({self.bus.keys.status_all: Status}, depth=256)
         threading.Thread(
             target=self._collect_status, args=(status_inbox,), daemon=True, name="status"
@@ -165,17 +175,103 @@ class Supervisor:
         self._monitor = threading.Thread(target=self._watch, name="monitor", daemon=True)
         self._monitor.start()
 
+    def _set_argv(
+        self, scenario: str, overrides: Sequence[str], service_args: dict[str, list[str]]
+    ) -> None:
+        """Every child's command line for a run of ``scenario``."""
+        common = ["--scenario", str(scenario_file(scenario)), "--robot", self.robot,
+                  "--connect", self.endpoint]  # fmt: skip
+        for item in overrides:
+            common += ["--set", item]
+        if self._service_file:
+            common += ["--zenoh-config", self._service_file]
+        for name, child in self.children.items():
+            child.argv = [sys.executable, "-m", f"services.{name}", *common,
+                          *service_args.get(name, [])]  # fmt: skip
+
+    @staticmethod
+    def _line(child: Child) -> str:
+        """A child's arguments (after ``-m services.<name>``), as an ``Episode`` gives them."""
+        return shlex.join(child.argv[3:])
+
+    def begin_episode(
+        self,
+        scenario: str,
+        overrides: Sequence[str] = (),
+        service_args: dict[str, list[str]] | None = None,
+    ) -> None:
+        """Prepare the next run of a started stack: its command lines and keys (subscribe on
+        ``bus.keys`` now to miss no frame of it); ``start`` then announces it stage by stage.
+        ``SupervisorError`` if the stack failed, or the scenario needs other services."""
+        sc = load_scenario(scenario).with_overrides(**parse_overrides(overrides))
+        if self.failure:
+            raise SupervisorError(f"the stack failed: {self.failure}")
+        if self._stack_config.for_scenario(sc).order != self.stack.order:
+            raise SupervisorError(f"{scenario} needs other services than this stack's")
+        with self._cond:
+            self.episode += 1
+            self.scenario = scenario
+            self._set_argv(scenario, overrides, service_args or {})
+            for child in self.children.values():
+                child.argv += ["--episode", str(self.episode)]  # for a restart during it
+                child.status = {}
+                if child.state == "ready":
+                    child.state = "starting"
+            self._alive.clear()
+            self.bus.keys = self.bus.keys.of_episode(self.episode)
+        old = self._alive_watch
+        self._alive_watch = self.bus.watch_alive(self._on_alive_in(self.episode))
+        if old is not None:
+            old.undeclare()
+
+    def _announce(self, names: Sequence[str], *, idle: bool = False) -> None:
+        """Publish the current episode to ``names``: run it, or (``idle``) end their loops."""
+        with self._cond:
+            args = {n: "" if idle else self._line(self.children[n]) for n in names}
+            self._announced.update(args)
+        self._episode_pub.put(Episode(seq=self.episode, stamp=time.time(), args=args))
+
+    def _answer_episode(self) -> bytes:
+        with self._cond:
+            args = dict(self._announced)
+        return Episode(seq=self.episode, stamp=time.time(), args=args).encode()
+
+    def hold(self, names: Sequence[str] | None = None, timeout: float = STOP_TIMEOUT_S) -> None:
+        """End the loops of ``names`` (default: every service) without stopping them, and
+        wait until each says it idles (the recorder: its file closed) or is not running;
+        ``SupervisorError`` if one does not within ``timeout``."""
+        names = list(names or self.stack.order)
+        self._announce(names, idle=True)
+
+        def idle() -> bool:
+            return all(
+                (c.proc is None or c.proc.poll() is not None)
+                or (c.status.get("service_state") == "idle")
+                for c in (self.children[n] for n in names)
+            )
+
+        if not self.wait(idle, timeout) or not idle():
+            raise SupervisorError(
+                f"{', '.join(n for n in names)} did not end episode {self.episode} in time"
+                + (f": {self.failure}" if self.failure else "")
+            )
+
     def start(self) -> None:
-        """``open`` if needed, then start every stage, waiting for its tokens; raise
+        """``open`` if needed, then start every stage (the first time: its processes; after
+        ``begin_episode``: the episode announced to them), waiting for its tokens; raise
         ``SupervisorError`` (after stopping what started) if a stage does not come up."""
         self.open()
         try:
             for stage in self.stack.stages:
-                with self._cond:
-                    for name in stage:
-                        self._spawn(self.children[name])
+                if self._spawned:
+                    self._announce(stage)
+                else:
+                    with self._cond:
+                        for name in stage:
+                            self._spawn(self.children[name])
                 timeout = max(self.stack.policy(n).ready_timeout_s for n in stage)
                 self._wait_ready(stage, timeout)
+            self._spawned = True
         except SupervisorError:
             self.stop()
             raise
@@ -213,6 +309,11 @@ class Supervisor:
             where = f"running, {_cpu_seconds(proc.pid):.1f} s of CPU"
         said = child.last_line or "(nothing logged)"
         return f"  {child.name} (pid {proc.pid}, {child.state}, {where}): last said {said!r}"
+
+    @property
+    def stopped(self) -> bool:
+        """Asked to stop (``stop``, ``request_stop``): it serves no further run."""
+        return self._stop.is_set()
 
     def request_stop(self) -> None:
         """Ask ``wait`` and a starting stack to give up (from a signal watcher); ``stop``
@@ -277,7 +378,7 @@ class Supervisor:
 
     # ------------------------------------------------------------------ internals
     def _spawn(self, child: Child) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = {**SERVICE_ENV, **os.environ, "PYTHONUNBUFFERED": "1"}
         child.proc = subprocess.Popen(
             child.argv,
             stdout=subprocess.PIPE,
@@ -318,8 +419,15 @@ class Supervisor:
                 self.children[name].error_line = line
             self.log(f"[{name}] {line}")
 
-    def _on_alive(self, name: str, alive: bool) -> None:
+    def _on_alive_in(self, episode: int) -> Callable[[str, bool], None]:
+        """The liveliness watch of ``episode``'s tokens (a late change of an older one's
+        tokens counts for nothing)."""
+        return lambda name, alive: self._on_alive(name, alive, episode)
+
+    def _on_alive(self, name: str, alive: bool, episode: int) -> None:
         with self._cond:
+            if episode != self.episode:
+                return
             if alive:
                 self._alive.add(name)
                 child = self.children.get(name)
@@ -337,6 +445,7 @@ class Supervisor:
                 if child and child.pid == status.pid:
                     child.last_beat = time.monotonic()
                     child.loop_age_s = status.loop_age_s
+                if child and child.pid == status.pid and status.episode == self.episode:
                     child.status = {
                         "notes": status.notes,
                         "seq": status.seq,

@@ -329,6 +329,12 @@ class Publisher:
             listener.undeclare()
 
 
+def _new(now: list[Any], then: list[Any]) -> list[Any]:
+    """The items of ``now`` that were not in ``then`` (by identity)."""
+    old = {id(x) for x in then}
+    return [x for x in now if id(x) not in old]
+
+
 class Bus:
     """A Zenoh session plus vservo's typed helpers; use as a context manager."""
 
@@ -375,6 +381,27 @@ class Bus:
         if self._session is not None:
             self._session.close()
             self._session = None
+
+    def mark(self) -> tuple[list[Any], ...]:
+        """What is declared now; ``release`` undeclares everything declared since."""
+        return list(self._declared), list(self._publishers), list(self._inboxes)
+
+    def release(self, mark: tuple[list[Any], ...]) -> None:
+        """Close the inboxes, publishers, subscriptions, queryables and tokens declared since
+        ``mark``, newest first (the services of a stack between two episodes)."""
+        declared, publishers, inboxes = mark
+        for inbox in _new(self._inboxes, inboxes):
+            inbox.close()
+            self._inboxes.remove(inbox)
+        for pub in _new(self._publishers, publishers):
+            pub.close()
+            self._publishers.remove(pub)
+        for entity in reversed(_new(self._declared, declared)):
+            try:
+                entity.undeclare()
+            except Exception:  # already gone with its session
+                pass
+            self._declared.remove(entity)
 
     @property
     def session(self) -> zenoh.Session:

@@ -2,7 +2,10 @@
 
 All keys live under ``vservo/<robot>/…`` so that several robots, runs or test cases can share
 one Zenoh network without hearing each other. ``robot`` is a single key chunk: letters, digits,
-``-`` and ``_``.
+``-`` and ``_``. A stack that serves one run after another (``deploy.supervisor``: episodes)
+moves the data flow and the liveliness tokens of run N ≥ 1 to ``vservo/<robot>/e<N>/…``, so
+that no message of one run can reach the next; status, supervisor and episode keys stay on
+``vservo/<robot>/``.
 """
 
 from __future__ import annotations
@@ -31,44 +34,56 @@ class Keys:
     """The key expressions of one robot's namespace ``vservo/<robot>``."""
 
     robot: str = "robot0"
+    episode: int = 0  # the run of a stack that serves one after another (0: its first)
 
     def __post_init__(self) -> None:
         check_chunk(self.robot)
+        if not isinstance(self.episode, int) or self.episode < 0:
+            raise ValueError(f"an episode is a number ≥ 0 (got {self.episode!r})")
 
     @property
     def namespace(self) -> str:
+        """The robot's keys: status, supervisor, episodes."""
         return f"{ROOT}/{self.robot}"
+
+    @property
+    def space(self) -> str:
+        """The current episode's keys: the data flow and the liveliness tokens."""
+        return self.namespace + (f"/e{self.episode}" if self.episode else "")
+
+    def of_episode(self, episode: int) -> Keys:
+        return Keys(self.robot, episode)
 
     # Data flow: simulator -> camera -> features -> controller -> simulator.
     @property
     def state(self) -> str:
         """Simulator state (tick, true camera pose), one per tick."""
-        return f"{self.namespace}/sim/state"
+        return f"{self.space}/sim/state"
 
     @property
     def image(self) -> str:
         """Camera image of one state."""
-        return f"{self.namespace}/camera/image"
+        return f"{self.space}/camera/image"
 
     @property
     def reference(self) -> str:
         """Queryable: the camera image at the desired pose."""
-        return f"{self.namespace}/camera/reference"
+        return f"{self.space}/camera/reference"
 
     @property
     def matches(self) -> str:
         """Matches against the reference, inlier mask and homography, one per image."""
-        return f"{self.namespace}/features/matches"
+        return f"{self.space}/features/matches"
 
     @property
     def servo_error(self) -> str:
         """Servo error vector, norm and convergence flag, one per matches message."""
-        return f"{self.namespace}/control/error"
+        return f"{self.space}/control/error"
 
     @property
     def command(self) -> str:
         """Velocity command for the robot, one per matches message."""
-        return f"{self.namespace}/control/command"
+        return f"{self.space}/control/command"
 
     # Supervision.
     def status(self, service: str) -> str:
@@ -81,16 +96,22 @@ class Keys:
 
     def alive(self, service: str) -> str:
         """Liveliness token of a ready service (or of the supervisor)."""
-        return f"{self.namespace}/alive/{check_chunk(service, 'service name')}"
+        return f"{self.space}/alive/{check_chunk(service, 'service name')}"
 
     @property
     def alive_all(self) -> str:
-        return f"{self.namespace}/alive/*"
+        return f"{self.space}/alive/*"
 
     @property
     def supervisor(self) -> str:
         """Queryable: the supervisor's table of services."""
         return f"{self.namespace}/supervisor/status"
+
+    @property
+    def episodes(self) -> str:
+        """The supervisor's episode announcements (``shared.messages.Episode``), and a
+        queryable answering the current one."""
+        return f"{self.namespace}/supervisor/episode"
 
     @staticmethod
     def service_of(key: str) -> str:

@@ -359,12 +359,14 @@ class Status(Message):
     malformed payloads per key. ``loop_age_s``: seconds since the service loop last came back
     for input (0 before it runs): the supervisor's watchdog restarts a service whose loop is
     stuck although its heartbeat thread still sends this. ``notes``: conditions a user should
-    know of, e.g. ``{"disk": "low: images no longer recorded"}``."""
+    know of, e.g. ``{"disk": "low: images no longer recorded"}``. ``episode``: the run of the
+    stack the service is in (``Episode``); ``idle``: between two, its loop ended."""
 
     SCHEMA: ClassVar[str] = "vservo.status"
     service: str = ""
     pid: int = 0
-    state: str = _choice("starting", "ready", "stopping")
+    state: str = _choice("starting", "ready", "stopping", "idle")
+    episode: int = 0
     counters: dict[str, int] = field(default_factory=dict)
     rejected: dict[str, int] = field(default_factory=dict)
     loop_age_s: float = 0.0
@@ -374,3 +376,16 @@ class Status(Message):
         super().validate()
         if self.loop_age_s < 0:
             raise MessageError(f"{self.SCHEMA}.loop_age_s: {self.loop_age_s} is negative")
+
+
+@dataclass(kw_only=True)
+class Episode(Message):
+    """The supervisor's word to the services of a stack that serves one run after another
+    (``deploy.supervisor``): ``seq`` is the episode's number, ``args`` {service: its command
+    line for the episode, as ``shlex.join`` writes it}. A service named with arguments ends
+    the loop of an older episode as it would on a stop and runs the loop of this one, on
+    ``Keys.of_episode(seq)``; named with ``""``, it ends its loop and idles. Services not
+    named go on."""
+
+    SCHEMA: ClassVar[str] = "vservo.episode"
+    args: dict[str, str] = field(default_factory=dict)

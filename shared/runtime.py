@@ -10,6 +10,14 @@ its sign of life: the heartbeat reports it (``Status.loop_age_s``), and the supe
 restarts a service busy longer than the stack's ``watchdog_s`` (a deadlock, a blocking call)
 or whose heartbeat stops (SIGSTOP). Exit codes: 0 clean stop, 1 crashed, 2 bad
 configuration.
+
+Episodes: a stack can serve one run after another without restarting its processes
+(``deploy.supervisor``, the campaigns' stacks). The supervisor announces each run as an
+``Episode``; a service ends its loop as it would on a stop (``stopping`` turns true, its
+inboxes close), undeclares what the loop declared on the bus (subscriptions, queryables, its
+liveliness token), and runs its loop again from the start with the episode's command line:
+its scenario, its files, the episode's keys (``Keys.of_episode``). Everything a loop builds
+it builds again, so a run on a served stack is the run a fresh stack would make.
 """
 
 from __future__ import annotations
@@ -19,6 +27,7 @@ import collections
 import ctypes
 import logging
 import os
+import shlex
 import signal
 import sys
 import threading
@@ -30,12 +39,13 @@ from typing import Any, TypeVar, overload
 
 from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError, Inbox
 from shared.config import ConfigError, Scenario, load_scenario
-from shared.messages import Message, MessageError, Status
+from shared.messages import Episode, Message, MessageError, Status
 from shared.topology import consumers, inputs
 
 QUERY_TIMEOUT_S = 2.0  # how long one query waits for its answer
-QUERY_RETRY_S = 0.5  # the least time between two queries of Service.fetch
+QUERY_RETRY_S = 0.1  # the least time between two queries of Service.fetch
 HEARTBEAT_S = 1.0
+REPORT_S = 0.1  # the least time between two statuses asked for by Service.report
 CONSUMERS_TIMEOUT_S = 30.0
 T = TypeVar("T")
 MessageT = TypeVar("MessageT", bound=Message)
@@ -197,12 +207,24 @@ class Service:
             metavar="SECTION.FIELD=VALUE",
             help="override a scenario field (TOML value)",
         )
+        parser.add_argument(
+            "--episode",
+            type=int,
+            default=0,
+            help="the supervisor's episode this process starts in (a restart during one)",
+        )
         add_bus_arguments(parser)
         if extra_arguments:
             extra_arguments(parser)
+        self._parser = parser
         self.args = parser.parse_args(argv)
         self.log = setup_logging(name)
-        self.stop_event = threading.Event()
+        self.stop_event = threading.Event()  # the loop is asked to end: a stop, an episode
+        self._exit = threading.Event()  # the process is asked to stop
+        self._report = threading.Event()  # a status is wanted before the next heartbeat
+        self._episodes = threading.Condition()
+        self._next: tuple[int, str] | None = None  # (episode, its command line) announced
+        self.episode = self.args.episode
         self._signals = SignalLatch(self._on_signal)
         self.counters: collections.Counter[str] = collections.Counter()
         self.notes: dict[str, str] = {}  # conditions reported in the status (Status.notes)
@@ -214,6 +236,7 @@ class Service:
         self.state = "starting"
         self.scenario: Scenario | None = None
         self.bus = Bus(bus_config_from(self.args, name))
+        self.bus.keys = self.bus.keys.of_episode(self.episode)
         self._joined: list[Bus] = []  # further networks (a ROS 2 graph's router), see join
 
     def join(self, endpoint: str) -> Bus:
@@ -233,10 +256,78 @@ class Service:
         self.stop()
 
     def stop(self) -> None:
-        """Ask the loop to stop: ``stopping`` turns true and every inbox it iterates closes."""
+        """Ask the process to stop: ``stopping`` turns true and every inbox the loop iterates
+        closes."""
+        self._exit.set()
+        self._report.set()
+        self._end_loop()
+        with self._episodes:
+            self._episodes.notify_all()
+
+    def _end_loop(self) -> None:
         self.stop_event.set()
         for inbox in list(self._inboxes):
             inbox.close()
+
+    def _on_episode(self, ep: Episode) -> None:
+        """An announcement: a newer episode for this service ends the loop, to run that one;
+        an idle one (no command line) ends the loop of this episode or an older one."""
+        line = ep.args.get(self.name)
+        if line is None:
+            return
+        with self._episodes:
+            newest = max(self.episode, self._next[0] if self._next else 0)
+            if line and ep.seq > newest:
+                self._next = (ep.seq, line)
+            elif not line and ep.seq >= newest:
+                self._next = None
+            else:
+                return
+            self._end_loop()
+            self._episodes.notify_all()
+
+    def _listen_for_episodes(self, inbox: Inbox[Episode]) -> None:
+        """Episode announcements, and first the current one (a process started during an
+        episode, or just before it was announced, so that it missed it)."""
+        current = self.ask(self.bus.keys.episodes, Episode.decode, "episode")
+        if current is not None:
+            self._on_episode(current)
+        for ep in inbox:  # until the bus closes
+            self._on_episode(ep)
+
+    def _between_episodes(self) -> tuple[int, str] | None:
+        """After the loop ended: the next episode to run, waiting while idle; None if the
+        process is to stop, or its loop ended on its own (its work done)."""
+        with self._episodes:
+            if self._exit.is_set() or not self.stop_event.is_set():
+                return None
+            waiting = self._next is None
+        if waiting:
+            self.state = "idle"
+            self._publish_status()
+        with self._episodes:
+            self._idle = True
+            self._episodes.wait_for(lambda: self._next is not None or self._exit.is_set())
+            self._idle = False
+            if self._exit.is_set() or self._next is None:
+                return None
+            nxt, self._next = self._next, None
+            self.stop_event.clear()
+            return nxt
+
+    def _begin(self, episode: int, line: str) -> None:
+        """Start ``episode`` with its command line: its scenario, files and keys; the loop's
+        counters and notes start again. ``ConfigError`` for a scenario it cannot run."""
+        args = self._parser.parse_args(shlex.split(line))
+        self.scenario = _scenario_of(args)
+        self.args, self.episode = args, episode
+        self.bus.keys = self.bus.keys.of_episode(episode)
+        self.counters.clear()
+        self.notes.clear()
+        self._inboxes = []
+        self.seq, self.state, self._loop_seen = 0, "starting", None
+        self.log.info("episode %d: %s", episode, args.scenario)
+        self._publish_status()
 
     @overload
     def each(self, inbox: Inbox[T]) -> Iterator[T]: ...
@@ -323,25 +414,38 @@ class Service:
             rejected=_summed(b.rejected() for b in buses),
             loop_age_s=self.loop_age_s(),
             notes=dict(self.notes),
+            episode=self.episode,
         )
         self._status_pub.put(status)
 
+    def report(self) -> None:
+        """Publish the status soon (within ``REPORT_S``, at most that often) rather than at
+        the next heartbeat: progress that someone waits for (the recorder catching up with
+        the last frame of a run)."""
+        self._report.set()
+
     def _heartbeat(self) -> None:
-        while not self.stop_event.wait(HEARTBEAT_S):
+        while not self._exit.is_set():
+            asked = self._report.wait(HEARTBEAT_S)
+            if self._exit.is_set():
+                return
+            self._report.clear()
             try:
                 self._publish_status()
             except Exception as exc:  # the session may be closing
                 self.log.debug("status not published: %s", exc)
+            if asked:
+                self._exit.wait(REPORT_S)
 
     def run(self, loop: Callable[[Service], None]) -> int:
         """Load the scenario, open the bus, run ``loop(self)`` until it returns or a signal
-        asks to stop; return the process exit code."""
+        asks to stop, and again for every episode announced; return the process exit code."""
         self._signals.install()
         die_with_parent()
         try:
-            scenario = load_scenario(self.args.scenario)
-            overrides = parse_overrides(self.args.set)
-            self.scenario = scenario.with_overrides(**overrides) if overrides else scenario
+            self.scenario = _scenario_of(self.args)
+            if self.episode:  # restarted during an episode
+                self.log.info("episode %d: %s", self.episode, self.args.scenario)
         except ConfigError as exc:
             self.log.error("%s", exc)
             return EXIT_CONFIG
@@ -355,12 +459,26 @@ class Service:
                 self._status_pub = self.bus.publisher(self.bus.keys.status(self.name))
                 beat = threading.Thread(target=self._heartbeat, name="heartbeat", daemon=True)
                 beat.start()
+                episodes = self.bus.subscribe({self.bus.keys.episodes: Episode}, depth=16)
+                threading.Thread(
+                    target=self._listen_for_episodes, args=(episodes,), name="episodes",
+                    daemon=True,
+                ).start()  # fmt: skip
                 self._loop_thread = threading.get_ident()
                 try:
-                    loop(self)
+                    while True:
+                        mark = self.bus.mark()
+                        try:
+                            loop(self)
+                        finally:
+                            for joined in self._joined:
+                                joined.close()
+                            self._joined.clear()
+                            self.bus.release(mark)
+                        if (nxt := self._between_episodes()) is None:
+                            break
+                        self._begin(*nxt)
                 finally:
-                    for joined in self._joined:
-                        joined.close()
                     self._loop_thread = None
                     self.state = "stopping"
                     self.stop()
@@ -422,6 +540,13 @@ class Service:
         if self.scenario is None:
             raise RuntimeError("the scenario is loaded by run()")
         return self.scenario
+
+
+def _scenario_of(args: argparse.Namespace) -> Scenario:
+    """The scenario a service's command line names, with its ``--set`` overrides."""
+    scenario = load_scenario(args.scenario)
+    overrides = parse_overrides(args.set)
+    return scenario.with_overrides(**overrides) if overrides else scenario
 
 
 def service_main(

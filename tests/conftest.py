@@ -20,7 +20,16 @@ import pytest
 from deploy.bench.common import free_port
 from deploy.catalogue import scenario_file
 from shared.bus import Bus, BusConfig
-from shared.messages import Command, Image, Matches, Message, ServoError, State, Status
+from shared.messages import (
+    Command,
+    Episode,
+    Image,
+    Matches,
+    Message,
+    ServoError,
+    State,
+    Status,
+)
 
 T = TypeVar("T")
 
@@ -46,6 +55,7 @@ VALID_MESSAGES: dict[type[Message], Message] = {
     ServoError: ServoError(seq=2, stamp=0.2, error=np.zeros(8), mean_px=1.5),
     Command: Command(seq=2, stamp=0.2, model="planar3", values=np.array([0.1, 0.0, -0.2])),
     Status: Status(seq=0, stamp=1.0, service="camera", pid=12, counters={"published": 3}),
+    Episode: Episode(seq=2, stamp=1.0, args={"camera": "--scenario a.toml", "simulator": ""}),
 }
 
 

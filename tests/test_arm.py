@@ -143,7 +143,7 @@ def test_the_arm_servoes_from_visps_tutorial_start_in_process(name: str) -> None
     from shared.control.servo import ServoController
     from shared.geometry.frames import pose_vector
     from shared.sim.arm import camera_start
-    from shared.sim.camera import perturb
+    from shared.sim.camera import perturb, sensor_noise
     from shared.sim.scene import Scene
     from shared.vision.pipeline import FeaturePipeline
 
@@ -162,7 +162,11 @@ def test_the_arm_servoes_from_visps_tutorial_start_in_process(name: str) -> None
         pipeline, servo = FeaturePipeline(sc.features, goal), ServoController(sc)
         for k in range(sc.run.max_iterations):
             image, _ = scene.render_arm(arm.q)
-            image = perturb(image, sc.perturbations, np.random.default_rng([sc.seed, k]))
+            image = perturb(
+                image,
+                sc.perturbations,
+                sensor_noise(sc.perturbations, image.shape, np.random.default_rng([sc.seed, k])),
+            )
             m = pipeline.process(image)
             out = servo.step(m.desired_xy, m.current_xy, m.inlier, m.H)
             assert out.status == "ok", out.reason

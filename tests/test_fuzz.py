@@ -24,6 +24,7 @@ from shared.keys import SERVICES, Keys
 from shared.messages import (
     MAX_PAYLOAD_BYTES,
     Command,
+    Episode,
     Image,
     Matches,
     Message,
@@ -56,15 +57,17 @@ def malformed(cls: type[Message], kind: str, rng: np.random.Generator) -> bytes:
     elif kind == "shape" and arrays:
         name = str(rng.choice(arrays))
         body[name] = {**body[name], "shape": [*body[name]["shape"], 1, 2]}
-    elif kind == "shape":  # Status has no arrays: a counter that is no integer
-        body["counters"] = {"published": "many"}
+    elif kind == "shape":  # Status and Episode have no arrays: a map's value of no kind
+        body[next(k for k, v in body.items() if isinstance(v, dict))] = {"published": 0.5}
     elif kind == "nan-inf":
         body["stamp"] = float(rng.choice([np.nan, np.inf, -np.inf]))
     elif kind == "absurd-size" and arrays:
         name = str(rng.choice(arrays))
         body[name] = {**body[name], "shape": [2**31] * len(body[name]["shape"])}
-    else:  # absurd-size without arrays: a 10 kB name
+    elif "service" in body:  # absurd-size without arrays: a 10 kB name
         body["service"] = "x" * 10_000
+    else:  # …or command line
+        body["args"] = {"camera": "x" * 10_000}
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -107,6 +110,7 @@ def test_every_malformed_message_is_refused_and_counted_during_a_run(tmp_path: P
         keys.servo_error: (ServoError, {"recorder": keys.servo_error}),
         keys.command: (Command, {"simulator": keys.command, "recorder": keys.command}),
         keys.status("fuzzer"): (Status, {"recorder": keys.status_all}),
+        keys.episodes: (Episode, {name: keys.episodes for name in SERVICES}),
     }
     try:
         assert wait_for(

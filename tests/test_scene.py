@@ -15,7 +15,7 @@ from deploy.catalogue import load_scenario
 from shared.config import PerturbationConfig, Scenario, to_toml
 from shared.geometry.camera import intrinsic_matrix, project
 from shared.geometry.kinematics import ground_to_camera
-from shared.sim.camera import perturb
+from shared.sim.camera import FrameNoise, perturb, sensor_noise
 from shared.sim.scene import Scene, _load_egl
 from tests.conftest import REPO
 
@@ -133,12 +133,11 @@ def test_a_texture_of_any_width_is_drawn_straight_and_the_same_in_every_process(
 
 def test_illumination_scales_and_saturates() -> None:
     img = np.array([[[10, 100, 200]]], np.uint8).repeat(16, 0).repeat(16, 1)
-    rng = np.random.default_rng(0)
-    dim = perturb(img, PerturbationConfig(illumination=0.6), rng)
-    bright = perturb(img, PerturbationConfig(illumination=1.5), rng)
+    dim = perturb(img, PerturbationConfig(illumination=0.6), None)
+    bright = perturb(img, PerturbationConfig(illumination=1.5), None)
     assert dim[0, 0].tolist() == [6, 60, 120]
     assert bright[0, 0].tolist() == [15, 150, 255]
-    assert np.array_equal(perturb(img, PerturbationConfig(), rng), img)
+    assert np.array_equal(perturb(img, PerturbationConfig(), None), img)
 
 
 def test_perturbations_are_seeded() -> None:
@@ -146,9 +145,8 @@ def test_perturbations_are_seeded() -> None:
     pert = PerturbationConfig(
         noise_sigma=5.0, blur_sigma_px=1.0, occlusions=((0.0, 0.0, 0.5, 0.5),)
     )
-    a = perturb(img, pert, np.random.default_rng([1, 7]))
-    b = perturb(img, pert, np.random.default_rng([1, 7]))
-    c = perturb(img, pert, np.random.default_rng([1, 8]))
+    a, b, c = (perturb(img, pert, sensor_noise(pert, img.shape, np.random.default_rng([1, k])))
+               for k in (7, 7, 8))  # fmt: skip
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     assert abs(a[:24, :32].mean() - 128) < 3  # the occluded quarter is grey
     assert 4.0 < a[30:, 40:].astype(float).std() < 6.0
@@ -159,3 +157,19 @@ def test_auto_takes_egl_where_it_loads() -> None:
     assert sc.camera.renderer == "auto"
     with Scene(sc) as scene:
         assert scene.renderer == ("tiny" if EGL_MISSING else "egl")
+
+
+def test_frame_noise_drawn_ahead_is_each_frames_own() -> None:
+    """``FrameNoise`` draws frame seq + 1 while frame seq is processed; whatever frame is asked
+    for — the next, one further, one again — it is that frame's own draw."""
+    pert = PerturbationConfig(noise_sigma=3.0)
+    shape = (48, 64, 3)
+    with FrameNoise(5, pert, shape) as noise:
+        for seq in (0, 1, 2, 7, 8, 8, 3):
+            want = sensor_noise(pert, shape, np.random.default_rng([5, seq]))
+            got = noise.take(seq)
+            assert got is not None and want is not None and np.array_equal(got, want), seq
+    with FrameNoise(5, PerturbationConfig(), shape) as quiet:
+        assert quiet.take(0) is None
+    with pytest.raises(ValueError, match="noise of shape"):
+        perturb(np.zeros((4, 4, 3), np.uint8), pert, np.zeros((4, 5, 3)))

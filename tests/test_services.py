@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shlex
 import signal
 import time
 from pathlib import Path
@@ -12,12 +13,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from deploy.catalogue import load_scenario
+from deploy.catalogue import load_scenario, scenario_file
 from shared.bus import Bus
 from shared.geometry.camera import intrinsic_matrix, project
 from shared.geometry.kinematics import ground_to_camera, integrate_planar
 from shared.messages import Command, Image, Matches, ServoError, State, Status
-from shared.sim.camera import perturb
+from shared.sim.camera import perturb, sensor_noise
 from shared.sim.scene import Scene
 from tests.conftest import wait_for
 
@@ -56,7 +57,10 @@ def test_camera_renders_each_state_and_serves_the_reference(hub: Bus, start_serv
     sc = load_scenario("paper-exp1")
     with Scene(sc) as scene:
         rendered, _ = scene.render(pose)
-    expected = perturb(rendered, sc.perturbations, np.random.default_rng([sc.seed, 5]))
+    pert = sc.perturbations
+    expected = perturb(
+        rendered, pert, sensor_noise(pert, rendered.shape, np.random.default_rng([sc.seed, 5]))
+    )
     np.testing.assert_array_equal(img.pixels, expected)
     answer = hub.query(hub.keys.reference, timeout=10.0)
     assert answer is not None, "the camera did not answer for the reference"
@@ -74,7 +78,9 @@ def test_features_matches_a_rendered_view(hub: Bus, start_service, tmp_path: Pat
     with Scene(sc) as scene:
         ref, _ = scene.render(np.zeros(3))
         cur, _ = scene.render(np.array([0.05, 0.05, 0.05]))
-    cur = perturb(cur, sc.perturbations, np.random.default_rng(0))
+    cur = perturb(
+        cur, sc.perturbations, sensor_noise(sc.perturbations, cur.shape, np.random.default_rng(0))
+    )
     ref_file = tmp_path / "ref.png"
     cv2.imwrite(str(ref_file), cv2.cvtColor(ref, cv2.COLOR_RGB2BGR))
     out = hub.subscribe({hub.keys.matches: Matches}, depth=8)
@@ -329,8 +335,10 @@ def test_features_waiting_for_the_reference_does_not_flood_the_hub(hub: Bus, sta
     """Nobody serves the reference yet: each query is answered at once with nothing. The
     service used to ask again at once, 5000 times a second, which kept the hub from
     admitting the camera and the recorder of a campaign's first stacks. It asks at most
-    twice a second now; the window is three of its heartbeats."""
+    once every ``QUERY_RETRY_S`` now; the window is three of its heartbeats."""
     import zenoh
+
+    from shared.runtime import QUERY_RETRY_S
 
     asked: list[float] = []
 
@@ -348,7 +356,46 @@ def test_features_waiting_for_the_reference_does_not_flood_the_hub(hub: Bus, sta
             last = _get(beats)
         queries = len(asked) - before
         span = last.stamp - first.stamp  # on the service's own clock
-        assert queries <= 2.0 * span + 3, f"{queries} queries in {span:.1f} s"
+        assert queries <= span / QUERY_RETRY_S + 3, f"{queries} queries in {span:.1f} s"
         assert svc.stop(timeout=10.0) == 0
     finally:
         quiet.undeclare()
+
+
+def test_an_episode_ends_the_loop_and_runs_it_again_on_its_own_keys(
+    hub: Bus, start_service, endpoint: str, robot: str
+) -> None:
+    """A service told of an episode (``shared.messages.Episode``) ends its loop, forgets what
+    it declared on the bus, and runs the loop again with the episode's command line on the
+    episode's keys: its old keys no longer reach it; an idle episode ends the loop and the
+    process waits, its token gone, until a stop (exit code 0)."""
+    from shared.keys import Keys
+    from shared.messages import Episode
+
+    ctl = start_service("controller", "--set", 'control.features="inliers"')
+    e1 = Keys(robot, 1)
+    line = shlex.join(["--scenario", str(scenario_file("unicycle-exp1")), "--robot", robot,
+                       "--connect", endpoint, "--set", 'control.gain_mode="constant"'])  # fmt: skip
+    base_errors = hub.subscribe({hub.keys.servo_error: ServoError}, depth=8)
+    errors = hub.subscribe({e1.servo_error: ServoError}, depth=8)
+    commands = hub.subscribe({e1.command: Command}, depth=8)
+    announce = hub.publisher(hub.keys.episodes)
+    announce.put(Episode(seq=1, stamp=0.0, args={"controller": line, "camera": ""}))
+    st = _status_of(hub, "controller", lambda s: s.episode == 1 and s.state == "ready")
+    assert st.counters == {"inbox_queued": 0, "inbox_dropped": 0}  # counted afresh
+    assert hub.tokens(e1.alive_all, 2.0) == [e1.alive("controller")]
+    assert hub.tokens(hub.keys.alive_all, 2.0) == []  # episode 0's token is gone
+    hub.publisher(hub.keys.matches).put(_geometric_matches(1, np.array([0.05, 0.0, 0.0])))
+    pub = hub.publisher(e1.matches)
+    pub.put(_geometric_matches(2, np.array([0.05, 0.0, 0.0])))
+    err, cmd = _get(errors), _get(commands)
+    assert err.seq == 2 and cmd.seq == 2 and cmd.model == "unicycle"  # the episode's scenario
+    assert base_errors.get(timeout=0.5) is None  # the old keys reach nothing
+    # An older or repeated announcement changes nothing; an idle one ends the loop.
+    announce.put(Episode(seq=1, stamp=0.0, args={"controller": line}))
+    announce.put(Episode(seq=1, stamp=0.0, args={"controller": ""}))
+    _status_of(hub, "controller", lambda s: s.episode == 1 and s.state == "idle")
+    assert wait_for(lambda: hub.tokens(e1.alive_all, 1.0) == [], 10.0)
+    pub.put(_geometric_matches(3, np.array([0.05, 0.0, 0.0])))
+    assert errors.get(timeout=0.5) is None
+    assert ctl.stop() == 0 and "episode 1: " in ctl.output()

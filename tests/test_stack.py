@@ -4,6 +4,7 @@ and bad input, each with real processes on a loopback Zenoh."""
 from __future__ import annotations
 
 import functools
+import io
 import json
 import os
 import signal
@@ -18,7 +19,7 @@ import numpy as np
 import pytest
 
 from deploy.catalogue import load_scenario, scenario_file
-from deploy.supervisor import Supervisor
+from deploy.supervisor import SERVICE_ENV, Supervisor
 from shared.bus import Bus, BusConfig
 from shared.geometry.camera import target_in_view
 from shared.keys import SERVICES, Keys
@@ -488,3 +489,67 @@ def test_run_reports_a_stalled_loop_with_the_services_table(tmp_path: Path) -> N
     assert run.returncode == 3, out + err
     assert "the loop stalled: no new frame for 5 s" in err
     assert "features" in err and "controller" in err
+
+
+def _deterministic_series(recording: str, frames: int) -> dict[str, dict[int, float]]:
+    """A recording's per-frame values of frames 0…frames−1, timings left out."""
+    run = read_run(recording)
+    return {name: {k: v for k, v in values.items() if k < frames}
+            for name, values in run.series.items() if not name.startswith("timing/")}  # fmt: skip
+
+
+@pytest.mark.slow
+def test_a_served_stack_runs_one_run_after_another_as_fresh_stacks_do(tmp_path: Path) -> None:
+    """One stack serves three runs as episodes (a planar robot, a differential-drive one, the
+    first again with its camera SIGKILLed halfway): the same processes, and each run's summary
+    and recorded frames are those of a fresh stack's run of the same scenario — no state and
+    no message of one run reaches the next."""
+    from deploy.runner import RunOptions, run
+
+    def options(scenario: str, tag: str, **kw: object) -> RunOptions:
+        return RunOptions(scenario=scenario, max_iterations=20, record=str(tmp_path / f"{tag}.rrd"),
+                          quiet_services=True, service_log=str(tmp_path / f"{tag}.log"),
+                          **kw)  # type: ignore[arg-type]  # fmt: skip
+
+    fresh = {
+        name: run(options(name, f"fresh-{name}", robot=f"fresh{i}",
+                          endpoint=f"tcp/127.0.0.1:{free_port()}"), out=io.StringIO())
+        for i, name in enumerate(("paper-exp1", "unicycle-exp1"))
+    }  # fmt: skip
+    killed: list[int] = []
+
+    def kill_camera(seq: int, sup: Supervisor) -> None:
+        if seq == 10 and not killed:
+            killed.append(sup.children["camera"].pid or 0)
+            os.kill(killed[0], signal.SIGKILL)
+
+    sup = Supervisor("paper-exp1", robot="served", endpoint=f"tcp/127.0.0.1:{free_port()}",
+                     log=lambda _line: None)  # fmt: skip
+    try:
+        served = [run(options("paper-exp1", "served-a"), io.StringIO(), sup)]
+        pids = {n: c.pid for n, c in sup.children.items()}
+        for pid in pids.values():  # every service's environment as the supervisor sets it
+            env = dict(v.split(b"=", 1) for v in Path(f"/proc/{pid}/environ").read_bytes()
+                       .split(b"\0") if b"=" in v)  # fmt: skip
+            for name, value in SERVICE_ENV.items():
+                assert env[name.encode()] == os.environ.get(name, value).encode(), name
+        served.append(run(options("unicycle-exp1", "served-b"), io.StringIO(), sup))
+        assert {n: c.pid for n, c in sup.children.items()} == pids  # the same processes
+        served.append(run(options("paper-exp1", "served-c", on_frame=kill_camera),
+                          io.StringIO(), sup))  # fmt: skip
+        assert killed == [pids["camera"]] and sup.children["camera"].pid != pids["camera"]
+        assert sup.episode == 3 and not sup.failure
+    finally:
+        sup.stop()
+    compared = SUMMARY_FIELDS - {"recording", "wall_s", "stage_ms", "restarts"}
+    for got, name in zip(served, ("paper-exp1", "unicycle-exp1", "paper-exp1"), strict=True):
+        want = fresh[name].summary
+        assert {k: got.summary[k] for k in compared} == {k: want[k] for k in compared}, name
+        assert got.mismatches == fresh[name].mismatches
+        frames = want["iterations"]
+        assert _deterministic_series(got.summary["recording"], frames) == _deterministic_series(
+            want["recording"], frames
+        ), name
+    assert served[2].summary["restarts"]["camera"] == 1
+    log = (tmp_path / "served-c.log").read_text()  # the restarted camera began in episode 3
+    assert log.count("[camera] INFO vservo.camera: episode 3: ") == 2, log

@@ -3,23 +3,22 @@ perturbations and publish it; answer queries for the reference image at the desi
 
 Noise is drawn from a generator seeded with (scenario seed, tick), so a frame's image does not
 depend on which frames were rendered before it — lockstep runs repeat bit for bit, also across
-a restart of this process.
+a restart of this process (``shared.sim.camera.FrameNoise`` draws the next frame's ahead).
 """
 
 from __future__ import annotations
 
-import numpy as np
-
 from shared.messages import Image
 from shared.runtime import Service, service_main
-from shared.sim.camera import perturb
+from shared.sim.camera import FrameNoise, perturb
 from shared.sim.scene import Scene
 
 
 def loop(svc: Service) -> None:
     sc = svc.require_scenario()
     keys = svc.bus.keys
-    with Scene(sc) as scene:
+    shape = (sc.camera.height, sc.camera.width, 3)
+    with Scene(sc) as scene, FrameNoise(sc.seed, sc.perturbations, shape) as noise:
         desired, pixels, ms = scene.render_goal()
         reference = Image(seq=0, stamp=0.0, pose=desired, pixels=pixels, render_ms=ms).encode()
         if not sc.features.reference_image:  # else the features service serves that file
@@ -30,8 +29,7 @@ def loop(svc: Service) -> None:
         svc.ready()
         for state in svc.each(states):
             rgb, render_ms = scene.render_state(state.pose, state.joints)
-            rng = np.random.default_rng([sc.seed, state.seq])
-            rgb = perturb(rgb, sc.perturbations, rng)
+            rgb = perturb(rgb, sc.perturbations, noise.take(state.seq))
             image_pub.put(
                 Image(
                     seq=state.seq,

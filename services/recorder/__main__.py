@@ -38,16 +38,16 @@ def loop(svc: Service) -> None:
     def check_disk() -> None:
         if (line := guard.check()) is not None:
             svc.log.warning("%s", line)
-        if guard.note:
-            svc.notes["disk"] = guard.note
-        else:
-            svc.notes.pop("disk", None)
+        svc.notes.pop("disk", None)
+        svc.notes.update({"disk": guard.note} if guard.note else {})
 
     def record(msg: Message) -> None:
         if guard.keep(msg):
             rec.log(msg)
             svc.counters["recorded"] += 1
-            svc.seq = max(rec.last_seq, 0)  # -1 until a frame: not a valid seq
+            if rec.last_seq > svc.seq:  # a run's end waits for its last frame to be recorded
+                svc.seq = rec.last_seq
+                svc.report()
         if guard.skipped:
             svc.counters["images_skipped"] = guard.skipped
 

@@ -18,7 +18,7 @@ from shared.ros2 import convert
 from shared.ros2.node import Input, Ros2Node
 from shared.ros2.wire import CAMERA_INFO, IMAGE, ODOMETRY, SENSOR_QOS, TWIST, TWIST_STAMPED
 from shared.runtime import Service, service_main
-from shared.sim.camera import perturb
+from shared.sim.camera import FrameNoise, perturb
 from shared.sim.robot import Robot
 from shared.sim.scene import Scene
 from shared.sim.ticking import RealTime
@@ -43,12 +43,13 @@ def loop(svc: Service) -> None:
     image_pub = node.publisher(cfg.image, IMAGE, SENSOR_QOS)
     info_pub = node.publisher(cfg.camera_info, CAMERA_INFO, SENSOR_QOS)
     odom_pub = node.publisher(cfg.odom, ODOMETRY)
-    with Scene(sc) as scene:
+    shape = (sc.camera.height, sc.camera.width, 3)
+    with Scene(sc) as scene, FrameNoise(sc.seed, sc.perturbations, shape) as noise:
         svc.ready()
 
         def publish(twist: np.ndarray) -> None:
             rgb, _ = scene.render(robot.pose)
-            rgb = perturb(rgb, sc.perturbations, np.random.default_rng([sc.seed, svc.seq]))
+            rgb = perturb(rgb, sc.perturbations, noise.take(svc.seq))
             ns = time.time_ns()
             info_pub.put(convert.camera_info_message(sc.camera, CAMERA_FRAME, ns))
             image_pub.put(convert.image_message(rgb, CAMERA_FRAME, ns))

@@ -6,6 +6,8 @@ Pixel coordinates: u right, v down, origin at the centre of the top-left pixel (
 
 from __future__ import annotations
 
+from concurrent.futures import Future, ThreadPoolExecutor
+
 import cv2
 import numpy as np
 
@@ -34,14 +36,23 @@ def gl_projection(
     )
 
 
-def perturb(rgb: np.ndarray, pert: PerturbationConfig, rng: np.random.Generator) -> np.ndarray:
+def sensor_noise(
+    pert: PerturbationConfig, shape: tuple[int, ...], rng: np.random.Generator
+) -> np.ndarray | None:
+    """The sensor noise of one frame: σ·N(0, 1) per pixel and channel, float64 of ``shape``
+    (H, W, 3), drawn from ``rng`` (seed it per frame); None for a scenario without noise."""
+    return rng.normal(0.0, pert.noise_sigma, shape) if pert.noise_sigma > 0 else None
+
+
+def perturb(rgb: np.ndarray, pert: PerturbationConfig, noise: np.ndarray | None) -> np.ndarray:
     """The scenario's perturbations applied to a rendered (H, W, 3) uint8 image, in the order a
     camera would see them: illumination (every pixel scaled, saturating at 255, like a change of
-    light or exposure), blur, occluding patches, then sensor noise drawn from ``rng`` (seed it
-    per frame)."""
+    light or exposure), blur, occluding patches, then the sensor noise ``noise``
+    (``sensor_noise``, used up: it is added in place)."""
     img = rgb
-    if pert.illumination != 1.0:
-        img = np.clip(np.rint(img.astype(np.float32) * pert.illumination), 0, 255).astype(np.uint8)
+    if pert.illumination != 1.0:  # per grey level: a table of 256 (as float32 arithmetic)
+        levels = np.arange(256, dtype=np.float32) * pert.illumination
+        img = cv2.LUT(img, np.clip(np.rint(levels), 0, 255).astype(np.uint8))
     if pert.blur_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), pert.blur_sigma_px)
     if pert.occlusions:
@@ -49,7 +60,45 @@ def perturb(rgb: np.ndarray, pert: PerturbationConfig, rng: np.random.Generator)
         h, w = img.shape[:2]
         for u0, v0, u1, v1 in pert.occlusions:
             img[round(v0 * h) : round(v1 * h), round(u0 * w) : round(u1 * w)] = 128
-    if pert.noise_sigma > 0:
-        noisy = img.astype(np.float32) + rng.normal(0.0, pert.noise_sigma, img.shape)
-        img = np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+    if noise is not None:  # in place: a frame's temporaries are 7 MB each
+        if noise.shape != img.shape:
+            raise ValueError(f"noise of shape {noise.shape} for an image of {img.shape}")
+        noise += img
+        img = np.clip(np.rint(noise, out=noise), 0, 255, out=noise).astype(np.uint8)
     return np.ascontiguousarray(img)
+
+
+class FrameNoise:
+    """Each frame's sensor noise, from ``numpy.random.default_rng([seed, seq])`` (a frame's
+    image does not depend on the frames rendered before it), the next frame's (seq + 1: a
+    lockstep run's next) drawn ahead on a thread while the camera waits for its state:
+    900 000 normals are a sixth of a frame's work, off the loop's path. What ``take`` returns
+    is what ``sensor_noise`` would, whichever frame comes. Use as a context manager."""
+
+    def __init__(self, seed: int, pert: PerturbationConfig, shape: tuple[int, ...]) -> None:
+        self._seed, self._pert, self._shape = seed, pert, shape
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="noise")
+        self._ahead: tuple[int, Future[np.ndarray | None]] | None = None
+
+    def _draw(self, seq: int) -> np.ndarray | None:
+        return sensor_noise(self._pert, self._shape, np.random.default_rng([self._seed, seq]))
+
+    def take(self, seq: int) -> np.ndarray | None:
+        """Frame ``seq``'s noise (None without noise); the draw of frame seq + 1 begins."""
+        if self._pert.noise_sigma <= 0:
+            return None
+        ahead, self._ahead = self._ahead, None
+        if ahead is not None and ahead[0] == seq:
+            noise = ahead[1].result()
+        else:
+            if ahead is not None:
+                ahead[1].cancel()
+            noise = self._draw(seq)
+        self._ahead = (seq + 1, self._pool.submit(self._draw, seq + 1))
+        return noise
+
+    def __enter__(self) -> FrameNoise:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
