@@ -14,11 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.bench.campaign import trial_scenario
+from deploy.bench.campaign import CONFIGURATIONS, trial_scenario
 from deploy.cli import build_parser
 from deploy.output import write_atomic
 from shared.config import scenario_from_toml
 from shared.geometry.frames import homogeneous, rotation_thetau, thetau_rotation
+from tests.conftest import free_port
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -109,6 +110,26 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
             assert stored == {**row, "recording": Path(row["recording"]).name,
                               "log": Path(row["log"]).name}  # fmt: skip
     assert result["runs_per_hour"] > 0 and "runs per hour" in r.stdout
+    # Each worker thread's stack served several runs; a run served after others gives what
+    # a fresh stack's `vservo run` of its scenario gives.
+    rows = [row for c in result["configurations"].values() for row in c["trials"]]
+    assert sorted(row["episode"] for row in rows)[-1] >= 3, rows
+    for config in ("default", "arm"):
+        row = max((r for r in rows if r["config"] == config), key=lambda r: r["episode"])
+        assert row["episode"] >= 2, rows
+        arm = "-arm" if config == "arm" else ""
+        scenario = tmp_path / "c" / f"trial-{row['trial']}{arm}.toml"
+        sets = [a for item in CONFIGURATIONS[config] for a in ("--set", item)]
+        fresh = _vservo("run", "--scenario", str(scenario), *sets,
+                        "--json", str(tmp_path / f"fresh-{config}.json"),
+                        "--record", str(tmp_path / f"fresh-{config}.rrd"),
+                        "--endpoint", f"tcp/127.0.0.1:{free_port()}")  # fmt: skip
+        assert fresh.returncode in (0, 1), fresh.stdout + fresh.stderr
+        summary = json.loads((tmp_path / f"fresh-{config}.json").read_text())
+        for field in ("converged", "iterations", "final_feature_error_px", "final_pose_error",
+                      "lost_frames", "path_length_m", "straight_line_m", "min_target_in_view",
+                      "joint_limit_margin_rad"):  # fmt: skip
+            assert row[field] == summary[field], (config, field)
     # The campaign's recordings overlay in one report, a row and a curve per run.
     recordings = sorted(str(p) for p in (tmp_path / "c").glob("trial-*.rrd"))
     assert len(recordings) == 6

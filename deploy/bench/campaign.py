@@ -13,10 +13,13 @@ gives the same result wherever it runs.
 
 Every run is a task of a Dask cluster (``distributed``): by default one in this process,
 ``--workers`` runs at a time; with ``--scheduler`` an existing cluster's, one run per worker
-thread. A worker that dies takes its runs' stacks with it, and the scheduler runs them again
-elsewhere. Each run's result is written atomically as ``trial-K-CONFIG.json`` in the
-campaign's folder, so ``--resume`` continues a campaign stopped at any moment without doing a
-run twice or losing one.
+thread. Each worker thread keeps a stack of its own (a trial server: ``python -m
+deploy.bench.campaign --serve``) that serves its runs one after another as episodes of one
+supervisor (``deploy.supervisor``), without starting its processes again; a stack that
+failed is replaced by a fresh one. A worker that dies takes its stacks with it, and the
+scheduler runs its runs again elsewhere. Each run's result is written atomically as
+``trial-K-CONFIG.json`` in the campaign's folder, so ``--resume`` continues a campaign stopped
+at any moment without doing a run twice or losing one.
 
 Failure causes: ``lost`` (the target was lost on the last frame), ``not-converged`` (the
 iteration limit came first), ``stack`` (the stack failed or stalled).
@@ -32,12 +35,14 @@ import json
 import logging
 import math
 import os
+import select
 import shutil
 import signal
 import socket
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 from collections.abc import Iterator
@@ -166,10 +171,37 @@ def trial_scenario(
     return to_toml(sc)
 
 
-def run_trial(trial: dict[str, Any]) -> dict[str, Any]:
-    """One trial of one configuration, in this process (``python -m deploy.bench.campaign
-    TRIAL``): its stack runs under a supervisor here, its recording and its services' log go
-    where ``trial`` says. Returns the trial's row."""
+IDLE_S = 120.0  # a trial server given no trial for this long stops its stack and ends
+
+
+def serve_trials() -> None:
+    """The trial server (``python -m deploy.bench.campaign --serve``): one trial's description
+    as a JSON line in, its row as a JSON line out, each run an episode of the same stack (its
+    own robot name and Zenoh port on this host). A run whose stack failed stopped it; the next
+    run starts a fresh one. Ends, stopping its stack, at the end of its input or after
+    ``IDLE_S`` without a trial."""
+    from deploy.supervisor import Supervisor
+
+    supervisor: Supervisor | None = None
+    try:
+        while select.select([sys.stdin], [], [], IDLE_S)[0]:
+            line = sys.stdin.readline()
+            if not line:
+                break
+            trial = json.loads(line)
+            if supervisor is None or supervisor.failure or supervisor.stopped:
+                supervisor = Supervisor(trial["scenario"], robot=f"camp{os.getpid()}",
+                                        endpoint=free_endpoint(), overrides=trial["overrides"],
+                                        log=lambda _line: None)  # fmt: skip
+            print(json.dumps(run_trial(trial, supervisor)), flush=True)
+    finally:
+        if supervisor is not None:
+            supervisor.stop()
+
+
+def run_trial(trial: dict[str, Any], supervisor: Any) -> dict[str, Any]:
+    """One trial of one configuration, as the next episode of ``supervisor``'s stack: its
+    recording and its services' log go where ``trial`` says. Returns the trial's row."""
     from deploy.runner import RunFailed, RunOptions, run
     from deploy.supervisor import SupervisorError
 
@@ -177,14 +209,12 @@ def run_trial(trial: dict[str, Any]) -> dict[str, Any]:
     opts = RunOptions(
         scenario=trial["scenario"],
         record=trial["record"],
-        robot=trial["robot"],
-        endpoint=free_endpoint(),
         overrides=trial["overrides"],
         quiet_services=True,
         service_log=trial["log"],
     )
     try:
-        r = run(opts, out=io.StringIO())
+        r = run(opts, out=io.StringIO(), supervisor=supervisor)
     except (RunFailed, SupervisorError, ConfigError) as exc:
         return {**row, "converged": False, "cause": "stack", "iterations": None, "error": str(exc)}
     s = r.summary
@@ -204,6 +234,7 @@ def run_trial(trial: dict[str, Any]) -> dict[str, Any]:
         "min_target_in_view": s["min_target_in_view"],
         "joint_limit_margin_rad": s["joint_limit_margin_rad"],
         "mismatches": r.mismatches,
+        "episode": supervisor.episode,  # the run's place on its stack (1: a fresh stack)
     }
 
 
@@ -218,6 +249,92 @@ def _stem(k: int, config: str) -> str:
 
 
 POLL_S = 1.0  # how often a running trial's task looks whether the campaign was interrupted
+
+
+class TrialServer:
+    """A trial server process (``serve_trials``) of one worker thread: started by that thread,
+    it dies with it (parent-death signal), so a killed worker leaves no stack behind."""
+
+    _local = threading.local()
+    _all: set[TrialServer] = set()
+    _lock = threading.Lock()
+
+    def __init__(self) -> None:
+        from deploy.supervisor import SERVICE_ENV  # the server hosts its stack's network
+
+        self._stderr = tempfile.TemporaryFile("w+", encoding="utf-8")  # never a full pipe
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "deploy.bench.campaign", "--serve"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._stderr, text=True,
+            env={**SERVICE_ENV, **os.environ},
+        )  # fmt: skip
+        self.busy = False
+        with self._lock:
+            self._all.add(self)
+
+    @classmethod
+    def of_this_thread(cls) -> TrialServer:
+        """This worker thread's server, started if it has none or the one it had ended."""
+        server: TrialServer | None = getattr(cls._local, "server", None)
+        if server is None or server.proc.poll() is not None:
+            server = cls._local.server = cls()
+        return server
+
+    def run(self, trial: dict[str, Any], interrupted: Any) -> tuple[str | None, str]:
+        """Trial ``trial`` on this server: its row's JSON line, or None if the server ended
+        first (and what it said on stderr). ``interrupted.is_set()`` (asked every ``POLL_S``)
+        interrupts it: SIGINT, which stops its stack."""
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.busy = True
+        try:
+            return self._run(trial, interrupted)
+        finally:
+            self.busy = False
+
+    def _run(self, trial: dict[str, Any], interrupted: Any) -> tuple[str | None, str]:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        try:
+            self.proc.stdin.write(json.dumps(trial) + "\n")
+            self.proc.stdin.flush()
+        except BrokenPipeError:
+            pass
+        while self.proc.poll() is None or select.select([self.proc.stdout], [], [], 0)[0]:
+            if select.select([self.proc.stdout], [], [], POLL_S)[0]:
+                line = self.proc.stdout.readline()
+                if line:
+                    return line, ""
+                break
+            if interrupted.is_set():  # as Ctrl-C stops a run: it stops its stack
+                self.proc.send_signal(signal.SIGINT)
+        self.close()
+        self._stderr.seek(0)
+        said = self._stderr.read()
+        self._stderr.close()
+        return None, said
+
+    def close(self) -> None:
+        """End the server: its input closed, it stops its stack; killed if it takes long."""
+        with self._lock:
+            self._all.discard(self)
+        if self.proc.stdin is not None and not self.proc.stdin.closed:
+            with contextlib.suppress(OSError):
+                self.proc.stdin.close()
+        try:
+            self.proc.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+        if self.proc.stdout is not None:
+            self.proc.stdout.close()
+
+    @classmethod
+    def close_idle(cls) -> None:
+        """End every server of this process that runs no trial now (at the end of a
+        campaign, on each worker; another campaign's runs on the same workers go on)."""
+        with cls._lock:
+            servers = [server for server in cls._all if not server.busy]
+        for server in servers:
+            server.close()
 
 
 def campaign_task(job: dict[str, Any], stop: str) -> dict[str, Any] | None:
@@ -250,27 +367,15 @@ def campaign_task(job: dict[str, Any], stop: str) -> dict[str, Any] | None:
             "scenario": str((folder or work) / job["scenario_file"]),
             "record": str(work / f"{stem}.rrd"),
             "log": str(work / f"{stem}.log"),
-            "robot": f"camp{job['trial']}x{job['config_index']}",
             "overrides": job["overrides"],
         }
-        proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.bench.campaign", json.dumps(trial)],
-            stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-        )  # fmt: skip
-        while True:
-            try:
-                stdout, stderr = proc.communicate(timeout=POLL_S)
-                break
-            except subprocess.TimeoutExpired:
-                if interrupted.is_set():  # as Ctrl-C stops a run: it stops its stack
-                    proc.send_signal(signal.SIGINT)
-        if proc.returncode == EXIT_INTERRUPTED:  # stopped before its end: nothing to keep
-            return None
-        row = _trial_row(job, proc.returncode, stdout, stderr)
-        kept = [f"{stem}.rrd", f"{stem}.log"]
-        if row["converged"] and job["keep"] == "failures":
-            kept = []
-        kept = [name for name in kept if (work / name).exists()]
+        server = TrialServer.of_this_thread()
+        line, said = server.run(trial, interrupted)
+        if line is None and server.proc.returncode == EXIT_INTERRUPTED:
+            return None  # stopped before its end: nothing to keep
+        row = _trial_row(job, server.proc.returncode, line, said)
+        keep = not row["converged"] or job["keep"] == "all"
+        kept = [name for name in (f"{stem}.rrd", f"{stem}.log") if keep and (work / name).exists()]
         row["recording"] = f"{stem}.rrd" if f"{stem}.rrd" in kept else None
         row["log"] = f"{stem}.log" if f"{stem}.log" in kept else None
         if folder is None:
@@ -291,15 +396,17 @@ def _running(folder: Path) -> Path:
     return path
 
 
-def _trial_row(job: dict[str, Any], code: int, stdout: str, stderr: str) -> dict[str, Any]:
-    """The row a trial process printed last, or (it printed none) a stack failure saying how
-    the process ended."""
+def _trial_row(
+    job: dict[str, Any], code: int | None, line: str | None, stderr: str
+) -> dict[str, Any]:
+    """The row a trial server printed, or (it printed none) a stack failure saying how the
+    server ended."""
     try:
-        row: dict[str, Any] = json.loads(stdout.strip().splitlines()[-1])
+        row: dict[str, Any] = json.loads(line or "")
         return row
-    except (IndexError, json.JSONDecodeError):
+    except json.JSONDecodeError:
         said = (stderr.strip().splitlines() or ["(no output)"])[-1]
-        return _stack_failure(job, f"the trial process ended with code {code}: {said}")
+        return _stack_failure(job, f"the trial server ended with code {code}: {said}")
 
 
 def _stack_failure(job: dict[str, Any], error: str) -> dict[str, Any]:
@@ -466,15 +573,6 @@ def _dask_client(scheduler: str | None, workers: int) -> Iterator[Any]:
         yield client
 
 
-def _finished(fut: Any) -> tuple[dict[str, Any] | None, str | None]:
-    """A run's row from its future, and why it failed if the task itself did (its worker
-    died too often, the worker could not import vservo)."""
-    try:
-        return fut.result(), None
-    except Exception as exc:  # the task's own failure, not the trial's: a row says it
-        return None, f"the Dask task failed: {type(exc).__name__}: {exc}"
-
-
 def _failures(configs: dict[str, dict[str, Any]]) -> None:
     """The failed runs grouped by configuration and cause, with their recordings and the
     command that overlays them."""
@@ -517,11 +615,11 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             write_atomic(out_dir / _trial_file(k, arm), scenarios[k, arm].encode())
     shared = args.files == "shared"
     jobs = [
-        {"trial": k, "config": name, "config_index": i, "overrides": CONFIGURATIONS[name],
+        {"trial": k, "config": name, "overrides": CONFIGURATIONS[name],
          "keep": args.keep, "scenario_file": _trial_file(k, name in ARM_CONFIGURATIONS),
          "scenario": scenarios[k, name in ARM_CONFIGURATIONS],
          "folder": str(out_dir) if shared else None}
-        for i, name in enumerate(names)
+        for name in names
         for k in range(args.trials)
         if (k, name) not in done
     ]  # fmt: skip
@@ -551,14 +649,18 @@ def cmd_campaign(args: argparse.Namespace) -> int:
 
         def take(fut: Any) -> None:
             taken.add(fut)
-            row, failed = _finished(fut)
-            if failed is not None:
-                row = _stack_failure(by_future[fut], failed)
+            failed = False
+            try:
+                row = fut.result()
+            except Exception as exc:  # the task's own failure (its worker died too often,
+                failed = True  # vservo not importable there), not the trial's: a row says it
+                row = _stack_failure(by_future[fut], f"the Dask task failed: "
+                                     f"{type(exc).__name__}: {exc}")  # fmt: skip
             if row is None:  # interrupted
                 return
             for name, data in row.pop("files", {}).items():  # the client keeps them
                 write_atomic(out_dir / name, data)
-            if not shared or failed is not None:
+            if not shared or failed:
                 write_json(out_dir / f"{_stem(row['trial'], row['config'])}.json", row,
                            say=False)  # fmt: skip
             rows.append(row)
@@ -578,6 +680,8 @@ def cmd_campaign(args: argparse.Namespace) -> int:
             for fut in left:
                 if fut.status in ("finished", "error"):
                     take(fut)
+        with contextlib.suppress(Exception):  # a worker lost now: its servers went with it
+            client.run(TrialServer.close_idle)
     wall_s = time.monotonic() - started
     if not interrupted:
         shutil.rmtree(out_dir / ".running", ignore_errors=True)
@@ -665,7 +769,9 @@ def add_parser(bsub: Any) -> None:
     p.set_defaults(func=cmd_campaign)
 
 
-if __name__ == "__main__":  # one trial: its description as JSON in, its row as JSON out
+if __name__ == "__main__":  # --serve: trials as JSON lines in, their rows as JSON lines out
     with exit_quietly_on_interrupt():
+        if sys.argv[1:] != ["--serve"]:
+            raise SystemExit("usage: python -m deploy.bench.campaign --serve")
         die_with_parent()  # its worker gone (killed, its host lost): stop the stack
-        print(json.dumps(run_trial(json.loads(sys.argv[1]))), flush=True)
+        serve_trials()
