@@ -11,9 +11,9 @@ Ctrl-C reaches only the supervisor, which then stops them in order.
 A started stack can serve one run after another (``begin_episode``, then ``start`` again):
 instead of new processes, each stage is announced an ``Episode`` with its services' command
 lines for the next run, and every service runs its loop again from the start on that
-episode's keys (``shared.runtime``); ``hold`` ends the loops of some services without stopping
-them, ``end_episode`` those of all. Starting ten processes, importing their libraries and
-loading their compiled kernels is most of a short run's time.
+episode's keys (``shared.runtime``); ``hold`` ends the loops of some services, or of all,
+without stopping them. Starting ten processes, importing their libraries and loading their
+compiled kernels is most of a short run's time.
 """
 
 from __future__ import annotations
@@ -222,7 +222,7 @@ class Supervisor:
         old = self._alive_watch
         self._alive_watch = self.bus.watch_alive(self._on_alive_in(self.episode))
         if old is not None:
-            old.undeclare()
+            self.bus.undeclare(old)
 
     def _announce(self, names: Sequence[str], *, idle: bool = False) -> None:
         """Publish the current episode to ``names``: run it, or (``idle``) end their loops."""

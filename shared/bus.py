@@ -382,6 +382,11 @@ class Bus:
             self._session.close()
             self._session = None
 
+    def undeclare(self, entity: Any) -> None:
+        """Undeclare one subscription, queryable or token of this bus now."""
+        entity.undeclare()
+        self._declared.remove(entity)
+
     def mark(self) -> tuple[list[Any], ...]:
         """What is declared now; ``release`` undeclares everything declared since."""
         return list(self._declared), list(self._publishers), list(self._inboxes)
@@ -530,8 +535,7 @@ class Bus:
                     cond.wait(min(remaining, 0.1))
                 return set(missing)
         finally:
-            sub.undeclare()
-            self._declared.remove(sub)
+            self.undeclare(sub)
 
     def queryable(self, key: str, answer: Callable[[], bytes]) -> None:
         """Answer every query on ``key`` with ``answer()``, run on Zenoh's thread: it must be

@@ -114,10 +114,11 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
     # a fresh stack's `vservo run` of its scenario gives.
     rows = [row for c in result["configurations"].values() for row in c["trials"]]
     assert sorted(row["episode"] for row in rows)[-1] >= 3, rows
-    for config in ("default", "arm"):
-        row = max((r for r in rows if r["config"] == config), key=lambda r: r["episode"])
+    for arm in ("", "-arm"):  # a planar run and an arm's, each on a stack used before
+        row = max((r for r in rows if (r["config"] == "arm") == bool(arm)),
+                  key=lambda r: r["episode"])  # fmt: skip
         assert row["episode"] >= 2, rows
-        arm = "-arm" if config == "arm" else ""
+        config = row["config"]
         scenario = tmp_path / "c" / f"trial-{row['trial']}{arm}.toml"
         sets = [a for item in CONFIGURATIONS[config] for a in ("--set", item)]
         fresh = _vservo("run", "--scenario", str(scenario), *sets,
