@@ -367,24 +367,18 @@ class Bus:
 
     def close(self) -> None:
         """Close the session; every inbox closes with it (their iterations end)."""
-        for inbox in self._inboxes:
-            inbox.close()
-        for pub in self._publishers:
-            pub.close()
-        self._publishers.clear()
-        for entity in reversed(self._declared):
-            try:
-                entity.undeclare()
-            except Exception:  # already gone with its session
-                pass
-        self._declared.clear()
+        self.release(([], [], []))
         if self._session is not None:
             self._session.close()
             self._session = None
 
     def undeclare(self, entity: Any) -> None:
-        """Undeclare one subscription, queryable or token of this bus now."""
-        entity.undeclare()
+        """Undeclare one subscription, queryable or token of this bus now (one already gone
+        with its session is just forgotten)."""
+        try:
+            entity.undeclare()
+        except Exception:  # already gone with its session
+            pass
         self._declared.remove(entity)
 
     def mark(self) -> tuple[list[Any], ...]:
@@ -402,11 +396,7 @@ class Bus:
             pub.close()
             self._publishers.remove(pub)
         for entity in reversed(_new(self._declared, declared)):
-            try:
-                entity.undeclare()
-            except Exception:  # already gone with its session
-                pass
-            self._declared.remove(entity)
+            self.undeclare(entity)
 
     @property
     def session(self) -> zenoh.Session:

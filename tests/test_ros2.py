@@ -303,7 +303,7 @@ def test_a_ros2_camera_drives_the_features_service_and_bad_input_is_counted(
     matches = hub.subscribe({hub.keys.matches: Matches}, depth=64)
     statuses = _statuses(hub)
     cam = start_service("ros2_camera", *ros2)
-    start_service("features", *ros2)
+    feat = start_service("features", *ros2)
     g = graph(hub, 0)
     assert g["topics"]["/image_raw"]["subscriptions"] == ["/vservo_camera"], g
     assert g["topics"]["/camera_info"]["subscriptions"] == ["/vservo_camera"], g
@@ -341,15 +341,29 @@ def test_a_ros2_camera_drives_the_features_service_and_bad_input_is_counted(
             peer.put(key, payload)
     peer.put(IMAGE_KEY, good, attachment=None)  # rmw_zenoh's subscribers drop these too
     peer.put(INFO_KEY, _info())
-    peer.put(IMAGE_KEY, good)
+    # Now the images go on, as a camera streams them. Images travel latest-wins (congestion
+    # control DROP) from the bridge to the features service, so one frame alone may be lost
+    # under load; the stream is what a real camera gives.
     got: list[Matches] = []
-    assert wait_for(lambda: gather(got, matches), 60.0), cam.output()
-    assert got[0].seq == 0 and int(got[0].inlier.sum()) >= 20, got[0].inlier.sum()
+    sent = 0
+
+    def stream() -> list[Matches]:
+        nonlocal sent
+        peer.put(IMAGE_KEY, good)
+        sent += 1
+        return gather(got, matches)
+
+    assert wait_for(stream, 60.0, 0.25), cam.output() + feat.output()
+    assert int(got[0].inlier.sum()) >= 20, got[0].inlier.sum()
+    assert {m.seq for m in got} <= set(range(sent)), [m.seq for m in got]  # numbered from 0
     want = {"0/image_raw/*/*": 6, "0/camera_info/*/*": 1}
-    assert wait_for(lambda: (s := status_with(published=1)) and s.rejected == want, 20.0), (
-        seen[-1] if seen else None
-    )
-    assert cam.proc.poll() is None
+
+    def published_all() -> bool:
+        s = status_with()
+        return s is not None and s.counters.get("published") == sent and s.rejected == want
+
+    assert wait_for(published_all, 20.0), seen[-1] if seen else None
+    assert cam.proc.poll() is None and feat.proc.poll() is None
 
 
 def test_the_whole_loop_through_ros2_converges(tmp_path: Path, endpoint: str) -> None:

@@ -287,30 +287,26 @@ class TrialServer:
         assert self.proc.stdin is not None and self.proc.stdout is not None
         self.busy = True
         try:
-            return self._run(trial, interrupted)
+            try:
+                self.proc.stdin.write(json.dumps(trial) + "\n")
+                self.proc.stdin.flush()
+            except BrokenPipeError:
+                pass
+            while self.proc.poll() is None or select.select([self.proc.stdout], [], [], 0)[0]:
+                if select.select([self.proc.stdout], [], [], POLL_S)[0]:
+                    line = self.proc.stdout.readline()
+                    if line:
+                        return line, ""
+                    break
+                if interrupted.is_set():  # as Ctrl-C stops a run: it stops its stack
+                    self.proc.send_signal(signal.SIGINT)
+            self.close()
+            self._stderr.seek(0)
+            said = self._stderr.read()
+            self._stderr.close()
+            return None, said
         finally:
             self.busy = False
-
-    def _run(self, trial: dict[str, Any], interrupted: Any) -> tuple[str | None, str]:
-        assert self.proc.stdin is not None and self.proc.stdout is not None
-        try:
-            self.proc.stdin.write(json.dumps(trial) + "\n")
-            self.proc.stdin.flush()
-        except BrokenPipeError:
-            pass
-        while self.proc.poll() is None or select.select([self.proc.stdout], [], [], 0)[0]:
-            if select.select([self.proc.stdout], [], [], POLL_S)[0]:
-                line = self.proc.stdout.readline()
-                if line:
-                    return line, ""
-                break
-            if interrupted.is_set():  # as Ctrl-C stops a run: it stops its stack
-                self.proc.send_signal(signal.SIGINT)
-        self.close()
-        self._stderr.seek(0)
-        said = self._stderr.read()
-        self._stderr.close()
-        return None, said
 
     def close(self) -> None:
         """End the server: its input closed, it stops its stack; killed if it takes long."""
