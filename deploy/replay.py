@@ -182,6 +182,8 @@ def replay(args: argparse.Namespace) -> int:
                         f"no new command for {STALL_S:.0f} s after frame "
                         f"{max(done_frames, default=-1)}"
                     )
+            if args.record and done_frames & error_frames:
+                sup.wait_for_recorder(max(done_frames & error_frames))
         except SupervisorError as exc:
             print(f"vservo replay: {exc}", file=sys.stderr)
             for row in sup.table():

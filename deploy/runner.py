@@ -32,8 +32,6 @@ from shared.messages import Command, Matches, ServoError, State
 from shared.runtime import parse_overrides
 from shared.sim.urdf import limit_margin
 
-RECORDER_CATCH_UP_S = 15.0
-
 
 @dataclass
 class RunOptions:
@@ -231,7 +229,7 @@ def _run(
                     supervisor.stop_service(robot)
                 else:
                     supervisor.hold([robot])
-        _wait_for_recorder(supervisor, last.seq)
+        supervisor.wait_for_recorder(last.seq)
         if served is not None:
             supervisor.hold()  # every loop ended: the recording is closed
         ok = True
@@ -305,19 +303,6 @@ def _table_text(rows: list[dict[str, Any]]) -> str:
         f"seq {r['seq']}  {r['counters']}"
         for r in rows
     )
-
-
-def _wait_for_recorder(supervisor: Supervisor, seq: int) -> None:
-    """Give the recorder time (at most ``RECORDER_CATCH_UP_S``) to log everything up to
-    ``seq`` before it is stopped: until its status reports that frame, or it is not running."""
-
-    def caught_up() -> bool:
-        row = next((r for r in supervisor.table() if r["name"] == "recorder"), None)
-        if row is None or row["state"] not in ("ready", "starting", "restarting"):
-            return True
-        return row["seq"] is not None and row["seq"] >= seq
-
-    supervisor.wait(caught_up, timeout=RECORDER_CATCH_UP_S)
 
 
 def _vservo_command() -> str:

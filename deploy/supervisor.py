@@ -42,6 +42,7 @@ from shared.messages import Episode, Status
 from shared.runtime import EXIT_CONFIG, parse_overrides
 
 STOP_TIMEOUT_S = 10.0
+RECORDER_CATCH_UP_S = 15.0  # how long a run's end waits for the recorder to log its last frame
 # The environment of every service (an environment that sets these itself wins): one thread
 # for BLAS and OpenCV (``deploy.THREADS``), and large freed blocks kept — glibc's allocator
 # hands a large freed block back to the kernel at once (above its mmap threshold, or by
@@ -235,6 +236,19 @@ class Supervisor:
         with self._cond:
             args = dict(self._announced)
         return Episode(seq=self.episode, stamp=time.time(), args=args).encode()
+
+    def wait_for_recorder(self, seq: int, timeout: float = RECORDER_CATCH_UP_S) -> None:
+        """Give the recorder time (at most ``timeout``) to log frame ``seq`` whole before it is
+        stopped: until its status reports that frame's command and servo error recorded, or it
+        is not running."""
+
+        def caught_up() -> bool:
+            row = next((r for r in self.table() if r["name"] == "recorder"), None)
+            if row is None or row["state"] not in ("ready", "starting", "restarting"):
+                return True
+            return row["seq"] is not None and row["seq"] >= seq
+
+        self.wait(caught_up, timeout=timeout)
 
     def hold(self, names: Sequence[str] | None = None, timeout: float = STOP_TIMEOUT_S) -> None:
         """End the loops of ``names`` (default: every service) without stopping them, and

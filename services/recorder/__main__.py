@@ -45,8 +45,8 @@ def loop(svc: Service) -> None:
         if guard.keep(msg):
             rec.log(msg)
             svc.counters["recorded"] += 1
-            if rec.last_seq > svc.seq:  # a run's end waits for its last frame to be recorded
-                svc.seq = rec.last_seq
+            if rec.completed > svc.seq:  # a run's end waits for its last frame to be recorded
+                svc.seq = rec.completed
                 svc.report()
         if guard.skipped:
             svc.counters["images_skipped"] = guard.skipped

@@ -299,6 +299,7 @@ class SegmentedRecording:
         self.output, self.recording_id, self.scenario = output, recording_id, scenario
         self.segment_s, self.viewer_url = segment_s, viewer_url
         self._reference: tuple[Image, np.ndarray | None] | None = None
+        self._last_command = self._last_error = -1
         self.current = self._open()
 
     def _open(self) -> RunRecording:
@@ -320,10 +321,20 @@ class SegmentedRecording:
 
     def log(self, msg: Message) -> None:
         self.current.log(msg)
+        if isinstance(msg, Command):
+            self._last_command = max(self._last_command, msg.seq)
+        elif isinstance(msg, ServoError):
+            self._last_error = max(self._last_error, msg.seq)
 
     @property
     def last_seq(self) -> int:
         return self.current.last_seq
+
+    @property
+    def completed(self) -> int:
+        """The latest frame whose command and servo error (the loop's last words on a frame)
+        are both recorded; −1 before any."""
+        return min(self._last_command, self._last_error)
 
     def flush(self) -> bool:
         """Flush; start the next segment when this one is ``segment_s`` old (True then)."""
