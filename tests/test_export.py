@@ -84,7 +84,7 @@ def test_the_mcap_file_says_what_the_recording_says(tmp_path: Path) -> None:
         kv = {v.key: v.value for v in state.values}
         assert float(kv["mean_error_px"]) == round(run.value(E.MEAN_PX, frame), 4)
     last = {v.key: v.value for v in by_topic["/servo_state"][-1][1].values}
-    assert (last["status"], last["converged"]) == ("ok", "false")  # 13 px after 16 frames
+    assert (last["status"], last["converged"]) == ("ok", "false")  # 15 px after 15 frames
 
 
 def test_rerun_checks_and_imports_the_mcap_file(tmp_path: Path) -> None:

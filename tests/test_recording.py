@@ -40,7 +40,7 @@ def _endpoint() -> list[str]:
 
 def test_the_golden_recording_reads_back_whole() -> None:
     run = read_run(GOLDEN)
-    assert run.frames == list(range(16)) and not run.truncated
+    assert run.frames == list(range(15)) and not run.truncated
     assert run.reference is not None and run.reference.shape == (240, 320, 3)
     assert all(img.shape == (240, 320, 3) and img.dtype == np.uint8 for img in run.images.values())
     assert run.scenario_toml is not None
@@ -58,7 +58,7 @@ def test_cut_short_corrupt_foreign_and_missing_files(tmp_path: Path) -> None:
     cut = tmp_path / "cut.rrd"
     cut.write_bytes(data[: len(data) // 2])
     run = read_run(cut)
-    assert run.truncated == [cut] and 0 < len(run.frames) < 16
+    assert run.truncated == [cut] and 0 < len(run.frames) < 15
     junk = tmp_path / "junk.rrd"
     junk.write_bytes(b"not a recording at all")
     with pytest.raises(RecordingError, match="not a rerun recording"):
@@ -83,7 +83,7 @@ def test_replay_check_reproduces_the_golden_run(tmp_path: Path) -> None:
     )
     assert r.returncode == 0, r.stdout + r.stderr
     result = json.loads(out.read_text())
-    assert result["within_tolerance"] and result["recomputed"] == 16 and not result["missing"]
+    assert result["within_tolerance"] and result["recomputed"] == 15 and not result["missing"]
     assert set(result["signals"]) >= {"command/vx_mps", "servo/mean_px", "servo/error_norm"}
     # Record → replay gives the same commands back, bit for bit, with the same code and
     # libraries. (The golden run was recorded by an older build: another numpy or CPU may
@@ -96,7 +96,7 @@ def test_replay_check_reproduces_the_golden_run(tmp_path: Path) -> None:
         fa, va = a.signal(name)
         fb, vb = b.signal(name)
         common = np.intersect1d(fa, fb)
-        assert len(common) >= 15
+        assert len(common) >= 15, (name, fa, fb)
         np.testing.assert_array_equal(va[np.isin(fa, common)], vb[np.isin(fb, common)])
 
 

@@ -138,8 +138,8 @@ def test_bad_params_raise() -> None:
 
 @pytest.mark.parametrize(
     "params",
-    [SurfParams(), SurfParams(extended=True), SurfParams(upright=True, initial_step=1)],
-    ids=["default", "extended", "upright-step1"],
+    [SurfParams(), SurfParams(extended=True), SurfParams(upright=True, initial_step=2)],
+    ids=["default", "extended", "upright-step2"],
 )
 @pytest.mark.parametrize("angle", [0.0, 30.0])
 def test_numba_path_agrees_with_numpy_path(
@@ -170,12 +170,15 @@ def test_warm_up_makes_the_kernels_ready() -> None:
 # 15 % under what `vservo bench features --photos astronaut camera --detectors surf`
 # measured: (repeatability, matching score). Every pair must also give its homography.
 QUALITY_FLOORS = {
-    "rotation": (0.51, 0.40),
-    "scale": (0.50, 0.43),
-    "perspective": (0.47, 0.38),
-    "illumination": (0.75, 0.70),
-    "blur": (0.60, 0.39),
-    "noise": (0.55, 0.45),
+    "rotation": (0.54, 0.46),
+    "scale": (0.48, 0.42),
+    "perspective": (0.46, 0.40),
+    "illumination": (0.73, 0.66),
+    "blur": (0.52, 0.35),
+    "noise": (0.60, 0.51),
+    "jpeg": (0.73, 0.71),
+    "defocus": (0.56, 0.45),
+    "motion": (0.51, 0.34),
 }
 
 
@@ -195,3 +198,29 @@ def test_repeatability_and_matching_score_on_real_photos_stay_above_floors() -> 
         rep, score = np.mean(by_family[family], axis=0)
         assert rep >= rep_floor, (family, rep)
         assert score >= score_floor, (family, score)
+
+
+def test_threads_give_the_same_features(photo: np.ndarray) -> None:
+    one = detect_and_describe(photo, SurfParams(max_features=800))
+    two = detect_and_describe(photo, SurfParams(max_features=800, threads=2))
+    for field in ("xy", "scale", "response", "laplacian", "angle", "descriptors"):
+        np.testing.assert_array_equal(getattr(one, field), getattr(two, field))
+    with pytest.raises(ValueError, match="threads"):
+        SurfParams(threads=0)
+
+
+def test_orientation_directions_follow_atan2() -> None:
+    from shared.vision import _surf_jit
+    from shared.vision.surf import _angle
+
+    rng = np.random.default_rng(5)
+    dx = rng.normal(size=5000) * rng.choice([1e-3, 1.0, 1e3], 5000)
+    dy = rng.normal(size=5000)
+    dx[:4], dy[:4] = [0.0, -1.0, 1.0, 0.0], [0.0, 0.0, -0.0, 2.0]
+    truth = np.mod(np.arctan2(dy, dx), 2 * np.pi)
+    fast = _angle(dx, dy)
+    assert np.all((fast >= 0) & (fast < 2 * np.pi))
+    assert np.abs(fast - truth).max() < 0.0016
+    assert fast[0] == 0.0 and np.isclose(fast[1], np.pi) and np.isclose(fast[3], np.pi / 2)
+    kernel = np.array([_surf_jit.direction(x, y) for x, y in zip(dx, dy, strict=True)])
+    np.testing.assert_array_equal(kernel, fast)  # one arithmetic in both engines

@@ -23,8 +23,10 @@ SURF_THRESHOLD = 2e-5
 Extract = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
-def _surf(upright: bool) -> Extract:
-    params = surf.SurfParams(threshold=SURF_THRESHOLD, max_features=N_FEATURES, upright=upright)
+def _surf(upright: bool, threads: int = 1) -> Extract:
+    params = surf.SurfParams(
+        threshold=SURF_THRESHOLD, max_features=N_FEATURES, upright=upright, threads=threads
+    )
 
     def run(gray: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         f = surf.detect_and_describe(gray, params)
@@ -55,6 +57,7 @@ def detectors() -> dict[str, Extract]:
     """The detectors compared, by name; AKAZE only when the installed OpenCV has it."""
     out: dict[str, Extract] = {
         "surf": _surf(upright=False),
+        "surf-2threads": _surf(upright=False, threads=2),  # the same features, on two threads
         "surf-upright": _surf(upright=True),
         "sift": _opencv(lambda: cv2.SIFT.create(nfeatures=N_FEATURES)),
         "orb": _opencv(lambda: cv2.ORB.create(nfeatures=N_FEATURES)),

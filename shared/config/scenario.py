@@ -146,6 +146,7 @@ class PerturbationConfig:
 class FeaturesConfig:
     """Detector, Lowe ratio, robust estimator and its reprojection threshold (pixels).
     ``surf_initial_step``: SURF's sampling step in its first octave (1 or 2).
+    ``threads``: the threads SURF's kernels run on (the same features whatever the count).
     ``reference_image``: optional image file for the desired view (relative to the scenario
     file); empty means the camera renders it at the desired pose."""
 
@@ -158,9 +159,11 @@ class FeaturesConfig:
     confidence: float = 0.999
     max_iterations: int = 10000
     max_features: int = 1000
-    # SURF's sampling step in its first octave: 2 is the paper's; 1 samples every pixel, which
-    # localises keypoints more finely (an arm's pose to a tenth of a degree) for 1.7× the time.
-    surf_initial_step: int = 2
+    # SURF's sampling step in its first octave: 1 (OpenCV's) samples every pixel, which is
+    # what matches OpenCV's SURF on real JPEG and blurred photographs; 2 is the paper's, for
+    # about 0.7× the time (docs/benchmarks.md, "Features").
+    surf_initial_step: int = 1
+    threads: int = 1
     reference_image: str = ""
 
     def __post_init__(self) -> None:
@@ -170,6 +173,7 @@ class FeaturesConfig:
         require(1 <= self.max_iterations <= 1_000_000, "max_iterations", "must be 1…1e6")
         require(10 <= self.max_features <= 100_000, "max_features", "must be 10…100000")
         require(self.surf_initial_step in (1, 2), "surf_initial_step", "must be 1 or 2")
+        require(1 <= self.threads <= 64, "threads", "must be 1…64")
 
 
 @dataclass(frozen=True)

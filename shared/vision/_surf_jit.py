@@ -1,10 +1,14 @@
-"""numba kernels for SURF's two hot loops (Bay et al., §3–4): the box-filter Hessian maps with
-their 3×3×3 maxima, and orientation plus descriptor per point.
+"""numba kernels for SURF's hot loops (Bay et al., §3–4): the integral image, the box-filter
+Hessian maps (rows vectorised: each box corner's samples are one view of an integral-image
+row), their 3×3×3 maxima (a vectorised in-row test first), the sub-sample refinement, and
+orientation plus descriptor per point.
 
 They compute what the numpy path in ``surf.py`` computes, in the same order of operations
-where that is cheap (the Hessian maps agree bit for bit), so that ``tests/test_surf.py`` can
-hold the two paths to each other. Compiled once and cached on disk (``cache=True``); call
-``surf.warm_up()`` at process start so that no frame pays for loading or compiling.
+(the integral image, the Hessian maps, the maxima and the refinement agree bit for bit), so
+that ``tests/test_surf.py`` can hold the two paths to each other. Every kernel releases the
+GIL, so that ``SurfParams.threads`` can run disjoint shares of one on threads. Compiled once
+and cached on disk (``cache=True``); call ``surf.warm_up()`` at process start so that no
+frame pays for loading or compiling.
 """
 
 from __future__ import annotations
@@ -16,46 +20,164 @@ from numba import njit
 
 
 @njit(cache=True, nogil=True)
-def _box(ii: np.ndarray, r: int, c: int, r0: int, c0: int, r1: int, c1: int) -> float:
-    """Σ I over rows [r + r0, r + r1), cols [c + c0, c + c1) of the padded integral image
-    (r, c already include the padding), in the numpy path's order of operations."""
-    return ii[r + r1, c + c1] - ii[r + r0, c + c1] - ii[r + r1, c + c0] + ii[r + r0, c + c0]
+def integral(img: np.ndarray, pad: int, out: np.ndarray) -> None:
+    """The integral image of ``img`` (h, w) float64 into ``out`` (h + 1 + 2·pad,
+    w + 1 + 2·pad): out[pad + y, pad + x] = Σ img[r < y, c < x] (Bay et al., §3.1), padded as
+    ``np.pad(…, mode="edge")`` pads, summed in the order of ``cumsum(0).cumsum(1)``."""
+    h, w = img.shape
+    col = np.zeros(w)
+    out[: pad + 1, :] = 0.0
+    for y in range(h):
+        row = out[pad + 1 + y]
+        row[: pad + 1] = 0.0
+        run = 0.0
+        for x in range(w):
+            col[x] += img[y, x]
+            run += col[x]
+            row[pad + 1 + x] = run
+        row[pad + 1 + w :] = run
+    last = out[pad + h]
+    for y in range(pad + h + 1, out.shape[0]):
+        out[y, :] = last
 
 
 @njit(cache=True, nogil=True)
-def hessian_layer(
-    ii: np.ndarray, pad: int, side: int, step: int, weight: float, det: np.ndarray, sign: np.ndarray
-) -> None:
-    """Fill ``det`` (ny, nx) float64 and ``sign`` (ny, nx) int8 with det(H) and sign of the
-    Laplacian of the box filter of side ``side`` sampled every ``step`` pixels (Bay et al.,
-    §3.2–3.4)."""
-    ny, nx = det.shape
+def _hessian_views(
+    side: int, weight: float, drow: np.ndarray, srow: np.ndarray,
+    ya0: np.ndarray, ya1: np.ndarray, yb0: np.ndarray, yb1: np.ndarray,
+    yc0: np.ndarray, yc1: np.ndarray, yd0: np.ndarray, yd1: np.ndarray,
+    xa0: np.ndarray, xa1: np.ndarray, xb0: np.ndarray, xb1: np.ndarray,
+    xm0: np.ndarray, xm1: np.ndarray, xn0: np.ndarray, xn1: np.ndarray,
+    g_l: np.ndarray, g_c: np.ndarray, g_1: np.ndarray, g_p: np.ndarray,
+    h_l: np.ndarray, h_c: np.ndarray, h_1: np.ndarray, h_p: np.ndarray,
+    i_l: np.ndarray, i_c: np.ndarray, i_1: np.ndarray, i_p: np.ndarray,
+    j_l: np.ndarray, j_c: np.ndarray, j_1: np.ndarray, j_p: np.ndarray,
+) -> None:  # fmt: skip
+    """det(H) and the Laplacian's sign of one row from the integral image at each box
+    corner, one view per corner (x0/x1: the box's left/right column; a/b: its top/bottom
+    row; see ``_hessian_row``). Each box sum is ii[r1, c1] − ii[r0, c1] − ii[r1, c0] +
+    ii[r0, c0], in the numpy path's order of operations, so that the maps agree with it bit
+    for bit."""
+    area = float(side * side)
+    for ix in range(drow.shape[0]):
+        dyy = (yb1[ix] - ya1[ix] - yb0[ix] + ya0[ix]) - 3 * (yd1[ix] - yc1[ix] - yd0[ix] + yc0[ix])
+        dxx = (xb1[ix] - xa1[ix] - xb0[ix] + xa0[ix]) - 3 * (xn1[ix] - xm1[ix] - xn0[ix] + xm0[ix])
+        dxy = (
+            (h_c[ix] - g_c[ix] - h_l[ix] + g_l[ix])
+            + (j_p[ix] - i_p[ix] - j_1[ix] + i_1[ix])
+            - (h_p[ix] - g_p[ix] - h_1[ix] + g_1[ix])
+            - (j_c[ix] - i_c[ix] - j_l[ix] + i_l[ix])
+        )
+        dxx /= area
+        dyy /= area
+        dxy /= area
+        w = weight * dxy
+        drow[ix] = dxx * dyy - w * w
+        srow[ix] = 1 if dxx + dyy >= 0 else -1
+
+
+@njit(cache=True, nogil=True)
+def _hessian_row(
+    ii: np.ndarray, r: int, pad: int, side: int, step: int, weight: float, drow: np.ndarray,
+    srow: np.ndarray,
+) -> None:  # fmt: skip
+    """One row of ``hessian_octave`` at sampling step ``step`` > 1: as at step 1, through
+    strided views."""
+    n = step * drow.shape[0]
     lobe = side // 3
     half = (side - 1) // 2
     mid = (lobe - 1) // 2
-    area = float(side * side)
-    for iy in range(ny):
-        r = pad + iy * step
-        for ix in range(nx):
-            c = pad + ix * step
-            dyy = _box(ii, r, c, -half, -(lobe - 1), half + 1, lobe) - 3 * _box(
-                ii, r, c, -mid, -(lobe - 1), mid + 1, lobe
-            )
-            dxx = _box(ii, r, c, -(lobe - 1), -half, lobe, half + 1) - 3 * _box(
-                ii, r, c, -(lobe - 1), -mid, lobe, mid + 1
-            )
-            dxy = (
-                _box(ii, r, c, -lobe, -lobe, 0, 0)
-                + _box(ii, r, c, 1, 1, lobe + 1, lobe + 1)
-                - _box(ii, r, c, -lobe, 1, 0, lobe + 1)
-                - _box(ii, r, c, 1, -lobe, lobe + 1, 0)
-            )
-            dxx /= area
-            dyy /= area
-            dxy /= area
-            w = weight * dxy
-            det[iy, ix] = dxx * dyy - w * w
-            sign[iy, ix] = 1 if dxx + dyy >= 0 else -1
+    c = pad
+    ya, yb, yc, yd = ii[r - half], ii[r + half + 1], ii[r - mid], ii[r + mid + 1]
+    q0, q1 = c - (lobe - 1), c + lobe
+    xa, xb = ii[r - (lobe - 1)], ii[r + lobe]
+    e0, e1, m0, m1 = c - half, c + half + 1, c - mid, c + mid + 1
+    g, h, i, j = ii[r - lobe], ii[r], ii[r + 1], ii[r + lobe + 1]
+    cl, c1, cp = c - lobe, c + 1, c + lobe + 1
+    k = step
+    _hessian_views(
+        side, weight, drow, srow,
+        ya[q0 : q0 + n : k], ya[q1 : q1 + n : k], yb[q0 : q0 + n : k], yb[q1 : q1 + n : k],
+        yc[q0 : q0 + n : k], yc[q1 : q1 + n : k], yd[q0 : q0 + n : k], yd[q1 : q1 + n : k],
+        xa[e0 : e0 + n : k], xa[e1 : e1 + n : k], xb[e0 : e0 + n : k], xb[e1 : e1 + n : k],
+        xa[m0 : m0 + n : k], xa[m1 : m1 + n : k], xb[m0 : m0 + n : k], xb[m1 : m1 + n : k],
+        g[cl : cl + n : k], g[c : c + n : k], g[c1 : c1 + n : k], g[cp : cp + n : k],
+        h[cl : cl + n : k], h[c : c + n : k], h[c1 : c1 + n : k], h[cp : cp + n : k],
+        i[cl : cl + n : k], i[c : c + n : k], i[c1 : c1 + n : k], i[cp : cp + n : k],
+        j[cl : cl + n : k], j[c : c + n : k], j[c1 : c1 + n : k], j[cp : cp + n : k],
+    )  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def _hessian_dense_row(
+    ii: np.ndarray, r: int, pad: int, side: int, weight: float, drow: np.ndarray,
+    srow: np.ndarray,
+) -> None:  # fmt: skip
+    """One row of ``hessian_octave`` at sampling step 1: each box corner's columns are one
+    contiguous view of an integral-image row, so that the loop over them vectorises. Dyy:
+    rows ±half (outer box) and ±mid (middle lobe), columns of the lobe's width; Dxx the
+    transpose; Dxy: four lobes around the centre's one-pixel cross, rows and columns −lobe,
+    0, 1, lobe + 1."""
+    n = drow.shape[0]
+    lobe = side // 3
+    half = (side - 1) // 2
+    mid = (lobe - 1) // 2
+    c = pad
+    ya, yb, yc, yd = ii[r - half], ii[r + half + 1], ii[r - mid], ii[r + mid + 1]
+    q0, q1 = c - (lobe - 1), c + lobe
+    xa, xb = ii[r - (lobe - 1)], ii[r + lobe]
+    e0, e1, m0, m1 = c - half, c + half + 1, c - mid, c + mid + 1
+    g, h, i, j = ii[r - lobe], ii[r], ii[r + 1], ii[r + lobe + 1]
+    cl, c1, cp = c - lobe, c + 1, c + lobe + 1
+    _hessian_views(
+        side, weight, drow, srow,
+        ya[q0 : q0 + n], ya[q1 : q1 + n], yb[q0 : q0 + n], yb[q1 : q1 + n],
+        yc[q0 : q0 + n], yc[q1 : q1 + n], yd[q0 : q0 + n], yd[q1 : q1 + n],
+        xa[e0 : e0 + n], xa[e1 : e1 + n], xb[e0 : e0 + n], xb[e1 : e1 + n],
+        xa[m0 : m0 + n], xa[m1 : m1 + n], xb[m0 : m0 + n], xb[m1 : m1 + n],
+        g[cl : cl + n], g[c : c + n], g[c1 : c1 + n], g[cp : cp + n],
+        h[cl : cl + n], h[c : c + n], h[c1 : c1 + n], h[cp : cp + n],
+        i[cl : cl + n], i[c : c + n], i[c1 : c1 + n], i[cp : cp + n],
+        j[cl : cl + n], j[c : c + n], j[c1 : c1 + n], j[cp : cp + n],
+    )  # fmt: skip
+
+
+@njit(cache=True, nogil=True)
+def hessian_octave(
+    ii: np.ndarray,
+    pad: int,
+    sides: np.ndarray,
+    step: int,
+    weight: float,
+    det: np.ndarray,
+    sign: np.ndarray,
+    y0: int,
+    y1: int,
+) -> None:
+    """Rows ``y0``…``y1 - 1`` of every layer of one octave: det(H) into ``det`` (layers, ny,
+    nx) float64 and the sign of the Laplacian into ``sign`` (layers, ny, nx) int8, for the box
+    filters of sides ``sides`` (layers,) sampled every ``step`` pixels (Bay et al., §3.2–3.4),
+    bit for bit as the numpy path computes them."""
+    for k in range(sides.shape[0]):
+        for iy in range(y0, y1):
+            r = pad + iy * step
+            if step == 1:
+                _hessian_dense_row(ii, r, pad, sides[k], weight, det[k, iy], sign[k, iy])
+            else:
+                _hessian_row(ii, r, pad, sides[k], step, weight, det[k, iy], sign[k, iy])
+
+
+@njit(cache=True, nogil=True)
+def _row_peaks(row: np.ndarray, threshold: float, flag: np.ndarray) -> None:
+    """flag[x] = 1 where row[x] is above ``threshold`` and ≥ its two neighbours in the row
+    (one outside the row counts as −∞): the cheap first test of ``local_maxima``, a loop
+    that vectorises."""
+    nx = row.shape[0]
+    a, b, c, f = row[: nx - 2], row[1 : nx - 1], row[2:], flag[1 : nx - 1]
+    for x in range(nx - 2):
+        f[x] = (b[x] > threshold) & (b[x] >= a[x]) & (b[x] >= c[x])
+    flag[0] = (row[0] > threshold) & (row[0] >= row[1])
+    flag[nx - 1] = (row[nx - 1] > threshold) & (row[nx - 1] >= row[nx - 2])
 
 
 @njit(cache=True, nogil=True)
@@ -66,12 +188,16 @@ def local_maxima(stack: np.ndarray, threshold: float) -> np.ndarray:
     n, ny, nx = stack.shape
     out = np.empty((1024, 3), np.int64)
     m = 0
+    if nx < 2:
+        return out[:0].copy()
+    flag = np.zeros(nx, np.bool_)
     for k in range(1, n - 1):
         for y in range(ny):
+            _row_peaks(stack[k, y], threshold, flag)
             for x in range(nx):
-                v = stack[k, y, x]
-                if not v > threshold:
+                if not flag[x]:
                     continue
+                v = stack[k, y, x]
                 ok = True
                 for dk in range(-1, 2):
                     for dy in range(-1, 2):
@@ -102,6 +228,103 @@ def local_maxima(stack: np.ndarray, threshold: float) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
+def _fit(stack: np.ndarray, k: int, y: int, x: int) -> tuple[float, float, float, float, bool]:
+    """One Newton step of the 3-D quadratic fit at interior sample (k, y, x): the offset
+    (dk, dy, dx) in samples, the interpolated response, and whether H was solvable. H is
+    solved by Cramer's rule, in the order of operations of the numpy path's ``_fit``."""
+    c = stack[k, y, x]
+    g0 = 0.5 * (stack[k + 1, y, x] - stack[k - 1, y, x])
+    g1 = 0.5 * (stack[k, y + 1, x] - stack[k, y - 1, x])
+    g2 = 0.5 * (stack[k, y, x + 1] - stack[k, y, x - 1])
+    h00 = stack[k + 1, y, x] + stack[k - 1, y, x] - 2 * c
+    h11 = stack[k, y + 1, x] + stack[k, y - 1, x] - 2 * c
+    h22 = stack[k, y, x + 1] + stack[k, y, x - 1] - 2 * c
+    h01 = 0.25 * (
+        stack[k + 1, y + 1, x] - stack[k + 1, y - 1, x]
+        - stack[k - 1, y + 1, x] + stack[k - 1, y - 1, x]
+    )  # fmt: skip
+    h02 = 0.25 * (
+        stack[k + 1, y, x + 1] - stack[k + 1, y, x - 1]
+        - stack[k - 1, y, x + 1] + stack[k - 1, y, x - 1]
+    )  # fmt: skip
+    h12 = 0.25 * (
+        stack[k, y + 1, x + 1] - stack[k, y + 1, x - 1]
+        - stack[k, y - 1, x + 1] + stack[k, y - 1, x - 1]
+    )  # fmt: skip
+    a00 = h11 * h22 - h12 * h12
+    a01 = h02 * h12 - h01 * h22
+    a02 = h01 * h12 - h02 * h11
+    det = h00 * a00 + h01 * a01 + h02 * a02
+    if not abs(det) > 1e-30:
+        return 0.0, 0.0, 0.0, c, False
+    a11 = h00 * h22 - h02 * h02
+    a12 = h01 * h02 - h00 * h12
+    a22 = h00 * h11 - h01 * h01
+    o0 = -(a00 * g0 + a01 * g1 + a02 * g2) / det
+    o1 = -(a01 * g0 + a11 * g1 + a12 * g2) / det
+    o2 = -(a02 * g0 + a12 * g1 + a22 * g2) / det
+    return o0, o1, o2, c + 0.5 * (g0 * o0 + g1 * o1 + g2 * o2), True
+
+
+@njit(cache=True, nogil=True)
+def _toward(offset: float) -> int:
+    """The step (−1, 0 or 1 sample) toward a peak ``offset`` samples away."""
+    if offset > 0.5:
+        return 1
+    if offset < -0.5:
+        return -1
+    return 0
+
+
+@njit(cache=True, nogil=True)
+def refine(stack: np.ndarray, cand: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+    """The numpy path's ``_refine`` (Bay et al., §3.2–3.4) per candidate: fit; where an
+    offset exceeds 0.5 sample, move one sample toward the peak and fit again, at most
+    ``iterations`` fits. Returns (k, y, x, dk, dy, dx) rows (N, 6) and responses (N,), one per
+    distinct final sample (its first fit in the numpy path's order), sorted by (k, y, x)."""
+    n, ny, nx = stack.shape
+    m = cand.shape[0]
+    rows = np.empty((m, 6))
+    values = np.empty(m)
+    when = np.empty(m, np.int64)  # the iteration of each row's fit, then its candidate
+    found = 0
+    for i in range(m):
+        k, y, x = cand[i, 0], cand[i, 1], cand[i, 2]
+        for it in range(iterations):
+            if not (1 <= k <= n - 2 and 0 < y < ny - 1 and 0 < x < nx - 1):
+                break
+            o0, o1, o2, value, ok = _fit(stack, k, y, x)
+            if not ok:
+                break
+            if abs(o0) <= 0.5 and abs(o1) <= 0.5 and abs(o2) <= 0.5:
+                rows[found, 0], rows[found, 1], rows[found, 2] = k, y, x
+                rows[found, 3], rows[found, 4], rows[found, 5] = o0, o1, o2
+                values[found] = value
+                when[found] = it * m + i
+                found += 1
+                break
+            k += _toward(o0)
+            y += _toward(o1)
+            x += _toward(o2)
+    key = np.empty(found, np.int64)
+    for f in range(found):
+        key[f] = ((int(rows[f, 0]) * ny + int(rows[f, 1])) * nx + int(rows[f, 2])) * (
+            iterations * m
+        ) + when[f]
+    order = np.argsort(key)
+    keep = np.empty(found, np.int64)
+    kept = 0
+    last = -1
+    for f in order:
+        sample = key[f] // (iterations * m)
+        if sample != last:
+            keep[kept] = f
+            kept += 1
+            last = sample
+    return rows[keep[:kept]].copy(), values[keep[:kept]].copy()
+
+
+@njit(cache=True, nogil=True)
 def _coord(v: float, pad: int, n: int) -> tuple[int, float]:
     """Cell index and fraction of image coordinate ``v`` on a padded integral-image axis of
     length ``n``: pixels are unit squares centred on integer coordinates, so the integral
@@ -120,26 +343,36 @@ def _at(ii: np.ndarray, r0: int, a: float, c0: int, b: float) -> float:
     return top + a * (bottom - top)
 
 
+# atan t on [0, 1] ≈ π/4·t − t·(t − 1)·(ATAN_A + ATAN_B·t), within 0.0015 rad (Rajan, Wang,
+# Inkol & Joyal, "Efficient approximations for the arctangent function", IEEE Signal
+# Processing Magazine 2006): the orientation's bins are 0.15 rad wide.
+ATAN_A, ATAN_B = 0.2447, 0.0663
+
+
 @njit(cache=True, nogil=True)
-def _haar(ii: np.ndarray, pad: int, x: float, y: float, size: float) -> tuple[float, float]:
-    """Haar responses (dx, dy) of side ``size`` centred exactly at (x, y): right minus left
-    half, bottom minus top half, as box sums on the integral image at fractional corners."""
-    h = 0.5 * size
-    hp, wp = ii.shape
-    rt, at = _coord(y - h, pad, hp)
-    rm, am = _coord(y, pad, hp)
-    rb, ab = _coord(y + h, pad, hp)
-    cl, bl = _coord(x - h, pad, wp)
-    cm, bm = _coord(x, pad, wp)
-    cr, br = _coord(x + h, pad, wp)
-    a_tl = _at(ii, rt, at, cl, bl)
-    a_tc = _at(ii, rt, at, cm, bm)
-    a_tr = _at(ii, rt, at, cr, br)
-    a_ml = _at(ii, rm, am, cl, bl)
-    a_mr = _at(ii, rm, am, cr, br)
-    a_bl = _at(ii, rb, ab, cl, bl)
-    a_bc = _at(ii, rb, ab, cm, bm)
-    a_br = _at(ii, rb, ab, cr, br)
+def direction(dx: float, dy: float) -> float:
+    """The direction of (dx, dy) in [0, 2π), atan2's within 0.0015 rad: octant symmetry
+    around ``ATAN_A``/``ATAN_B``'s approximation, written as selects rather than branches,
+    one division; ``surf._angle`` is the same arithmetic on arrays. (0, 0) gives 0."""
+    ax, ay = abs(dx), abs(dy)
+    swap = ay > ax
+    big = ay if swap else ax
+    t = (ax if swap else ay) / (big if big > 0.0 else 1.0)
+    a = math.pi / 4 * t - t * (t - 1.0) * (ATAN_A + ATAN_B * t)
+    a = math.pi / 2 - a if swap else a
+    a = math.pi - a if dx < 0 else a
+    a = 2 * math.pi - a if dy < 0 else a
+    return a if big > 0.0 else 0.0
+
+
+@njit(cache=True, nogil=True)
+def _haar_lattice(lattice: np.ndarray, r: int, c: int, h: int) -> tuple[float, float]:
+    """Haar responses (dx, dy: right minus left half, bottom minus top half) of the box
+    centred at lattice point (r, c) with corners ``h`` lattice steps away, from the integral
+    image's values on the lattice (rows, cols)."""
+    a_tl, a_tc, a_tr = lattice[r - h, c - h], lattice[r - h, c], lattice[r - h, c + h]
+    a_ml, a_mr = lattice[r, c - h], lattice[r, c + h]
+    a_bl, a_bc, a_br = lattice[r + h, c - h], lattice[r + h, c], lattice[r + h, c + h]
     right_half = a_br - a_tr - a_bc + a_tc
     left_half = a_bc - a_tc - a_bl + a_tl
     bottom_half = a_br - a_mr - a_bl + a_ml
@@ -160,8 +393,6 @@ def describe(
     orient_w: np.ndarray,
     n_bins: int,
     bins_per_window: int,
-    desc_u: np.ndarray,
-    desc_v: np.ndarray,
     desc_w: np.ndarray,
     desc_cell: np.ndarray,
     angle: np.ndarray,
@@ -173,41 +404,67 @@ def describe(
     path's), so that both paths compute the same sums in the same order."""
     n = xy.shape[0]
     m = orient_i.shape[0]
-    bin_x = np.empty(n_bins)
-    bin_y = np.empty(n_bins)
+    # The angle bins, extended by the window's length − 1 with their first entries, so that
+    # a window that wraps around reads on without a modulo.
+    bin_x = np.empty(n_bins + bins_per_window - 1)
+    bin_y = np.empty(n_bins + bins_per_window - 1)
     two_pi = 2 * math.pi
     width = out.shape[1]
     per_cell = width // 16
     acc = np.empty(width)
+    side = int(round(math.sqrt(desc_w.shape[0])))  # the window: side × side cells of s
+    patch = np.empty((side + 1, side + 1))
+    # The orientation's Haar boxes (side 4s around samples on a grid of spacing s) have their
+    # corners on the lattice p + (m, n)·s, |m|, |n| ≤ reach: each lattice value once per point.
+    reach = int(np.max(np.abs(orient_i))) + 2
+    hp, wp = ii.shape
+    lattice = np.empty((2 * reach + 1, 2 * reach + 1))
+    needed = np.zeros((2 * reach + 1, 2 * reach + 1), np.bool_)
+    for q in range(orient_i.shape[0]):
+        r0, c0 = int(orient_j[q]) + reach, int(orient_i[q]) + reach
+        for dr in (-2, 0, 2):
+            for dc in (-2, 0, 2):
+                needed[r0 + dr, c0 + dc] = True
+    lat_r, lat_a = np.empty(2 * reach + 1, np.int64), np.empty(2 * reach + 1)
+    lat_c, lat_b = np.empty(2 * reach + 1, np.int64), np.empty(2 * reach + 1)
     for p in range(n):
         px = np.float64(xy[p, 0])
         py = np.float64(xy[p, 1])
         s = np.float64(scale[p])
         theta = 0.0
         if not upright:
+            for d in range(2 * reach + 1):
+                lat_r[d], lat_a[d] = _coord(py + (d - reach) * s, pad, hp)
+                lat_c[d], lat_b[d] = _coord(px + (d - reach) * s, pad, wp)
+            for u in range(2 * reach + 1):
+                for v in range(2 * reach + 1):
+                    if needed[u, v]:
+                        lattice[u, v] = _at(ii, lat_r[u], lat_a[u], lat_c[v], lat_b[v])
             bin_x[:] = 0.0
             bin_y[:] = 0.0
             for q in range(m):
-                dx, dy = _haar(ii, pad, px + orient_i[q] * s, py + orient_j[q] * s, 4.0 * s)
+                dx, dy = _haar_lattice(
+                    lattice, int(orient_j[q]) + reach, int(orient_i[q]) + reach, 2
+                )
                 dx *= orient_w[q]
                 dy *= orient_w[q]
                 if dx == 0.0 and dy == 0.0:
                     continue
-                a = math.atan2(dy, dx)
-                if a < 0:
-                    a += two_pi
-                b = min(int(a / two_pi * n_bins), n_bins - 1)
+                b = min(int(direction(dx, dy) / two_pi * n_bins), n_bins - 1)
                 bin_x[b] += dx
                 bin_y[b] += dy
             best = -1.0
             bx = 0.0
             by = 0.0
+            for k in range(bins_per_window - 1):
+                bin_x[n_bins + k] = bin_x[k]
+                bin_y[n_bins + k] = bin_y[k]
             for k in range(n_bins):
                 sx = bin_x[k]
                 sy = bin_y[k]
                 for d in range(1, bins_per_window):
-                    sx += bin_x[(k + d) % n_bins]
-                    sy += bin_y[(k + d) % n_bins]
+                    sx += bin_x[k + d]
+                    sy += bin_y[k + d]
                 norm2 = sx * sx + sy * sy
                 if norm2 > best:
                     best = norm2
@@ -218,12 +475,29 @@ def describe(
         co = math.cos(np.float64(np.float32(theta)))
         sn = math.sin(np.float64(np.float32(theta)))
         acc[:] = 0.0
-        for q in range(desc_u.shape[0]):
-            u = desc_u[q]
-            v = desc_v[q]
-            dx, dy = _haar(ii, pad, px + s * (u * co - v * sn), py + s * (u * sn + v * co), 2.0 * s)
-            rx = (dx * co + dy * sn) * desc_w[q]
-            ry = (-dx * sn + dy * co) * desc_w[q]
+        # The window as a lattice of box sums of side s at the rotated positions (u, v) =
+        # (b − 10, a − 10)·s; each cell's Haar responses are differences of its 2×2 corners.
+        half = 0.5 * s
+        for a in range(side + 1):
+            vv = a - side / 2
+            for b in range(side + 1):
+                uu = b - side / 2
+                cx = px + s * (uu * co - vv * sn)
+                cy = py + s * (uu * sn + vv * co)
+                r0, a0 = _coord(cy - half, pad, hp)
+                r1, a1 = _coord(cy + half, pad, hp)
+                c0, b0 = _coord(cx - half, pad, wp)
+                c1, b1 = _coord(cx + half, pad, wp)
+                patch[a, b] = (
+                    _at(ii, r1, a1, c1, b1) - _at(ii, r0, a0, c1, b1)
+                    - _at(ii, r1, a1, c0, b0) + _at(ii, r0, a0, c0, b0)
+                )  # fmt: skip
+        for q in range(side * side):
+            iv, iu = q // side, q % side
+            tl, tr = patch[iv, iu], patch[iv, iu + 1]
+            bl, br = patch[iv + 1, iu], patch[iv + 1, iu + 1]
+            rx = (tr + br - tl - bl) * desc_w[q]
+            ry = (bl + br - tl - tr) * desc_w[q]
             base = desc_cell[q] * per_cell
             if extended:
                 if ry >= 0:

@@ -57,12 +57,16 @@ def to_gray(image: np.ndarray) -> np.ndarray:
 class Detector:
     """Detect and describe with ``surf`` (ours), ``sift`` or ``orb`` (OpenCV), at most
     ``max_features`` keypoints, the strongest; ``surf_initial_step``: SURF's sampling step in
-    its first octave (``shared.vision.surf.SurfParams``)."""
+    its first octave, ``threads`` its kernels' threads (``shared.vision.surf.SurfParams``)."""
 
-    def __init__(self, name: str, max_features: int = 1500, surf_initial_step: int = 2) -> None:
+    def __init__(
+        self, name: str, max_features: int = 1500, surf_initial_step: int = 1, threads: int = 1
+    ) -> None:
         self._impl: cv2.Feature2D | None = None
         if name == "surf":
-            self._surf = surf.SurfParams(max_features=max_features, initial_step=surf_initial_step)
+            self._surf = surf.SurfParams(
+                max_features=max_features, initial_step=surf_initial_step, threads=threads
+            )
             surf.warm_up()  # load the compiled kernels now, not on the first frame
         elif name == "sift":
             self._impl = cv2.SIFT.create(nfeatures=max_features)
@@ -75,7 +79,7 @@ class Detector:
     @classmethod
     def of(cls, config: FeaturesConfig) -> Detector:
         """The detector a scenario's ``[features]`` asks for."""
-        return cls(config.detector, config.max_features, config.surf_initial_step)
+        return cls(config.detector, config.max_features, config.surf_initial_step, config.threads)
 
     def detect_and_describe(self, image: np.ndarray) -> Features:
         gray = to_gray(image)

@@ -10,25 +10,34 @@ Choices where the paper leaves room (Bay et al., §3–4); what each scored agai
 alternatives is in docs/benchmarks.md ("SURF design choices"):
 - detections are kept only where the largest filter of their octave fits inside the image;
 - the quadratic refinement moves to the neighbouring sample when an offset exceeds 0.5 and
-  fits again, three times at most, as the reference does;
-- sampling step 2 in the first octave, the paper's (``initial_step``);
-- Haar responses are box sums at the exact, unrounded sample position and side (2s in the
-  descriptor, 4s for the orientation), read from the integral image by bilinear
-  interpolation, which is exact for a piecewise-constant image (rounding positions to the
-  nearest pixel and sides to even integers, as the reference does, loses on rotations: on a
-  rotated grid of spacing s ≥ 2 px the rounding error is a third of the spacing);
-- orientation: the paper's Gaussian σ = 2s; the π/3 window slides over 42 angle bins
-  (≈ 0.15 rad).
+  fits again, three times at most, as the reference does (H solved by Cramer's rule);
+- sampling step 1 in the first octave (``initial_step``), OpenCV's: on real JPEG and blurred
+  photographs it is what matches OpenCV's SURF; the paper's 2 is about 0.7× the time;
+- orientation: Haar responses of side 4s at the 109 samples (spacing s), read from the
+  integral image by bilinear interpolation at exact, unrounded positions (exact for a
+  piecewise-constant image); the paper's Gaussian σ = 2s; each response's direction to
+  0.0015 rad (a polynomial arctangent, as OpenCV's fastAtan2 is one); the π/3 window slides
+  over 42 angle bins (≈ 0.15 rad);
+- descriptor: the 20s window rotated by the orientation is sampled as a 21×21 lattice of box
+  sums of side s at exact rotated positions (bilinear as above), and each of the 20×20 Haar
+  responses of side 2s is a difference of 2×2 of them, along and across the orientation (as
+  OpenCV computes them from its resampled window; rounding positions to pixels, as the
+  reference does, loses on rotations).
 
 Two implementations of the hot loops: ``engine="numba"`` (the default, compiled kernels in
-``_surf_jit.py``, cached on disk; call ``warm_up()`` once per process) and ``engine="numpy"``,
+``_surf_jit.py``, cached on disk; call ``warm_up()`` once per process; ``threads`` splits
+them over row bands and shares of the points, with the same result) and ``engine="numpy"``,
 the straightforward vectorised path they are tested against. Everything else (validation,
-refinement, ordering) is shared.
+ordering) is shared.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
+import functools
+import itertools
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
@@ -40,6 +49,8 @@ HESSIAN_WEIGHT = 0.9  # the paper's Dxy weight in det(H) (Bay et al., §3.2–3.
 ORIENTATION_BINS = 42  # the sliding window's positions, 2π/42 ≈ 0.15 rad apart (Bay et al., §4.1)
 WINDOW_BINS = 7  # the window, π/3, in bins
 ORIENTATION_SIGMA = 2.0  # Gaussian σ of the orientation samples, in units of s (Bay et al., §4.1)
+REFINE_ITERATIONS = 3  # quadratic fits per candidate, moving toward the peak between them
+PATCH_SIDE = 20  # the descriptor window, in units of s (Bay et al., §4.2)
 DESCRIPTOR_SIGMA = 3.3  # Gaussian σ of the descriptor samples, in units of s (Bay et al., §4.2)
 ENGINES = ("numba", "numpy")
 Engine = Literal["numba", "numpy"]
@@ -68,15 +79,18 @@ def _descriptor_samples() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarra
 class SurfParams:
     """``threshold``: det of the Hessian, image in [0, 1], responses divided by the filter
     area (the paper's units). ``initial_step``: sampling step of octave 1 (doubled per
-    octave). ``max_features``: keep the strongest N."""
+    octave). ``max_features``: keep the strongest N. ``threads``: how many threads the
+    numba engine's kernels run on (row bands of the Hessian maps, shares of the points to
+    describe); the result is the same whatever the count."""
 
     threshold: float = 2e-4
     n_octaves: int = 4
     n_scales: int = 4
-    initial_step: int = 2
+    initial_step: int = 1
     upright: bool = False
     extended: bool = False
     max_features: int | None = None
+    threads: int = 1
 
     def __post_init__(self) -> None:
         if not (self.threshold >= 0 and math.isfinite(self.threshold)):
@@ -89,6 +103,8 @@ class SurfParams:
             )
         if self.initial_step not in (1, 2):
             raise ValueError(f"initial_step must be 1 or 2, got {self.initial_step}")
+        if not 1 <= self.threads <= 64:
+            raise ValueError(f"threads must be 1…64, got {self.threads}")
         if self.max_features is not None and self.max_features < 1:
             raise ValueError(f"max_features must be ≥ 1 or None, got {self.max_features}")
 
@@ -135,15 +151,19 @@ def _image(gray: np.ndarray) -> np.ndarray:
 
 
 class _Integral:
-    """Integral image ii[y, x] = Σ I[r < y, c < x] (Bay et al., §3.1), padded by ``pad`` on every
-    side
-    so that any box within ``pad`` of the image is a constant-time look-up."""
+    """Integral image ii[y, x] = Σ I[r < y, c < x] (Bay et al., §3.1), padded by ``pad`` on
+    every side so that any box within ``pad`` of the image is a constant-time look-up; the
+    numba engine builds the same array in one pass."""
 
-    def __init__(self, img: np.ndarray, pad: int) -> None:
-        ii = np.zeros((img.shape[0] + 1, img.shape[1] + 1))
-        ii[1:, 1:] = img.cumsum(0).cumsum(1)
+    def __init__(self, img: np.ndarray, pad: int, engine: Engine) -> None:
         self.h, self.w = img.shape
         self.pad = pad
+        if engine == "numba":
+            self.ii = np.empty((self.h + 1 + 2 * pad, self.w + 1 + 2 * pad))
+            _surf_jit.integral(np.ascontiguousarray(img), pad, self.ii)
+            return
+        ii = np.zeros((img.shape[0] + 1, img.shape[1] + 1))
+        ii[1:, 1:] = img.cumsum(0).cumsum(1)
         self.ii = np.pad(ii, pad, mode="edge")
 
     def grid(self, dr: int, dc: int, step: int, ny: int, nx: int) -> np.ndarray:
@@ -232,32 +252,45 @@ def _fit(
     stack: np.ndarray, k: np.ndarray, y: np.ndarray, x: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
     """One Newton step of the 3-D quadratic fit at interior samples (k, y, x): offsets (N, 3)
-    in (layer, y, x) samples (inf where H is singular) and the interpolated response (N,)."""
+    in (layer, y, x) samples (inf where H is singular) and the interpolated response (N,).
+    H is solved by Cramer's rule (its adjugate over its determinant), as the kernel does."""
 
     def v(dk: int, dy: int, dx: int) -> np.ndarray:
         return stack[k + dk, y + dy, x + dx]
 
     c = v(0, 0, 0)
-    grad = 0.5 * np.column_stack(
-        [v(1, 0, 0) - v(-1, 0, 0), v(0, 1, 0) - v(0, -1, 0), v(0, 0, 1) - v(0, 0, -1)]
-    )
-    h = np.empty((len(c), 3, 3))
-    h[:, 0, 0] = v(1, 0, 0) + v(-1, 0, 0) - 2 * c
-    h[:, 1, 1] = v(0, 1, 0) + v(0, -1, 0) - 2 * c
-    h[:, 2, 2] = v(0, 0, 1) + v(0, 0, -1) - 2 * c
-    h[:, 0, 1] = h[:, 1, 0] = 0.25 * (v(1, 1, 0) - v(1, -1, 0) - v(-1, 1, 0) + v(-1, -1, 0))
-    h[:, 0, 2] = h[:, 2, 0] = 0.25 * (v(1, 0, 1) - v(1, 0, -1) - v(-1, 0, 1) + v(-1, 0, -1))
-    h[:, 1, 2] = h[:, 2, 1] = 0.25 * (v(0, 1, 1) - v(0, 1, -1) - v(0, -1, 1) + v(0, -1, -1))
-    solvable = np.abs(np.linalg.det(h)) > 1e-30
-    offset = np.full_like(grad, np.inf)
-    if solvable.any():
-        offset[solvable] = -np.linalg.solve(h[solvable], grad[solvable][:, :, None])[:, :, 0]
-    value = c + 0.5 * np.einsum("ij,ij->i", grad, np.where(np.isfinite(offset), offset, 0.0))
+    g0 = 0.5 * (v(1, 0, 0) - v(-1, 0, 0))
+    g1 = 0.5 * (v(0, 1, 0) - v(0, -1, 0))
+    g2 = 0.5 * (v(0, 0, 1) - v(0, 0, -1))
+    h00 = v(1, 0, 0) + v(-1, 0, 0) - 2 * c
+    h11 = v(0, 1, 0) + v(0, -1, 0) - 2 * c
+    h22 = v(0, 0, 1) + v(0, 0, -1) - 2 * c
+    h01 = 0.25 * (v(1, 1, 0) - v(1, -1, 0) - v(-1, 1, 0) + v(-1, -1, 0))
+    h02 = 0.25 * (v(1, 0, 1) - v(1, 0, -1) - v(-1, 0, 1) + v(-1, 0, -1))
+    h12 = 0.25 * (v(0, 1, 1) - v(0, 1, -1) - v(0, -1, 1) + v(0, -1, -1))
+    a00 = h11 * h22 - h12 * h12
+    a01 = h02 * h12 - h01 * h22
+    a02 = h01 * h12 - h02 * h11
+    a11 = h00 * h22 - h02 * h02
+    a12 = h01 * h02 - h00 * h12
+    a22 = h00 * h11 - h01 * h01
+    det = h00 * a00 + h01 * a01 + h02 * a02
+    solvable = np.abs(det) > 1e-30
+    with np.errstate(divide="ignore", invalid="ignore"):
+        offset = np.column_stack(
+            [
+                -(a00 * g0 + a01 * g1 + a02 * g2) / det,
+                -(a01 * g0 + a11 * g1 + a12 * g2) / det,
+                -(a02 * g0 + a12 * g1 + a22 * g2) / det,
+            ]
+        )
+    offset[~solvable] = np.inf
+    value = c + 0.5 * (g0 * offset[:, 0] + g1 * offset[:, 1] + g2 * offset[:, 2])
     return offset, value
 
 
 def _refine(
-    stack: np.ndarray, idx: np.ndarray, iterations: int = 3
+    stack: np.ndarray, idx: np.ndarray, iterations: int = REFINE_ITERATIONS
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-sample position of each candidate (Bay et al., §3.2–3.4): fit the quadratic; where an
     offset
@@ -293,8 +326,28 @@ def _check_engine(engine: str) -> None:
         raise ValueError(f"unknown SURF engine {engine!r} (available: {', '.join(ENGINES)})")
 
 
+def _split(n: int, threads: int) -> list[tuple[int, int]]:
+    """``threads`` contiguous shares [a, b) of range(n) (fewer when n is small)."""
+    edges = np.linspace(0, n, min(threads, max(n, 1)) + 1).round().astype(int)
+    return [(int(a), int(b)) for a, b in itertools.pairwise(edges) if b > a]
+
+
+def _run(jobs: list[Callable[[], None]]) -> None:
+    """Run ``jobs`` (nogil kernels writing disjoint outputs), on the pool when several."""
+    if len(jobs) == 1:
+        jobs[0]()
+        return
+    for future in [_pool().submit(job) for job in jobs]:
+        future.result()
+
+
+@functools.cache
+def _pool() -> concurrent.futures.ThreadPoolExecutor:
+    return concurrent.futures.ThreadPoolExecutor(max_workers=8, thread_name_prefix="surf")
+
+
 def _octave(
-    ii: _Integral, sides: list[int], step: int, ny: int, nx: int, engine: Engine
+    ii: _Integral, sides: list[int], step: int, ny: int, nx: int, engine: Engine, threads: int
 ) -> tuple[np.ndarray, np.ndarray]:
     """det maps (layers, ny, nx) float64 and Laplacian signs (layers, ny, nx) int8."""
     if engine == "numpy":
@@ -302,8 +355,24 @@ def _octave(
         return np.stack([m[0] for m in maps]), np.stack([m[1] for m in maps])
     stack = np.empty((len(sides), ny, nx))
     signs = np.empty((len(sides), ny, nx), np.int8)
-    for k, L in enumerate(sides):
-        _surf_jit.hessian_layer(ii.ii, ii.pad, L, step, HESSIAN_WEIGHT, stack[k], signs[k])
+    layer_sides = np.asarray(sides, np.int64)
+    _run(
+        [
+            functools.partial(
+                _surf_jit.hessian_octave,
+                ii.ii,
+                ii.pad,
+                layer_sides,
+                step,
+                HESSIAN_WEIGHT,
+                stack,
+                signs,
+                y0,
+                y1,
+            )  # fmt: skip
+            for y0, y1 in _split(ny, threads)
+        ]
+    )
     return stack, signs
 
 
@@ -312,13 +381,13 @@ def detect(
 ) -> SurfKeypoints:
     """Fast-Hessian interest points (Bay et al., §3.2–3.4), strongest first."""
     _check_engine(engine)
-    return _detect(_integral(_image(gray), params), params, engine)
+    return _detect(_integral(_image(gray), params, engine), params, engine)
 
 
-def _integral(img: np.ndarray, params: SurfParams) -> _Integral:
+def _integral(img: np.ndarray, params: SurfParams, engine: Engine) -> _Integral:
     """Integral image padded so that every filter of every octave is a plain look-up."""
     sides = filter_sides(params.n_octaves, params.n_scales)
-    return _Integral(img, pad=max(max(o) for o in sides) // 2 + 2)
+    return _Integral(img, max(max(o) for o in sides) // 2 + 2, engine)
 
 
 def _detect(ii: _Integral, params: SurfParams, engine: Engine) -> SurfKeypoints:
@@ -328,14 +397,13 @@ def _detect(ii: _Integral, params: SurfParams, engine: Engine) -> SurfKeypoints:
     for o, layer_sides in enumerate(sides):
         step = params.initial_step * 2**o
         ny, nx = (h + step - 1) // step, (w + step - 1) // step
-        stack, signs = _octave(ii, layer_sides, step, ny, nx, engine)
+        stack, signs = _octave(ii, layer_sides, step, ny, nx, engine, params.threads)
         if engine == "numpy":
             cand = _local_maxima(stack, params.threshold)
+            fit, value = _refine(stack, cand) if len(cand) else (np.zeros((0, 6)), np.zeros(0))
         else:
             cand = _surf_jit.local_maxima(stack, float(params.threshold))
-        if len(cand) == 0:
-            continue
-        fit, value = _refine(stack, cand)
+            fit, value = _surf_jit.refine(stack, cand, REFINE_ITERATIONS)
         if len(fit) == 0:
             continue
         k = fit[:, 0].astype(int)
@@ -365,13 +433,18 @@ def _detect(ii: _Integral, params: SurfParams, engine: Engine) -> SurfKeypoints:
     return SurfKeypoints(xy[order], scale[order], response[order], lap[order])
 
 
-def _haar(
-    ii: _Integral, x: np.ndarray, y: np.ndarray, size: np.ndarray
+def _haar_box(
+    ii: _Integral,
+    left: np.ndarray,
+    x: np.ndarray,
+    right: np.ndarray,
+    t: np.ndarray,
+    y: np.ndarray,
+    b: np.ndarray,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Haar wavelet responses (dx, dy) of side ``size`` (pixels, not rounded) centred exactly
-    at (x, y): right minus left half, bottom minus top half."""
-    h = 0.5 * size
-    t, b, left, right = y - h, y + h, x - h, x + h
+    """Haar wavelet responses (dx, dy: right minus left half, bottom minus top half) of the
+    box with columns ``left``, ``x``, ``right`` and rows ``t``, ``y``, ``b`` (its edges and
+    its centre lines), at exact, unrounded positions."""
     at = ii.at
     a_tl, a_tc, a_tr = at(t, left), at(t, x), at(t, right)
     a_ml, a_mr = at(y, left), at(y, right)
@@ -383,6 +456,21 @@ def _haar(
     return right_half - left_half, bottom_half - top_half
 
 
+def _angle(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
+    """``_surf_jit.direction`` on arrays, operation for operation: the direction of (dx, dy)
+    in [0, 2π), atan2's within 0.0015 rad."""
+    j = _surf_jit
+    ax, ay = np.abs(dx), np.abs(dy)
+    swap = ay > ax
+    big = np.where(swap, ay, ax)
+    t = np.where(swap, ax, ay) / np.where(big > 0.0, big, 1.0)
+    a = math.pi / 4 * t - t * (t - 1.0) * (j.ATAN_A + j.ATAN_B * t)
+    a = np.where(swap, math.pi / 2 - a, a)
+    a = np.where(dx < 0, math.pi - a, a)
+    a = np.where(dy < 0, 2 * math.pi - a, a)
+    return np.where(big > 0.0, a, 0.0)
+
+
 def _orientation(ii: _Integral, kp: SurfKeypoints) -> np.ndarray:
     """Dominant orientation per point (Bay et al., §4.1): Haar responses of side 4s at the 109
     samples
@@ -391,12 +479,14 @@ def _orientation(ii: _Integral, kp: SurfKeypoints) -> np.ndarray:
     spans 7 of them (π/3 exactly), so each sample is binned once."""
     i, j, weight = _orientation_samples()
     s = kp.scale.astype(np.float64)[:, None]
-    x = kp.xy[:, 0:1].astype(np.float64) + i * s
-    y = kp.xy[:, 1:2].astype(np.float64) + j * s
-    dx, dy = _haar(ii, x, y, 4.0 * s)
+    px, py = kp.xy[:, 0:1].astype(np.float64), kp.xy[:, 1:2].astype(np.float64)
+    # Side 4s: the corners are 2 samples away, on the lattice p + (m, n)·s.
+    dx, dy = _haar_box(
+        ii, px + (i - 2) * s, px + i * s, px + (i + 2) * s, py + (j - 2) * s, py + j * s,
+        py + (j + 2) * s,
+    )  # fmt: skip
     dx, dy = dx * weight, dy * weight
-    ang = np.arctan2(dy, dx)
-    ang = np.where(ang < 0, ang + 2 * np.pi, ang)  # [0, 2π)
+    ang = _angle(dx, dy)  # [0, 2π)
     bins = np.minimum((ang / (2 * np.pi) * ORIENTATION_BINS).astype(np.int64), ORIENTATION_BINS - 1)
     n = len(kp)
     bin_x = np.zeros((n, ORIENTATION_BINS))
@@ -416,19 +506,28 @@ def _orientation(ii: _Integral, kp: SurfKeypoints) -> np.ndarray:
 def _descriptors(
     ii: _Integral, xy: np.ndarray, scale: np.ndarray, angle: np.ndarray, extended: bool
 ) -> np.ndarray:
-    """The 4×4×(Σdx, Σdy, Σ|dx|, Σ|dy|) descriptor (Bay et al., §4.2): a 20s window rotated by the
-    angle, 20×20 samples at spacing s, Haar side 2s, Gaussian σ = 3.3s, responses rotated
-    into the point's frame; SURF-128 splits the sums by the sign of the other response."""
+    """The 4×4×(Σdx, Σdy, Σ|dx|, Σ|dy|) descriptor (Bay et al., §4.2) of points ``xy`` (N, 2),
+    ``scale`` (N,), ``angle`` (N,): a 20s window rotated by the angle, sampled as a 21×21
+    lattice (spacing s) of box sums of side s at the exact rotated positions; the Haar
+    responses of side 2s at the 20×20 cell centres are differences of 2×2 of them, along the
+    orientation (dx) and across it (dy), weighted by a Gaussian of σ = 3.3s. SURF-128 splits
+    the sums by the sign of the other response."""
     n = len(xy)
-    u, v, weight, cell = _descriptor_samples()
+    _, _, weight, cell = _descriptor_samples()
     s = scale.astype(np.float64)[:, None]
     c, sn = np.cos(angle.astype(np.float64))[:, None], np.sin(angle.astype(np.float64))[:, None]
-    x = xy[:, 0:1].astype(np.float64) + s * (u * c - v * sn)
-    y = xy[:, 1:2].astype(np.float64) + s * (u * sn + v * c)
-    dx, dy = _haar(ii, x, y, np.broadcast_to(2.0 * s, x.shape))
-    rx = dx * c + dy * sn  # along the orientation
-    ry = -dx * sn + dy * c  # across it
-    rx, ry = rx * weight, ry * weight
+    grid = np.arange(PATCH_SIDE + 1) - PATCH_SIDE / 2
+    uu, vv = (g.ravel() for g in np.meshgrid(grid, grid))  # lattice rows: v; columns: u
+    x = xy[:, 0:1].astype(np.float64) + s * (uu * c - vv * sn)
+    y = xy[:, 1:2].astype(np.float64) + s * (uu * sn + vv * c)
+    half = 0.5 * s
+    at = ii.at
+    box = (at(y + half, x + half) - at(y - half, x + half) - at(y + half, x - half)
+           + at(y - half, x - half)).reshape(n, PATCH_SIDE + 1, PATCH_SIDE + 1)  # fmt: skip
+    tl, tr = box[:, :-1, :-1], box[:, :-1, 1:]
+    bl, br = box[:, 1:, :-1], box[:, 1:, 1:]
+    rx = (tr + br - tl - bl).reshape(n, -1) * weight  # along the orientation
+    ry = (bl + br - tl - tr).reshape(n, -1) * weight  # across it
     onehot = np.zeros((400, 16))
     onehot[np.arange(400), cell] = 1.0
     if extended:
@@ -459,7 +558,7 @@ def describe(
 ) -> SurfFeatures:
     """Orientation (unless upright) and descriptors of ``keypoints`` (Bay et al., §4.1–4.2)."""
     _check_engine(engine)
-    return _describe(_Integral(_image(gray), pad=2), keypoints, params, engine)
+    return _describe(_Integral(_image(gray), 2, engine), keypoints, params, engine)
 
 
 def _describe(
@@ -472,25 +571,31 @@ def _describe(
         desc = np.zeros((n, width), np.float32)
         if n:
             oi, oj, ow = _orientation_samples()
-            du, dv, dw, dc = _descriptor_samples()
-            _surf_jit.describe(
-                ii.ii,
-                ii.pad,
-                np.ascontiguousarray(keypoints.xy, np.float32),
-                np.ascontiguousarray(keypoints.scale, np.float32),
-                params.upright,
-                params.extended,
-                oi,
-                oj,
-                ow,
-                ORIENTATION_BINS,
-                WINDOW_BINS,
-                du,
-                dv,
-                dw,
-                dc,
-                angle,
-                desc,
+            _, _, dw, dc = _descriptor_samples()
+            xy = np.ascontiguousarray(keypoints.xy, np.float32)
+            scale = np.ascontiguousarray(keypoints.scale, np.float32)
+            _run(
+                [
+                    functools.partial(
+                        _surf_jit.describe,
+                        ii.ii,
+                        ii.pad,
+                        xy[a:b],
+                        scale[a:b],
+                        params.upright,
+                        params.extended,
+                        oi,
+                        oj,
+                        ow,
+                        ORIENTATION_BINS,
+                        WINDOW_BINS,
+                        dw,
+                        dc,
+                        angle[a:b],
+                        desc[a:b],
+                    )  # fmt: skip
+                    for a, b in _split(n, params.threads)
+                ]
             )
     else:
         if n == 0 or params.upright:
@@ -512,7 +617,7 @@ def detect_and_describe(
 ) -> SurfFeatures:
     """``describe(gray, detect(gray, params), params)``, on one integral image."""
     _check_engine(engine)
-    ii = _integral(_image(gray), params)
+    ii = _integral(_image(gray), params, engine)
     return _describe(ii, _detect(ii, params, engine), params, engine)
 
 
