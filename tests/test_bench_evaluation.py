@@ -29,7 +29,28 @@ def test_synthetic_warps_are_seeded_and_cover_every_family(photos: dict) -> None
         "illumination",
         "blur",
         "noise",
+        "jpeg",
+        "defocus",
+        "motion",
     }
     for wa, wb in zip(a, b, strict=True):
         assert np.array_equal(wa.image, wb.image) and np.array_equal(wa.H, wb.H)
         assert wa.image.shape == img.shape and wa.image.dtype == np.uint8
+
+
+def test_blur_kernels_are_the_shapes_they_model() -> None:
+    from deploy.bench.evaluation import defocus_kernel, jpeg, motion_kernel
+
+    disc = defocus_kernel(3.0)
+    assert disc.shape == (7, 7) and np.isclose(disc.sum(), 1.0)
+    assert disc[3, 3] == disc.max() and disc[0, 0] == 0.0  # flat inside, nothing at the corner
+    assert np.allclose(disc, disc.T) and np.allclose(disc, disc[::-1])
+    line = motion_kernel(9.0, 0.0)
+    assert np.isclose(line.sum(), 1.0) and np.count_nonzero(line.sum(axis=1)) <= 2  # a row
+    tilted = motion_kernel(9.0, 90.0)
+    assert np.count_nonzero(tilted.sum(axis=0)) <= 2  # a column
+    img = (np.random.default_rng(0).random((64, 64)) * 255).astype(np.uint8)
+    assert (
+        np.abs(jpeg(img, 30).astype(int) - img).mean()
+        > np.abs(jpeg(img, 90).astype(int) - img).mean()
+    )

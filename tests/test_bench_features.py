@@ -45,7 +45,11 @@ def test_bench_features_prints_a_table_and_writes_json(tmp_path: Path, photos: d
     assert set(result["sets"]) == {"photos", "data"}
     photo = result["sets"]["photos"]
     assert set(photo) == {"surf", "orb"} and photo["surf"]["pairs"]
-    assert len(photo["surf"]["pairs"]) == 20 and photo["surf"]["ms_per_image"] > 0
+    assert len(photo["surf"]["pairs"]) == 30 and photo["surf"]["ms_per_image"] > 0
+    families = photo["surf"]["families"]
+    assert {"jpeg", "defocus", "motion", "blur"} <= set(families)
+    assert sum(f["pairs"] for f in families.values()) == 30
+    assert "repeatability by family" in r.stdout and "jpeg" in r.stdout
     data = result["sets"]["data"]["surf"]
     assert data["homography_ok"] == 2 and data["matching_score"] > 0.3
 
@@ -70,6 +74,14 @@ def test_bench_robust_compares_every_method_on_the_same_scenes(tmp_path: Path) -
     sorted_easy = [x for x in rows if x["order"] == "sorted" and x["inlier_ratio"] == 0.9]
     assert all(x["success"] == 1.0 for x in sorted_easy)
     assert all(x["hypotheses_median"] is None for x in rows if x["method"] == "opencv-prosac")
+    hard = json.loads(out.read_text())["hard"]
+    assert {(x["case"], x["method"]) for x in hard} == {
+        (case, m)
+        for case in ("low inlier ratio", "wide baseline", "near-degenerate", "two planes")
+        for m in ("prosac", "ransac", "opencv-prosac")
+    }
+    assert all(0.0 <= x["success"] <= x["success_5px"] <= 1.0 for x in hard)
+    assert "hard family" in r.stdout
 
 
 def test_bench_matching_reproduces_figure_6_layout(tmp_path: Path) -> None:

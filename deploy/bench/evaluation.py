@@ -18,7 +18,7 @@ Pure functions; pixels x right, y down, origin at the centre of the top-left pix
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -57,11 +57,51 @@ def _perspective(w: int, h: int, squeeze: float) -> np.ndarray:
     return cv2.getPerspectiveTransform(src, dst).astype(np.float64)
 
 
+def defocus_kernel(radius: float) -> np.ndarray:
+    """The point spread function of a defocused lens: a uniform disc of ``radius`` pixels
+    (geometric optics), its edge pixels weighted by the share of their area inside (8×8
+    supersampling); sums to 1."""
+    n = int(math.ceil(radius))
+    sub = (np.arange(8) + 0.5) / 8 - 0.5
+    grid = np.arange(-n, n + 1)
+    y = (grid[:, None, None, None] + sub[None, None, :, None]) ** 2
+    x = (grid[None, :, None, None] + sub[None, None, None, :]) ** 2
+    k = ((x + y) <= radius**2).mean(axis=(2, 3))
+    return k / k.sum()
+
+
+def motion_kernel(length: float, angle_deg: float) -> np.ndarray:
+    """The blur of a camera moving ``length`` pixels at ``angle_deg`` (x right, y down) during
+    the exposure: a line segment, drawn antialiased and normalised to sum 1."""
+    n = int(math.ceil(length / 2)) + 1
+    k = np.zeros((2 * n + 1, 2 * n + 1))
+    t = np.linspace(-0.5, 0.5, 8 * int(math.ceil(length)) + 1)
+    a = math.radians(angle_deg)
+    for x, y in zip(n + t * length * math.cos(a), n + t * length * math.sin(a), strict=True):
+        x0, y0 = int(math.floor(x)), int(math.floor(y))
+        fx, fy = x - x0, y - y0
+        k[y0, x0] += (1 - fx) * (1 - fy)
+        k[y0, x0 + 1] += fx * (1 - fy)
+        k[y0 + 1, x0] += (1 - fx) * fy
+        k[y0 + 1, x0 + 1] += fx * fy
+    return k / k.sum()
+
+
+def jpeg(image: np.ndarray, quality: int) -> np.ndarray:
+    """``image`` through a JPEG encoder at ``quality`` (0–100) and back (OpenCV's libjpeg)."""
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    decoded = cv2.imdecode(buf, cv2.IMREAD_UNCHANGED) if ok else None
+    if decoded is None:
+        raise RuntimeError(f"JPEG round trip of a {image.shape} {image.dtype} image failed")
+    return np.asarray(decoded)
+
+
 def synthetic_warps(image: np.ndarray, seed: int = 0) -> list[Warp]:
     """The benchmark's test pairs for a (H, W) uint8 grey image: rotation 10–90°, scale
     0.5–2, two perspective views, illumination ×0.4–×1.6, Gaussian blur σ 1–3 px, Gaussian
-    noise σ 5–20 grey levels (seeded). Geometric warps use bilinear interpolation and leave
-    black outside the source."""
+    noise σ 5–20 grey levels (seeded), JPEG quality 90–30, defocus (a disc of radius 1.5–4
+    px) and camera motion (5–11 px). Geometric warps use bilinear interpolation and leave
+    black outside the source; blurs replicate the border."""
     h, w = image.shape
     rng = np.random.default_rng(seed)
     eye = np.eye(3)
@@ -87,6 +127,20 @@ def synthetic_warps(image: np.ndarray, seed: int = 0) -> list[Warp]:
         out.append(
             Warp("noise", f"σ {sigma:g}", eye, np.clip(noisy, 0, 255).round().astype(np.uint8))
         )
+    for quality in (90, 70, 50, 30):
+        out.append(Warp("jpeg", f"q{quality}", eye, jpeg(image, quality)))
+
+    def blurred(kernel: np.ndarray) -> np.ndarray:
+        return cv2.filter2D(image, -1, kernel, borderType=cv2.BORDER_REPLICATE)
+
+    for radius in (1.5, 2.5, 4.0):
+        out.append(Warp("defocus", f"r {radius:g}", eye, blurred(defocus_kernel(radius))))
+    for length, angle in ((5.0, 0.0), (9.0, 30.0), (11.0, 100.0)):
+        out.append(
+            Warp(
+                "motion", f"{length:g} px at {angle:g}°", eye, blurred(motion_kernel(length, angle))
+            )
+        )
     return out
 
 
@@ -106,7 +160,9 @@ class PairScore:
     repeated: int
     matches: int
     correct: int
-    corner_error_px: float  # inf when no homography was found
+    corner_error_px: float  # of the first estimator; inf when no homography was found
+    # every estimator's: {name: (corner error px, inf without a homography; time ms)}
+    estimators: dict[str, tuple[float, float]] = field(default_factory=dict)
 
     @property
     def repeatability(self) -> float:
@@ -152,10 +208,11 @@ def score_pair(
     *,
     ratio: float = 0.8,
     tolerance_px: float = TOLERANCE_PX,
-    estimator: str = "opencv-prosac",
+    estimators: tuple[str, ...] = ("opencv-prosac",),
 ) -> PairScore:
     """Score keypoints ``xy_a`` (Na, 2) / descriptors ``desc_a`` of image A against those of
-    B, for the true homography ``H`` (3, 3) from A to B pixels."""
+    B, for the true homography ``H`` (3, 3) from A to B pixels; the homography is estimated
+    from the same matches by each of ``estimators``, the first deciding ``homography_ok``."""
     H = np.asarray(H, np.float64)
     Hinv = np.linalg.inv(H)
     a_in_b = transfer(H, xy_a)
@@ -169,22 +226,20 @@ def score_pair(
         repeated = _one_to_one(dist, tolerance_px)
     m = match(desc_a, desc_b, ratio=ratio)
     correct = 0
-    corner = math.inf
+    found: dict[str, tuple[float, float]] = {}
     if len(m):
         err = np.linalg.norm(a_in_b[m.idx_a] - xy_b[m.idx_b], axis=1)
         correct = int(np.sum(err < tolerance_px))
-        result = estimate_homography(
-            xy_a[m.idx_a].astype(np.float64),
-            xy_b[m.idx_b].astype(np.float64),
-            method=estimator,
-            threshold_px=tolerance_px,
-        )
-        if result.H is not None:
-            h, w = shape_a[:2]
-            corners = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], np.float64)
-            diff = transfer(result.H, corners) - transfer(H, corners)
-            e = float(np.mean(np.linalg.norm(diff, axis=1)))
-            corner = e if math.isfinite(e) else math.inf
+        h, w = shape_a[:2]
+        for estimator in estimators:
+            result = estimate_homography(
+                xy_a[m.idx_a].astype(np.float64),
+                xy_b[m.idx_b].astype(np.float64),
+                method=estimator,
+                threshold_px=tolerance_px,
+            )
+            found[estimator] = (corner_error(result.H, H, w, h), result.time_s * 1e3)
+    corner = found[estimators[0]][0] if found else math.inf
     return PairScore(
         n_a=len(xy_a),
         n_b=len(xy_b),
@@ -193,6 +248,7 @@ def score_pair(
         matches=len(m),
         correct=correct,
         corner_error_px=corner,
+        estimators=found,
     )
 
 
@@ -249,7 +305,25 @@ def homography_scene(
     src = rng.uniform([0, 0], [w - 1, h - 1], (n, 2))
     dst = transfer(H, src) + rng.normal(0.0, noise_px, (n, 2))
     dst[k:] = rng.uniform([0, 0], [w - 1, h - 1], (n - k, 2))
-    score = np.where(inlier, rng.normal(0.5, 0.15, n), rng.normal(0.72, 0.06, n))
+    return _listed(src, dst, inlier, H, rng, order)
+
+
+def _listed(
+    src: np.ndarray,
+    dst: np.ndarray,
+    inlier: np.ndarray,
+    H: np.ndarray,
+    rng: np.random.Generator,
+    order: str,
+    inlier_score: float = 0.5,
+    good: np.ndarray | None = None,
+) -> HomographyScene:
+    """The scene with SURF-like ratio scores (true matches, ``good`` (N,) or else the
+    inliers, ~ N(``inlier_score``, 0.15); the others ~ N(0.72, 0.06); clipped to
+    [0.05, 0.8)), listed in ``order``."""
+    n = len(src)
+    good = inlier if good is None else good
+    score = np.where(good, rng.normal(inlier_score, 0.15, n), rng.normal(0.72, 0.06, n))
     score = np.clip(score, 0.05, 0.7999)
     if order == "sorted":
         idx = np.argsort(score, kind="stable")
@@ -258,6 +332,63 @@ def homography_scene(
     else:
         idx = rng.permutation(n)
     return HomographyScene(src[idx], dst[idx], score[idx], inlier[idx], H)
+
+
+HARD_CASES = ("low inlier ratio", "wide baseline", "near-degenerate", "two planes")
+
+
+def hard_scene(case: str, rng: np.random.Generator) -> HomographyScene:
+    """The robust bench's hard family, listed best-first as the matcher delivers:
+    ``low inlier ratio``: 500 matches, 8 % inliers, their scores overlapping the outliers';
+    ``wide baseline``: 300 matches, 30 % inliers under rotation ±60°, scale 0.5–1.6 and
+    perspective up to 1.5e-3 /px, 1.5 px noise; ``near-degenerate``: 300 matches, 40 %
+    inliers whose sources lie within 25 px of a line across the view; ``two planes``: 300
+    matches, 40 % on the plane sought, 30 % consistent with a second plane (another
+    homography), the rest uniform."""
+    w, h = 640, 480
+    lo, hi = [0.0, 0.0], [w - 1.0, h - 1.0]
+    if case == "low inlier ratio":
+        n, k, noise, H = 500, 40, 1.0, random_homography(rng, w, h)
+        src = rng.uniform(lo, hi, (n, 2))
+    elif case == "wide baseline":
+        n, k, noise = 300, 90, 1.5
+        a = cv2.getRotationMatrix2D(
+            ((w - 1) / 2, (h - 1) / 2), rng.uniform(-60, 60), rng.uniform(0.5, 1.6)
+        )
+        P = np.eye(3)
+        P[2, :2] = rng.uniform(-1.5e-3, 1.5e-3, 2)
+        c = np.array([[1, 0, -(w - 1) / 2], [0, 1, -(h - 1) / 2], [0, 0, 1]])
+        H = np.linalg.inv(c) @ P @ c @ np.vstack([a, [0.0, 0.0, 1.0]])
+        src = rng.uniform(lo, hi, (n, 2))
+    elif case == "near-degenerate":
+        n, k, noise, H = 300, 120, 1.0, random_homography(rng, w, h)
+        src = rng.uniform(lo, hi, (n, 2))
+        angle = rng.uniform(0, np.pi)
+        along = rng.uniform(-300, 300, k)
+        across = rng.uniform(-25, 25, k)
+        d = np.array([np.cos(angle), np.sin(angle)])
+        src[:k] = (
+            np.array([(w - 1) / 2, (h - 1) / 2])
+            + along[:, None] * d
+            + across[:, None] * d[::-1] * [-1, 1]
+        )
+    elif case == "two planes":
+        n, k, noise, H = 300, 120, 1.0, random_homography(rng, w, h)
+        src = rng.uniform(lo, hi, (n, 2))
+    else:
+        raise ValueError(f"unknown hard case {case!r} (available: {', '.join(HARD_CASES)})")
+    inlier = np.zeros(n, dtype=bool)
+    inlier[:k] = True
+    dst = transfer(H, src) + rng.normal(0.0, noise, (n, 2))
+    dst[k:] = rng.uniform(lo, hi, (n - k, 2))
+    good = inlier.copy()
+    if case == "two planes":  # true matches too, as good as the plane's: only H tells
+        other = k + 90
+        dst[k:other] = transfer(random_homography(rng, w, h), src[k:other])
+        dst[k:other] += rng.normal(0.0, noise, (other - k, 2))
+        good[k:other] = True
+    score_mean = 0.6 if case == "low inlier ratio" else 0.5
+    return _listed(src, dst, inlier, H, rng, "sorted", score_mean, good)
 
 
 def corner_error(H_est: np.ndarray | None, H_true: np.ndarray, w: int = 640, h: int = 480) -> float:

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from deploy.bench.common import machine_info
-from deploy.bench.evaluation import PairScore, score_pair
+from deploy.bench.evaluation import CORNER_ERROR_PX, PairScore, score_pair
 from deploy.bench.photos import (
     N_FEATURES,
     PHOTOS,
@@ -25,6 +25,10 @@ from deploy.bench.photos import (
 )
 from deploy.output import write_json
 from shared.vision import surf
+
+# Homographies from every detector's matches: OpenCV's USAC_PROSAC (the reference, which
+# decides "H ok") and ours, on the same matches.
+ESTIMATORS = ("opencv-prosac", "prosac")
 
 
 def _time_ms(extract: Extract, image: np.ndarray, repeats: int) -> float:
@@ -49,7 +53,7 @@ def evaluate(pairs: list[Pair], names: list[str], repeats: int) -> dict[str, Any
                 cache[id(p.a)] = extract(p.a)
             xa, da = cache[id(p.a)]
             xb, db = extract(p.b)
-            s = score_pair(xa, da, xb, db, p.H, p.a.shape, p.b.shape)
+            s = score_pair(xa, da, xb, db, p.H, p.a.shape, p.b.shape, estimators=ESTIMATORS)
             rows.append({"source": p.source, "family": p.family, "case": p.name, **_row(s)})
         sources = {id(p.a): p.a for p in pairs}
         ms = [_time_ms(extract, img, repeats) for img in sources.values()]
@@ -71,13 +75,36 @@ def _row(s: PairScore) -> dict[str, Any]:
         "correct": s.correct,
         "corner_error_px": s.corner_error_px if np.isfinite(s.corner_error_px) else None,
         "homography_ok": s.homography_ok,
+        "estimators": {
+            name: {
+                "corner_error_px": e if np.isfinite(e) else None,
+                "homography_ok": bool(e < CORNER_ERROR_PX),
+                "ms": ms,
+            }
+            for name, (e, ms) in s.estimators.items()
+        },
     }
 
 
-def summarise(rows: list[dict[str, Any]]) -> dict[str, float]:
+def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Means over pairs (precision pooled over all matches)."""
     matches = sum(r["matches"] for r in rows)
+    estimators = {
+        name: {
+            "homography_ok": sum(
+                r["estimators"].get(name, {}).get("homography_ok", False) for r in rows
+            ),
+            "ms_median": float(
+                np.median(
+                    [r["estimators"][name]["ms"] for r in rows if name in r["estimators"]]
+                    or [np.nan]
+                )
+            ),
+        }
+        for name in ESTIMATORS
+    }
     return {
+        "estimators": estimators,
         "repeatability": float(np.mean([r["repeatability"] for r in rows])),
         "matching_score": float(np.mean([r["matching_score"] for r in rows])),
         "precision": sum(r["correct"] for r in rows) / matches if matches else 0.0,
@@ -103,15 +130,39 @@ def _print_tables(title: str, results: dict[str, Any]) -> None:
             f"{str(s['homography_ok']) + '/' + str(s['pairs']):>9}"
             f"{r['ms_per_image']:>9.1f}{ratio:>8.2f}"
         )
-    families = sorted({row["family"] for r in results.values() for row in r["pairs"]})
-    print("\nmatching score by family")
-    print(f"{'detector':<14}" + "".join(f"{f[:12]:>13}" for f in families))
+    print(f"\nhomographies within {CORNER_ERROR_PX:g} px, by estimator on the same matches")
+    print(f"{'detector':<14}" + "".join(f"{e:>16}{'ms':>7}" for e in ESTIMATORS))
     for name, r in results.items():
-        cells = []
-        for f in families:
-            rows = [row for row in r["pairs"] if row["family"] == f]
-            cells.append(f"{summarise(rows)['matching_score']:>13.3f}")
-        print(f"{name:<14}" + "".join(cells))
+        est = summarise(r["pairs"])["estimators"]
+        print(
+            f"{name:<14}"
+            + "".join(
+                f"{str(est[e]['homography_ok']) + '/' + str(len(r['pairs'])):>16}"
+                f"{est[e]['ms_median']:>7.2f}"
+                for e in ESTIMATORS
+            )
+        )
+    families = sorted({row["family"] for r in results.values() for row in r["pairs"]})
+    for measure in ("repeatability", "matching_score", "homography_ok"):
+        print(f"\n{measure.replace('_', ' ')} by family")
+        print(f"{'detector':<14}" + "".join(f"{f[:12]:>13}" for f in families))
+        for name, r in results.items():
+            fams = by_family(r["pairs"])
+            cells = [
+                f"{fams[f]['homography_ok']}/{fams[f]['pairs']}"
+                if measure == "homography_ok"
+                else f"{fams[f][measure]:.3f}"
+                for f in families
+            ]
+            print(f"{name:<14}" + "".join(f"{c:>13}" for c in cells))
+
+
+def by_family(rows: list[dict[str, Any]]) -> dict[str, dict[str, Any]]:
+    """``summarise`` per kind of change, so that a regression in one family shows."""
+    return {
+        f: summarise([r for r in rows if r["family"] == f])
+        for f in sorted({r["family"] for r in rows})
+    }
 
 
 def cmd_features(args: argparse.Namespace) -> int:
@@ -143,7 +194,7 @@ def cmd_features(args: argparse.Namespace) -> int:
         _print_tables(f"{label} ({len(pairs)} pairs)", results)
         out["sets"][label] = {
             name: {**{k: v for k, v in r.items() if k != "pairs"}, **summarise(r["pairs"])}
-            | {"pairs": r["pairs"]}
+            | {"families": by_family(r["pairs"]), "pairs": r["pairs"]}
             for name, r in results.items()
         }
     write_json(args.json, out)

@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from deploy.bench.common import machine_info
-from deploy.bench.evaluation import ORDERS, corner_error, homography_scene
+from deploy.bench.evaluation import HARD_CASES, ORDERS, corner_error, hard_scene, homography_scene
 from deploy.output import write_json
 from shared.vision import robust
 
@@ -73,6 +73,35 @@ def bench_robust(
     return rows
 
 
+def bench_hard(trials: int, seed: int, methods: tuple[str, ...]) -> list[dict[str, Any]]:
+    """One row per (hard case, method), every method on the same scenes: success within
+    ``SUCCESS_CORNER_PX`` and within 5 px, median corner error and time."""
+    rows = []
+    for ci, case in enumerate(HARD_CASES):
+        scenes = [hard_scene(case, np.random.default_rng([seed, 99, ci, t])) for t in range(trials)]
+        for method in methods:
+            errors, times = [], []
+            for t, sc in enumerate(scenes):
+                r = robust.estimate_homography(
+                    sc.src, sc.dst, method=method, threshold_px=3.0, confidence=0.995,
+                    max_iterations=10000, rng=t,
+                )  # fmt: skip
+                errors.append(corner_error(r.H, sc.H))
+                times.append(r.time_s * 1e3)
+            rows.append(
+                {
+                    "case": case,
+                    "method": method,
+                    "success": float(np.mean(np.array(errors) < SUCCESS_CORNER_PX)),
+                    "success_5px": float(np.mean(np.array(errors) < 5.0)),
+                    "corner_px_median": float(np.median(errors)),
+                    "ms_median": _stat(times, 50),
+                }
+            )
+        print(f"  hard: {case} done", flush=True)
+    return rows
+
+
 def _robust_targets(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """The issue's targets on N = 500, sorted: success ≥ USAC_PROSAC's, median time ≤ 2× its,
     hypotheses ≤ 1/10 of own RANSAC's at w ≤ 0.3."""
@@ -125,6 +154,18 @@ def cmd_robust(args: argparse.Namespace) -> int:
                     hyp = "-" if r["hypotheses_median"] is None else f"{r['hypotheses_median']:.0f}"
                     line += f"{100 * r['success']:>8.0f} {r['ms_median']:>7.2f} {hyp:>5}"
                 print(line)
+    hard = bench_hard(args.trials, args.seed, methods)
+    print(f"\nhard family: success % within {SUCCESS_CORNER_PX:g} px / within 5 px / median ms")
+    print(f"{'case':<18}" + "".join(f"{m:>22}" for m in methods))
+    hcell = {(r["case"], r["method"]): r for r in hard}
+    for case in HARD_CASES:
+        line = f"{case:<18}"
+        for m in methods:
+            r = hcell[(case, m)]
+            line += (
+                f"{100 * r['success']:>8.0f} {100 * r['success_5px']:>5.0f} {r['ms_median']:>7.2f}"
+            )
+        print(line)
     targets = _robust_targets(rows)
     if targets["per_ratio"]:
         print("\ntargets (N = 500, sorted): own prosac vs opencv-prosac, hypotheses vs own ransac")
@@ -146,6 +187,7 @@ def cmd_robust(args: argparse.Namespace) -> int:
         "max_iterations": 10000,
         "success_corner_px": SUCCESS_CORNER_PX,
         "rows": rows,
+        "hard": hard,
         "targets": targets,
     }
     write_json(args.json, out)
