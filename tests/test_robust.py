@@ -192,3 +192,53 @@ def test_bad_parameters_raise() -> None:
         estimate_homography(sc.src, sc.dst, threshold_px=float("nan"))
     with pytest.raises(ValueError, match="confidence"):
         estimate_homography(sc.src, sc.dst, confidence=1.0)
+
+
+def test_msac_counts_inliers_and_truncates_every_cost_at_the_threshold() -> None:
+    e2 = np.array([0.0, 1.0, 10.0, 4.0, np.inf])
+    mask = np.zeros(5, dtype=bool)
+    count, cost = jit.msac(e2, 4.0, mask)
+    assert count == 2 and mask.tolist() == [True, True, False, False, False]
+    assert cost == 0.0 + 1.0 + 4.0 + 4.0 + 4.0
+
+
+def test_local_optimisation_refines_a_model_fitted_to_four_noisy_inliers() -> None:
+    sc = _scene(0.5, 7, n=300)
+    src, dst = sc.src.astype(np.float64), sc.dst.astype(np.float64)
+    thr2 = 9.0
+    h = np.zeros((3, 3))
+    idx = np.flatnonzero(sc.inlier)[:4]
+    assert jit.homography_from_4(src, dst, idx, h)
+    mask = np.zeros(len(src), dtype=bool)
+    e2 = np.zeros(len(src))
+    count, cost = jit.score(src, dst, h, thr2, mask, e2)
+    before = corner_error(h.copy(), sc.H)
+    scratch = (
+        np.zeros(len(src)),
+        np.zeros((3, 3)),
+        np.zeros(len(src), bool),
+        np.zeros(len(src), np.int64),
+    )
+    lo_count, lo_cost = jit.local_optimisation(
+        src, dst, thr2, h, mask, count, cost, e2, scratch[0], scratch[1], scratch[2], scratch[3]
+    )
+    assert lo_cost < cost and lo_count >= count
+    assert corner_error(h, sc.H) < before and corner_error(h, sc.H) < 1.0
+    assert int(mask.sum()) == lo_count
+
+
+@pytest.mark.parametrize("case", ["wide baseline", "near-degenerate", "low inlier ratio"])
+def test_prosac_is_as_accurate_as_usac_prosac_on_the_hard_family(case: str) -> None:
+    """The median corner error over 40 seeded scenes of the robust bench's hard family, ours
+    against OpenCV's USAC_PROSAC on the same scenes (docs/benchmarks.md has the 200-scene
+    figures)."""
+    from deploy.bench.evaluation import HARD_CASES, hard_scene
+
+    errors: dict[str, list[float]] = {"prosac": [], "opencv-prosac": []}
+    for t in range(40):
+        sc = hard_scene(case, np.random.default_rng([0, HARD_CASES.index(case), t]))
+        for method, found in errors.items():
+            r = estimate_homography(sc.src, sc.dst, method=method, threshold_px=3.0, rng=t)
+            found.append(corner_error(r.H, sc.H))
+    ours, theirs = np.median(errors["prosac"]), np.median(errors["opencv-prosac"])
+    assert ours <= 1.05 * theirs, (ours, theirs)

@@ -17,7 +17,12 @@ import numpy as np
 from numba import njit
 
 SAMPLE_SIZE = 4  # minimal sample of a homography
-LO_ROUNDS = 2  # least-squares refits of each new best model inside the loop
+# Local optimisation of each so-far-best model (Lebeda, Matas & Chum, BMVC 2012, "LO+"):
+LO_INNER = 5  # inner samples drawn from the model's inliers
+LO_SAMPLE = 14  # their size (at most half of the inliers)
+LO_STEPS = 4  # reweighted least squares per inner sample, the threshold shrinking …
+LO_WIDE = 3.0  # … from LO_WIDE × the threshold down to the threshold
+LO_MIN = 5  # inliers a model needs before it is optimised (4 fit it exactly)
 
 STOP_MAXIMALITY = 0  # PROSAC: t reached k_{n*} (non-randomness and maximality hold)
 STOP_CONFIDENCE = 1  # RANSAC: t reached log(η0)/log(1 − w^m)
@@ -178,22 +183,111 @@ def homography_from_4(src: np.ndarray, dst: np.ndarray, idx: np.ndarray, h: np.n
 
 
 @njit(cache=True, nogil=True)
-def score(src: np.ndarray, dst: np.ndarray, h: np.ndarray, thr2: float, mask: np.ndarray) -> int:
-    """Inliers of H: squared transfer error in the destination image under ``thr2``; fills
-    ``mask`` (N,) bool and returns the count. Points mapped to infinity are outliers."""
-    count = 0
+def transfer_errors(src: np.ndarray, dst: np.ndarray, h: np.ndarray, out: np.ndarray) -> None:
+    """Squared transfer error ‖H·src − dst‖² in the destination image into ``out`` (N,);
+    inf for points that H maps to infinity."""
     for p in range(src.shape[0]):
         x, y = src[p, 0], src[p, 1]
         w = h[2, 0] * x + h[2, 1] * y + h[2, 2]
-        ok = False
         if abs(w) > 1e-12:
             u = (h[0, 0] * x + h[0, 1] * y + h[0, 2]) / w - dst[p, 0]
             v = (h[1, 0] * x + h[1, 1] * y + h[1, 2]) / w - dst[p, 1]
-            ok = u * u + v * v < thr2
+            out[p] = u * u + v * v
+        else:
+            out[p] = np.inf
+
+
+@njit(cache=True, nogil=True)
+def msac(e2: np.ndarray, thr2: float, mask: np.ndarray) -> tuple[int, float]:
+    """MSAC's score of squared errors ``e2`` (N,) (Torr & Zisserman, CVIU 2000): inliers are
+    those under ``thr2`` (into ``mask``, counted), and the cost is Σ min(e², thr2), lower is
+    better: among models with as many inliers, the one that fits them closer wins."""
+    count = 0
+    cost = 0.0
+    for p in range(e2.shape[0]):
+        ok = e2[p] < thr2
         mask[p] = ok
         if ok:
             count += 1
-    return count
+            cost += e2[p]
+        else:
+            cost += thr2
+    return count, cost
+
+
+@njit(cache=True, nogil=True)
+def score(
+    src: np.ndarray, dst: np.ndarray, h: np.ndarray, thr2: float, mask: np.ndarray, e2: np.ndarray
+) -> tuple[int, float]:
+    """``msac`` of H's transfer errors (``e2`` (N,) is scratch, left holding them)."""
+    transfer_errors(src, dst, h, e2)
+    return msac(e2, thr2, mask)
+
+
+@njit(cache=True, nogil=True)
+def local_optimisation(
+    src: np.ndarray,
+    dst: np.ndarray,
+    thr2: float,
+    h: np.ndarray,
+    mask: np.ndarray,
+    count: int,
+    cost: float,
+    e2: np.ndarray,
+    weight: np.ndarray,
+    trial: np.ndarray,
+    trial_mask: np.ndarray,
+    pool: np.ndarray,
+) -> tuple[int, float]:
+    """LO+ of Lebeda, Matas & Chum (BMVC 2012) on the so-far-best model ``h`` (3, 3) with
+    inliers ``mask`` (N,), ``count`` and MSAC ``cost``: ``LO_INNER`` samples of ``LO_SAMPLE``
+    of its inliers, each fitted by least squares and then refined by ``LO_STEPS`` rounds of
+    iteratively reweighted least squares (Tukey's biweight) under a threshold shrinking from
+    ``LO_WIDE``·θ to θ. A result with a lower MSAC cost replaces ``h`` and ``mask``; returns
+    the (count, cost) kept. The rest of the arguments are scratch of length N."""
+    m = 0
+    for p in range(src.shape[0]):
+        if mask[p]:
+            pool[m] = p
+            m += 1
+    if m < LO_MIN:
+        return count, cost
+    # Inner samples of at most half the inliers, and of 8 points at least (twice the minimal
+    # sample); with fewer inliers than 16, one least-squares start on all of them.
+    size = min(LO_SAMPLE, m // 2) if m >= 16 else m
+    inner = LO_INNER if size < m else 1
+    for _ in range(inner):
+        weight[:] = 0.0
+        for q in range(size):  # a partial Fisher–Yates shuffle of the pool
+            r = q + np.random.randint(0, m - q)  # noqa: NPY002 (numba's state, seeded per call)
+            pool[q], pool[r] = pool[r], pool[q]
+            weight[pool[q]] = 1.0
+        if not refit(src, dst, weight, trial):
+            continue
+        fitted = True
+        for k in range(LO_STEPS):
+            wide = LO_WIDE - k * (LO_WIDE - 1.0) / (LO_STEPS - 1)
+            tau2 = thr2 * wide * wide
+            transfer_errors(src, dst, trial, e2)
+            used = 0
+            for p in range(src.shape[0]):
+                if e2[p] < tau2:
+                    b = 1.0 - e2[p] / tau2
+                    weight[p] = b * b
+                    used += 1
+                else:
+                    weight[p] = 0.0
+            if used < LO_MIN or not refit(src, dst, weight, trial):
+                fitted = False
+                break
+        if not fitted:
+            continue
+        trial_count, trial_cost = score(src, dst, trial, thr2, trial_mask, e2)
+        if trial_cost < cost:
+            count, cost = trial_count, trial_cost
+            h[:, :] = trial
+            mask[:] = trial_mask
+    return count, cost
 
 
 @njit(cache=True, nogil=True)
@@ -244,9 +338,13 @@ def search(
     mask = np.zeros(n_points, np.bool_)
     idx = np.zeros(SAMPLE_SIZE, np.int64)
     cum = np.zeros(n_points + 1, np.int64)
+    e2 = np.zeros(n_points)
+    weight = np.zeros(n_points)
     lo_h = np.zeros((3, 3))
     lo_mask = np.zeros(n_points, np.bool_)
+    pool = np.zeros(n_points, np.int64)
     best = 0
+    best_cost = np.inf
     verified = 0
     n = SAMPLE_SIZE  # PROSAC's sampling pool U_n
     n_star = n_points
@@ -273,24 +371,16 @@ def search(
         if not homography_from_4(src, dst, idx, h):
             continue
         verified += 1
-        count = score(src, dst, h, thr2, mask)
-        if count <= best:
+        count, cost = score(src, dst, h, thr2, mask, e2)
+        if not cost < best_cost:
             if t >= k_max:
                 break
             continue
-        best = count
         best_h[:, :] = h
         best_mask[:] = mask
-        # Local optimisation: refit the new best on its inliers while that gains support.
-        for _ in range(LO_ROUNDS):
-            if not refit(src, dst, best_mask, lo_h):
-                break
-            lo_count = score(src, dst, lo_h, thr2, lo_mask)
-            if lo_count <= best:
-                break
-            best = lo_count
-            best_h[:, :] = lo_h
-            best_mask[:] = lo_mask
+        best, best_cost = local_optimisation(
+            src, dst, thr2, best_h, best_mask, count, cost, e2, weight, lo_h, lo_mask, pool
+        )
         if progressive:
             cum[0] = 0
             for p in range(n_points):
@@ -376,32 +466,59 @@ def _normalise(p: np.ndarray, out: np.ndarray) -> tuple[float, float, float, boo
 
 
 @njit(cache=True, nogil=True)
-def refit(src: np.ndarray, dst: np.ndarray, mask: np.ndarray, h: np.ndarray) -> bool:
-    """Least squares H (h33 = 1, normal equations of the 8-parameter DLT on normalised
-    coordinates) on the points of ``mask`` into ``h``; False when singular."""
+def refit(src: np.ndarray, dst: np.ndarray, weight: np.ndarray, h: np.ndarray) -> bool:
+    """Weighted least squares H (h33 = 1; the normal equations of the 8-parameter DLT on
+    normalised coordinates) with ``weight`` (N,) ≥ 0 per point (0 leaves it out) into ``h``;
+    False when singular. A point's two DLT rows are [a, 0, −u·p] and [0, a, −v·p] with
+    a = (x, y, 1) and p = (x, y), so the normal equations are accumulated as the blocks
+    Σ w·a·aᵀ, Σ w·u·a·pᵀ, Σ w·v·a·pᵀ and Σ w·(u² + v²)·p·pᵀ."""
+    saa = np.zeros((3, 3))
+    sua = np.zeros((3, 2))
+    sva = np.zeros((3, 2))
+    spp = np.zeros((2, 2))
+    bu = np.zeros(3)
+    bv = np.zeros(3)
+    bp = np.zeros(2)
+    a = np.ones(3)
+    for q in range(src.shape[0]):
+        w = weight[q]
+        if w == 0.0:
+            continue
+        x, y = src[q, 0], src[q, 1]
+        u, v = dst[q, 0], dst[q, 1]
+        a[0], a[1] = x, y
+        r2 = w * (u * u + v * v)
+        for i in range(3):
+            wa = w * a[i]
+            for j in range(i, 3):
+                saa[i, j] += wa * a[j]
+            sua[i, 0] += wa * u * x
+            sua[i, 1] += wa * u * y
+            sva[i, 0] += wa * v * x
+            sva[i, 1] += wa * v * y
+            bu[i] += wa * u
+            bv[i] += wa * v
+        spp[0, 0] += r2 * x * x
+        spp[0, 1] += r2 * x * y
+        spp[1, 1] += r2 * y * y
+        bp[0] += r2 * x
+        bp[1] += r2 * y
     ata = np.zeros((8, 8))
     atb = np.zeros(8)
-    row = np.zeros(8)
-    for p in range(src.shape[0]):
-        if not mask[p]:
-            continue
-        x, y = src[p, 0], src[p, 1]
-        u, v = dst[p, 0], dst[p, 1]
-        for r in range(2):
-            row[:] = 0.0
-            if r == 0:
-                row[0], row[1], row[2] = x, y, 1.0
-                row[6], row[7] = -u * x, -u * y
-                target = u
-            else:
-                row[3], row[4], row[5] = x, y, 1.0
-                row[6], row[7] = -v * x, -v * y
-                target = v
-            for i in range(8):
-                if row[i] != 0.0:
-                    atb[i] += row[i] * target
-                    for j in range(8):
-                        ata[i, j] += row[i] * row[j]
+    for i in range(3):
+        for j in range(i, 3):
+            ata[i, j] = ata[j, i] = saa[i, j]
+            ata[3 + i, 3 + j] = ata[3 + j, 3 + i] = saa[i, j]
+        for j in range(2):
+            ata[i, 6 + j] = ata[6 + j, i] = -sua[i, j]
+            ata[3 + i, 6 + j] = ata[6 + j, 3 + i] = -sva[i, j]
+        atb[i] = bu[i]
+        atb[3 + i] = bv[i]
+    ata[6, 6] = spp[0, 0]
+    ata[6, 7] = ata[7, 6] = spp[0, 1]
+    ata[7, 7] = spp[1, 1]
+    atb[6] = -bp[0]
+    atb[7] = -bp[1]
     if not _solve(ata, atb):
         return False
     for q in range(8):
@@ -466,10 +583,11 @@ def estimate(
         return drawn, verified, n_star, i_min, code
     trial = np.zeros((3, 3))
     trial_mask = np.zeros(n, np.bool_)
+    e2 = np.zeros(n)
     for _ in range(refit_rounds):
-        if not refit(s, d, mask, trial):
+        if not refit(s, d, mask.astype(np.float64), trial):
             break
-        count = score(s, d, trial, thr2, trial_mask)
+        count, _ = score(s, d, trial, thr2, trial_mask, e2)
         if count < best:
             break
         grew = count > best

@@ -16,10 +16,16 @@ Choices of ours where the paper leaves room:
   stops at n* = 5 on clean data, on a model fitted to the five best matches;
 - β, the probability that a wrong model is supported by a random point, is the area of the
   threshold disc over the area of the destination points' bounding box; ψ = 0.05;
-- scoring counts inliers (squared transfer error in the destination image under the
-  threshold); the best model is refitted by least squares (the 8-parameter DLT with h33 = 1
-  on normalised coordinates) on its inliers,
-  again while the inlier set grows, at most ``REFIT_ROUNDS`` times;
+- scoring is MSAC's (Torr & Zisserman, CVIU 2000): inliers have a squared transfer error
+  in the destination image under the threshold θ², and a model costs Σ min(e², θ²), so that
+  of two models with as many inliers the closer fit wins; the stopping rules count inliers;
+- each new best model is locally optimised (Lebeda, Matas & Chum, BMVC 2012, LO+): a few
+  inner samples of its inliers, each fitted by least squares and refined by iteratively
+  reweighted least squares (Tukey's biweight) under a threshold shrinking from 3θ to θ; the
+  sampler and the stopping rule stay the paper's, and so does the telemetry;
+- the final model is refitted by least squares (the 8-parameter DLT with h33 = 1 on
+  normalised coordinates) on its inliers, again while the inlier set grows, at most
+  ``REFIT_ROUNDS`` times;
 - ``rng=None`` is seed 0: repeated calls give the same answer, as OpenCV's do.
 """
 
