@@ -146,7 +146,8 @@ class PerturbationConfig:
 class FeaturesConfig:
     """Detector, Lowe ratio, robust estimator and its reprojection threshold (pixels).
     ``surf_initial_step``: SURF's sampling step in its first octave (1 or 2).
-    ``threads``: the threads SURF's kernels run on (the same features whatever the count).
+    ``threads``: the threads SURF's kernels run on (the same features whatever the count;
+    2, the measured winner for image→command latency on a 2-core machine).
     ``reference_image``: optional image file for the desired view (relative to the scenario
     file); empty means the camera renders it at the desired pose."""
 
@@ -163,7 +164,7 @@ class FeaturesConfig:
     # what matches OpenCV's SURF on real JPEG and blurred photographs; 2 is the paper's, for
     # about 0.7× the time (docs/benchmarks.md, "Features").
     surf_initial_step: int = 1
-    threads: int = 1
+    threads: int = 2
     reference_image: str = ""
 
     def __post_init__(self) -> None:
