@@ -50,8 +50,17 @@ def test_camera_renders_each_state_and_serves_the_reference(hub: Bus, start_serv
     pub = hub.publisher(hub.keys.state)
     assert pub.wait_for_subscribers(10.0)
     pose = np.array([0.05, 0.02, -0.03])
-    pub.put(State(seq=5, stamp=0.5, pose=pose, twist=np.zeros(3), mode="lockstep"))
-    img = _get(images)
+    state = State(seq=5, stamp=0.5, pose=pose, twist=np.zeros(3), mode="lockstep")
+    # Images travel latest-wins (congestion control DROP): one frame alone may be lost under
+    # load, so the state is sent again until its image comes, as lockstep re-sends it.
+    got: list[Image] = []
+
+    def resend() -> list[Image]:
+        pub.put(state)
+        return gather(got, images)
+
+    assert wait_for(resend, 30.0, 0.5)
+    img = got[0]
     assert img.seq == 5 and img.stamp == 0.5 and img.pixels.shape == (480, 640, 3)
     np.testing.assert_array_equal(img.pose, pose)
     sc = load_scenario("paper-exp1")
