@@ -252,6 +252,7 @@ def _run(
     final_pose = poses.get(last.seq)
     iterations = last.seq + 1
     path = np.array([poses[k] for k in sorted(poses)], dtype=np.float64)
+    ratios = [float(m.inlier.mean()) for m in kept_matches if m.seq <= last.seq and len(m.inlier)]
     summary: dict[str, Any] = {
         "scenario": scenario.name,
         "converged": converged,
@@ -264,6 +265,10 @@ def _run(
         "min_target_in_view": min(
             (target_in_view(p, scenario.target, scenario.camera) for p in path), default=None
         ),
+        # The share of each frame's matches that the estimator kept (the median frame's, the
+        # least): what it had to reject.
+        "inlier_ratio": float(statistics.median(ratios)) if ratios else None,
+        "inlier_ratio_min": min(ratios) if ratios else None,
         # An arm: how close any joint came to its limits, on any frame (rad).
         "joint_limit_margin_rad": limit_margin(np.array(list(joints.values()))) if joints else None,
         "recording": str(recording),

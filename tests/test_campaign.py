@@ -129,7 +129,7 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
         summary = json.loads((tmp_path / f"fresh-{config}.json").read_text())
         for field in ("converged", "iterations", "final_feature_error_px", "final_pose_error",
                       "lost_frames", "path_length_m", "straight_line_m", "min_target_in_view",
-                      "joint_limit_margin_rad"):  # fmt: skip
+                      "inlier_ratio", "inlier_ratio_min", "joint_limit_margin_rad"):  # fmt: skip
             assert row[field] == summary[field], (config, field)
     # The campaign's recordings overlay in one report, a row and a curve per run.
     recordings = sorted(str(p) for p in (tmp_path / "c").glob("trial-*.rrd"))

@@ -24,6 +24,7 @@ SEED, ITERATIONS = 11, "12"
 COMPARED = (
     "converged", "cause", "iterations", "final_feature_error_px", "final_pose_error",
     "lost_frames", "path_length_m", "straight_line_m", "min_target_in_view", "mismatches",
+    "inlier_ratio", "inlier_ratio_min",
 )  # fmt: skip
 
 

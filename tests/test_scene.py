@@ -173,3 +173,38 @@ def test_frame_noise_drawn_ahead_is_each_frames_own() -> None:
         assert quiet.take(0) is None
     with pytest.raises(ValueError, match="noise of shape"):
         perturb(np.zeros((4, 4, 3), np.uint8), pert, np.zeros((4, 5, 3)))
+
+
+def test_the_cluttered_room_surrounds_the_target_and_renders_the_same_bytes() -> None:
+    """``[world] room = "cluttered"``: walls, furniture and seeded posters appear around the
+    target (the target itself is unchanged), two scenes render the same bytes, and another
+    seed hangs other posters."""
+    from deploy.catalogue import load_scenario
+
+    base = load_scenario("paper-exp1").with_overrides(camera={"renderer": "tiny"})
+    room = base.with_overrides(world={"room": "cluttered"})
+    pose = np.array([0.11, -0.4, 0.25])  # back and turned: the room is in view
+    with Scene(base) as empty:
+        plain, _ = empty.render(pose)
+    with Scene(room) as a, Scene(room) as b:
+        ra, _ = a.render(pose)
+        rb, _ = b.render(pose)
+    np.testing.assert_array_equal(ra, rb)
+    changed = np.any(ra != plain, axis=2)
+    assert 0.2 < changed.mean() < 0.9, changed.mean()  # the room, not the target, changed
+    with Scene(dataclasses.replace(room, seed=room.seed + 1)) as c:
+        rc, _ = c.render(pose)
+    assert np.any(rc != ra)
+
+
+def test_the_room_is_validated_at_load() -> None:
+    from deploy.catalogue import load_scenario
+    from shared.config import ConfigError
+
+    sc = load_scenario("paper-exp1")
+    with pytest.raises(ConfigError, match="posters"):
+        sc.with_overrides(world={"room": "cluttered", "posters": 40})
+    with pytest.raises(ConfigError, match="room"):
+        sc.with_overrides(world={"room": "garden"})
+    with pytest.raises(ConfigError, match="world.room"):
+        load_scenario("arm-visp-tutorial").with_overrides(world={"room": "cluttered"})

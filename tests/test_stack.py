@@ -37,6 +37,8 @@ SUMMARY_FIELDS = {
     "final_pose_error",
     "lost_frames",
     "min_target_in_view",
+    "inlier_ratio",
+    "inlier_ratio_min",
     "path_length_m",
     "straight_line_m",
     "joint_limit_margin_rad",
@@ -553,3 +555,20 @@ def test_a_served_stack_runs_one_run_after_another_as_fresh_stacks_do(tmp_path: 
     assert served[2].summary["restarts"]["camera"] == 1
     log = (tmp_path / "served-c.log").read_text()  # the restarted camera began in episode 3
     assert log.count("[camera] INFO vservo.camera: episode 3: ") == 2, log
+
+
+def test_the_cluttered_room_converges_with_outliers_rejected(tmp_path: Path) -> None:
+    """Experiment 1 in the cluttered room (walls, furniture, distractor posters behind and
+    around the target): the background's matches are outliers the estimator rejects, and
+    the robot still reaches the goal."""
+    out = tmp_path / "room.json"
+    proc = _vservo(
+        "run", "--scenario", "paper-exp1", "--set", 'world.room="cluttered"', "--json", str(out),
+        "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--robot", "room",
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads(out.read_text())
+    assert summary["converged"], summary
+    pe = summary["final_pose_error"]
+    assert abs(pe["x_m"]) < 0.01 and abs(pe["z_m"]) < 0.01 and abs(pe["theta_rad"]) < 0.01
+    assert 0.3 < summary["inlier_ratio_min"] <= summary["inlier_ratio"] < 0.98, summary

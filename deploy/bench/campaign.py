@@ -85,6 +85,9 @@ CONFIGURATIONS: dict[str, list[str]] = {
     # A differential-drive robot, camera 10 cm ahead of the wheel axis: its own law (the
     # default for a unicycle), and the IBVS law through the robot Jacobian for comparison.
     "unicycle": ['robot.model="unicycle"', "robot.camera_offset_m=0.1"],
+    # The default law in a cluttered room: walls, furniture and distractor posters around
+    # and behind the target (shared.sim.room), outliers from the background and a second plane.
+    "cluttered": ['world.room="cluttered"'],
     "unicycle-ibvs": [
         *PAPER,
         'robot.model="unicycle"',
@@ -232,6 +235,8 @@ def run_trial(trial: dict[str, Any], supervisor: Any) -> dict[str, Any]:
         "path_length_m": s["path_length_m"],
         "straight_line_m": s["straight_line_m"],
         "min_target_in_view": s["min_target_in_view"],
+        "inlier_ratio": s["inlier_ratio"],
+        "inlier_ratio_min": s["inlier_ratio_min"],
         "joint_limit_margin_rad": s["joint_limit_margin_rad"],
         "mismatches": r.mismatches,
         "episode": supervisor.episode,  # the run's place on its stack (1: a fresh stack)
@@ -446,6 +451,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     ran = [r for r in rows if r.get("final_pose_error")]
     ratio = [r["path_length_m"] / r["straight_line_m"] for r in ran if r["straight_line_m"] > 0]
     in_view = [r["min_target_in_view"] for r in ran if r["min_target_in_view"] is not None]
+    inliers = [r["inlier_ratio"] for r in ran if r.get("inlier_ratio") is not None]
+    least = [r["inlier_ratio_min"] for r in ran if r.get("inlier_ratio_min") is not None]
     margins = [
         r["joint_limit_margin_rad"] for r in ran if r.get("joint_limit_margin_rad") is not None
     ]
@@ -460,6 +467,8 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "final_pose_error": _pose_medians(ran),
         "path_ratio": _median(ratio),
         "min_target_in_view": min(in_view) if in_view else None,
+        "inlier_ratio": _median(inliers),  # median over trials of each trial's median
+        "inlier_ratio_min": min(least) if least else None,  # the least on any frame
         "joint_limit_margin_rad": min(margins) if margins else None,  # an arm's, least
         "trials_with_lost_frames": sum(1 for r in ran if r["lost_frames"]),
         "trials": sorted(rows, key=lambda r: r["trial"]),
@@ -472,7 +481,7 @@ def _print_table(configs: dict[str, dict[str, Any]]) -> None:
     print(
         f"\n{'configuration':<15}{'success':>9}{'median it.':>12}{'p90 it.':>9}"
         f"{'|ΔTx| cm':>10}{'|ΔTz| cm':>10}{'|Δθy| rad':>11}{'|Δt| mm':>9}{'|θu| °':>8}"
-        f"{'path/line':>11}{'in view':>9}{'lost':>6}  failures"
+        f"{'path/line':>11}{'in view':>9}{'inliers':>9}{'lost':>6}  failures"
     )
     for n, c in configs.items():
         it, pe = c["iterations"], c["final_pose_error"]
@@ -483,6 +492,7 @@ def _print_table(configs: dict[str, dict[str, Any]]) -> None:
             f"{fmt(pe.get('z_cm'), '.2f'):>10}{fmt(pe.get('theta_rad'), '.4f'):>11}"
             f"{fmt(pe.get('translation_mm'), '.2f'):>9}{fmt(pe.get('rotation_deg'), '.3f'):>8}"
             f"{fmt(c['path_ratio'], '.2f'):>11}{fmt(c['min_target_in_view'], '.0%'):>9}"
+            f"{fmt(c['inlier_ratio'], '.0%'):>9}"
             f"{c['trials_with_lost_frames']:>6}  {fails}"
         )
     for n, c in configs.items():

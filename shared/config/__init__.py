@@ -15,6 +15,7 @@ from shared.config.scenario import (
     RunConfig,
     Scenario,
     TargetConfig,
+    WorldConfig,
     load_scenario,
     scenario_from_toml,
 )
@@ -28,6 +29,7 @@ __all__ = [
     "ControlConfig",
     "FeaturesConfig",
     "PerturbationConfig",
+    "WorldConfig",
     "PoseConfig",
     "RecordingConfig",
     "RobotConfig",

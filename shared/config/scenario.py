@@ -143,6 +143,20 @@ class PerturbationConfig:
 
 
 @dataclass(frozen=True)
+class WorldConfig:
+    """What surrounds the target: ``room`` ``empty`` (the target alone in a grey world) or
+    ``cluttered`` (``shared.sim.room``: floor, walls, furniture when ``furniture``, and
+    ``posters`` distractor posters on the back wall)."""
+
+    room: Literal["empty", "cluttered"] = "empty"
+    posters: int = 4
+    furniture: bool = True
+
+    def __post_init__(self) -> None:
+        require(0 <= self.posters <= 12, "posters", "must be 0…12")
+
+
+@dataclass(frozen=True)
 class FeaturesConfig:
     """Detector, Lowe ratio, robust estimator and its reprojection threshold (pixels).
     ``surf_initial_step``: SURF's sampling step in its first octave (1 or 2).
@@ -301,6 +315,7 @@ class Scenario:
     target: TargetConfig = field(default_factory=TargetConfig)
     start: PoseConfig = field(default_factory=PoseConfig)
     perturbations: PerturbationConfig = field(default_factory=PerturbationConfig)
+    world: WorldConfig = field(default_factory=WorldConfig)
     features: FeaturesConfig = field(default_factory=FeaturesConfig)
     control: ControlConfig = field(default_factory=ControlConfig)
     run: RunConfig = field(default_factory=RunConfig)
@@ -327,6 +342,8 @@ class Scenario:
         if self.robot.model == "panda":
             require((self.start.x_m, self.start.z_m, self.start.theta_rad) == (0, 0, 0),
                     "start", "an arm's start is start.cMo, not x_m, z_m, theta_rad")  # fmt: skip
+            require(self.world.room == "empty", "world.room",
+                    "the cluttered room is laid out for the planar robots' floor")  # fmt: skip
         else:
             require(self.start.cMo == (), "start.cMo",
                     "is an arm's start (robot.model = 'panda')")  # fmt: skip

@@ -36,6 +36,7 @@ from shared.geometry.camera import target_corners
 from shared.geometry.frames import homogeneous, rotation_thetau, target_frame, thetau_quaternion
 from shared.sim.arm import Arm, arm_at_goal
 from shared.sim.camera import gl_projection
+from shared.sim.room import build_room, poster_textures
 
 NEAR_M, FAR_M = 0.05, 30.0
 # Light (used by the TinyRenderer; the EGL renderer lights the scene its own way): a fixed
@@ -171,6 +172,7 @@ class Scene:
         texture = pybullet.loadTexture(str(self._texture_file()), physicsClientId=c)
         if texture < 0:
             raise RuntimeError(f"pybullet could not load the texture {sc.texture_path()}")
+        posters = poster_textures(sc, c, self._tmp)
         if sc.robot.model == "panda":
             self.arm = arm_at_goal(sc.robot, client=c)
             self.goal_q = self.arm.q.copy()
@@ -199,6 +201,8 @@ class Scene:
         pybullet.changeVisualShape(
             self.target_id, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1], physicsClientId=c
         )
+        if sc.world.room == "cluttered":
+            build_room(sc, c, posters, obj, float(wTo[1, 3]))
         if self.arm is not None:
             return
         # The robot: a body behind the camera, placed kinematically (never simulated).
