@@ -161,6 +161,16 @@ def wait_for(predicate: Callable[[], Any], timeout: float, interval: float = 0.0
     return predicate()
 
 
+def resend_until_answered(send: Callable[[], Any], inbox: Any, timeout: float) -> list:
+    """Call ``send`` every 0.25 s until ``inbox`` holds an answer; everything it got (empty
+    after ``timeout``). Images travel latest-wins (congestion control DROP), so one frame
+    alone may be lost under load: a test sends again, as lockstep re-sends its state and a
+    camera streams."""
+    got: list = []
+    wait_for(lambda: send() or gather(got, inbox), timeout, 0.25)
+    return got
+
+
 def gather(seen: list[T], inbox: Any) -> list[T]:
     """``seen`` with everything queued in ``inbox`` appended (for ``wait_for`` predicates)."""
     seen.extend(inbox.drain())

@@ -24,7 +24,7 @@ from shared.bus import Bus, BusConfig
 from shared.config import Scenario
 from shared.messages import Command, Matches, ServoError, Status
 from shared.sim.scene import Scene
-from tests.conftest import gather, wait_for
+from tests.conftest import gather, resend_until_answered, wait_for
 
 TS: Any = get_typestore(Stores.ROS2_JAZZY)
 TWIST_KEY = "0/cmd_vel/geometry_msgs::msg::dds_::Twist_/" + (
@@ -344,16 +344,15 @@ def test_a_ros2_camera_drives_the_features_service_and_bad_input_is_counted(
     # Now the images go on, as a camera streams them. Images travel latest-wins (congestion
     # control DROP) from the bridge to the features service, so one frame alone may be lost
     # under load; the stream is what a real camera gives.
-    got: list[Matches] = []
     sent = 0
 
-    def stream() -> list[Matches]:
+    def send() -> None:
         nonlocal sent
         peer.put(IMAGE_KEY, good)
         sent += 1
-        return gather(got, matches)
 
-    assert wait_for(stream, 60.0, 0.25), cam.output() + feat.output()
+    got: list[Matches] = resend_until_answered(send, matches, 60.0)
+    assert got, cam.output() + feat.output()
     assert int(got[0].inlier.sum()) >= 20, got[0].inlier.sum()
     assert {m.seq for m in got} <= set(range(sent)), [m.seq for m in got]  # numbered from 0
     want = {"0/image_raw/*/*": 6, "0/camera_info/*/*": 1}

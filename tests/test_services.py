@@ -20,7 +20,7 @@ from shared.geometry.kinematics import ground_to_camera, integrate_planar
 from shared.messages import Command, Image, Matches, ServoError, State, Status
 from shared.sim.camera import perturb, sensor_noise
 from shared.sim.scene import Scene
-from tests.conftest import gather, wait_for
+from tests.conftest import resend_until_answered, wait_for
 
 GRID = np.array([[x, y, 1.0] for x in np.linspace(-0.3, 0.3, 5) for y in np.linspace(-0.2, 0.2, 4)])
 
@@ -51,15 +51,8 @@ def test_camera_renders_each_state_and_serves_the_reference(hub: Bus, start_serv
     assert pub.wait_for_subscribers(10.0)
     pose = np.array([0.05, 0.02, -0.03])
     state = State(seq=5, stamp=0.5, pose=pose, twist=np.zeros(3), mode="lockstep")
-    # Images travel latest-wins (congestion control DROP): one frame alone may be lost under
-    # load, so the state is sent again until its image comes, as lockstep re-sends it.
-    got: list[Image] = []
-
-    def resend() -> list[Image]:
-        pub.put(state)
-        return gather(got, images)
-
-    assert wait_for(resend, 30.0, 0.5)
+    got = resend_until_answered(lambda: pub.put(state), images, 30.0)
+    assert got, "no image came"
     img = got[0]
     assert img.seq == 5 and img.stamp == 0.5 and img.pixels.shape == (480, 640, 3)
     np.testing.assert_array_equal(img.pose, pose)
@@ -96,16 +89,9 @@ def test_features_matches_a_rendered_view(hub: Bus, start_service, tmp_path: Pat
     start_service("features", "--set", f'features.reference_image="{ref_file}"')
     pub = hub.publisher(hub.keys.image, latest=True)
     assert pub.wait_for_subscribers(10.0)
-    # Images travel latest-wins (congestion control DROP): one frame alone may be lost under
-    # load, so the image is sent again until the service answers, as a camera streams.
     image = Image(seq=3, stamp=0.3, pose=np.zeros(3), pixels=cur, render_ms=1.0)
-    got: list[Matches] = []
-
-    def stream() -> list[Matches]:
-        pub.put(image)
-        return gather(got, out)
-
-    assert wait_for(stream, 30.0, 0.25)
+    got = resend_until_answered(lambda: pub.put(image), out, 30.0)
+    assert got, "no matches came"
     m = got[0]
     assert m.seq == 3 and m.detector == "surf" and m.estimator == "prosac"
     assert m.stop_reason == "maximality" and m.estimator_stats["inliers"] == int(m.inlier.sum())
