@@ -114,6 +114,56 @@ def test_matching_rejects_mismatched_descriptors() -> None:
     assert len(match(np.zeros((0, 128), np.float32), np.zeros((5, 128), np.float32))) == 0
 
 
+@pytest.mark.parametrize("name", ["surf", "sift"])
+def test_nearest_neighbours_are_opencvs_exact_ones(photos: dict, name: str) -> None:
+    # Our L2 matcher against OpenCV's brute-force one on real descriptors of a warped photo:
+    # the same nearest neighbour for every row, and the same distances to float32 rounding.
+    det = Detector(name, 1000)
+    img = photos["coffee"]
+    warped = cv2.warpPerspective(img, _known_homography(img.shape, 25, 0.8), img.shape[::-1])
+    a, b = det.detect_and_describe(img), det.detect_and_describe(warped)
+    pairs = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=2)
+    cv_idx = np.array([p[0].trainIdx for p in pairs])
+    cv_d = np.array([[p[0].distance, p[1].distance] for p in pairs])
+    cv_ratio = cv_d[:, 0] / cv_d[:, 1]
+    m = match(a.descriptors, b.descriptors, ratio=1.0)
+    assert len(m) == len(a) - np.count_nonzero(cv_ratio >= 1.0)
+    assert np.array_equal(m.idx_b, cv_idx[m.idx_a])
+    np.testing.assert_allclose(m.distance, cv_d[m.idx_a, 0], rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(m.ratio, cv_ratio[m.idx_a], rtol=1e-5, atol=1e-6)
+    back = cv2.BFMatcher(cv2.NORM_L2).match(b.descriptors, a.descriptors)
+    nearest_a = np.array([k.trainIdx for k in back])
+    mutual = match(a.descriptors, b.descriptors, ratio=1.0, mutual=True)
+    expected = m.idx_a[nearest_a[m.idx_b] == m.idx_a]
+    assert np.array_equal(np.sort(mutual.idx_a), np.sort(expected))
+
+
+def test_matching_is_exact_and_the_same_on_any_number_of_threads() -> None:
+    # Near-ties that float32 dot products cannot tell apart: rows of b one float32 ulp of
+    # distance apart, and exact duplicates (the lower index wins, the ratio is 1: refused).
+    rng = np.random.default_rng(7)
+    a = rng.standard_normal((300, 64)).astype(np.float32)
+    a /= np.linalg.norm(a, axis=1, keepdims=True)
+    b = np.concatenate([a[:100] + 1e-3, a[:100] + np.float32(1e-3) + 1e-7, a[100:200], a[100:200]])
+    b = rng.permutation(np.concatenate([b, rng.standard_normal((50, 64)).astype(np.float32)]))
+    exact = ((a[:, None, :].astype(np.float64) - b[None].astype(np.float64)) ** 2).sum(2)
+    order = np.argsort(exact, axis=1, kind="stable")
+    results = [match(a, b, ratio=1.0, threads=t) for t in (1, 2, 3)]
+    for r in results[1:]:
+        for field in ("idx_a", "idx_b", "distance", "ratio"):
+            assert np.array_equal(getattr(r, field), getattr(results[0], field))
+    r = results[0]
+    assert np.array_equal(r.idx_b, order[r.idx_a, 0])
+    rows = np.arange(len(a))
+    first, second = exact[rows, order[:, 0]], exact[rows, order[:, 1]]
+    np.testing.assert_allclose(r.distance, np.sqrt(first[r.idx_a]), rtol=1e-6)
+    tied = first == second  # a duplicated row of b is the nearest
+    assert tied[100:200].all() and not set(r.idx_a.tolist()) & set(np.flatnonzero(tied).tolist())
+    assert set(range(100)) <= set(r.idx_a.tolist())  # one ulp apart is no tie
+    with pytest.raises(ValueError, match="threads"):
+        match(a, b, threads=0)
+
+
 def test_mutual_matching_is_a_subset(photos: dict) -> None:
     det = Detector("sift", 1000)
     img = photos["coffee"]

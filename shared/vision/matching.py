@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import functools
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
+import threadpoolctl
+
+from shared.vision import _matching_jit, parallel
 
 
 @dataclass(frozen=True)
@@ -28,30 +33,105 @@ def _empty() -> Correspondences:
     return Correspondences(z, z.copy(), np.zeros(0, np.float32), np.zeros(0, np.float32))
 
 
-def _nearest_two(
-    desc_a: np.ndarray, desc_b: np.ndarray, norm: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For each row of ``desc_a``: index of its nearest row of ``desc_b`` (len ≥ 2), that
-    distance and the second-nearest distance."""
-    pairs = cv2.BFMatcher(norm).knnMatch(desc_a, desc_b, k=2)
-    idx = np.full(len(desc_a), -1, np.int64)
-    d1 = np.full(len(desc_a), np.inf, np.float32)
-    d2 = np.full(len(desc_a), np.inf, np.float32)
-    for pair in pairs:
-        if len(pair) < 2:
-            continue
-        best, second = pair
-        idx[best.queryIdx] = best.trainIdx
-        d1[best.queryIdx] = best.distance
-        d2[best.queryIdx] = second.distance
-    return idx, d1, d2
+# The rounding of a float32 dot product of D terms is at most D·u·‖a‖·‖b‖ (u = 2⁻²⁴;
+# Higham, "Accuracy and Stability of Numerical Algorithms", 2002, §3.1); candidates are kept
+# within twice that of the second best, with a factor 2 of margin.
+_DOT_ROUNDING = 2.0**-24
 
 
-def _nearest_one(desc_q: np.ndarray, desc_t: np.ndarray, norm: int) -> np.ndarray:
-    out = np.full(len(desc_q), -1, np.int64)
-    for m in cv2.BFMatcher(norm).match(desc_q, desc_t):
-        out[m.queryIdx] = m.trainIdx
-    return out
+Neighbours = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]
+
+
+class _L2Block:
+    """One group of rows to match: ``a`` (Na, D) against ``b`` (Nb ≥ 2, D) float32, with
+    every dot product ``g`` (Na, Nb) float32 and the outputs: ``idx`` (Na,) int64 nearest row
+    of b, ``d1``/``d2`` (Na,) float64 nearest and second-nearest L2 distances, ``back`` (Nb,)
+    int64 each row of b's nearest row of a (exact: ``_matching_jit``)."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray) -> None:
+        self.a, self.b = a, b
+        self.g = np.empty((len(a), len(b)), np.float32)
+        a64, b64 = a.astype(np.float64), b.astype(np.float64)
+        self.norm_a = np.einsum("ij,ij->i", a64, a64)
+        self.norm_b = np.einsum("ij,ij->i", b64, b64)
+        margin = 8.0 * a.shape[1] * _DOT_ROUNDING
+        self.slack_a = margin * np.sqrt(self.norm_a) * np.sqrt(self.norm_b.max())
+        self.slack_b = margin * np.sqrt(self.norm_b) * np.sqrt(self.norm_a.max())
+        self.idx = np.full(len(a), -1, np.int64)
+        self.d1, self.d2 = np.empty(len(a)), np.empty(len(a))
+        self.back = np.full(len(b), -1, np.int64)
+
+    def rows(self, i0: int, i1: int) -> None:
+        np.matmul(self.a[i0:i1], self.b.T, out=self.g[i0:i1])
+        _matching_jit.nearest_two(
+            self.g, self.a, self.b, self.norm_b, self.slack_a, i0, i1, self.idx, self.d1, self.d2
+        )
+
+    def columns(self, j0: int, j1: int) -> None:
+        _matching_jit.nearest_of_columns(
+            self.g, self.a, self.b, self.norm_a, self.slack_b, j0, j1, self.back
+        )
+
+
+def _l2_neighbours(
+    pairs: list[tuple[np.ndarray, np.ndarray]], mutual: bool, threads: int
+) -> list[Neighbours]:
+    """For each (a, b) of ``pairs``: each row of a's nearest row of b, the nearest and
+    second-nearest distances, and with ``mutual`` each row of b's nearest row of a (else
+    None). Every thread takes its share of every pair's rows and computes their dot products
+    with a single-threaded BLAS call: BLAS's own threads would spin on after it, against the
+    detector's."""
+    blocks = [_L2Block(a, b) for a, b in pairs]
+    with _blas().limit(limits=1, user_api="blas"):
+        _in_shares(blocks, [len(k.a) for k in blocks], _L2Block.rows, threads)
+        if mutual:
+            _in_shares(blocks, [len(k.b) for k in blocks], _L2Block.columns, threads)
+    return [(k.idx, k.d1, k.d2, k.back if mutual else None) for k in blocks]
+
+
+def _in_shares(
+    blocks: list[_L2Block],
+    sizes: list[int],
+    work: Callable[[_L2Block, int, int], None],
+    threads: int,
+) -> None:
+    """``work(block, lo, hi)`` over range(size) of every block, as ``threads`` jobs that
+    each take one contiguous share of every block."""
+    shares = [parallel.split(n, threads) for n in sizes]
+
+    def job(t: int) -> None:
+        for block, share in zip(blocks, shares, strict=True):
+            if t < len(share):
+                work(block, *share[t])
+
+    parallel.run([functools.partial(job, t) for t in range(max(map(len, shares), default=0))])
+
+
+@functools.cache
+def _blas() -> threadpoolctl.ThreadpoolController:
+    return threadpoolctl.ThreadpoolController()
+
+
+def _hamming_neighbours(
+    pairs: list[tuple[np.ndarray, np.ndarray]], mutual: bool
+) -> list[Neighbours]:
+    """``_l2_neighbours`` for binary (uint8) descriptors, by OpenCV's brute-force matcher."""
+    found: list[Neighbours] = []
+    matcher = cv2.BFMatcher(cv2.NORM_HAMMING)
+    for a, b in pairs:
+        idx = np.full(len(a), -1, np.int64)
+        d1, d2 = np.full(len(a), np.inf), np.full(len(a), np.inf)
+        for best, second in matcher.knnMatch(a, b, k=2):
+            idx[best.queryIdx] = best.trainIdx
+            d1[best.queryIdx] = best.distance
+            d2[best.queryIdx] = second.distance
+        back = None
+        if mutual:
+            back = np.full(len(b), -1, np.int64)
+            for m in matcher.match(b, a):
+                back[m.queryIdx] = m.trainIdx
+        found.append((idx, d1, d2, back))
+    return found
 
 
 def _check_laplacian(lap: np.ndarray | None, n: int, name: str) -> np.ndarray | None:
@@ -73,53 +153,54 @@ def match(
     laplacian_a: np.ndarray | None = None,
     laplacian_b: np.ndarray | None = None,
     mutual: bool = False,
+    threads: int = 1,
 ) -> Correspondences:
     """Match every row of ``desc_a`` (Na, D) to its nearest row of ``desc_b`` (Nb, D) and keep
     it when nearest / second-nearest distance < ``ratio`` (Lowe). Euclidean distance for
-    float descriptors, Hamming for uint8 (binary) ones, by OpenCV's brute-force matcher.
+    float descriptors (exact nearest neighbours, ``_l2_neighbours``, on ``threads`` threads),
+    Hamming for uint8 (binary) ones (OpenCV's brute-force matcher).
     ``laplacian_a``/``laplacian_b`` (±1 per row, SURF's sign of the Laplacian): a row is only
     compared with rows of the same sign (Bay et al., §4.3) — both or neither. ``mutual``: also
     require a to be b's nearest neighbour (among rows of its sign). Sorted best-first by
-    ratio; ties keep the order of ``desc_a``, so the result is deterministic."""
+    ratio; ties keep the order of ``desc_a``, so the result is deterministic. Distances tied
+    for nearest (duplicate rows of ``desc_b``) give ratio 1: never kept."""
     if desc_a.ndim != 2 or desc_b.ndim != 2 or desc_a.shape[1] != desc_b.shape[1]:
         raise ValueError(f"descriptor arrays must be (N, D) alike: {desc_a.shape}, {desc_b.shape}")
     if desc_a.dtype != desc_b.dtype:
         raise ValueError(f"descriptor dtypes differ: {desc_a.dtype}, {desc_b.dtype}")
     if not 0 < ratio <= 1:
         raise ValueError(f"ratio must be in (0, 1], got {ratio}")
+    if threads < 1:
+        raise ValueError(f"threads must be ≥ 1, got {threads}")
     if (laplacian_a is None) != (laplacian_b is None):
         raise ValueError("give both laplacian_a and laplacian_b, or neither")
     lap_a = _check_laplacian(laplacian_a, len(desc_a), "laplacian_a")
     lap_b = _check_laplacian(laplacian_b, len(desc_b), "laplacian_b")
-    norm = cv2.NORM_HAMMING if desc_a.dtype == np.uint8 else cv2.NORM_L2
-    if norm == cv2.NORM_L2:
+    binary = desc_a.dtype == np.uint8
+    if not binary:
         if not (np.isfinite(desc_a).all() and np.isfinite(desc_b).all()):
             raise ValueError("descriptors contain NaN or Inf")
-        desc_a = desc_a.astype(np.float32, copy=False)
-        desc_b = desc_b.astype(np.float32, copy=False)
+        desc_a = np.ascontiguousarray(desc_a, np.float32)
+        desc_b = np.ascontiguousarray(desc_b, np.float32)
     idx_b = np.full(len(desc_a), -1, np.int64)
-    d1 = np.full(len(desc_a), np.inf, np.float32)
-    d2 = np.full(len(desc_a), np.inf, np.float32)
+    d1 = np.full(len(desc_a), np.inf)
+    d2 = np.full(len(desc_a), np.inf)
     nearest_a_of_b = np.full(len(desc_b), -1, np.int64)
     groups = (
         [(np.arange(len(desc_a)), np.arange(len(desc_b)))]
         if lap_a is None or lap_b is None
         else [(np.flatnonzero(lap_a == s), np.flatnonzero(lap_b == s)) for s in (-1, 1)]
     )
-    for rows_a, rows_b in groups:
-        if len(rows_a) == 0 or len(rows_b) < 2:
-            continue
-        sub_a, sub_b = desc_a[rows_a], desc_b[rows_b]
-        i, a1, a2 = _nearest_two(sub_a, sub_b, norm)
-        found = i >= 0
-        idx_b[rows_a[found]] = rows_b[i[found]]
-        d1[rows_a], d2[rows_a] = a1, a2
-        if mutual:
-            back = _nearest_one(sub_b, sub_a, norm)
-            ok = back >= 0
-            nearest_a_of_b[rows_b[ok]] = rows_a[back[ok]]
+    live = [(ra, rb) for ra, rb in groups if len(ra) > 0 and len(rb) >= 2]
+    pairs = [(desc_a[ra], desc_b[rb]) for ra, rb in live]
+    found = _hamming_neighbours(pairs, mutual) if binary else _l2_neighbours(pairs, mutual, threads)
+    for (rows_a, rows_b), (i, a1, a2, back) in zip(live, found, strict=True):
+        idx_b[rows_a], d1[rows_a], d2[rows_a] = rows_b[i], a1, a2
+        if back is not None:
+            nearest_a_of_b[rows_b] = rows_a[back]
+    # Two rows of b at distance 0 (duplicates) are as ambiguous as any two at one distance.
     with np.errstate(divide="ignore", invalid="ignore"):
-        r = np.where(d2 > 0, d1 / d2, np.where(d1 == 0, 0.0, 1.0)).astype(np.float32)
+        r = np.where(d2 > 0, d1 / d2, 1.0).astype(np.float32)
     keep = (idx_b >= 0) & (r < ratio)
     idx_a = np.flatnonzero(keep)
     if mutual:
@@ -128,4 +209,11 @@ def match(
         return _empty()
     order = np.argsort(r[idx_a], kind="stable")
     idx_a = idx_a[order]
-    return Correspondences(idx_a, idx_b[idx_a], d1[idx_a], r[idx_a])
+    return Correspondences(idx_a, idx_b[idx_a], d1[idx_a].astype(np.float32), r[idx_a])
+
+
+def warm_up() -> None:
+    """Load (or compile and cache) the matching kernels now, not on the first frame."""
+    rng = np.random.default_rng(0)
+    a = rng.standard_normal((4, 8)).astype(np.float32)
+    match(a, a[::-1].copy(), mutual=True)

@@ -9,9 +9,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.config import FeaturesConfig
-from shared.vision import robust
+from shared.vision import matching, robust
 from shared.vision.features import Detector, Features
-from shared.vision.matching import match
 from shared.vision.robust import HomographyResult, estimate_homography
 
 
@@ -39,7 +38,8 @@ class FeaturePipeline:
 
     def __init__(self, config: FeaturesConfig, reference_image: np.ndarray) -> None:
         self.config = config
-        robust.warm_up()  # load the estimator kernels now, not on the first frame
+        robust.warm_up()  # load the estimator and matching kernels now, not on the first frame
+        matching.warm_up()
         self.detector = Detector.of(config)
         self.reference: Features = self.detector.detect_and_describe(reference_image)
 
@@ -48,12 +48,13 @@ class FeaturePipeline:
         t0 = time.perf_counter()
         current = self.detector.detect_and_describe(image)
         t1 = time.perf_counter()
-        m = match(
+        m = matching.match(
             self.reference.descriptors,
             current.descriptors,
             ratio=cfg.ratio,
             laplacian_a=self.reference.laplacian if current.laplacian is not None else None,
             laplacian_b=current.laplacian if self.reference.laplacian is not None else None,
+            threads=cfg.threads,
         )
         desired_xy = self.reference.xy[m.idx_a]
         current_xy = current.xy[m.idx_b]

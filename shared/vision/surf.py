@@ -33,17 +33,14 @@ ordering) is shared.
 
 from __future__ import annotations
 
-import concurrent.futures
 import functools
-import itertools
 import math
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
 import numpy as np
 
-from shared.vision import _surf_jit
+from shared.vision import _surf_jit, parallel
 
 HESSIAN_WEIGHT = 0.9  # the paper's Dxy weight in det(H) (Bay et al., §3.2–3.4)
 ORIENTATION_BINS = 42  # the sliding window's positions, 2π/42 ≈ 0.15 rad apart (Bay et al., §4.1)
@@ -326,26 +323,6 @@ def _check_engine(engine: str) -> None:
         raise ValueError(f"unknown SURF engine {engine!r} (available: {', '.join(ENGINES)})")
 
 
-def _split(n: int, threads: int) -> list[tuple[int, int]]:
-    """``threads`` contiguous shares [a, b) of range(n) (fewer when n is small)."""
-    edges = np.linspace(0, n, min(threads, max(n, 1)) + 1).round().astype(int)
-    return [(int(a), int(b)) for a, b in itertools.pairwise(edges) if b > a]
-
-
-def _run(jobs: list[Callable[[], None]]) -> None:
-    """Run ``jobs`` (nogil kernels writing disjoint outputs), on the pool when several."""
-    if len(jobs) == 1:
-        jobs[0]()
-        return
-    for future in [_pool().submit(job) for job in jobs]:
-        future.result()
-
-
-@functools.cache
-def _pool() -> concurrent.futures.ThreadPoolExecutor:
-    return concurrent.futures.ThreadPoolExecutor(max_workers=8, thread_name_prefix="surf")
-
-
 def _octave(
     ii: _Integral, sides: list[int], step: int, ny: int, nx: int, engine: Engine, threads: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -356,7 +333,7 @@ def _octave(
     stack = np.empty((len(sides), ny, nx))
     signs = np.empty((len(sides), ny, nx), np.int8)
     layer_sides = np.asarray(sides, np.int64)
-    _run(
+    parallel.run(
         [
             functools.partial(
                 _surf_jit.hessian_octave,
@@ -370,7 +347,7 @@ def _octave(
                 y0,
                 y1,
             )  # fmt: skip
-            for y0, y1 in _split(ny, threads)
+            for y0, y1 in parallel.split(ny, threads)
         ]
     )
     return stack, signs
@@ -574,7 +551,7 @@ def _describe(
             _, _, dw, dc = _descriptor_samples()
             xy = np.ascontiguousarray(keypoints.xy, np.float32)
             scale = np.ascontiguousarray(keypoints.scale, np.float32)
-            _run(
+            parallel.run(
                 [
                     functools.partial(
                         _surf_jit.describe,
@@ -594,7 +571,7 @@ def _describe(
                         angle[a:b],
                         desc[a:b],
                     )  # fmt: skip
-                    for a, b in _split(n, params.threads)
+                    for a, b in parallel.split(n, params.threads)
                 ]
             )
     else:

@@ -1,0 +1,32 @@
+"""Disjoint shares of one computation on a few threads: the vision kernels release the GIL
+(numba ``nogil``), so that shares of their rows or points run at once, and every share
+writes its own slice of the output, so the result does not depend on the thread count."""
+
+from __future__ import annotations
+
+import concurrent.futures
+import functools
+import itertools
+from collections.abc import Callable
+
+import numpy as np
+
+
+def split(n: int, threads: int) -> list[tuple[int, int]]:
+    """``threads`` contiguous shares [a, b) of range(n) (fewer when n is small)."""
+    edges = np.linspace(0, n, min(threads, max(n, 1)) + 1).round().astype(int)
+    return [(int(a), int(b)) for a, b in itertools.pairwise(edges) if b > a]
+
+
+def run(jobs: list[Callable[[], None]]) -> None:
+    """Run ``jobs`` (nogil kernels writing disjoint outputs), on the pool when several."""
+    if len(jobs) == 1:
+        jobs[0]()
+        return
+    for future in [_pool().submit(job) for job in jobs]:
+        future.result()
+
+
+@functools.cache
+def _pool() -> concurrent.futures.ThreadPoolExecutor:
+    return concurrent.futures.ThreadPoolExecutor(max_workers=8, thread_name_prefix="vision")
