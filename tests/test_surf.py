@@ -223,4 +223,5 @@ def test_orientation_directions_follow_atan2() -> None:
     assert np.abs(fast - truth).max() < 0.0016
     assert fast[0] == 0.0 and np.isclose(fast[1], np.pi) and np.isclose(fast[3], np.pi / 2)
     kernel = np.array([_surf_jit.direction(x, y) for x, y in zip(dx, dy, strict=True)])
-    np.testing.assert_array_equal(kernel, fast)  # one arithmetic in both engines
+    # One polynomial in both engines; the kernel's fused multiply-adds round the last bit.
+    np.testing.assert_allclose(kernel, fast, rtol=0, atol=1e-14)

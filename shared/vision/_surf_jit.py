@@ -18,6 +18,13 @@ import math
 import numpy as np
 from numba import njit
 
+# The orientation and the descriptor fuse multiply-adds (LLVM's ``contract``; no
+# reassociation, so every sum keeps its order): a fifth faster, and the numpy path agrees to
+# 1e-15. Every function they call carries the flag too: numba compiles a callee with its
+# caller's flags added to its own, so a callee without it would round one way or the other
+# depending on which caller compiled it first.
+CONTRACT = {"contract"}
+
 
 @njit(cache=True, nogil=True)
 def integral(img: np.ndarray, pad: int, out: np.ndarray) -> None:
@@ -324,7 +331,7 @@ def refine(stack: np.ndarray, cand: np.ndarray, iterations: int) -> tuple[np.nda
     return rows[keep[:kept]].copy(), values[keep[:kept]].copy()
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=CONTRACT)
 def _coord(v: float, pad: int, n: int) -> tuple[int, float]:
     """Cell index and fraction of image coordinate ``v`` on a padded integral-image axis of
     length ``n``: pixels are unit squares centred on integer coordinates, so the integral
@@ -334,7 +341,7 @@ def _coord(v: float, pad: int, n: int) -> tuple[int, float]:
     return r0, r - r0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=CONTRACT)
 def _at(ii: np.ndarray, r0: int, a: float, c0: int, b: float) -> float:
     """Bilinear interpolation of the integral image: Σ I over the continuous region
     above-left of the point, exact for a piecewise-constant image (Bay et al., §3.1)."""
@@ -349,7 +356,7 @@ def _at(ii: np.ndarray, r0: int, a: float, c0: int, b: float) -> float:
 ATAN_A, ATAN_B = 0.2447, 0.0663
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=CONTRACT)
 def direction(dx: float, dy: float) -> float:
     """The direction of (dx, dy) in [0, 2π), atan2's within 0.0015 rad: octant symmetry
     around ``ATAN_A``/``ATAN_B``'s approximation, written as selects rather than branches,
@@ -365,7 +372,7 @@ def direction(dx: float, dy: float) -> float:
     return a if big > 0.0 else 0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=CONTRACT)
 def _haar_lattice(lattice: np.ndarray, r: int, c: int, h: int) -> tuple[float, float]:
     """Haar responses (dx, dy: right minus left half, bottom minus top half) of the box
     centred at lattice point (r, c) with corners ``h`` lattice steps away, from the integral
@@ -380,7 +387,7 @@ def _haar_lattice(lattice: np.ndarray, r: int, c: int, h: int) -> tuple[float, f
     return right_half - left_half, bottom_half - top_half
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, fastmath=CONTRACT)
 def describe(
     ii: np.ndarray,
     pad: int,
@@ -420,11 +427,15 @@ def describe(
     hp, wp = ii.shape
     lattice = np.empty((2 * reach + 1, 2 * reach + 1))
     needed = np.zeros((2 * reach + 1, 2 * reach + 1), np.bool_)
-    for q in range(orient_i.shape[0]):
-        r0, c0 = int(orient_j[q]) + reach, int(orient_i[q]) + reach
+    sample_r = np.empty(m, np.int64)
+    sample_c = np.empty(m, np.int64)
+    sample_x, sample_y, sample_bin = np.empty(m), np.empty(m), np.empty(m, np.int64)
+    for q in range(m):
+        sample_r[q], sample_c[q] = int(orient_j[q]) + reach, int(orient_i[q]) + reach
         for dr in (-2, 0, 2):
             for dc in (-2, 0, 2):
-                needed[r0 + dr, c0 + dc] = True
+                needed[sample_r[q] + dr, sample_c[q] + dc] = True
+    need_u, need_v = np.nonzero(needed)  # the lattice points read, row-major
     lat_r, lat_a = np.empty(2 * reach + 1, np.int64), np.empty(2 * reach + 1)
     lat_c, lat_b = np.empty(2 * reach + 1, np.int64), np.empty(2 * reach + 1)
     for p in range(n):
@@ -436,23 +447,24 @@ def describe(
             for d in range(2 * reach + 1):
                 lat_r[d], lat_a[d] = _coord(py + (d - reach) * s, pad, hp)
                 lat_c[d], lat_b[d] = _coord(px + (d - reach) * s, pad, wp)
-            for u in range(2 * reach + 1):
-                for v in range(2 * reach + 1):
-                    if needed[u, v]:
-                        lattice[u, v] = _at(ii, lat_r[u], lat_a[u], lat_c[v], lat_b[v])
+            for e in range(need_u.shape[0]):
+                u, v = need_u[e], need_v[e]
+                lattice[u, v] = _at(ii, lat_r[u], lat_a[u], lat_c[v], lat_b[v])
+            # Responses and their bins first, then the sums: one loop doing both waits on each
+            # response's direction before its bin can be read (a third slower).
+            for q in range(m):
+                dx, dy = _haar_lattice(lattice, sample_r[q], sample_c[q], 2)
+                sample_x[q] = dx * orient_w[q]
+                sample_y[q] = dy * orient_w[q]
+                sample_bin[q] = min(
+                    int(direction(sample_x[q], sample_y[q]) / two_pi * n_bins), n_bins - 1
+                )
             bin_x[:] = 0.0
             bin_y[:] = 0.0
             for q in range(m):
-                dx, dy = _haar_lattice(
-                    lattice, int(orient_j[q]) + reach, int(orient_i[q]) + reach, 2
-                )
-                dx *= orient_w[q]
-                dy *= orient_w[q]
-                if dx == 0.0 and dy == 0.0:
-                    continue
-                b = min(int(direction(dx, dy) / two_pi * n_bins), n_bins - 1)
-                bin_x[b] += dx
-                bin_y[b] += dy
+                if sample_x[q] != 0.0 or sample_y[q] != 0.0:
+                    bin_x[sample_bin[q]] += sample_x[q]
+                    bin_y[sample_bin[q]] += sample_y[q]
             best = -1.0
             bx = 0.0
             by = 0.0

@@ -434,8 +434,9 @@ def _haar_box(
 
 
 def _angle(dx: np.ndarray, dy: np.ndarray) -> np.ndarray:
-    """``_surf_jit.direction`` on arrays, operation for operation: the direction of (dx, dy)
-    in [0, 2π), atan2's within 0.0015 rad."""
+    """``_surf_jit.direction`` on arrays, operation for operation (the kernel fuses its
+    multiply-adds, so the last bit may differ): the direction of (dx, dy) in [0, 2π), atan2's
+    within 0.0015 rad."""
     j = _surf_jit
     ax, ay = np.abs(dx), np.abs(dy)
     swap = ay > ax
