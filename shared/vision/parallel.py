@@ -19,12 +19,15 @@ def split(n: int, threads: int) -> list[tuple[int, int]]:
 
 
 def run(jobs: list[Callable[[], None]]) -> None:
-    """Run ``jobs`` (nogil kernels writing disjoint outputs), on the pool when several."""
-    if len(jobs) == 1:
-        jobs[0]()
-        return
-    for future in [_pool().submit(job) for job in jobs]:
-        future.result()
+    """Run ``jobs`` (nogil kernels writing disjoint outputs): the first on the calling thread,
+    which is already running, the others on the pool meanwhile."""
+    futures = [_pool().submit(job) for job in jobs[1:]]
+    try:
+        if jobs:
+            jobs[0]()
+    finally:
+        for future in futures:
+            future.result()
 
 
 @functools.cache

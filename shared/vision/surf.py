@@ -323,34 +323,37 @@ def _check_engine(engine: str) -> None:
         raise ValueError(f"unknown SURF engine {engine!r} (available: {', '.join(ENGINES)})")
 
 
-def _octave(
-    ii: _Integral, sides: list[int], step: int, ny: int, nx: int, engine: Engine, threads: int
-) -> tuple[np.ndarray, np.ndarray]:
-    """det maps (layers, ny, nx) float64 and Laplacian signs (layers, ny, nx) int8."""
-    if engine == "numpy":
-        maps = [_hessian_grid(ii, L, step, ny, nx) for L in sides]
-        return np.stack([m[0] for m in maps]), np.stack([m[1] for m in maps])
-    stack = np.empty((len(sides), ny, nx))
-    signs = np.empty((len(sides), ny, nx), np.int8)
-    layer_sides = np.asarray(sides, np.int64)
-    parallel.run(
-        [
-            functools.partial(
-                _surf_jit.hessian_octave,
-                ii.ii,
-                ii.pad,
-                layer_sides,
-                step,
-                HESSIAN_WEIGHT,
-                stack,
-                signs,
-                y0,
-                y1,
-            )  # fmt: skip
-            for y0, y1 in parallel.split(ny, threads)
+def _octaves(
+    ii: _Integral, params: SurfParams, engine: Engine
+) -> list[tuple[np.ndarray, np.ndarray, int]]:
+    """Per octave: det maps (layers, ny, nx) float64, Laplacian signs (layers, ny, nx) int8
+    and the sampling step. The numba engine computes every octave in one parallel section,
+    each thread its band of rows of each: one wake-up of the threads per image."""
+    out = []
+    for o, sides in enumerate(filter_sides(params.n_octaves, params.n_scales)):
+        step = params.initial_step * 2**o
+        ny, nx = (ii.h + step - 1) // step, (ii.w + step - 1) // step
+        if engine == "numpy":
+            maps = [_hessian_grid(ii, L, step, ny, nx) for L in sides]
+            out.append((np.stack([m[0] for m in maps]), np.stack([m[1] for m in maps]), step))
+        else:
+            shape = (len(sides), ny, nx)
+            out.append((np.empty(shape), np.empty(shape, np.int8), step))
+    if engine == "numba":
+        sides = [
+            np.asarray(layer, np.int64) for layer in filter_sides(params.n_octaves, params.n_scales)
         ]
-    )
-    return stack, signs
+        bands = [parallel.split(stack.shape[1], params.threads) for stack, _, _ in out]
+
+        def band(t: int) -> None:
+            for (stack, signs, step), layer_sides, share in zip(out, sides, bands, strict=True):
+                if t < len(share):
+                    _surf_jit.hessian_octave(
+                        ii.ii, ii.pad, layer_sides, step, HESSIAN_WEIGHT, stack, signs, *share[t]
+                    )
+
+        parallel.run([functools.partial(band, t) for t in range(max(map(len, bands)))])
+    return out
 
 
 def detect(
@@ -371,10 +374,7 @@ def _detect(ii: _Integral, params: SurfParams, engine: Engine) -> SurfKeypoints:
     h, w = ii.h, ii.w
     sides = filter_sides(params.n_octaves, params.n_scales)
     xs, ys, ss, rs, ls = [], [], [], [], []
-    for o, layer_sides in enumerate(sides):
-        step = params.initial_step * 2**o
-        ny, nx = (h + step - 1) // step, (w + step - 1) // step
-        stack, signs = _octave(ii, layer_sides, step, ny, nx, engine, params.threads)
+    for layer_sides, (stack, signs, step) in zip(sides, _octaves(ii, params, engine), strict=True):
         if engine == "numpy":
             cand = _local_maxima(stack, params.threshold)
             fit, value = _refine(stack, cand) if len(cand) else (np.zeros((0, 6)), np.zeros(0))
