@@ -340,13 +340,11 @@ def _octaves(
             shape = (len(sides), ny, nx)
             out.append((np.empty(shape), np.empty(shape, np.int8), step))
     if engine == "numba":
-        sides = [
-            np.asarray(layer, np.int64) for layer in filter_sides(params.n_octaves, params.n_scales)
-        ]
+        filters = [np.asarray(f, np.int64) for f in filter_sides(params.n_octaves, params.n_scales)]
         bands = [parallel.split(stack.shape[1], params.threads) for stack, _, _ in out]
 
         def band(t: int) -> None:
-            for (stack, signs, step), layer_sides, share in zip(out, sides, bands, strict=True):
+            for (stack, signs, step), layer_sides, share in zip(out, filters, bands, strict=True):
                 if t < len(share):
                     _surf_jit.hessian_octave(
                         ii.ii, ii.pad, layer_sides, step, HESSIAN_WEIGHT, stack, signs, *share[t]
