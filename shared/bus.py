@@ -425,8 +425,14 @@ class Bus:
         self, decoders: Mapping[str, Decode[T]], *, depth: int, max_bytes: int | None = None
     ) -> Inbox[T]:
         """One inbox fed by every key expression in ``decoders`` ({key expression: decode}),
-        each sample decoded from its own key, payload and attachment (another wire format)."""
+        each sample decoded from its own key, payload and attachment (another wire format).
+
+        A client decodes on Zenoh's network thread, which serves only it. The hub decodes on
+        a thread of its own (Zenoh's indirect callback): its network threads route every
+        service's messages, and a decode waiting for the GIL held them all up (1 ms per
+        hop on the way from the camera to the command, measured)."""
         inbox: Inbox[T] = Inbox(depth, max_bytes)
+        indirect = self.config.mode == "router"
         for key, decode in decoders.items():
 
             def deliver(sample: zenoh.Sample, key: str = key, decode: Decode[T] = decode) -> None:
@@ -440,7 +446,7 @@ class Bus:
                 )
 
             sub = self.session.declare_subscriber(
-                key, zenoh.handlers.Callback(deliver, indirect=False)
+                key, zenoh.handlers.Callback(deliver, indirect=indirect)
             )
             self._declared.append(sub)
         self._inboxes.append(inbox)

@@ -1,5 +1,5 @@
 """Controller: V = −λ·L̂⁺·e from each frame's inlier matches (``shared.control.servo``);
-publishes the servo error, then the command. Too few inliers: zero velocity and ``lost``."""
+publishes the command, then the servo error. Too few inliers: zero velocity and ``lost``."""
 
 from __future__ import annotations
 
@@ -20,6 +20,8 @@ def loop(svc: Service) -> None:
         out = servo.step(m.desired_xy, m.current_xy, m.inlier, m.homography)
         if out.status == "lost":
             svc.counters["lost"] += 1
+        model = servo.settings.model  # the command first: the robot waits for it
+        command_pub.put(Command(seq=m.seq, stamp=m.stamp, model=model, values=out.values))
         error_pub.put(
             ServoError(
                 seq=m.seq,
@@ -34,8 +36,6 @@ def loop(svc: Service) -> None:
                 control_ms=out.control_ms,
             )
         )
-        model = servo.settings.model
-        command_pub.put(Command(seq=m.seq, stamp=m.stamp, model=model, values=out.values))
         svc.seq = m.seq
         svc.counters["published"] += 1
 
