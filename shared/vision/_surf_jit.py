@@ -401,14 +401,14 @@ def describe(
     n_bins: int,
     bins_per_window: int,
     desc_w: np.ndarray,
-    desc_cell: np.ndarray,
     angle: np.ndarray,
     out: np.ndarray,
 ) -> None:
     """Orientation (Bay et al., §4.1; unless ``upright``) into ``angle`` (N,) float32 and the unit
     descriptor (Bay et al., §4.2) into ``out`` (N, 64 or 128) float32 for points ``xy`` (N, 2),
     ``scale`` (N,). Sample layouts, weights and the angle bins come from the caller (the numpy
-    path's), so that both paths compute the same sums in the same order."""
+    path's; the descriptor's 4×4 cells are ``side // 4`` samples square, row-major), so that
+    both paths compute the same sums in the same order."""
     n = xy.shape[0]
     m = orient_i.shape[0]
     # The angle bins, extended by the window's length − 1 with their first entries, so that
@@ -420,6 +420,7 @@ def describe(
     per_cell = width // 16
     acc = np.empty(width)
     side = int(round(math.sqrt(desc_w.shape[0])))  # the window: side × side cells of s
+    per = side // 4
     patch = np.empty((side + 1, side + 1))
     # The orientation's Haar boxes (side 4s around samples on a grid of spacing s) have their
     # corners on the lattice p + (m, n)·s, |m|, |n| ≤ reach: each lattice value once per point.
@@ -504,31 +505,42 @@ def describe(
                     _at(ii, r1, a1, c1, b1) - _at(ii, r0, a0, c1, b1)
                     - _at(ii, r1, a1, c0, b0) + _at(ii, r0, a0, c0, b0)
                 )  # fmt: skip
-        for q in range(side * side):
-            iv, iu = q // side, q % side
-            tl, tr = patch[iv, iu], patch[iv, iu + 1]
-            bl, br = patch[iv + 1, iu], patch[iv + 1, iu + 1]
-            rx = (tr + br - tl - bl) * desc_w[q]
-            ry = (bl + br - tl - tr) * desc_w[q]
-            base = desc_cell[q] * per_cell
+        # Each of the 4×4 cells (``surf._descriptor_samples``' layout: per × per samples each,
+        # row-major)
+        # summed in registers, its samples in the same order as a row-major pass over all of
+        # them adds them: the same sums, without a store and reload per sample.
+        for cell in range(16):
+            v0, u0 = (cell // 4) * per, (cell % 4) * per
+            s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0
+            for iv in range(v0, v0 + per):
+                for iu in range(u0, u0 + per):
+                    q = iv * side + iu
+                    tl, tr = patch[iv, iu], patch[iv, iu + 1]
+                    bl, br = patch[iv + 1, iu], patch[iv + 1, iu + 1]
+                    rx = (tr + br - tl - bl) * desc_w[q]
+                    ry = (bl + br - tl - tr) * desc_w[q]
+                    if extended:
+                        if ry >= 0:
+                            s0 += rx
+                            s2 += abs(rx)
+                        else:
+                            s1 += rx
+                            s3 += abs(rx)
+                        if rx >= 0:
+                            s4 += ry
+                            s6 += abs(ry)
+                        else:
+                            s5 += ry
+                            s7 += abs(ry)
+                    else:
+                        s0 += rx
+                        s1 += ry
+                        s2 += abs(rx)
+                        s3 += abs(ry)
+            base = cell * per_cell
+            acc[base + 0], acc[base + 1], acc[base + 2], acc[base + 3] = s0, s1, s2, s3
             if extended:
-                if ry >= 0:
-                    acc[base + 0] += rx
-                    acc[base + 2] += abs(rx)
-                else:
-                    acc[base + 1] += rx
-                    acc[base + 3] += abs(rx)
-                if rx >= 0:
-                    acc[base + 4] += ry
-                    acc[base + 6] += abs(ry)
-                else:
-                    acc[base + 5] += ry
-                    acc[base + 7] += abs(ry)
-            else:
-                acc[base + 0] += rx
-                acc[base + 1] += ry
-                acc[base + 2] += abs(rx)
-                acc[base + 3] += abs(ry)
+                acc[base + 4], acc[base + 5], acc[base + 6], acc[base + 7] = s4, s5, s6, s7
         total = 0.0
         for k in range(width):
             total += acc[k] * acc[k]

@@ -547,7 +547,7 @@ def _describe(
         desc = np.zeros((n, width), np.float32)
         if n:
             oi, oj, ow = _orientation_samples()
-            _, _, dw, dc = _descriptor_samples()
+            _, _, dw, _ = _descriptor_samples()
             xy = np.ascontiguousarray(keypoints.xy, np.float32)
             scale = np.ascontiguousarray(keypoints.scale, np.float32)
             parallel.run(
@@ -566,7 +566,6 @@ def _describe(
                         ORIENTATION_BINS,
                         WINDOW_BINS,
                         dw,
-                        dc,
                         angle[a:b],
                         desc[a:b],
                     )  # fmt: skip
