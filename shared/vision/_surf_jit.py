@@ -188,10 +188,10 @@ def _row_peaks(row: np.ndarray, threshold: float, flag: np.ndarray) -> None:
 
 
 @njit(cache=True, nogil=True)
-def local_maxima(stack: np.ndarray, threshold: float) -> np.ndarray:
-    """(k, y, x) rows (M, 3) int64 of inner-layer samples above ``threshold`` and ≥ all 26
-    neighbours in their 3×3×3 block (outside the map counts as −∞), in C order (Bay et al.,
-    §3.2–3.4)."""
+def local_maxima(stack: np.ndarray, threshold: float, y0: int, y1: int) -> np.ndarray:
+    """(k, y, x) rows (M, 3) int64 of inner-layer samples of rows ``y0``…``y1 - 1`` above
+    ``threshold`` and ≥ all 26 neighbours in their 3×3×3 block (outside the map counts as
+    −∞), in C order (Bay et al., §3.2–3.4)."""
     n, ny, nx = stack.shape
     out = np.empty((1024, 3), np.int64)
     m = 0
@@ -199,7 +199,7 @@ def local_maxima(stack: np.ndarray, threshold: float) -> np.ndarray:
         return out[:0].copy()
     flag = np.zeros(nx, np.bool_)
     for k in range(1, n - 1):
-        for y in range(ny):
+        for y in range(y0, y1):
             _row_peaks(stack[k, y], threshold, flag)
             for x in range(nx):
                 if not flag[x]:

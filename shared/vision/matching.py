@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -83,28 +82,12 @@ def _l2_neighbours(
     detector's."""
     blocks = [_L2Block(a, b) for a, b in pairs]
     with _blas().limit(limits=1, user_api="blas"):
-        _in_shares(blocks, [len(k.a) for k in blocks], _L2Block.rows, threads)
+        parallel.in_shares([len(k.a) for k in blocks], threads, lambda i, *r: blocks[i].rows(*r))
         if mutual:
-            _in_shares(blocks, [len(k.b) for k in blocks], _L2Block.columns, threads)
+            parallel.in_shares(
+                [len(k.b) for k in blocks], threads, lambda i, *r: blocks[i].columns(*r)
+            )
     return [(k.idx, k.d1, k.d2, k.back if mutual else None) for k in blocks]
-
-
-def _in_shares(
-    blocks: list[_L2Block],
-    sizes: list[int],
-    work: Callable[[_L2Block, int, int], None],
-    threads: int,
-) -> None:
-    """``work(block, lo, hi)`` over range(size) of every block, as ``threads`` jobs that
-    each take one contiguous share of every block."""
-    shares = [parallel.split(n, threads) for n in sizes]
-
-    def job(t: int) -> None:
-        for block, share in zip(blocks, shares, strict=True):
-            if t < len(share):
-                work(block, *share[t])
-
-    parallel.run([functools.partial(job, t) for t in range(max(map(len, shares), default=0))])
 
 
 @functools.cache

@@ -30,6 +30,20 @@ def run(jobs: list[Callable[[], None]]) -> None:
             future.result()
 
 
+def in_shares(sizes: list[int], threads: int, work: Callable[[int, int, int], None]) -> None:
+    """``work(i, lo, hi)`` over range(sizes[i]) for every i, in one parallel section of
+    ``threads`` jobs: job t takes the t-th contiguous share of every item (one wake-up of the
+    threads for all of them, each thread a fair part of each)."""
+    shares = [split(n, threads) for n in sizes]
+
+    def job(t: int) -> None:
+        for i, share in enumerate(shares):
+            if t < len(share):
+                work(i, *share[t])
+
+    run([functools.partial(job, t) for t in range(max(map(len, shares), default=0))])
+
+
 @functools.cache
 def _pool() -> concurrent.futures.ThreadPoolExecutor:
     return concurrent.futures.ThreadPoolExecutor(max_workers=8, thread_name_prefix="vision")

@@ -341,16 +341,35 @@ def _octaves(
             out.append((np.empty(shape), np.empty(shape, np.int8), step))
     if engine == "numba":
         filters = [np.asarray(f, np.int64) for f in filter_sides(params.n_octaves, params.n_scales)]
-        bands = [parallel.split(stack.shape[1], params.threads) for stack, _, _ in out]
 
-        def band(t: int) -> None:
-            for (stack, signs, step), layer_sides, share in zip(out, filters, bands, strict=True):
-                if t < len(share):
-                    _surf_jit.hessian_octave(
-                        ii.ii, ii.pad, layer_sides, step, HESSIAN_WEIGHT, stack, signs, *share[t]
-                    )
+        def band(o: int, y0: int, y1: int) -> None:
+            stack, signs, step = out[o]
+            _surf_jit.hessian_octave(
+                ii.ii, ii.pad, filters[o], step, HESSIAN_WEIGHT, stack, signs, y0, y1
+            )
 
-        parallel.run([functools.partial(band, t) for t in range(max(map(len, bands)))])
+        parallel.in_shares([stack.shape[1] for stack, _, _ in out], params.threads, band)
+    return out
+
+
+def _candidates(
+    octaves: list[tuple[np.ndarray, np.ndarray, int]], params: SurfParams, engine: Engine
+) -> list[np.ndarray]:
+    """Per octave, the (k, y, x) rows (M, 3) int64 of its 3×3×3 maxima above the threshold,
+    in C order. The numba engine finds them in one parallel section (bands of rows of every
+    octave), then puts each octave's back in C order."""
+    if engine == "numpy":
+        return [_local_maxima(stack, params.threshold) for stack, _, _ in octaves]
+    found: dict[tuple[int, int], np.ndarray] = {}
+
+    def band(o: int, y0: int, y1: int) -> None:
+        found[o, y0] = _surf_jit.local_maxima(octaves[o][0], float(params.threshold), y0, y1)
+
+    parallel.in_shares([stack.shape[1] for stack, _, _ in octaves], params.threads, band)
+    out = []
+    for o in range(len(octaves)):
+        cand = np.concatenate([found[key] for key in sorted(found) if key[0] == o])
+        out.append(cand[np.lexsort((cand[:, 2], cand[:, 1], cand[:, 0]))])
     return out
 
 
@@ -372,12 +391,13 @@ def _detect(ii: _Integral, params: SurfParams, engine: Engine) -> SurfKeypoints:
     h, w = ii.h, ii.w
     sides = filter_sides(params.n_octaves, params.n_scales)
     xs, ys, ss, rs, ls = [], [], [], [], []
-    for layer_sides, (stack, signs, step) in zip(sides, _octaves(ii, params, engine), strict=True):
+    octaves = _octaves(ii, params, engine)
+    for layer_sides, (stack, signs, step), cand in zip(
+        sides, octaves, _candidates(octaves, params, engine), strict=True
+    ):
         if engine == "numpy":
-            cand = _local_maxima(stack, params.threshold)
             fit, value = _refine(stack, cand) if len(cand) else (np.zeros((0, 6)), np.zeros(0))
         else:
-            cand = _surf_jit.local_maxima(stack, float(params.threshold))
             fit, value = _surf_jit.refine(stack, cand, REFINE_ITERATIONS)
         if len(fit) == 0:
             continue
