@@ -160,8 +160,9 @@ class WorldConfig:
 class FeaturesConfig:
     """Detector, Lowe ratio, robust estimator and its reprojection threshold (pixels).
     ``surf_initial_step``: SURF's sampling step in its first octave (1 or 2).
-    ``threads``: the threads SURF's kernels run on (the same features whatever the count;
-    2, the measured winner for image→command latency on a 2-core machine).
+    ``threads``: the threads SURF's kernels and the matcher run on (the same features and
+    matches whatever the count; 2, the measured winner for image→command latency on a 2-core
+    machine).
     ``reference_image``: optional image file for the desired view (relative to the scenario
     file); empty means the camera renders it at the desired pose."""
 
