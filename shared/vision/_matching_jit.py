@@ -44,7 +44,8 @@ def nearest_two(
     D) into ``idx`` (Na,) int64, and the nearest and second-nearest L2 distances into ``d1``
     and ``d2`` (Na,) float64. ``g`` (Na, Nb) float32 is a @ b.T, ``norm_b`` (Nb,) float64 the
     squared norms of b's rows, ``slack`` (Na,) float64 twice the bound on the error of
-    2·g_ij in row i. Ties go to the lower index."""
+    2·g_ij in row i. Ties go to the lower index. From the other side (each row of b's nearest
+    row of a): ``nearest_two(g.T, b, a, norm_a, …)``."""
     nb = b.shape[0]
     for i in range(i0, i1):
         best = np.inf
@@ -73,36 +74,3 @@ def nearest_two(
         idx[i] = j1
         d1[i] = math.sqrt(e1)
         d2[i] = math.sqrt(e2)
-
-
-@njit(cache=True, nogil=True)
-def nearest_of_columns(
-    g: np.ndarray,
-    a: np.ndarray,
-    b: np.ndarray,
-    norm_a: np.ndarray,
-    slack: np.ndarray,
-    j0: int,
-    j1: int,
-    idx: np.ndarray,
-) -> None:
-    """For rows j0…j1 of ``b``: the index of the nearest row of ``a`` into ``idx`` (Nb,)
-    int64, as ``nearest_two`` does from the other side (``norm_a`` (Na,) float64, ``slack``
-    (Nb,) float64 for b's rows). Ties go to the lower index."""
-    na = a.shape[0]
-    for j in range(j0, j1):
-        best = np.inf
-        for i in range(na):
-            v = norm_a[i] - 2.0 * np.float64(g[i, j])
-            if v < best:
-                best = v
-        limit = best + slack[j]
-        e1 = np.inf
-        i_best = -1
-        for i in range(na):
-            if norm_a[i] - 2.0 * np.float64(g[i, j]) <= limit:
-                e = _squared(a, i, b, j)
-                if e < e1:
-                    e1 = e
-                    i_best = i
-        idx[j] = i_best

@@ -59,6 +59,7 @@ class _L2Block:
         self.idx = np.full(len(a), -1, np.int64)
         self.d1, self.d2 = np.empty(len(a)), np.empty(len(a))
         self.back = np.full(len(b), -1, np.int64)
+        self._spare = np.empty(len(b)), np.empty(len(b))  # b's distances to a: not needed
 
     def rows(self, i0: int, i1: int) -> None:
         np.matmul(self.a[i0:i1], self.b.T, out=self.g[i0:i1])
@@ -67,8 +68,8 @@ class _L2Block:
         )
 
     def columns(self, j0: int, j1: int) -> None:
-        _matching_jit.nearest_of_columns(
-            self.g, self.a, self.b, self.norm_a, self.slack_b, j0, j1, self.back
+        _matching_jit.nearest_two(
+            self.g.T, self.b, self.a, self.norm_a, self.slack_b, j0, j1, self.back, *self._spare
         )
 
 
