@@ -189,10 +189,7 @@ def _run(
                 )
             err = errors.get(timeout=0.5)
             _keep(states, poses, joints)
-            for m in matches.drain():
-                for name, ms in m.timings_ms.items():
-                    stage[name].append(ms)
-                kept_matches.append(m)
+            kept_matches += matches.drain()
             if err is None:
                 continue
             if last is not None and err.seq <= last.seq:
@@ -229,6 +226,9 @@ def _run(
                     supervisor.stop_service(robot)
                 else:
                     supervisor.hold([robot])
+        # The last frame's matches left before its servo error, but the hub delivers each
+        # subscription on a thread of its own: they may come just after it.
+        kept_matches += _until_seq(matches, last.seq, LAST_MATCHES_S)
         supervisor.wait_for_recorder(last.seq)
         if served is not None:
             supervisor.hold()  # every loop ended: the recording is closed
@@ -244,15 +244,19 @@ def _run(
     if tty:
         out.write("\n")
     _keep(states, poses, joints)
-    # The run is frames 0…last.seq: a state the simulator published after it (its step on
-    # the last command, before it was stopped) may or may not have arrived, so it counts in
-    # nothing — the summary of a lockstep run is the same every time.
+    # The run is frames 0…last.seq: a state or matches of a frame after it (the simulator's
+    # step on the last command, before it was stopped) may or may not have arrived, so they
+    # count in nothing — the summary of a lockstep run is the same every time.
     poses = {k: v for k, v in poses.items() if k <= last.seq}
     joints = {k: v for k, v in joints.items() if k <= last.seq}
     final_pose = poses.get(last.seq)
     iterations = last.seq + 1
     path = np.array([poses[k] for k in sorted(poses)], dtype=np.float64)
-    ratios = [float(m.inlier.mean()) for m in kept_matches if m.seq <= last.seq and len(m.inlier)]
+    kept_matches = [m for m in kept_matches if m.seq <= last.seq]
+    for m in kept_matches:
+        for name, ms in m.timings_ms.items():
+            stage[name].append(ms)
+    ratios = [float(m.inlier.mean()) for m in kept_matches if len(m.inlier)]
     summary: dict[str, Any] = {
         "scenario": scenario.name,
         "converged": converged,
@@ -283,6 +287,7 @@ def _run(
     return RunResult(summary, scenario.run.mode, rate, mismatches, tuple(peak))
 
 
+LAST_MATCHES_S = 5.0  # how long a run's end waits for its last frame's matches
 MISMATCH_PX = 5.0  # a kept inlier this far from where the true homography puts it
 
 
@@ -338,6 +343,18 @@ def _pose_text(pe: dict[str, float]) -> str:
     return (
         f"x {pe['x_m'] * 100:+.2f} cm   z {pe['z_m'] * 100:+.2f} cm   θ {pe['theta_rad']:+.4f} rad"
     )
+
+
+def _until_seq(inbox: Any, seq: int, timeout: float) -> list[Any]:
+    """What ``inbox`` holds now, and what comes until a message of frame ``seq`` (or later)
+    is among it, ``timeout`` seconds at most."""
+    got = inbox.drain()
+    end = time.monotonic() + timeout
+    while not any(m.seq >= seq for m in got) and (left := end - time.monotonic()) > 0:
+        if (m := inbox.get(timeout=left)) is None:
+            break
+        got.append(m)
+    return got
 
 
 def _keep(states: Any, poses: dict[int, Any], joints: dict[int, np.ndarray]) -> None:
