@@ -4,6 +4,8 @@ Zenoh profile files (substitutions, errors)."""
 from __future__ import annotations
 
 import json
+import threading
+import time
 from pathlib import Path
 from typing import Any
 
@@ -123,3 +125,28 @@ def test_iterating_an_inbox_waits_for_each_message_and_ends_when_it_is_closed() 
     assert not reader.is_alive() and seen == [0, 1, 2]
     _put(inbox, "s", State, _state(3))
     assert inbox.get(None) is None and [m.seq for m in inbox.drain()] == [3]
+
+
+def test_a_runs_end_takes_what_is_queued_and_waits_for_its_last_frame() -> None:
+    from deploy.runner import _until_seq
+
+    inbox: Inbox[State] = Inbox(depth=16)
+    for k in (1, 2):
+        _put(inbox, "s", State, _state(k))
+
+    def late() -> None:  # frame 3 comes once the first two were taken
+        while inbox.queued():
+            time.sleep(0.001)
+        _put(inbox, "s", State, _state(3))
+
+    sender = threading.Thread(target=late)
+    sender.start()
+    assert [m.seq for m in _until_seq(inbox, 3, 30.0)] == [1, 2, 3]
+    sender.join()
+    # Already there: nothing to wait for. Never coming: the bound, or the inbox's closing,
+    # ends the wait.
+    _put(inbox, "s", State, _state(4))
+    assert [m.seq for m in _until_seq(inbox, 3, 30.0)] == [4]
+    assert _until_seq(inbox, 9, 0.05) == []
+    inbox.close()
+    assert _until_seq(inbox, 9, 30.0) == []
