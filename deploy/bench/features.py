@@ -114,40 +114,41 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _print_tables(title: str, results: dict[str, Any]) -> None:
-    ref = results.get("sift", {}).get("ms_per_image")
+def _print_tables(title: str, summaries: dict[str, Any]) -> None:
+    """The tables of one set of pairs from each detector's ``summarise`` of all its pairs
+    (with ``points_per_image``, ``ms_per_image`` and ``families``, ``by_family``'s)."""
+    ref = summaries.get("sift", {}).get("ms_per_image")
     print(f"\n{title}")
     print(
         f"{'detector':<14}{'points':>7}{'repeat.':>9}{'m.score':>9}{'precis.':>9}"
         f"{'correct':>9}{'H ok':>9}{'ms/img':>9}{'× sift':>8}"
     )
-    for name, r in results.items():
-        s = summarise(r["pairs"])
-        ratio = r["ms_per_image"] / ref if ref else float("nan")
+    for name, s in summaries.items():
+        ratio = s["ms_per_image"] / ref if ref else float("nan")
         print(
-            f"{name:<14}{r['points_per_image']:>7.0f}{s['repeatability']:>9.3f}"
+            f"{name:<14}{s['points_per_image']:>7.0f}{s['repeatability']:>9.3f}"
             f"{s['matching_score']:>9.3f}{s['precision']:>9.3f}{s['correct']:>9.1f}"
             f"{str(s['homography_ok']) + '/' + str(s['pairs']):>9}"
-            f"{r['ms_per_image']:>9.1f}{ratio:>8.2f}"
+            f"{s['ms_per_image']:>9.1f}{ratio:>8.2f}"
         )
     print(f"\nhomographies within {CORNER_ERROR_PX:g} px, by estimator on the same matches")
     print(f"{'detector':<14}" + "".join(f"{e:>16}{'ms':>7}" for e in ESTIMATORS))
-    for name, r in results.items():
-        est = summarise(r["pairs"])["estimators"]
+    for name, s in summaries.items():
+        est = s["estimators"]
         print(
             f"{name:<14}"
             + "".join(
-                f"{str(est[e]['homography_ok']) + '/' + str(len(r['pairs'])):>16}"
+                f"{str(est[e]['homography_ok']) + '/' + str(s['pairs']):>16}"
                 f"{est[e]['ms_median']:>7.2f}"
                 for e in ESTIMATORS
             )
         )
-    families = sorted({row["family"] for r in results.values() for row in r["pairs"]})
+    families = sorted({f for s in summaries.values() for f in s["families"]})
     for measure in ("repeatability", "matching_score", "homography_ok"):
         print(f"\n{measure.replace('_', ' ')} by family")
         print(f"{'detector':<14}" + "".join(f"{f[:12]:>13}" for f in families))
-        for name, r in results.items():
-            fams = by_family(r["pairs"])
+        for name, s in summaries.items():
+            fams = s["families"]
             cells = [
                 f"{fams[f]['homography_ok']}/{fams[f]['pairs']}"
                 if measure == "homography_ok"
@@ -191,11 +192,14 @@ def cmd_features(args: argparse.Namespace) -> int:
     for label, pairs in sets.items():
         print(f"{label}: {len(pairs)} pairs …", flush=True)
         results = evaluate(pairs, names, args.repeats)
-        _print_tables(f"{label} ({len(pairs)} pairs)", results)
-        out["sets"][label] = {
+        summaries = {
             name: {**{k: v for k, v in r.items() if k != "pairs"}, **summarise(r["pairs"])}
-            | {"families": by_family(r["pairs"]), "pairs": r["pairs"]}
+            | {"families": by_family(r["pairs"])}
             for name, r in results.items()
+        }
+        _print_tables(f"{label} ({len(pairs)} pairs)", summaries)
+        out["sets"][label] = {
+            name: summaries[name] | {"pairs": r["pairs"]} for name, r in results.items()
         }
     write_json(args.json, out)
     return 0
