@@ -487,7 +487,6 @@ def describe(
         angle[p] = theta
         co = math.cos(np.float64(np.float32(theta)))
         sn = math.sin(np.float64(np.float32(theta)))
-        acc[:] = 0.0
         # The window as a lattice of box sums of side s at the rotated positions (u, v) =
         # (b − 10, a − 10)·s; each cell's Haar responses are differences of its 2×2 corners.
         half = 0.5 * s
