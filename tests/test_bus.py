@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import threading
-import time
 from pathlib import Path
 from typing import Any
 
@@ -133,15 +132,18 @@ def test_a_runs_end_takes_what_is_queued_and_waits_for_its_last_frame() -> None:
     inbox: Inbox[State] = Inbox(depth=16)
     for k in (1, 2):
         _put(inbox, "s", State, _state(k))
+    sender = threading.Thread(target=_put, args=(inbox, "s", State, _state(3)))
 
-    def late() -> None:  # frame 3 comes once the first two were taken
-        while inbox.queued():
-            time.sleep(0.001)
-        _put(inbox, "s", State, _state(3))
+    class LateThird:  # frame 3 is sent as the first two are taken: it comes during the wait
+        def drain(self) -> list[State]:
+            got = inbox.drain()
+            sender.start()
+            return got
 
-    sender = threading.Thread(target=late)
-    sender.start()
-    assert [m.seq for m in _until_seq(inbox, 3, 30.0)] == [1, 2, 3]
+        def get(self, timeout: float) -> State | None:
+            return inbox.get(timeout)
+
+    assert [m.seq for m in _until_seq(LateThird(), 3, 30.0)] == [1, 2, 3]
     sender.join()
     # Already there: nothing to wait for. Never coming: the bound, or the inbox's closing,
     # ends the wait.
