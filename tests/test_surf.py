@@ -209,6 +209,18 @@ def test_threads_give_the_same_features(photo: np.ndarray) -> None:
         SurfParams(threads=0)
 
 
+@pytest.mark.parametrize("engine", ["numba", "numpy"])
+def test_a_uint8_image_is_the_float_image_of_its_levels(photo: np.ndarray, engine: str) -> None:
+    # The integral image divides each uint8 level by 255 as it sums: the same integral image
+    # as the float image photo / 255, hence the same features, bit for bit.
+    params = SurfParams(max_features=800)
+    levels = detect_and_describe(photo, params, engine=engine)  # type: ignore[arg-type]
+    floats = detect_and_describe(photo / 255.0, params, engine=engine)  # type: ignore[arg-type]
+    assert len(levels) > 100
+    for field in ("xy", "scale", "response", "laplacian", "angle", "descriptors"):
+        np.testing.assert_array_equal(getattr(levels, field), getattr(floats, field))
+
+
 def test_orientation_directions_follow_atan2() -> None:
     from shared.vision import _surf_jit
     from shared.vision.surf import _angle
@@ -225,3 +237,36 @@ def test_orientation_directions_follow_atan2() -> None:
     kernel = np.array([_surf_jit.direction(x, y) for x, y in zip(dx, dy, strict=True)])
     # One polynomial in both engines; the kernel's fused multiply-adds round the last bit.
     np.testing.assert_allclose(kernel, fast, rtol=0, atol=1e-14)
+
+
+@pytest.mark.parametrize("step", [1, 2, 4])
+def test_hessian_kernels_give_the_numpy_maps_bit_for_bit(photo: np.ndarray, step: int) -> None:
+    # Each layer read contiguously (step 1, the two phases at step 2) or through strided
+    # views, and det_at's single samples (the outer layers): all the numpy path's values.
+    from shared.vision import _surf_jit
+    from shared.vision.surf import HESSIAN_WEIGHT, _hessian_grid, _image, _Integral
+
+    ii = _Integral(_image(photo), 60, "numba")
+    sides = np.array([15, 27, 39, 51])
+    ny, nx = (ii.h + step - 1) // step, (ii.w + step - 1) // step
+    ways = {"ii": ii.ii[None]}  # contiguous at step 1, strided views beyond
+    if step <= 2:
+        phased = np.empty((step, ii.ii.shape[0], (ii.ii.shape[1] + step - 1) // step))
+        _surf_jit.deinterleave(ii.ii, step, phased)
+        ways["phases"] = phased
+    rng = np.random.default_rng(0)
+    ys, xs = rng.integers(0, ny, 50), rng.integers(0, nx, 50)
+    for k, side in enumerate(sides):
+        want_det, want_sign = _hessian_grid(ii, int(side), step, ny, nx)
+        for name, view in ways.items():
+            det, sign = np.empty((4, ny, nx)), np.empty((4, ny, nx), np.int8)
+            _surf_jit.hessian_octave(
+                ii.ii, view, ii.pad, sides, step, HESSIAN_WEIGHT, det, sign, k, k + 1, 0, ny
+            )
+            np.testing.assert_array_equal(det[k], want_det, err_msg=name)
+            np.testing.assert_array_equal(sign[k], want_sign, err_msg=name)
+        got = [
+            _surf_jit.det_at(ii.ii, ii.pad, int(side), step, HESSIAN_WEIGHT, y, x)
+            for y, x in zip(ys, xs, strict=True)
+        ]
+        np.testing.assert_array_equal(got, want_det[ys, xs])

@@ -27,9 +27,10 @@ CONTRACT = {"contract"}
 
 
 @njit(cache=True, nogil=True)
-def integral(img: np.ndarray, pad: int, out: np.ndarray) -> None:
-    """The integral image of ``img`` (h, w) float64 into ``out`` (h + 1 + 2·pad,
-    w + 1 + 2·pad): out[pad + y, pad + x] = Σ img[r < y, c < x] (Bay et al., §3.1), padded as
+def integral(img: np.ndarray, scale: float, pad: int, out: np.ndarray) -> None:
+    """The integral image of ``img`` / ``scale`` (``img`` (h, w) uint8 or float64, each
+    pixel divided as it is read) into ``out`` (h + 1 + 2·pad, w + 1 + 2·pad) float64:
+    out[pad + y, pad + x] = Σ img[r < y, c < x] / scale (Bay et al., §3.1), padded as
     ``np.pad(…, mode="edge")`` pads, summed in the order of ``cumsum(0).cumsum(1)``."""
     h, w = img.shape
     col = np.zeros(w)
@@ -39,7 +40,7 @@ def integral(img: np.ndarray, pad: int, out: np.ndarray) -> None:
         row[: pad + 1] = 0.0
         run = 0.0
         for x in range(w):
-            col[x] += img[y, x]
+            col[x] += img[y, x] / scale
             run += col[x]
             row[pad + 1 + x] = run
         row[pad + 1 + w :] = run
@@ -88,7 +89,8 @@ def _hessian_row(
     ii: np.ndarray, r: int, pad: int, side: int, step: int, weight: float, drow: np.ndarray,
     srow: np.ndarray,
 ) -> None:  # fmt: skip
-    """One row of ``hessian_octave`` at sampling step ``step`` > 1: as at step 1, through
+    """One row of ``hessian_octave`` at a sampling step without a phased copy (4 and more:
+    small maps, for which the copy costs what it saves): as ``_hessian_phased_row``, through
     strided views."""
     n = step * drow.shape[0]
     lobe = side // 3
@@ -116,62 +118,141 @@ def _hessian_row(
 
 
 @njit(cache=True, nogil=True)
-def _hessian_dense_row(
-    ii: np.ndarray, r: int, pad: int, side: int, weight: float, drow: np.ndarray,
+def deinterleave(ii: np.ndarray, step: int, out: np.ndarray) -> None:
+    """The columns of ``ii`` (H, W) by their phase modulo ``step``: out[p, r, j] =
+    ii[r, j·step + p], ``out`` (step, H, ⌈W / step⌉) (a phase's columns past W are left as
+    they are). At that step every box corner's samples are then one contiguous run of a
+    phase's row, a loop that vectorises where the strided one does not."""
+    h, w = ii.shape
+    for r in range(h):
+        row = ii[r]
+        for p in range(step):
+            o = out[p, r]
+            for j in range((w - p + step - 1) // step):
+                o[j] = row[j * step + p]
+
+
+@njit(cache=True, nogil=True)
+def _run(phased: np.ndarray, r: int, c: int, n: int) -> np.ndarray:
+    """ii[r, c], ii[r, c + step], … (n samples) as one contiguous view of ``phased``."""
+    step = phased.shape[0]
+    return phased[c % step, r, c // step : c // step + n]
+
+
+@njit(cache=True, nogil=True)
+def _hessian_phased_row(
+    phased: np.ndarray, r: int, pad: int, side: int, weight: float, drow: np.ndarray,
     srow: np.ndarray,
 ) -> None:  # fmt: skip
-    """One row of ``hessian_octave`` at sampling step 1: each box corner's columns are one
-    contiguous view of an integral-image row, so that the loop over them vectorises. Dyy:
-    rows ±half (outer box) and ±mid (middle lobe), columns of the lobe's width; Dxx the
-    transpose; Dxy: four lobes around the centre's one-pixel cross, rows and columns −lobe,
-    0, 1, lobe + 1."""
+    """One row of ``hessian_octave`` from ``phased`` (the integral image as its step's phases,
+    ``deinterleave``; at step 1 the image itself): each box corner's samples are one
+    contiguous view, so that the loop over them vectorises. Dyy: rows ±half (outer box) and
+    ±mid (middle lobe), columns of the lobe's width; Dxx the transpose; Dxy: four lobes
+    around the centre's one-pixel cross, rows and columns −lobe, 0, 1, lobe + 1."""
     n = drow.shape[0]
     lobe = side // 3
     half = (side - 1) // 2
     mid = (lobe - 1) // 2
     c = pad
-    ya, yb, yc, yd = ii[r - half], ii[r + half + 1], ii[r - mid], ii[r + mid + 1]
+    ya, yb, yc, yd = r - half, r + half + 1, r - mid, r + mid + 1
     q0, q1 = c - (lobe - 1), c + lobe
-    xa, xb = ii[r - (lobe - 1)], ii[r + lobe]
+    xa, xb = r - (lobe - 1), r + lobe
     e0, e1, m0, m1 = c - half, c + half + 1, c - mid, c + mid + 1
-    g, h, i, j = ii[r - lobe], ii[r], ii[r + 1], ii[r + lobe + 1]
+    g, h, i, j = r - lobe, r, r + 1, r + lobe + 1
     cl, c1, cp = c - lobe, c + 1, c + lobe + 1
+    v = phased
     _hessian_views(
         side, weight, drow, srow,
-        ya[q0 : q0 + n], ya[q1 : q1 + n], yb[q0 : q0 + n], yb[q1 : q1 + n],
-        yc[q0 : q0 + n], yc[q1 : q1 + n], yd[q0 : q0 + n], yd[q1 : q1 + n],
-        xa[e0 : e0 + n], xa[e1 : e1 + n], xb[e0 : e0 + n], xb[e1 : e1 + n],
-        xa[m0 : m0 + n], xa[m1 : m1 + n], xb[m0 : m0 + n], xb[m1 : m1 + n],
-        g[cl : cl + n], g[c : c + n], g[c1 : c1 + n], g[cp : cp + n],
-        h[cl : cl + n], h[c : c + n], h[c1 : c1 + n], h[cp : cp + n],
-        i[cl : cl + n], i[c : c + n], i[c1 : c1 + n], i[cp : cp + n],
-        j[cl : cl + n], j[c : c + n], j[c1 : c1 + n], j[cp : cp + n],
+        _run(v, ya, q0, n), _run(v, ya, q1, n), _run(v, yb, q0, n), _run(v, yb, q1, n),
+        _run(v, yc, q0, n), _run(v, yc, q1, n), _run(v, yd, q0, n), _run(v, yd, q1, n),
+        _run(v, xa, e0, n), _run(v, xa, e1, n), _run(v, xb, e0, n), _run(v, xb, e1, n),
+        _run(v, xa, m0, n), _run(v, xa, m1, n), _run(v, xb, m0, n), _run(v, xb, m1, n),
+        _run(v, g, cl, n), _run(v, g, c, n), _run(v, g, c1, n), _run(v, g, cp, n),
+        _run(v, h, cl, n), _run(v, h, c, n), _run(v, h, c1, n), _run(v, h, cp, n),
+        _run(v, i, cl, n), _run(v, i, c, n), _run(v, i, c1, n), _run(v, i, cp, n),
+        _run(v, j, cl, n), _run(v, j, c, n), _run(v, j, c1, n), _run(v, j, cp, n),
     )  # fmt: skip
 
 
 @njit(cache=True, nogil=True)
 def hessian_octave(
     ii: np.ndarray,
+    phased: np.ndarray,
     pad: int,
     sides: np.ndarray,
     step: int,
     weight: float,
     det: np.ndarray,
     sign: np.ndarray,
+    k0: int,
+    k1: int,
     y0: int,
     y1: int,
 ) -> None:
-    """Rows ``y0``…``y1 - 1`` of every layer of one octave: det(H) into ``det`` (layers, ny,
-    nx) float64 and the sign of the Laplacian into ``sign`` (layers, ny, nx) int8, for the box
-    filters of sides ``sides`` (layers,) sampled every ``step`` pixels (Bay et al., §3.2–3.4),
-    bit for bit as the numpy path computes them."""
-    for k in range(sides.shape[0]):
+    """Rows ``y0``…``y1 - 1`` of layers ``k0``…``k1 - 1`` of one octave: det(H) into ``det``
+    (layers, ny, nx) float64 and the sign of the Laplacian into ``sign`` (layers, ny, nx)
+    int8, for the box filters of sides ``sides`` (layers,) sampled every ``step`` pixels
+    (Bay et al., §3.2–3.4),
+    bit for bit as the numpy path computes them. ``phased``: the integral image ``ii`` as
+    ``step`` phases (``deinterleave``) when it has ``step`` of them, read contiguously;
+    otherwise ``ii`` is read through strided views. Only layers ``k0``…``k1 - 1`` are
+    computed (the detector computes the inner ones; ``det_at`` gives the rest where read)."""
+    for k in range(k0, k1):
         for iy in range(y0, y1):
             r = pad + iy * step
-            if step == 1:
-                _hessian_dense_row(ii, r, pad, sides[k], weight, det[k, iy], sign[k, iy])
+            if phased.shape[0] == step:
+                _hessian_phased_row(phased, r, pad, sides[k], weight, det[k, iy], sign[k, iy])
             else:
                 _hessian_row(ii, r, pad, sides[k], step, weight, det[k, iy], sign[k, iy])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def det_at(
+    ii: np.ndarray, pad: int, side: int, step: int, weight: float, iy: int, ix: int
+) -> float:
+    """det(H) of the box filter of side ``side`` at one sample (iy, ix) of the grid of step
+    ``step``: ``_hessian_views``'s arithmetic for one element, in its order, so the value is
+    the map's bit for bit."""
+    lobe = side // 3
+    half = (side - 1) // 2
+    mid = (lobe - 1) // 2
+    r = pad + iy * step
+    c = pad + ix * step
+    q0, q1 = c - (lobe - 1), c + lobe
+    dyy = (
+        ii[r + half + 1, q1] - ii[r - half, q1] - ii[r + half + 1, q0] + ii[r - half, q0]
+    ) - 3 * (ii[r + mid + 1, q1] - ii[r - mid, q1] - ii[r + mid + 1, q0] + ii[r - mid, q0])
+    ra, rb = r - (lobe - 1), r + lobe
+    e0, e1, m0, m1 = c - half, c + half + 1, c - mid, c + mid + 1
+    dxx = (ii[rb, e1] - ii[ra, e1] - ii[rb, e0] + ii[ra, e0]) - 3 * (
+        ii[rb, m1] - ii[ra, m1] - ii[rb, m0] + ii[ra, m0]
+    )
+    g, h, i, j = r - lobe, r, r + 1, r + lobe + 1
+    cl, c1, cp = c - lobe, c + 1, c + lobe + 1
+    dxy = (
+        (ii[h, c] - ii[g, c] - ii[h, cl] + ii[g, cl])
+        + (ii[j, cp] - ii[i, cp] - ii[j, c1] + ii[i, c1])
+        - (ii[h, cp] - ii[g, cp] - ii[h, c1] + ii[g, c1])
+        - (ii[j, c] - ii[i, c] - ii[j, cl] + ii[i, cl])
+    )
+    area = float(side * side)
+    dxx /= area
+    dyy /= area
+    dxy /= area
+    w = weight * dxy
+    return dxx * dyy - w * w
+
+
+@njit(cache=True, nogil=True)
+def _value(
+    stack: np.ndarray, ii: np.ndarray, pad: int, sides: np.ndarray, step: int, weight: float,
+    k: int, y: int, x: int,
+) -> float:  # fmt: skip
+    """stack[k, y, x], computed by ``det_at`` in the outer layers (0 and the last), which
+    the detector does not map: only their samples next to a candidate are ever read."""
+    if k == 0 or k == stack.shape[0] - 1:
+        return det_at(ii, pad, sides[k], step, weight, y, x)
+    return stack[k, y, x]
 
 
 @njit(cache=True, nogil=True)
@@ -187,11 +268,24 @@ def _row_peaks(row: np.ndarray, threshold: float, flag: np.ndarray) -> None:
     flag[nx - 1] = (row[nx - 1] > threshold) & (row[nx - 1] >= row[nx - 2])
 
 
+# The 3×3 block around a sample, its centre first: where the maps are smooth the sample
+# across from it in the next layer is the likeliest to exceed it, and an outer layer's
+# sample costs a det_at.
+_AROUND_Y = np.array([0, 0, 0, -1, 1, -1, -1, 1, 1])
+_AROUND_X = np.array([0, -1, 1, 0, 0, -1, 1, -1, 1])
+
+
 @njit(cache=True, nogil=True)
-def local_maxima(stack: np.ndarray, threshold: float, y0: int, y1: int) -> np.ndarray:
+def local_maxima(
+    stack: np.ndarray, ii: np.ndarray, pad: int, sides: np.ndarray, step: int, weight: float,
+    threshold: float, y0: int, y1: int,
+) -> np.ndarray:  # fmt: skip
     """(k, y, x) rows (M, 3) int64 of inner-layer samples of rows ``y0``…``y1 - 1`` above
     ``threshold`` and ≥ all 26 neighbours in their 3×3×3 block (outside the map counts as
-    −∞), in C order (Bay et al., §3.2–3.4)."""
+    −∞), in C order (Bay et al., §3.2–3.4). The outer layers of ``stack`` are not read:
+    their samples come from ``det_at`` (``ii``, ``pad``, the octave's ``sides``, ``step``,
+    ``weight``), for the few that pass the tests in the sample's own layer and the inner
+    one beside it."""
     n, ny, nx = stack.shape
     out = np.empty((1024, 3), np.int64)
     m = 0
@@ -199,6 +293,7 @@ def local_maxima(stack: np.ndarray, threshold: float, y0: int, y1: int) -> np.nd
         return out[:0].copy()
     flag = np.zeros(nx, np.bool_)
     for k in range(1, n - 1):
+        inner = 1 if k + 1 < n - 1 else -1  # the neighbouring layer that is mapped, if any
         for y in range(y0, y1):
             _row_peaks(stack[k, y], threshold, flag)
             for x in range(nx):
@@ -206,22 +301,20 @@ def local_maxima(stack: np.ndarray, threshold: float, y0: int, y1: int) -> np.nd
                     continue
                 v = stack[k, y, x]
                 ok = True
-                for dk in range(-1, 2):
-                    for dy in range(-1, 2):
-                        yy = y + dy
-                        if yy < 0 or yy >= ny:
-                            continue
-                        for dx in range(-1, 2):
-                            xx = x + dx
-                            if xx < 0 or xx >= nx:
-                                continue
-                            if stack[k + dk, yy, xx] > v:
-                                ok = False
-                                break
-                        if not ok:
-                            break
+                for t in range(9):  # its own layer
+                    yy, xx = y + _AROUND_Y[t], x + _AROUND_X[t]
+                    if 0 <= yy < ny and 0 <= xx < nx and stack[k, yy, xx] > v:
+                        ok = False
+                        break
+                for dk in (inner, -inner):  # the layers beside it, a mapped one first
                     if not ok:
                         break
+                    for t in range(9):
+                        yy, xx = y + _AROUND_Y[t], x + _AROUND_X[t]
+                        if 0 <= yy < ny and 0 <= xx < nx:
+                            if _value(stack, ii, pad, sides, step, weight, k + dk, yy, xx) > v:
+                                ok = False
+                                break
                 if ok:
                     if m == out.shape[0]:
                         grown = np.empty((2 * m, 3), np.int64)
@@ -235,24 +328,32 @@ def local_maxima(stack: np.ndarray, threshold: float, y0: int, y1: int) -> np.nd
 
 
 @njit(cache=True, nogil=True)
-def _fit(stack: np.ndarray, k: int, y: int, x: int) -> tuple[float, float, float, float, bool]:
+def _fit(
+    stack: np.ndarray, ii: np.ndarray, pad: int, sides: np.ndarray, step: int, weight: float,
+    k: int, y: int, x: int,
+) -> tuple[float, float, float, float, bool]:  # fmt: skip
     """One Newton step of the 3-D quadratic fit at interior sample (k, y, x): the offset
     (dk, dy, dx) in samples, the interpolated response, and whether H was solvable. H is
-    solved by Cramer's rule, in the order of operations of the numpy path's ``_fit``."""
+    solved by Cramer's rule, in the order of operations of the numpy path's ``_fit``. The
+    layers k ± 1 are read through ``_value`` (an outer one is not mapped)."""
+
+    def at(dk: int, dy: int, dx: int) -> float:
+        return _value(stack, ii, pad, sides, step, weight, k + dk, y + dy, x + dx)
+
     c = stack[k, y, x]
-    g0 = 0.5 * (stack[k + 1, y, x] - stack[k - 1, y, x])
+    g0 = 0.5 * (at(1, 0, 0) - at(-1, 0, 0))
     g1 = 0.5 * (stack[k, y + 1, x] - stack[k, y - 1, x])
     g2 = 0.5 * (stack[k, y, x + 1] - stack[k, y, x - 1])
-    h00 = stack[k + 1, y, x] + stack[k - 1, y, x] - 2 * c
+    h00 = at(1, 0, 0) + at(-1, 0, 0) - 2 * c
     h11 = stack[k, y + 1, x] + stack[k, y - 1, x] - 2 * c
     h22 = stack[k, y, x + 1] + stack[k, y, x - 1] - 2 * c
     h01 = 0.25 * (
-        stack[k + 1, y + 1, x] - stack[k + 1, y - 1, x]
-        - stack[k - 1, y + 1, x] + stack[k - 1, y - 1, x]
+        at(1, 1, 0) - at(1, -1, 0)
+        - at(-1, 1, 0) + at(-1, -1, 0)
     )  # fmt: skip
     h02 = 0.25 * (
-        stack[k + 1, y, x + 1] - stack[k + 1, y, x - 1]
-        - stack[k - 1, y, x + 1] + stack[k - 1, y, x - 1]
+        at(1, 0, 1) - at(1, 0, -1)
+        - at(-1, 0, 1) + at(-1, 0, -1)
     )  # fmt: skip
     h12 = 0.25 * (
         stack[k, y + 1, x + 1] - stack[k, y + 1, x - 1]
@@ -284,7 +385,10 @@ def _toward(offset: float) -> int:
 
 
 @njit(cache=True, nogil=True)
-def refine(stack: np.ndarray, cand: np.ndarray, iterations: int) -> tuple[np.ndarray, np.ndarray]:
+def refine(
+    stack: np.ndarray, ii: np.ndarray, pad: int, sides: np.ndarray, step: int, weight: float,
+    cand: np.ndarray, iterations: int,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
     """The numpy path's ``_refine`` (Bay et al., §3.2–3.4) per candidate: fit; where an
     offset exceeds 0.5 sample, move one sample toward the peak and fit again, at most
     ``iterations`` fits. Returns (k, y, x, dk, dy, dx) rows (N, 6) and responses (N,), one per
@@ -300,7 +404,7 @@ def refine(stack: np.ndarray, cand: np.ndarray, iterations: int) -> tuple[np.nda
         for it in range(iterations):
             if not (1 <= k <= n - 2 and 0 < y < ny - 1 and 0 < x < nx - 1):
                 break
-            o0, o1, o2, value, ok = _fit(stack, k, y, x)
+            o0, o1, o2, value, ok = _fit(stack, ii, pad, sides, step, weight, k, y, x)
             if not ok:
                 break
             if abs(o0) <= 0.5 and abs(o1) <= 0.5 and abs(o2) <= 0.5:

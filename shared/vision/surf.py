@@ -130,37 +130,40 @@ class SurfFeatures(SurfKeypoints):
 
 
 def _image(gray: np.ndarray) -> np.ndarray:
-    """Validate and scale to float64 in [0, 1]."""
+    """Validate: uint8 (kept as it is: the integral image scales it to [0, 1] as it sums) or
+    float64 in [0, 1]."""
     a = np.asarray(gray)
     if a.ndim != 2:
         raise ValueError(f"SURF needs a 2-D grey image, got shape {a.shape}")
     if min(a.shape) < 32:
         raise ValueError(f"image {a.shape[1]}x{a.shape[0]} is too small for SURF (32x32 at least)")
     if a.dtype == np.uint8:
-        return a.astype(np.float64) / 255.0
+        return np.ascontiguousarray(a)
     if a.dtype.kind != "f":
         raise ValueError(f"expected uint8 or float in [0, 1], got {a.dtype}")
     if not np.all(np.isfinite(a)):
         raise ValueError("image contains NaN or Inf")
     if a.min() < 0 or a.max() > 1:
         raise ValueError(f"float image must lie in [0, 1], got [{a.min():.3g}, {a.max():.3g}]")
-    return a.astype(np.float64)
+    return np.ascontiguousarray(a, np.float64)
 
 
 class _Integral:
-    """Integral image ii[y, x] = Σ I[r < y, c < x] (Bay et al., §3.1), padded by ``pad`` on
-    every side so that any box within ``pad`` of the image is a constant-time look-up; the
-    numba engine builds the same array in one pass."""
+    """Integral image ii[y, x] = Σ I[r < y, c < x] (Bay et al., §3.1) of ``img`` from
+    ``_image`` (uint8 counts as v / 255), padded by ``pad`` on every side so that any box
+    within ``pad`` of the image is a constant-time look-up; the numba engine builds the same
+    array in one pass over the pixels."""
 
     def __init__(self, img: np.ndarray, pad: int, engine: Engine) -> None:
         self.h, self.w = img.shape
         self.pad = pad
+        scale = 255.0 if img.dtype == np.uint8 else 1.0
         if engine == "numba":
             self.ii = np.empty((self.h + 1 + 2 * pad, self.w + 1 + 2 * pad))
-            _surf_jit.integral(np.ascontiguousarray(img), pad, self.ii)
+            _surf_jit.integral(img, scale, pad, self.ii)
             return
         ii = np.zeros((img.shape[0] + 1, img.shape[1] + 1))
-        ii[1:, 1:] = img.cumsum(0).cumsum(1)
+        ii[1:, 1:] = (img.astype(np.float64) / scale).cumsum(0).cumsum(1)
         self.ii = np.pad(ii, pad, mode="edge")
 
     def grid(self, dr: int, dc: int, step: int, ny: int, nx: int) -> np.ndarray:
@@ -328,7 +331,12 @@ def _octaves(
 ) -> list[tuple[np.ndarray, np.ndarray, int]]:
     """Per octave: det maps (layers, ny, nx) float64, Laplacian signs (layers, ny, nx) int8
     and the sampling step. The numba engine computes every octave in one parallel section,
-    each thread its band of rows of each: one wake-up of the threads per image."""
+    each thread its band of rows of each: one wake-up of the threads per image. It maps only
+    the inner layers, the ones searched for maxima: the outer two of each octave are read
+    only beside a candidate, and ``_surf_jit.det_at`` computes those samples (half the maps'
+    work; the same values). An octave of step 2 reads the integral image's two column
+    phases (``_surf_jit.deinterleave``): its loops then vectorise, 2.8× faster than over
+    strided columns (4.8 → 1.7 ms, one thread), for a 0.4 ms copy."""
     out = []
     for o, sides in enumerate(filter_sides(params.n_octaves, params.n_scales)):
         step = params.initial_step * 2**o
@@ -341,19 +349,27 @@ def _octaves(
             out.append((np.empty(shape), np.empty(shape, np.int8), step))
     if engine == "numba":
         filters = [np.asarray(f, np.int64) for f in filter_sides(params.n_octaves, params.n_scales)]
+        phased = {1: ii.ii[None]}  # step 1: the image itself; step 2: its two phases
+        if any(step == 2 for _, _, step in out):
+            phased[2] = np.empty((2, ii.ii.shape[0], (ii.ii.shape[1] + 1) // 2))
+            _surf_jit.deinterleave(ii.ii, 2, phased[2])
 
         def band(o: int, y0: int, y1: int) -> None:
             stack, signs, step = out[o]
             _surf_jit.hessian_octave(
-                ii.ii, ii.pad, filters[o], step, HESSIAN_WEIGHT, stack, signs, y0, y1
-            )
+                ii.ii, phased.get(step, phased[1]), ii.pad, filters[o], step, HESSIAN_WEIGHT,
+                stack, signs, 1, len(filters[o]) - 1, y0, y1,
+            )  # fmt: skip
 
         parallel.in_shares([stack.shape[1] for stack, _, _ in out], params.threads, band)
     return out
 
 
 def _candidates(
-    octaves: list[tuple[np.ndarray, np.ndarray, int]], params: SurfParams, engine: Engine
+    ii: _Integral,
+    octaves: list[tuple[np.ndarray, np.ndarray, int]],
+    params: SurfParams,
+    engine: Engine,
 ) -> list[np.ndarray]:
     """Per octave, the (k, y, x) rows (M, 3) int64 of its 3×3×3 maxima above the threshold,
     in C order. The numba engine finds them in one parallel section (bands of rows of every
@@ -362,8 +378,14 @@ def _candidates(
         return [_local_maxima(stack, params.threshold) for stack, _, _ in octaves]
     found: dict[tuple[int, int], np.ndarray] = {}
 
+    filters = [np.asarray(f, np.int64) for f in filter_sides(params.n_octaves, params.n_scales)]
+
     def band(o: int, y0: int, y1: int) -> None:
-        found[o, y0] = _surf_jit.local_maxima(octaves[o][0], float(params.threshold), y0, y1)
+        stack, _, step = octaves[o]
+        found[o, y0] = _surf_jit.local_maxima(
+            stack, ii.ii, ii.pad, filters[o], step, HESSIAN_WEIGHT, float(params.threshold),
+            y0, y1,
+        )  # fmt: skip
 
     parallel.in_shares([stack.shape[1] for stack, _, _ in octaves], params.threads, band)
     out = []
@@ -393,12 +415,15 @@ def _detect(ii: _Integral, params: SurfParams, engine: Engine) -> SurfKeypoints:
     xs, ys, ss, rs, ls = [], [], [], [], []
     octaves = _octaves(ii, params, engine)
     for layer_sides, (stack, signs, step), cand in zip(
-        sides, octaves, _candidates(octaves, params, engine), strict=True
+        sides, octaves, _candidates(ii, octaves, params, engine), strict=True
     ):
         if engine == "numpy":
             fit, value = _refine(stack, cand) if len(cand) else (np.zeros((0, 6)), np.zeros(0))
         else:
-            fit, value = _surf_jit.refine(stack, cand, REFINE_ITERATIONS)
+            fit, value = _surf_jit.refine(
+                stack, ii.ii, ii.pad, np.asarray(layer_sides, np.int64), step, HESSIAN_WEIGHT,
+                cand, REFINE_ITERATIONS,
+            )  # fmt: skip
         if len(fit) == 0:
             continue
         k = fit[:, 0].astype(int)
@@ -625,5 +650,6 @@ def warm_up() -> float:
     t0 = time.perf_counter()
     y, x = np.mgrid[0:96, 0:96]
     blob = 0.2 + 0.6 * np.exp(-((x - 48.0) ** 2 + (y - 48.0) ** 2) / (2 * 4.0**2))
-    detect_and_describe(blob, SurfParams(threshold=1e-6, n_octaves=1))
+    for image in (blob, np.round(blob * 255).astype(np.uint8)):  # the kernels of both types
+        detect_and_describe(image, SurfParams(threshold=1e-6, n_octaves=1))
     return time.perf_counter() - t0
