@@ -7,12 +7,13 @@ import os
 import platform
 import random
 import socket
-import threading
 import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from shared.bus import Decode, MessageT
 
 
 def machine_info() -> dict[str, Any]:
@@ -67,18 +68,19 @@ def free_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
 
 
-def stamp_arrivals(inbox: Any, arrivals: dict[int, float]) -> threading.Thread:
-    """A thread that records when each message's ``seq`` is first handed over
-    (perf_counter), until ``inbox`` is closed. One thread per stream: a shared loop would add
-    its own delay to the measured latency."""
+def stamped(cls: type[MessageT], arrivals: dict[int, float]) -> Decode[MessageT]:
+    """A decoder for ``Bus.subscribe_raw`` that records when each message's ``seq`` first
+    arrives (perf_counter, as Zenoh hands this process the sample, before it is decoded), so
+    that what is measured is the system's latency and not the measuring process's own
+    decoding and thread hand-overs (those took 1 ms of a loop's 25, measured)."""
 
-    def stamp() -> None:
-        for msg in inbox:
-            arrivals.setdefault(msg.seq, time.perf_counter())
+    def decode(_key: str, payload: bytes, _attachment: bytes | None) -> MessageT:
+        now = time.perf_counter()
+        msg = cls.decode(payload)
+        arrivals.setdefault(msg.seq, now)
+        return msg
 
-    thread = threading.Thread(target=stamp, name="arrivals", daemon=True)
-    thread.start()
-    return thread
+    return decode
 
 
 def percentiles(values: list[float]) -> dict[str, float | None]:

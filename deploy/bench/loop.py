@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from deploy.bench.common import machine_info, percentiles, stamp_arrivals
+from deploy.bench.common import machine_info, percentiles, stamped
 from deploy.output import write_json
 from deploy.runner import RunOptions, run
 from deploy.supervisor import Supervisor
@@ -22,8 +22,8 @@ from shared.messages import Command, Image, Matches, ServoError
 def bench_realtime(
     scenario: str, seconds: float, robot: str, endpoint: str, overrides: list[str]
 ) -> dict[str, Any]:
-    """Run the stack in real time for ``seconds`` and measure, in this process, when each
-    frame's image and command arrive (one clock)."""
+    """Run the stack in real time for ``seconds`` and measure, in this process (the stack's
+    router, one clock), when each frame's image and command arrive."""
     sup = Supervisor(
         scenario,
         robot=robot,
@@ -42,17 +42,13 @@ def bench_realtime(
     sup.open()
     try:
         keys = sup.bus.keys
-        images = sup.bus.subscribe({keys.image: Image}, depth=4096)
-        commands = sup.bus.subscribe({keys.command: Command}, depth=4096)
+        # Stamped as they arrive; the inboxes keep only the latest (nothing reads them).
+        sup.bus.subscribe_raw({keys.image: stamped(Image, image_at)}, depth=1)
+        sup.bus.subscribe_raw({keys.command: stamped(Command, command_at)}, depth=1)
         matches = sup.bus.subscribe({keys.matches: Matches}, depth=4096)
         errors = sup.bus.subscribe({keys.servo_error: ServoError}, depth=4096)
         sup.start()
-        threads = [stamp_arrivals(images, image_at), stamp_arrivals(commands, command_at)]
         sup.wait(timeout=seconds)  # the measurement; a service failing for good ends it
-        images.close()
-        commands.close()
-        for t in threads:
-            t.join(timeout=1.0)
         for m in matches.drain():
             for k, v in m.timings_ms.items():
                 stages.setdefault(k, []).append(v)
@@ -61,7 +57,7 @@ def bench_realtime(
         restarts = sup.restarts()
     finally:
         sup.stop()
-    latency = [(command_at[s] - image_at[s]) * 1e3 for s in command_at if s in image_at]
+    latency = [(command_at[s] - image_at[s]) * 1e3 for s in list(command_at) if s in image_at]
     stage = {k: percentiles(v) for k, v in stages.items()}
     processing = sum(
         (stage[k]["median"] or 0.0)

@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from deploy.bench.common import free_endpoint, machine_info, percentiles, stamp_arrivals
+from deploy.bench.common import free_endpoint, machine_info, percentiles, stamped
 from deploy.output import write_json
 from deploy.supervisor import Supervisor, recording_args
 from shared.messages import Command, State
@@ -77,11 +77,10 @@ def soak(
     sup.open()
     try:
         keys = sup.bus.keys
-        states = sup.bus.subscribe({keys.state: State}, depth=4096)
-        commands = sup.bus.subscribe({keys.command: Command}, depth=4096)
+        # Stamped as they arrive; the inboxes keep only the latest (nothing reads them).
+        sup.bus.subscribe_raw({keys.state: stamped(State, state_at)}, depth=1)
+        sup.bus.subscribe_raw({keys.command: stamped(Command, command_at)}, depth=1)
         sup.start()
-        stamp_arrivals(states, state_at)
-        stamp_arrivals(commands, command_at)
         started = time.monotonic()
         end = started + 60.0 * minutes
         published = {"camera": 0, "features": 0}
@@ -94,7 +93,8 @@ def soak(
             rows = {r["name"]: r for r in sup.table()}
             rss = {name: rss_mb(row["pid"]) for name, row in rows.items()}
             counters = {name: row["counters"] for name, row in rows.items()}
-            new = sorted(s for s in command_at if s not in seen_commands and s in state_at)
+            # list(…) copies at once: Zenoh's thread adds arrivals meanwhile
+            new = sorted(s for s in list(command_at) if s not in seen_commands and s in state_at)
             seen_commands.update(new)
             latency = [(command_at[s] - state_at[s]) * 1e3 for s in new]
             frames = {}
@@ -120,7 +120,7 @@ def soak(
                 + "".join(f"{v:8.1f}" if v is not None else "       –" for v in lat.values())
             )
             # Only what later windows need stays in memory.
-            for s in [s for s in state_at if s < (new[-1] if new else 0) - 1000]:
+            for s in [s for s in list(state_at) if s < (new[-1] if new else 0) - 1000]:
                 state_at.pop(s, None)
                 command_at.pop(s, None)
         failure = sup.failure
