@@ -159,6 +159,8 @@ class WorldConfig:
 @dataclass(frozen=True)
 class FeaturesConfig:
     """Detector, Lowe ratio, robust estimator and its reprojection threshold (pixels).
+    ``max_features``: the strongest N points of each image (500: the campaigns converge as
+    with 1000, on the same trials, for 4 ms less image→command latency; docs/benchmarks.md).
     ``surf_initial_step``: SURF's sampling step in its first octave (1 or 2).
     ``threads``: the threads SURF's kernels and the matcher run on (the same features and
     matches whatever the count; 2, the measured winner for image→command latency on a 2-core
@@ -174,7 +176,7 @@ class FeaturesConfig:
     threshold_px: float = 3.0
     confidence: float = 0.999
     max_iterations: int = 10000
-    max_features: int = 1000
+    max_features: int = 500
     # SURF's sampling step in its first octave: 1 (OpenCV's) samples every pixel, which is
     # what matches OpenCV's SURF on real JPEG and blurred photographs; 2 is the paper's, for
     # about 0.7× the time (docs/benchmarks.md, "Features").
