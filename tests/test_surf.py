@@ -241,19 +241,22 @@ def test_orientation_directions_follow_atan2() -> None:
 
 @pytest.mark.parametrize("step", [1, 2, 4])
 def test_hessian_kernels_give_the_numpy_maps_bit_for_bit(photo: np.ndarray, step: int) -> None:
-    # Each layer read contiguously (step 1, the two phases at step 2) or through strided
-    # views, and det_at's single samples (the outer layers): all the numpy path's values.
+    # Each layer read contiguously (step 1; the integral image's halves at step 2) or through
+    # strided views, and det_at's single samples (the outer layers): the numpy path's values.
     from shared.vision import _surf_jit
     from shared.vision.surf import HESSIAN_WEIGHT, _hessian_grid, _image, _Integral
 
-    ii = _Integral(_image(photo), 60, "numba")
+    ii = _Integral(_image(photo), 60, "numba", halves=True)
+    assert ii.halves is not None
+    for p in (0, 1):
+        np.testing.assert_array_equal(
+            ii.halves[p, :, : (ii.ii.shape[1] - p + 1) // 2], ii.ii[:, p::2]
+        )
     sides = np.array([15, 27, 39, 51])
     ny, nx = (ii.h + step - 1) // step, (ii.w + step - 1) // step
     ways = {"ii": ii.ii[None]}  # contiguous at step 1, strided views beyond
-    if step <= 2:
-        phased = np.empty((step, ii.ii.shape[0], (ii.ii.shape[1] + step - 1) // step))
-        _surf_jit.deinterleave(ii.ii, step, phased)
-        ways["phases"] = phased
+    if step == 2:
+        ways["halves"] = ii.halves
     rng = np.random.default_rng(0)
     ys, xs = rng.integers(0, ny, 50), rng.integers(0, nx, 50)
     for k, side in enumerate(sides):

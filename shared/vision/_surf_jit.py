@@ -27,14 +27,22 @@ CONTRACT = {"contract"}
 
 
 @njit(cache=True, nogil=True)
-def integral(img: np.ndarray, scale: float, pad: int, out: np.ndarray) -> None:
+def integral(
+    img: np.ndarray, scale: float, pad: int, out: np.ndarray, phases: np.ndarray
+) -> None:  # fmt: skip
     """The integral image of ``img`` / ``scale`` (``img`` (h, w) uint8 or float64, each
     pixel divided as it is read) into ``out`` (h + 1 + 2·pad, w + 1 + 2·pad) float64:
     out[pad + y, pad + x] = Σ img[r < y, c < x] / scale (Bay et al., §3.1), padded as
-    ``np.pad(…, mode="edge")`` pads, summed in the order of ``cumsum(0).cumsum(1)``."""
+    ``np.pad(…, mode="edge")`` pads, summed in the order of ``cumsum(0).cumsum(1)``. Each row
+    is also split into ``phases`` (step, rows, ⌈cols / step⌉) as it is made (``_split``),
+    unless that has no rows."""
     h, w = img.shape
     col = np.zeros(w)
-    out[: pad + 1, :] = 0.0
+    split = phases.shape[1] > 0
+    for r in range(pad + 1):
+        out[r, :] = 0.0
+        if split:
+            _split(out[r], phases, r)
     for y in range(h):
         row = out[pad + 1 + y]
         row[: pad + 1] = 0.0
@@ -44,9 +52,26 @@ def integral(img: np.ndarray, scale: float, pad: int, out: np.ndarray) -> None:
             run += col[x]
             row[pad + 1 + x] = run
         row[pad + 1 + w :] = run
+        if split:
+            _split(row, phases, pad + 1 + y)
     last = out[pad + h]
-    for y in range(pad + h + 1, out.shape[0]):
-        out[y, :] = last
+    for r in range(pad + h + 1, out.shape[0]):
+        out[r, :] = last
+        if split:
+            _split(last, phases, r)
+
+
+@njit(cache=True, nogil=True)
+def _split(row: np.ndarray, phases: np.ndarray, r: int) -> None:
+    """phases[p, r, j] = row[j·step + p] (step = phases.shape[0]): at that step, the samples
+    of a box corner are one contiguous run of a phase's row. A phase's columns past the row
+    are left as they are."""
+    step = phases.shape[0]
+    w = row.shape[0]
+    for p in range(step):
+        o = phases[p, r]
+        for j in range((w - p + step - 1) // step):
+            o[j] = row[j * step + p]
 
 
 @njit(cache=True, nogil=True)
@@ -118,21 +143,6 @@ def _hessian_row(
 
 
 @njit(cache=True, nogil=True)
-def deinterleave(ii: np.ndarray, step: int, out: np.ndarray) -> None:
-    """The columns of ``ii`` (H, W) by their phase modulo ``step``: out[p, r, j] =
-    ii[r, j·step + p], ``out`` (step, H, ⌈W / step⌉) (a phase's columns past W are left as
-    they are). At that step every box corner's samples are then one contiguous run of a
-    phase's row, a loop that vectorises where the strided one does not."""
-    h, w = ii.shape
-    for r in range(h):
-        row = ii[r]
-        for p in range(step):
-            o = out[p, r]
-            for j in range((w - p + step - 1) // step):
-                o[j] = row[j * step + p]
-
-
-@njit(cache=True, nogil=True)
 def _run(phased: np.ndarray, r: int, c: int, n: int) -> np.ndarray:
     """ii[r, c], ii[r, c + step], … (n samples) as one contiguous view of ``phased``."""
     step = phased.shape[0]
@@ -144,8 +154,8 @@ def _hessian_phased_row(
     phased: np.ndarray, r: int, pad: int, side: int, weight: float, drow: np.ndarray,
     srow: np.ndarray,
 ) -> None:  # fmt: skip
-    """One row of ``hessian_octave`` from ``phased`` (the integral image as its step's phases,
-    ``deinterleave``; at step 1 the image itself): each box corner's samples are one
+    """One row of ``hessian_octave`` from ``phased`` (the integral image as its step's column
+    phases, made by ``integral``; at step 1 the image itself): each box corner's samples are one
     contiguous view, so that the loop over them vectorises. Dyy: rows ±half (outer box) and
     ±mid (middle lobe), columns of the lobe's width; Dxx the transpose; Dxy: four lobes
     around the centre's one-pixel cross, rows and columns −lobe, 0, 1, lobe + 1."""
@@ -194,7 +204,8 @@ def hessian_octave(
     int8, for the box filters of sides ``sides`` (layers,) sampled every ``step`` pixels
     (Bay et al., §3.2–3.4),
     bit for bit as the numpy path computes them. ``phased``: the integral image ``ii`` as
-    ``step`` phases (``deinterleave``) when it has ``step`` of them, read contiguously;
+    ``step`` column phases (see ``integral``) when it has ``step`` of them, read contiguously
+    (a box corner's samples are then one run of a phase's row, a loop that vectorises);
     otherwise ``ii`` is read through strided views. Only layers ``k0``…``k1 - 1`` are
     computed (the detector computes the inner ones; ``det_at`` gives the rest where read)."""
     for k in range(k0, k1):

@@ -152,15 +152,21 @@ class _Integral:
     """Integral image ii[y, x] = Σ I[r < y, c < x] (Bay et al., §3.1) of ``img`` from
     ``_image`` (uint8 counts as v / 255), padded by ``pad`` on every side so that any box
     within ``pad`` of the image is a constant-time look-up; the numba engine builds the same
-    array in one pass over the pixels."""
+    array in one pass over the pixels. ``halves``: also ii's columns split by parity
+    (2, rows, ⌈cols / 2⌉), for the octave sampled every second pixel (numba engine; else
+    None)."""
 
-    def __init__(self, img: np.ndarray, pad: int, engine: Engine) -> None:
+    def __init__(self, img: np.ndarray, pad: int, engine: Engine, halves: bool = False) -> None:
         self.h, self.w = img.shape
         self.pad = pad
+        self.halves: np.ndarray | None = None
         scale = 255.0 if img.dtype == np.uint8 else 1.0
         if engine == "numba":
-            self.ii = np.empty((self.h + 1 + 2 * pad, self.w + 1 + 2 * pad))
-            _surf_jit.integral(img, scale, pad, self.ii)
+            shape = (self.h + 1 + 2 * pad, self.w + 1 + 2 * pad)
+            self.ii = np.empty(shape)
+            phases = np.empty((2, shape[0], (shape[1] + 1) // 2) if halves else (2, 0, 0))
+            _surf_jit.integral(img, scale, pad, self.ii, phases)
+            self.halves = phases if halves else None
             return
         ii = np.zeros((img.shape[0] + 1, img.shape[1] + 1))
         ii[1:, 1:] = (img.astype(np.float64) / scale).cumsum(0).cumsum(1)
@@ -335,8 +341,8 @@ def _octaves(
     the inner layers, the ones searched for maxima: the outer two of each octave are read
     only beside a candidate, and ``_surf_jit.det_at`` computes those samples (half the maps'
     work; the same values). An octave of step 2 reads the integral image's two column
-    phases (``_surf_jit.deinterleave``): its loops then vectorise, 2.8× faster than over
-    strided columns (4.8 → 1.7 ms, one thread), for a 0.4 ms copy."""
+    phases (``_Integral.halves``, split as the integral image is made): its loops then
+    vectorise, 2.8× faster than over strided columns (4.8 → 1.7 ms, one thread)."""
     out = []
     for o, sides in enumerate(filter_sides(params.n_octaves, params.n_scales)):
         step = params.initial_step * 2**o
@@ -350,9 +356,8 @@ def _octaves(
     if engine == "numba":
         filters = [np.asarray(f, np.int64) for f in filter_sides(params.n_octaves, params.n_scales)]
         phased = {1: ii.ii[None]}  # step 1: the image itself; step 2: its two phases
-        if any(step == 2 for _, _, step in out):
-            phased[2] = np.empty((2, ii.ii.shape[0], (ii.ii.shape[1] + 1) // 2))
-            _surf_jit.deinterleave(ii.ii, 2, phased[2])
+        if ii.halves is not None:  # made with the integral image when an octave has step 2
+            phased[2] = ii.halves
 
         def band(o: int, y0: int, y1: int) -> None:
             stack, signs, step = out[o]
@@ -406,7 +411,8 @@ def detect(
 def _integral(img: np.ndarray, params: SurfParams, engine: Engine) -> _Integral:
     """Integral image padded so that every filter of every octave is a plain look-up."""
     sides = filter_sides(params.n_octaves, params.n_scales)
-    return _Integral(img, max(max(o) for o in sides) // 2 + 2, engine)
+    halves = params.initial_step == 2 or params.n_octaves > 1  # an octave of step 2
+    return _Integral(img, max(max(o) for o in sides) // 2 + 2, engine, halves)
 
 
 def _detect(ii: _Integral, params: SurfParams, engine: Engine) -> SurfKeypoints:
