@@ -138,9 +138,13 @@ def test_nearest_neighbours_are_opencvs_exact_ones(photos: dict, name: str) -> N
     assert np.array_equal(np.sort(mutual.idx_a), np.sort(expected))
 
 
-def test_matching_is_exact_and_the_same_on_any_number_of_threads() -> None:
+def test_matching_is_exact_and_the_same_on_any_number_of_threads(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
     # Near-ties that float32 dot products cannot tell apart: rows of b one float32 ulp of
     # distance apart, and exact duplicates (the lower index wins, the ratio is 1: refused).
+    # Every thread asked for gets a share, however small.
+    monkeypatch.setattr("shared.vision.matching.MIN_SHARE_PRODUCTS", 1)
     rng = np.random.default_rng(7)
     a = rng.standard_normal((300, 64)).astype(np.float32)
     a /= np.linalg.norm(a, axis=1, keepdims=True)

@@ -38,6 +38,11 @@ def _empty() -> Correspondences:
 _DOT_ROUNDING = 2.0**-24
 
 
+# A thread's share of fewer dot products than this costs more to hand over than it saves:
+# 500 points against 500 (125 000 products, in the two Laplacian groups) match in 1.41 ms
+# on one thread and 1.53 on two after the loop's idle gap; 1000 against 1000 in 3.0 and 2.3.
+MIN_SHARE_PRODUCTS = 250_000
+
 Neighbours = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]
 
 
@@ -80,8 +85,10 @@ def _l2_neighbours(
     second-nearest distances, and with ``mutual`` each row of b's nearest row of a (else
     None). Every thread takes its share of every pair's rows and computes their dot products
     with a single-threaded BLAS call: BLAS's own threads would spin on after it, against the
-    detector's."""
+    detector's. No more threads than shares of ``MIN_SHARE_PRODUCTS``."""
     blocks = [_L2Block(a, b) for a, b in pairs]
+    products = sum(len(a) * len(b) for a, b in pairs)
+    threads = max(1, min(threads, products // MIN_SHARE_PRODUCTS))
     with _blas().limit(limits=1, user_api="blas"):
         parallel.in_shares([len(k.a) for k in blocks], threads, lambda i, *r: blocks[i].rows(*r))
         if mutual:
