@@ -202,12 +202,11 @@ def hessian_octave(
     """Rows ``y0``…``y1 - 1`` of layers ``k0``…``k1 - 1`` of one octave: det(H) into ``det``
     (layers, ny, nx) float64 and the sign of the Laplacian into ``sign`` (layers, ny, nx)
     int8, for the box filters of sides ``sides`` (layers,) sampled every ``step`` pixels
-    (Bay et al., §3.2–3.4),
-    bit for bit as the numpy path computes them. ``phased``: the integral image ``ii`` as
-    ``step`` column phases (see ``integral``) when it has ``step`` of them, read contiguously
-    (a box corner's samples are then one run of a phase's row, a loop that vectorises);
-    otherwise ``ii`` is read through strided views. Only layers ``k0``…``k1 - 1`` are
-    computed (the detector computes the inner ones; ``det_at`` gives the rest where read)."""
+    (Bay et al., §3.2–3.4), bit for bit as the numpy path computes them. ``phased``: the
+    integral image ``ii`` as ``step`` column phases (see ``integral``) when it has ``step``
+    of them, read contiguously (a box corner's samples are then one run of a phase's row, a
+    loop that vectorises); otherwise ``ii`` is read through strided views. The detector
+    computes the inner layers; ``det_at`` gives the rest where they are read."""
     for k in range(k0, k1):
         for iy in range(y0, y1):
             r = pad + iy * step

@@ -211,6 +211,15 @@ def filter_sides(n_octaves: int, n_scales: int) -> list[list[int]]:
     return [[3 * (2**o * k + 1) for k in range(1, n_scales + 1)] for o in range(1, n_octaves + 1)]
 
 
+@functools.cache
+def _filter_arrays(n_octaves: int, n_scales: int) -> tuple[np.ndarray, ...]:
+    """``filter_sides`` per octave as read-only int64 arrays, the numba kernels' argument."""
+    out = tuple(np.asarray(f, np.int64) for f in filter_sides(n_octaves, n_scales))
+    for a in out:
+        a.flags.writeable = False
+    return out
+
+
 def _hessian_grid(
     ii: _Integral, L: int, step: int, ny: int, nx: int
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -354,7 +363,7 @@ def _octaves(
             shape = (len(sides), ny, nx)
             out.append((np.empty(shape), np.empty(shape, np.int8), step))
     if engine == "numba":
-        filters = [np.asarray(f, np.int64) for f in filter_sides(params.n_octaves, params.n_scales)]
+        filters = _filter_arrays(params.n_octaves, params.n_scales)
         phased = {1: ii.ii[None]}  # step 1: the image itself; step 2: its two phases
         if ii.halves is not None:  # made with the integral image when an octave has step 2
             phased[2] = ii.halves
@@ -383,7 +392,7 @@ def _candidates(
         return [_local_maxima(stack, params.threshold) for stack, _, _ in octaves]
     found: dict[tuple[int, int], np.ndarray] = {}
 
-    filters = [np.asarray(f, np.int64) for f in filter_sides(params.n_octaves, params.n_scales)]
+    filters = _filter_arrays(params.n_octaves, params.n_scales)
 
     def band(o: int, y0: int, y1: int) -> None:
         stack, _, step = octaves[o]
@@ -417,17 +426,19 @@ def _integral(img: np.ndarray, params: SurfParams, engine: Engine) -> _Integral:
 
 def _detect(ii: _Integral, params: SurfParams, engine: Engine) -> SurfKeypoints:
     h, w = ii.h, ii.w
-    sides = filter_sides(params.n_octaves, params.n_scales)
     xs, ys, ss, rs, ls = [], [], [], [], []
     octaves = _octaves(ii, params, engine)
     for layer_sides, (stack, signs, step), cand in zip(
-        sides, octaves, _candidates(ii, octaves, params, engine), strict=True
+        _filter_arrays(params.n_octaves, params.n_scales),
+        octaves,
+        _candidates(ii, octaves, params, engine),
+        strict=True,
     ):
         if engine == "numpy":
             fit, value = _refine(stack, cand) if len(cand) else (np.zeros((0, 6)), np.zeros(0))
         else:
             fit, value = _surf_jit.refine(
-                stack, ii.ii, ii.pad, np.asarray(layer_sides, np.int64), step, HESSIAN_WEIGHT,
+                stack, ii.ii, ii.pad, layer_sides, step, HESSIAN_WEIGHT,
                 cand, REFINE_ITERATIONS,
             )  # fmt: skip
         if len(fit) == 0:
@@ -435,7 +446,7 @@ def _detect(ii: _Integral, params: SurfParams, engine: Engine) -> SurfKeypoints:
         k = fit[:, 0].astype(int)
         yi, xi = fit[:, 1].astype(int), fit[:, 2].astype(int)
         spacing = layer_sides[1] - layer_sides[0]
-        L = np.asarray(layer_sides)[k] + fit[:, 3] * spacing
+        L = layer_sides[k] + fit[:, 3] * spacing
         px = (xi + fit[:, 5]) * step
         py = (yi + fit[:, 4]) * step
         # Keep only points whose largest filter of the octave fits inside the image.
