@@ -13,7 +13,8 @@ from typing import Any
 
 import numpy as np
 
-from shared.bus import Decode, MessageT
+from shared.bus import Bus
+from shared.messages import Message
 
 
 def machine_info() -> dict[str, Any]:
@@ -68,19 +69,21 @@ def free_endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"
 
 
-def stamped(cls: type[MessageT], arrivals: dict[int, float]) -> Decode[MessageT]:
-    """A decoder for ``Bus.subscribe_raw`` that records when each message's ``seq`` first
-    arrives (perf_counter, as Zenoh hands this process the sample, before it is decoded), so
-    that what is measured is the system's latency and not the measuring process's own
-    decoding and thread hand-overs (those took 1 ms of a loop's 25, measured)."""
+def stamp_arrivals(bus: Bus, key: str, cls: type[Message], arrivals: dict[int, float]) -> None:
+    """Record in ``arrivals`` when each message of ``key`` first reaches this process
+    (perf_counter, as Zenoh hands over the sample, before it is decoded), so that what is
+    measured is the system's latency and not the measuring process's own decoding and
+    thread hand-overs (those took 1 ms of a loop's 25, measured). Zenoh's thread adds to
+    ``arrivals`` meanwhile: copy its keys (``list(…)``) before iterating. The inbox keeps
+    only the latest message: nothing reads it."""
 
-    def decode(_key: str, payload: bytes, _attachment: bytes | None) -> MessageT:
+    def decode(_key: str, payload: bytes, _attachment: bytes | None) -> Message:
         now = time.perf_counter()
         msg = cls.decode(payload)
         arrivals.setdefault(msg.seq, now)
         return msg
 
-    return decode
+    bus.subscribe_raw({key: decode}, depth=1)
 
 
 def percentiles(values: list[float]) -> dict[str, float | None]:

@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from deploy.bench.common import machine_info, percentiles, stamped
+from deploy.bench.common import machine_info, percentiles, stamp_arrivals
 from deploy.output import write_json
 from deploy.runner import RunOptions, run
 from deploy.supervisor import Supervisor
@@ -42,9 +42,8 @@ def bench_realtime(
     sup.open()
     try:
         keys = sup.bus.keys
-        # Stamped as they arrive; the inboxes keep only the latest (nothing reads them).
-        sup.bus.subscribe_raw({keys.image: stamped(Image, image_at)}, depth=1)
-        sup.bus.subscribe_raw({keys.command: stamped(Command, command_at)}, depth=1)
+        stamp_arrivals(sup.bus, keys.image, Image, image_at)
+        stamp_arrivals(sup.bus, keys.command, Command, command_at)
         matches = sup.bus.subscribe({keys.matches: Matches}, depth=4096)
         errors = sup.bus.subscribe({keys.servo_error: ServoError}, depth=4096)
         sup.start()

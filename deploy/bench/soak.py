@@ -26,7 +26,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from deploy.bench.common import free_endpoint, machine_info, percentiles, stamped
+from deploy.bench.common import free_endpoint, machine_info, percentiles, stamp_arrivals
 from deploy.output import write_json
 from deploy.supervisor import Supervisor, recording_args
 from shared.messages import Command, State
@@ -77,9 +77,8 @@ def soak(
     sup.open()
     try:
         keys = sup.bus.keys
-        # Stamped as they arrive; the inboxes keep only the latest (nothing reads them).
-        sup.bus.subscribe_raw({keys.state: stamped(State, state_at)}, depth=1)
-        sup.bus.subscribe_raw({keys.command: stamped(Command, command_at)}, depth=1)
+        stamp_arrivals(sup.bus, keys.state, State, state_at)
+        stamp_arrivals(sup.bus, keys.command, Command, command_at)
         sup.start()
         started = time.monotonic()
         end = started + 60.0 * minutes
@@ -93,7 +92,6 @@ def soak(
             rows = {r["name"]: r for r in sup.table()}
             rss = {name: rss_mb(row["pid"]) for name, row in rows.items()}
             counters = {name: row["counters"] for name, row in rows.items()}
-            # list(…) copies at once: Zenoh's thread adds arrivals meanwhile
             new = sorted(s for s in list(command_at) if s not in seen_commands and s in state_at)
             seen_commands.update(new)
             latency = [(command_at[s] - state_at[s]) * 1e3 for s in new]
@@ -125,7 +123,7 @@ def soak(
                 command_at.pop(s, None)
         failure = sup.failure
     finally:
-        sup.stop()  # the stamping threads end with the bus
+        sup.stop()  # the stamping subscriptions end with the bus
         recording.with_suffix(".sim-state").unlink(missing_ok=True)
         if not keep:
             for old in folder.glob("soak*.rrd"):
