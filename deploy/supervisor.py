@@ -6,7 +6,9 @@ backoff, answers status queries over Zenoh, and stops everything cleanly.
 in-process; ``deploy.status`` asks a running one for its table. The supervisor's session
 listens on the stack's endpoint; services connect to it. Children get SIGTERM if the
 supervisor dies (Linux parent-death signal) and run in their own session, so a terminal's
-Ctrl-C reaches only the supervisor, which then stops them in order.
+Ctrl-C reaches only the supervisor, which then stops them in order. While it runs, it holds
+the stack's CPU wake-up latency request (``deploy.cpu_latency``), which the kernel drops when
+the supervisor ends, however it ends.
 
 A started stack can serve one run after another (``begin_episode``, then ``start`` again):
 instead of new processes, each stage is announced an ``Episode`` with its services' command
@@ -36,8 +38,10 @@ import msgpack
 
 from deploy import THREADS
 from deploy.catalogue import PROFILES, load_scenario, load_stack, scenario_file
+from deploy.cpu_latency import CpuLatencyRequest
 from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
 from shared.config import ConfigError, StackConfig
+from shared.config.stack import NO_CPU_LATENCY_REQUEST
 from shared.messages import Episode, Status
 from shared.runtime import EXIT_CONFIG, parse_overrides
 
@@ -153,6 +157,7 @@ class Supervisor:
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._monitor: threading.Thread | None = None
+        self.cpu_latency = CpuLatencyRequest(self.stack.cpu_latency_us)
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -164,6 +169,11 @@ class Supervisor:
             self.bus.open()
         except BusError as exc:
             raise SupervisorError(f"on {self.endpoint}: {exc}") from None
+        if self.cpu_latency.latency_us != NO_CPU_LATENCY_REQUEST and not self.cpu_latency.hold():
+            self.log(
+                f"[supervisor] CPU wake-up latency {self.cpu_latency.status}: frames after an "
+                "idle gap wait for the CPUs to wake (stack files: cpu_latency_us)"
+            )
         self.bus.declare_alive("supervisor")
         self._alive_watch = self.bus.watch_alive(self._on_alive_in(0))
         self._episode_pub = self.bus.publisher(self.bus.keys.episodes)
@@ -360,6 +370,7 @@ class Supervisor:
             child.exit_code = child.proc.returncode
             if child.state != "failed":
                 child.state = "stopped"
+        self.cpu_latency.release()
         self.bus.close()
 
     def stop_service(self, name: str) -> None:

@@ -115,6 +115,12 @@ def test_bad_stack_file(tmp_path: Path) -> None:
     path.write_text('stages = [["camera"]]\n[services.camera]\nbackoff_s = -1.0\n')
     with pytest.raises(ConfigError, match="services.camera.backoff_s: must be"):
         load_stack(path)
+    for bad, reason in (("-2", "must be 0…2000000000 µs, or -1"), ("0.5", "expected an integer")):
+        path.write_text(f'stages = [["camera"]]\ncpu_latency_us = {bad}\n')
+        with pytest.raises(ConfigError, match=f"stack.toml: cpu_latency_us: {reason}"):
+            load_stack(path)
+    path.write_text('stages = [["camera", "simulator"]]\ncpu_latency_us = -1\n')
+    assert load_stack(path).cpu_latency_us == -1
 
 
 def test_overrides_are_validated() -> None:

@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 
 from deploy.catalogue import load_scenario, scenario_file
+from deploy.cpu_latency import PM_QOS_FILE, effective_latency_us
 from deploy.supervisor import SERVICE_ENV, Supervisor
 from shared.bus import Bus, BusConfig
 from shared.geometry.camera import target_in_view
@@ -440,6 +441,7 @@ def test_an_arm_start_out_of_reach_is_one_clear_error_not_a_restart_loop(tmp_pat
 @pytest.mark.slow
 def test_services_stop_when_the_supervisor_is_killed(tmp_path: Path) -> None:
     endpoint, robot = f"tcp/127.0.0.1:{free_port()}", "orphans"
+    baseline = effective_latency_us()  # None where the kernel's file cannot be read
     up = _start(
         "up",
         "--endpoint",
@@ -454,9 +456,12 @@ def test_services_stop_when_the_supervisor_is_killed(tmp_path: Path) -> None:
         status = _wait_ready(endpoint, robot)
         assert status
         pids = [r["pid"] for r in status["services"]]
+        if baseline and os.access(PM_QOS_FILE, os.W_OK):
+            assert effective_latency_us() == 0  # the stack's request, held by the supervisor
     finally:
         up.kill()
         up.wait(timeout=10)
+    assert effective_latency_us() == baseline  # …which the kill did not leave behind
     for pid in pids:  # the parent-death signal ends every child
         assert wait_for(functools.partial(_gone, pid), 15.0), pid
     # …and the recording they wrote stays readable.

@@ -54,6 +54,7 @@ def bench_realtime(
         for e in errors.drain():
             stages.setdefault("control", []).append(e.control_ms)
         restarts = sup.restarts()
+        cpu_latency = sup.cpu_latency.status
     finally:
         sup.stop()
     latency = [(command_at[s] - image_at[s]) * 1e3 for s in list(command_at) if s in image_at]
@@ -72,6 +73,7 @@ def bench_realtime(
         "frames": len(image_at),
         "commands": len(command_at),
         "restarts": restarts,
+        "cpu_latency": cpu_latency,
     }
 
 
@@ -123,7 +125,8 @@ def cmd_loop(args: argparse.Namespace) -> int:
     )
     print(
         f"lockstep iterations/s: {lock.iterations_per_s or float('nan'):.2f}   "
-        f"(real time: {rt['frames']} frames, {rt['commands']} commands)"
+        f"(real time: {rt['frames']} frames, {rt['commands']} commands; "
+        f"CPU wake-up latency {rt['cpu_latency']})"
     )
     write_json(args.json, result)
     return 0

@@ -3,6 +3,7 @@ watches each of them."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
@@ -10,6 +11,9 @@ from typing import Literal
 from shared.config.scenario import Scenario
 from shared.config.toml import load_toml, require
 from shared.keys import ALL_SERVICES
+
+NO_CPU_LATENCY_REQUEST = -1  # leave the CPUs' idle states to the kernel
+MAX_CPU_LATENCY_US = 2_000_000_000  # the kernel's own default: no constraint
 
 
 @dataclass(frozen=True)
@@ -47,16 +51,25 @@ class ServiceConfig:
 class StackConfig:
     """The services to start, in stages: the services of one stage start together, the next
     stage once all of them are ready (the simulator last, so no tick is lost); each service
-    with its restart policy."""
+    with its restart policy. ``cpu_latency_us``: while the stack runs, its supervisor asks
+    the kernel that idle CPUs wake within this many µs (0: they poll; −1: no request;
+    ``deploy.cpu_latency``)."""
 
     stages: tuple[tuple[str, ...], ...] = (
         ("recorder", "camera", "features", "controller"),
         ("simulator",),
     )
     services: dict[str, ServiceConfig] = field(default_factory=dict)
+    cpu_latency_us: int = 0
     path: str = ""
 
     def __post_init__(self) -> None:
+        require(
+            self.cpu_latency_us == NO_CPU_LATENCY_REQUEST
+            or 0 <= self.cpu_latency_us <= MAX_CPU_LATENCY_US,
+            "cpu_latency_us",
+            f"must be 0…{MAX_CPU_LATENCY_US} µs, or {NO_CPU_LATENCY_REQUEST} for no request",
+        )
         names = self.order
         for name in names:
             require(name in ALL_SERVICES, "stages", f"unknown service {name!r}")
@@ -87,7 +100,7 @@ class StackConfig:
             stages.append(["ros2_robot"])
         kept = tuple(tuple(stage) for stage in stages if stage)
         services = {n: c for n, c in self.services.items() if n not in drop}
-        return StackConfig(stages=kept, services=services, path=self.path)
+        return dataclasses.replace(self, stages=kept, services=services)
 
     def policy(self, name: str) -> ServiceConfig:
         return self.services.get(name, ServiceConfig())
