@@ -232,3 +232,44 @@ def test_pipeline_on_a_real_photo(photos: dict) -> None:
     assert fm.stop_reason == "maximality"  # the default estimator is our PROSAC
     assert fm.estimator_stats["inliers"] == int(fm.inlier.sum())
     assert {"hypotheses", "models_verified", "n_star", "i_min"} <= set(fm.estimator_stats)
+
+
+@pytest.mark.parametrize("threads", [1, 2, 3])
+def test_parallel_parts_cover_every_index_once_largest_items_first(threads: int) -> None:
+    import threading
+
+    from shared.vision import parallel
+
+    sizes = [7, 0, 240, 1, 60]
+    seen: list[tuple[int, int, int]] = []
+    names: set[str] = set()
+    lock = threading.Lock()
+
+    def work(i: int, lo: int, hi: int) -> None:
+        with lock:
+            seen.append((i, lo, hi))
+            names.add(threading.current_thread().name)
+
+    parallel.in_shares(sizes, threads, work)
+    for i, n in enumerate(sizes):
+        covered = sorted(r for j, lo, hi in seen if j == i for r in range(lo, hi))
+        assert covered == list(range(n)), (i, covered)
+    parts_of = {i: sum(1 for j, *_ in seen if j == i) for i in range(len(sizes)) if sizes[i]}
+    if threads == 1:
+        assert parts_of == {0: 1, 2: 1, 3: 1, 4: 1} and names == {threading.main_thread().name}
+    else:
+        # the largest item in PARTS_PER_THREAD parts per thread, the others in proportion
+        assert parts_of[2] == threads * parallel.PARTS_PER_THREAD and parts_of[3] == 1
+        assert parts_of[4] == max(1, round(parts_of[2] * 60 / 240))
+        assert seen[0][0] == 2  # parts are taken largest item first (its first parts: any thread)
+
+
+def test_a_failing_part_raises_in_the_caller() -> None:
+    from shared.vision import parallel
+
+    def work(i: int, lo: int, hi: int) -> None:
+        if lo == 0:
+            raise ValueError("part failed")
+
+    with pytest.raises(ValueError, match="part failed"):
+        parallel.in_shares([100], 2, work)

@@ -83,8 +83,8 @@ def _l2_neighbours(
 ) -> list[Neighbours]:
     """For each (a, b) of ``pairs``: each row of a's nearest row of b, the nearest and
     second-nearest distances, and with ``mutual`` each row of b's nearest row of a (else
-    None). Every thread takes its share of every pair's rows and computes their dot products
-    with a single-threaded BLAS call: BLAS's own threads would spin on after it, against the
+    None). The threads take bands of every pair's rows and compute their dot products with
+    single-threaded BLAS calls: BLAS's own threads would spin on after it, against the
     detector's. No more threads than shares of ``MIN_SHARE_PRODUCTS``."""
     blocks = [_L2Block(a, b) for a, b in pairs]
     products = sum(len(a) * len(b) for a, b in pairs)

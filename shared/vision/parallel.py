@@ -1,15 +1,24 @@
-"""Disjoint shares of one computation on a few threads: the vision kernels release the GIL
-(numba ``nogil``), so that shares of their rows or points run at once, and every share
-writes its own slice of the output, so the result does not depend on the thread count."""
+"""Disjoint parts of one computation on a few threads: the vision kernels release the GIL
+(numba ``nogil``), so that parts of their rows or points run at once, and every part writes
+its own slice of the output, so the result does not depend on the thread count.
+
+The threads share the parts as they come free (self-scheduling, as OpenMP's ``dynamic``
+schedule does), not as fixed halves: the calling thread starts at once, a pool thread some
+time later (it has to wake, and in a virtual machine its vCPU may have to be scheduled
+first), and with fixed halves the caller then waited for the late half's whole length.
+Now the one who starts late takes fewer parts."""
 
 from __future__ import annotations
 
 import concurrent.futures
 import functools
 import itertools
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Sequence
 
 import numpy as np
+
+PARTS_PER_THREAD = 4  # of the largest item; smaller items get proportionally fewer
 
 
 def split(n: int, threads: int) -> list[tuple[int, int]]:
@@ -18,30 +27,47 @@ def split(n: int, threads: int) -> list[tuple[int, int]]:
     return [(int(a), int(b)) for a, b in itertools.pairwise(edges) if b > a]
 
 
-def run(jobs: list[Callable[[], None]]) -> None:
-    """Run ``jobs`` (nogil kernels writing disjoint outputs): the first on the calling thread,
-    which is already running, the others on the pool meanwhile."""
-    futures = [_pool().submit(job) for job in jobs[1:]]
+def run(jobs: Sequence[Callable[[], None]], threads: int) -> None:
+    """Run ``jobs`` (nogil kernels writing disjoint outputs) on ``threads`` threads, the
+    calling thread one of them: each takes the next job not yet taken until none is left.
+    Jobs start in list order, so put the longest first."""
+    lock = threading.Lock()
+    pending = iter(jobs)
+
+    def take() -> None:
+        while True:
+            with lock:
+                job = next(pending, None)
+            if job is None:
+                return
+            job()
+
+    helpers = [_pool().submit(take) for _ in range(min(threads, len(jobs)) - 1)]
     try:
-        if jobs:
-            jobs[0]()
+        take()
     finally:
-        for future in futures:
-            future.result()
+        for helper in helpers:
+            helper.result()
 
 
 def in_shares(sizes: list[int], threads: int, work: Callable[[int, int, int], None]) -> None:
     """``work(i, lo, hi)`` over range(sizes[i]) for every i, in one parallel section of
-    ``threads`` jobs: job t takes the t-th contiguous share of every item (one wake-up of the
-    threads for all of them, each thread a fair part of each)."""
-    shares = [split(n, threads) for n in sizes]
-
-    def job(t: int) -> None:
-        for i, share in enumerate(shares):
-            if t < len(share):
-                work(i, *share[t])
-
-    run([functools.partial(job, t) for t in range(max(map(len, shares), default=0))])
+    ``threads`` threads (one wake-up of the pool for all items). Each item is cut into
+    contiguous parts, ``PARTS_PER_THREAD`` per thread for the largest and proportionally
+    fewer for smaller ones (one part each on one thread), largest items first."""
+    if threads <= 1:
+        for i, n in enumerate(sizes):
+            if n > 0:
+                work(i, 0, n)
+        return
+    largest = max(sizes, default=0)
+    jobs = [
+        functools.partial(work, i, lo, hi)
+        for i, n in sorted(enumerate(sizes), key=lambda item: -item[1])
+        if n > 0
+        for lo, hi in split(n, max(1, round(threads * PARTS_PER_THREAD * n / largest)))
+    ]
+    run(jobs, threads)
 
 
 @functools.cache

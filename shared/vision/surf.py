@@ -346,10 +346,10 @@ def _octaves(
 ) -> list[tuple[np.ndarray, np.ndarray, int]]:
     """Per octave: det maps (layers, ny, nx) float64, Laplacian signs (layers, ny, nx) int8
     and the sampling step. The numba engine computes every octave in one parallel section,
-    each thread its band of rows of each: one wake-up of the threads per image. It maps only
-    the inner layers, the ones searched for maxima: the outer two of each octave are read
-    only beside a candidate, and ``_surf_jit.det_at`` computes those samples (half the maps'
-    work; the same values). An octave of step 2 reads the integral image's two column
+    the threads taking bands of rows of each as they come free (``parallel.in_shares``). It
+    maps only the inner layers, the ones searched for maxima: the outer two of each octave
+    are read only beside a candidate, and ``_surf_jit.det_at`` computes those samples (half
+    the maps' work; the same values). An octave of step 2 reads the integral image's two column
     phases (``_Integral.halves``, split as the integral image is made): its loops then
     vectorise, 2.8× faster than over strided columns (4.8 → 1.7 ms, one thread)."""
     out = []
@@ -387,7 +387,7 @@ def _candidates(
 ) -> list[np.ndarray]:
     """Per octave, the (k, y, x) rows (M, 3) int64 of its 3×3×3 maxima above the threshold,
     in C order. The numba engine finds them in one parallel section (bands of rows of every
-    octave), then puts each octave's back in C order."""
+    octave), then puts each octave's back in C order, whichever thread found them."""
     if engine == "numpy":
         return [_local_maxima(stack, params.threshold) for stack, _, _ in octaves]
     found: dict[tuple[int, int], np.ndarray] = {}
@@ -612,28 +612,14 @@ def _describe(
             _, _, dw, _ = _descriptor_samples()
             xy = np.ascontiguousarray(keypoints.xy, np.float32)
             scale = np.ascontiguousarray(keypoints.scale, np.float32)
-            parallel.run(
-                [
-                    functools.partial(
-                        _surf_jit.describe,
-                        ii.ii,
-                        ii.pad,
-                        xy[a:b],
-                        scale[a:b],
-                        params.upright,
-                        params.extended,
-                        oi,
-                        oj,
-                        ow,
-                        ORIENTATION_BINS,
-                        WINDOW_BINS,
-                        dw,
-                        angle[a:b],
-                        desc[a:b],
-                    )  # fmt: skip
-                    for a, b in parallel.split(n, params.threads)
-                ]
-            )
+
+            def points(_: int, a: int, b: int) -> None:
+                _surf_jit.describe(
+                    ii.ii, ii.pad, xy[a:b], scale[a:b], params.upright, params.extended,
+                    oi, oj, ow, ORIENTATION_BINS, WINDOW_BINS, dw, angle[a:b], desc[a:b],
+                )  # fmt: skip
+
+            parallel.in_shares([n], params.threads, points)
     else:
         if n == 0 or params.upright:
             angle = np.zeros(n, np.float32)
