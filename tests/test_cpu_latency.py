@@ -102,3 +102,18 @@ def test_the_supervisor_holds_the_stacks_request_while_it_runs(tmp_path: Path) -
     finally:
         sup.stop()
     assert effective_latency_us() == baseline and not sup.cpu_latency.held
+
+
+def test_a_supervisor_that_cannot_hold_the_request_runs_and_says_why(tmp_path: Path) -> None:
+    said: list[str] = []
+    sup = Supervisor(
+        "paper-exp1", robot="noqos", endpoint=f"tcp/127.0.0.1:{free_port()}", log=said.append
+    )
+    sup.cpu_latency = CpuLatencyRequest(0, tmp_path / "absent")  # as where the file is missing
+    sup.open()
+    try:
+        assert not sup.cpu_latency.held
+        assert [line for line in said if "CPU wake-up latency not held" in line], said
+        assert str(tmp_path / "absent") in said[0]
+    finally:
+        sup.stop()
