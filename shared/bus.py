@@ -194,7 +194,12 @@ class Inbox(Generic[T]):
                 self.rejected[key] += 1
             self._log.warning(f"dropped malformed message on {key}: {exc}")
             return
-        size = len(payload)
+        self.put(key, msg, len(payload))
+
+    def put(self, key: str, msg: T, size: int = 0) -> None:
+        """Queue ``msg`` (of ``size`` bytes) as received on ``key``, dropping the oldest
+        beyond ``depth`` or ``max_bytes``: what a subscription does, for a source that is
+        not one (a camera device's thread)."""
         with self._cond:
             while self._items and (
                 len(self._items) >= self._depth
@@ -422,16 +427,23 @@ class Bus:
         )
 
     def subscribe_raw(
-        self, decoders: Mapping[str, Decode[T]], *, depth: int, max_bytes: int | None = None
+        self,
+        decoders: Mapping[str, Decode[T]],
+        *,
+        depth: int,
+        max_bytes: int | None = None,
+        into: Inbox[Any] | None = None,
     ) -> Inbox[T]:
         """One inbox fed by every key expression in ``decoders`` ({key expression: decode}),
         each sample decoded from its own key, payload and attachment (another wire format).
+        ``into``: an inbox that already exists (another session's: one loop hears both),
+        instead of a new one of ``depth`` and ``max_bytes``.
 
         A client decodes on Zenoh's network thread, which serves only it. The hub decodes on
         a thread of its own (Zenoh's indirect callback): its network threads route every
         service's messages, and a decode waiting for the GIL held them all up (1 ms per
         hop on the way from the camera to the command, measured)."""
-        inbox: Inbox[T] = Inbox(depth, max_bytes)
+        inbox: Inbox[T] = Inbox(depth, max_bytes) if into is None else into
         indirect = self.config.mode == "router"
         for key, decode in decoders.items():
 
@@ -449,7 +461,8 @@ class Bus:
                 key, zenoh.handlers.Callback(deliver, indirect=indirect)
             )
             self._declared.append(sub)
-        self._inboxes.append(inbox)
+        if into is None:  # counted in the status once, by the session that made it
+            self._inboxes.append(inbox)
         return inbox
 
     @property

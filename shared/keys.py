@@ -17,8 +17,8 @@ ROOT = "vservo"
 SERVICES = ("simulator", "camera", "features", "controller", "recorder")
 # replay stands in for the simulator and the camera when a recording is fed back; ros2 and
 # ros2_camera bridge to a ROS 2 graph (out and in), ros2_robot is a simulated robot that
-# speaks only ROS 2.
-ALL_SERVICES = (*SERVICES, "replay", "ros2", "ros2_camera", "ros2_robot")
+# speaks only ROS 2; opencv_camera is a camera that is not ROS.
+ALL_SERVICES = (*SERVICES, "replay", "ros2", "ros2_camera", "ros2_robot", "opencv_camera")
 _CHUNK = re.compile(r"^[A-Za-z0-9_-]+$")
 
 
@@ -85,6 +85,17 @@ class Keys:
         """Velocity command for the robot, one per matches message."""
         return f"{self.space}/control/command"
 
+    @property
+    def servo_request(self) -> str:
+        """Requests to the controller (pause, resume, check), from ``vservo servo`` or the
+        ROS 2 bridge: on the robot's keys, whatever run its stack serves."""
+        return f"{self.namespace}/control/request"
+
+    @property
+    def preflight(self) -> str:
+        """The pre-flight check's report, one per check."""
+        return f"{self.namespace}/control/preflight"
+
     # Supervision.
     def status(self, service: str) -> str:
         """Periodic status (state, counters) of one service."""
@@ -124,17 +135,18 @@ class Keys:
 # letters, digits, '_' and '/' separators, relative to the node's namespace unless it starts
 # with '/'.
 ROS2_GRAPH = "@ros2_lv"
-_ROS_NAME = re.compile(r"^/?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
+_ROS_NAME = re.compile(r"^(/|~/)?[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
 _ROS_NODE = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 ENTITY_KINDS = ("NN", "MP", "MS", "SS", "SC")  # node, publisher, subscription, server, client
 
 
 def check_ros_name(name: str, what: str) -> str:
-    """Return ``name`` if it is a valid ROS 2 topic or namespace name, else ``ValueError``."""
+    """Return ``name`` if it is a valid ROS 2 topic or namespace name, else ``ValueError``.
+    A topic may be private to its node (``~/enable``)."""
     if not isinstance(name, str) or not _ROS_NAME.match(name):
         raise ValueError(
             f"{what} must be a ROS 2 name: letters, digits and '_' in '/'-separated tokens, "
-            f"none starting with a digit (got {name!r})"
+            f"none starting with a digit, or a private name '~/…' (got {name!r})"
         )
     return name
 
@@ -173,9 +185,13 @@ class Ros2Names:
             raise ValueError(f"a ROS 2 node name is letters, digits and '_' ({self.node!r})")
 
     def qualified(self, topic: str) -> str:
-        """The fully qualified name of ``topic``: itself if absolute, else under the
-        namespace (``cmd_vel`` in ``/robot1`` is ``/robot1/cmd_vel``)."""
+        """The fully qualified name of ``topic``: itself if absolute, under the namespace if
+        relative (``cmd_vel`` in ``/robot1`` is ``/robot1/cmd_vel``), under the node if
+        private (``~/enable`` of the node ``vservo`` in ``/robot1`` is
+        ``/robot1/vservo/enable``)."""
         check_ros_name(topic, "a ROS 2 topic name")
+        if topic.startswith("~/"):
+            return f"{self.namespace}/{self.node}/{topic[2:]}"
         return topic if topic.startswith("/") else f"{self.namespace}/{topic}"
 
     def topic(self, topic: str, dds_type: str, type_hash: str) -> str:

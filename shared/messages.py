@@ -23,6 +23,14 @@ import numpy as np
 VERSION = 1
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 MAX_MATCHES = 100_000
+# The lens models of ROS's sensor_msgs/CameraInfo (``distortion_model``) and how many
+# coefficients each takes (``shared.geometry.lens``): plumb_bob 5 (4 is OpenCV's k3 = 0), the
+# others exactly their count. None, or all zero: no distortion.
+DISTORTION_COEFFICIENTS: dict[str, tuple[int, ...]] = {
+    "plumb_bob": (4, 5),
+    "rational_polynomial": (8,),
+    "equidistant": (4,),
+}
 
 
 class MessageError(ValueError):
@@ -246,18 +254,29 @@ class State(Message):
                 raise MessageError(f"{self.SCHEMA}: links are an arm's, at least 2 points")
 
 
+def _check_camera_matrix(where: str, K: np.ndarray) -> None:
+    if K[0, 0] <= 0 or K[1, 1] <= 0 or K[0, 1] != 0 or K[1, 0] != 0 or list(K[2]) != [0, 0, 1]:
+        raise MessageError(f"{where}: not a camera matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]")
+
+
 @dataclass(kw_only=True)
 class Image(Message):
-    """A camera image for the state of tick ``seq``.
+    """A camera image for the state of tick ``seq``, with the camera that took it.
 
-    ``pixels``: (H, W, 3) uint8 RGB, rows top to bottom. ``pose``: (3,) or (6,) float64, the
-    true pose it was rendered at (see ``State``), or None from a real camera (a ROS 2 one),
-    which does not know it. ``render_ms``: time to render and perturb it.
+    ``pixels``: (H, W, 3) uint8 RGB, rows top to bottom, as the camera gives them (raw: with
+    its lens's distortion). ``camera_matrix`` (3, 3) K in pixels, ``distortion`` (n,) the
+    coefficients of the lens model ``distortion_model`` (as ROS's camera_info names them;
+    none: a pinhole). ``pose``: (3,) or (6,) float64, the true pose it was rendered at (see
+    ``State``), or None from a real camera, which does not know it. ``render_ms``: time to
+    render and perturb it.
     """
 
     SCHEMA: ClassVar[str] = "vservo.image"
     pose: np.ndarray | None = _array_spec("float64", (None,), optional=True)
     pixels: np.ndarray = _array_spec("uint8", (None, None, 3))
+    camera_matrix: np.ndarray = _array_spec("float64", (3, 3))
+    distortion: np.ndarray = _array_spec("float64", (None,))
+    distortion_model: str = _choice(*DISTORTION_COEFFICIENTS)
     render_ms: float = 0.0
 
     def validate(self) -> None:
@@ -265,17 +284,27 @@ class Image(Message):
         h, w, _ = self.pixels.shape
         if not (8 <= h <= 8192 and 8 <= w <= 8192):
             raise MessageError(f"{self.SCHEMA}.pixels: {w}x{h} is not a plausible image size")
+        _check_camera_matrix(f"{self.SCHEMA}.camera_matrix", self.camera_matrix)
+        n, counts = len(self.distortion), DISTORTION_COEFFICIENTS[self.distortion_model]
+        if n and n not in counts:
+            raise MessageError(
+                f"{self.SCHEMA}.distortion: {self.distortion_model} takes "
+                f"{' or '.join(map(str, counts))} coefficients, got {n}"
+            )
 
 
 @dataclass(kw_only=True)
 class Matches(Message):
     """Matches between the reference image (desired pose) and the image of tick ``seq``.
 
-    ``desired_xy``, ``current_xy``: (N, 2) float32 pixel coordinates (x right, y down, origin at
-    the centre of the top-left pixel), row i a putative correspondence, sorted best-first.
+    ``desired_xy``, ``current_xy``: (N, 2) float32 ideal pixel coordinates — undistorted: where
+    a pinhole camera with the intrinsics ``camera_matrix`` (3, 3) would see the points (x
+    right, y down, origin at the centre of the top-left pixel) —, row i a putative
+    correspondence, sorted best-first. ``width`` × ``height``: the camera's image.
     ``score``: (N,) float32 Lowe ratio (lower is better). ``inlier``: (N,) bool, kept by the
     robust estimator. ``homography``: (3, 3) float64 mapping desired to current pixels, or None.
-    ``keypoints_xy``: (M, 2) float32 all keypoints detected in the current image.
+    ``keypoints_xy``: (M, 2) float32 all keypoints detected in the current image (ideal
+    pixels too).
     ``timings_ms``: per-stage wall time (detect, match, estimate). ``stop_reason``: why the
     estimator stopped (or why there is no model). ``estimator_stats``: its telemetry —
     ``inliers`` always; ``hypotheses`` (samples drawn), ``models_verified``, ``n_star`` and
@@ -289,6 +318,9 @@ class Matches(Message):
     inlier: np.ndarray = _array_spec("bool", (None,))
     homography: np.ndarray | None = _array_spec("float64", (3, 3), optional=True)
     keypoints_xy: np.ndarray = _array_spec("float32", (None, 2))
+    camera_matrix: np.ndarray = _array_spec("float64", (3, 3))
+    width: int = 0
+    height: int = 0
     n_reference: int = 0
     detector: str = ""
     estimator: str = ""
@@ -306,6 +338,9 @@ class Matches(Message):
                 raise MessageError(
                     f"{self.SCHEMA}.{name}: {getattr(self, name).shape[0]} rows, desired_xy has {n}"
                 )
+        _check_camera_matrix(f"{self.SCHEMA}.camera_matrix", self.camera_matrix)
+        if not (8 <= self.width <= 8192 and 8 <= self.height <= 8192):
+            raise MessageError(f"{self.SCHEMA}: an image of {self.width}×{self.height} pixels")
 
 
 @dataclass(kw_only=True)
@@ -314,7 +349,10 @@ class ServoError(Message):
 
     ``error``: (2N,) float64, e = s − s* in normalised image coordinates, stacked (x, y) per
     feature. ``mean_px``: mean pixel distance between current and desired features.
-    ``status``: ``ok`` or ``lost`` (too few inliers: the command is zero).
+    ``status``: ``ok`` or ``lost`` (too few inliers: the command is zero). ``servo``: what
+    the controller does — ``running`` (servoing), ``paused`` (a zero twist, then nothing,
+    until resumed), ``stopped`` (a bound of ``shared.control.safety`` was crossed or the
+    pre-flight check failed: ``reason`` says which), ``checking`` (the pre-flight probes).
     """
 
     SCHEMA: ClassVar[str] = "vservo.servo_error"
@@ -324,6 +362,8 @@ class ServoError(Message):
     n_features: int = 0
     converged: bool = False
     status: str = _choice("ok", "lost")
+    servo: str = _choice("running", "paused", "stopped", "checking")
+    reason: str = ""
     gain: float = 0.0
     control_ms: float = 0.0
 
@@ -350,6 +390,31 @@ class Command(Message):
                 f"{self.SCHEMA}.values: {self.model} takes {want} values, "
                 f"got {self.values.shape[0]}"
             )
+
+
+@dataclass(kw_only=True)
+class ServoRequest(Message):
+    """A request to the controller: ``resume`` servoing, ``pause`` it (a zero twist, then
+    nothing: a teleop may take over), or ``check`` (run the pre-flight probes, then pause).
+    ``by``: who asked (``vservo servo``, the ROS 2 topic ``~/enable``)."""
+
+    SCHEMA: ClassVar[str] = "vservo.servo_request"
+    action: str = _choice("resume", "pause", "check")
+    by: str = ""
+
+
+@dataclass(kw_only=True)
+class PreflightReport(Message):
+    """The pre-flight check's result (``shared.control.preflight``): ``passed`` only if
+    every axis moved the image as predicted; ``verdicts`` {axis: right, inverted, ignored,
+    mis-mounted or unclear}, ``details`` {axis: what was measured and what to change};
+    ``failure`` why the check could not finish (empty if it did)."""
+
+    SCHEMA: ClassVar[str] = "vservo.preflight"
+    passed: bool = False
+    verdicts: dict[str, str] = field(default_factory=dict)
+    details: dict[str, str] = field(default_factory=dict)
+    failure: str = ""
 
 
 @dataclass(kw_only=True)

@@ -10,7 +10,17 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 from shared.keys import Keys
-from shared.messages import Command, Image, Matches, Message, ServoError, State, Status
+from shared.messages import (
+    Command,
+    Image,
+    Matches,
+    Message,
+    PreflightReport,
+    ServoError,
+    ServoRequest,
+    State,
+    Status,
+)
 
 MESSAGES: dict[str, type[Message]] = {
     "state": State,
@@ -19,6 +29,8 @@ MESSAGES: dict[str, type[Message]] = {
     "matches": Matches,
     "servo_error": ServoError,
     "command": Command,
+    "servo_request": ServoRequest,
+    "preflight": PreflightReport,
     "status_all": Status,
 }
 
@@ -41,16 +53,21 @@ FLOW: dict[str, Flow] = {
     # features serves the reference when it is a file (features.reference_image), the camera
     # when it renders it.
     "features": Flow(inputs=("image",), outputs=("matches",), serves=("reference",)),
-    "controller": Flow(inputs=("matches",), outputs=("servo_error", "command")),
+    "controller": Flow(
+        inputs=("matches", "servo_request"), outputs=("servo_error", "command", "preflight")
+    ),
     "recorder": Flow(
-        inputs=("state", "image", "matches", "servo_error", "command", "status_all"), outputs=()
+        inputs=("state", "image", "matches", "servo_error", "command", "preflight", "status_all"),
+        outputs=(),
     ),
     "replay": Flow(inputs=("command",), outputs=("state", "image"), serves=("reference",)),
     # ROS 2: the bridge's other side is a ROS 2 graph (cmd_vel, servo_state, image_raw, …),
     # and the simulated ROS 2 robot speaks only ROS 2 (docs/ros2.md).
-    "ros2": Flow(inputs=("servo_error", "command"), outputs=()),
+    "ros2": Flow(inputs=("servo_error", "command"), outputs=("servo_request",)),
     "ros2_camera": Flow(inputs=(), outputs=("image",)),
     "ros2_robot": Flow(inputs=(), outputs=()),
+    # a camera that is not ROS (OpenCV's VideoCapture) in place of the simulator and camera
+    "opencv_camera": Flow(inputs=(), outputs=("image",)),
 }
 
 

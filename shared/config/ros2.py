@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Literal
 
 from shared.config.toml import require
 from shared.keys import Ros2Names, check_ros_name
@@ -16,7 +17,10 @@ OPTICAL_RPY = (-math.pi / 2, 0.0, -math.pi / 2)
 
 @dataclass(frozen=True)
 class Ros2Config:
-    """``enabled``: run the ROS 2 bridge. ``domain_id`` (``ROS_DOMAIN_ID``), ``namespace``
+    """``enabled``: run the ROS 2 bridge. ``distro``: the robot's ROS 2 release — ``jazzy``
+    (and later: type hashes in key expressions, REP-2016) or ``humble`` (rmw_zenoh's Humble
+    branch writes ``TypeHashNotSupported`` where the hash goes). ``domain_id``
+    (``ROS_DOMAIN_ID``), ``namespace``
     (absolute, or empty) and ``node_name`` name the node. ``router``: the Zenoh endpoint of
     the ROS 2 graph's router (``rmw_zenohd``, e.g. ``tcp/127.0.0.1:7447``), joined as a
     client; empty: the stack's own hub, which ROS 2 nodes can join as they would join
@@ -32,13 +36,23 @@ class Ros2Config:
     (std_msgs/msg/Float64MultiArray) report the servo error.
 
     In, with ``camera.source = "ros2"``: ``image`` (sensor_msgs/msg/Image: rgb8, bgr8 or
-    mono8) and ``camera_info`` (sensor_msgs/msg/CameraInfo, which must agree with
-    ``[camera]``). ``simulate_robot``: also start vservo's simulated robot, which subscribes
-    to ``cmd_vel`` and publishes ``image``, ``camera_info`` and ``odom`` (nav_msgs/Odometry)
-    over ROS 2 only.
+    mono8) and ``camera_info`` (sensor_msgs/msg/CameraInfo: the camera's K and distortion, or
+    with ``camera.intrinsics = "config"`` a check that it is ``[camera]``'s). ``rectified``:
+    the image topic is already rectified (image_proc's ``image_rect``): its intrinsics are
+    camera_info's P and it has no distortion. ``odom`` (nav_msgs/msg/Odometry), when the
+    robot publishes it: the base's measured twist, compared with the commanded one
+    (``shared.control.checks``). ``enable`` (std_msgs/msg/Bool, relative to the node:
+    ``/vservo/enable``): true resumes servoing, false pauses it.
+
+    ``simulate_robot``: also start vservo's simulated robot, which subscribes to
+    ``cmd_vel`` and publishes ``image``, ``camera_info`` and ``odom`` over ROS 2 only, and
+    follows only what its base can do: ``simulated_base`` ``differential`` ignores linear.y
+    and angular.x/y, ``holonomic`` follows the planar twist (linear.x, linear.y, angular.z);
+    ``auto``: the base ``[robot]`` describes.
     """
 
     enabled: bool = False
+    distro: Literal["jazzy", "humble"] = "jazzy"
     domain_id: int = 0
     namespace: str = ""
     node_name: str = "vservo"
@@ -52,8 +66,11 @@ class Ros2Config:
     feature_error: str = "feature_error"
     image: str = "image_raw"
     camera_info: str = "camera_info"
+    rectified: bool = False
     odom: str = "odom"
+    enable: str = "~/enable"
     simulate_robot: bool = False
+    simulated_base: Literal["auto", "differential", "holonomic"] = "auto"
 
     def __post_init__(self) -> None:
         try:
@@ -63,7 +80,8 @@ class Ros2Config:
             if "domain" in str(exc):
                 raise_at = "domain_id"
             require(False, raise_at, str(exc))
-        for name in ("cmd_vel", "servo_state", "feature_error", "image", "camera_info", "odom"):
+        topics = ("cmd_vel", "servo_state", "feature_error", "image", "camera_info", "odom")
+        for name in (*topics, "enable"):
             try:
                 check_ros_name(getattr(self, name), name)
             except ValueError as exc:

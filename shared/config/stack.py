@@ -82,18 +82,21 @@ class StackConfig:
         return tuple(name for stage in self.stages for name in stage)
 
     def for_scenario(self, scenario: Scenario) -> StackConfig:
-        """The stack as ``scenario`` runs it. With a ROS 2 camera (``camera.source = "ros2"``)
-        there is no simulator and no camera of ours: ``ros2_camera`` brings its images.
+        """The stack as ``scenario`` runs it. With a real camera there is no simulator and no
+        camera of ours: ``ros2_camera`` brings a ROS 2 camera's images (``camera.source =
+        "ros2"``), ``opencv_camera`` any other camera's (``"opencv"``).
         With ``[ros2] enabled`` the bridge (``ros2``) starts beside the controller, whose
         commands it sends; the simulated ROS 2 robot (``ros2_robot``) starts last, as the
         simulator does, once everything that hears it is up. A stack without the controller
         gets none of them."""
         if "controller" not in self.order:
             return self
-        drop = {"simulator", "camera"} if scenario.camera.source == "ros2" else set()
+        source = scenario.camera.source
+        drop = {"simulator", "camera"} if source != "sim" else set()
         stages = [[n for n in stage if n not in drop] for stage in self.stages]
-        if drop and "ros2_camera" not in self.order:
-            stages[0].append("ros2_camera")
+        bridge = {"ros2": "ros2_camera", "opencv": "opencv_camera"}.get(source)
+        if bridge and bridge not in self.order:
+            stages[0].append(bridge)
         if scenario.ros2.enabled and "ros2" not in self.order:
             next(stage for stage in stages if "controller" in stage).append("ros2")
         if scenario.ros2.simulate_robot and "ros2_robot" not in self.order:

@@ -90,3 +90,27 @@ def planar_pose(He: np.ndarray, distance_m: float) -> np.ndarray | None:
     t = distance_m * (He[:, 2] - R[:, 2])
     p = -R.T @ t
     return np.array([p[0], p[2], theta])
+
+
+def homography_pose(He: np.ndarray, distance_m: float) -> np.ndarray | None:
+    """cMcd (4, 4): the desired camera's frame in the current one, from the Euclidean
+    homography He (3, 3) (``euclidean_homography``) of a target plane whose normal is the
+    desired optical axis, ``distance_m`` = d* ahead: with n* = (0, 0, 1), He = R + t·n*ᵀ/d*,
+    so R's first two columns are He's, its third their cross product (the nearest rotation,
+    through the SVD), and t = d*·(He[:, 2] − R[:, 2]) — the decomposition with a known normal,
+    unique where the general one has two solutions (Malis and Chaumette, "2 1/2 D visual
+    servoing", IEEE T-RA 1999). A point X* of the desired frame is R·X* + t in the current
+    one; the current camera sits at −Rᵀ·t in the desired frame. None if He is not finite or
+    ``distance_m`` ≤ 0."""
+    He = np.asarray(He, dtype=np.float64)
+    if He.shape != (3, 3):
+        raise ValueError(f"a homography must be (3, 3), got {He.shape}")
+    if not np.all(np.isfinite(He)) or distance_m <= 0:
+        return None
+    r1, r2 = He[:, 0], He[:, 1]
+    U, _, Vt = np.linalg.svd(np.column_stack([r1, r2, np.cross(r1, r2)]))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    T = np.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = distance_m * (He[:, 2] - R[:, 2])
+    return T

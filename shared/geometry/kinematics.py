@@ -106,3 +106,16 @@ def saturate(twist: np.ndarray, limits: np.ndarray) -> tuple[np.ndarray, float]:
     if ratio <= 1.0:
         return twist, 1.0
     return twist / ratio, 1.0 / ratio
+
+
+def base_pose(pose: np.ndarray, forward_m: float, left_m: float) -> np.ndarray:
+    """The ground pose (x_m, z_m, theta_rad) of a robot's base from its camera's ``pose``
+    (3,), both in the ground frame of the base at its goal (the base's axes: x right, z
+    forward). The camera sits ``forward_m`` ahead of the base origin and ``left_m`` to its
+    left (base_link → camera, REP-103's x and y), looking forward: camera = base +
+    forward·(sin θ, cos θ) − left·(cos θ, −sin θ); at the goal the base is at
+    (left, −forward) of the goal camera."""
+    x, z, th = (float(v) for v in pose)
+    s, c = math.sin(th), math.cos(th)
+    xb, zb = x - forward_m * s + left_m * c, z - forward_m * c - left_m * s
+    return np.array([xb - left_m, zb + forward_m, th])
