@@ -23,6 +23,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from shared.config import ConfigError, Scenario, scenario_from_toml
+from shared.geometry.lens import Lens
 from shared.keys import Ros2Names
 from shared.messages import ServoError
 from shared.recording import RecordingError, read_run
@@ -104,6 +105,7 @@ def export_mcap(recording: str | Path, out: str | Path) -> dict[str, int]:
     camera = convert.camera_frame(sc.ros2)
     command_names = E.COMMAND_NAMES[sc.robot.command_model]
     frames = sorted(set(run.images) | set(run.series.get(E.MEAN_PX, {})))
+    lens = run.lens or Lens.of_config(sc.camera)  # the camera the images came from
     tmp = Path(out).with_suffix(".mcap.partial")
     with open(tmp, "wb") as stream:
         mcap = _Mcap(stream)
@@ -113,7 +115,7 @@ def export_mcap(recording: str | Path, out: str | Path) -> dict[str, int]:
                 mcap.write(
                     topic["image"], IMAGE, convert.image_message(pixels, CAMERA_FRAME, ns), ns
                 )
-                info = convert.camera_info_message(sc.camera, CAMERA_FRAME, ns)
+                info = convert.camera_info_message(lens, CAMERA_FRAME, ns)
                 mcap.write(topic["camera_info"], CAMERA_INFO, info, ns)
             if all(frame in run.series.get(E.command(n), {}) for n in command_names):
                 values = np.array([run.value(E.command(n), frame) for n in command_names])

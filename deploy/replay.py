@@ -54,7 +54,7 @@ def _scenario_file(toml_text: str, mode: Literal["lockstep", "realtime"], folder
         run=dataclasses.replace(sc.run, mode=mode),
         # the recorded frames come from replay, whatever camera took them; nothing goes out
         # to a ROS 2 graph
-        camera=dataclasses.replace(sc.camera, source="sim"),
+        camera=dataclasses.replace(sc.camera, source="sim", intrinsics="auto", device=""),
         ros2=Ros2Config(),
     )
     path = folder / "replayed-scenario.toml"

@@ -8,6 +8,7 @@ a restart of this process (``shared.sim.camera.FrameNoise`` draws the next frame
 
 from __future__ import annotations
 
+from shared.geometry.lens import Lens
 from shared.messages import Image
 from shared.runtime import Service, service_main
 from shared.sim.camera import FrameNoise, perturb
@@ -18,11 +19,13 @@ def loop(svc: Service) -> None:
     sc = svc.require_scenario()
     keys = svc.bus.keys
     shape = (sc.camera.height, sc.camera.width, 3)
+    lens = Lens.of_config(sc.camera).fields()  # what the calibration says; the scene's is real
     with Scene(sc) as scene, FrameNoise(sc.seed, sc.perturbations, shape) as noise:
         desired, pixels, ms = scene.render_goal()
-        reference = Image(seq=0, stamp=0.0, pose=desired, pixels=pixels, render_ms=ms).encode()
+        reference = Image(seq=0, stamp=0.0, pose=desired, pixels=pixels, render_ms=ms, **lens)
+        encoded = reference.encode()
         if not sc.features.reference_image:  # else the features service serves that file
-            svc.bus.queryable(keys.reference, lambda: reference)
+            svc.bus.queryable(keys.reference, lambda: encoded)
         svc.log.info("rendering with the %s renderer", scene.renderer)
         states = svc.inbox(depth=1)
         image_pub = svc.bus.publisher(keys.image, latest=True)
@@ -37,6 +40,7 @@ def loop(svc: Service) -> None:
                     pose=state.pose,
                     pixels=rgb,
                     render_ms=render_ms,
+                    **lens,
                 )
             )
             svc.seq = state.seq

@@ -8,6 +8,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from shared.geometry.lens import Lens, lens_of
 from shared.messages import Image, Matches
 from shared.runtime import Service, service_main
 from shared.vision.pipeline import FeaturePipeline
@@ -18,12 +19,14 @@ REFERENCE_TIMEOUT_S = 60.0
 def _reference(svc: Service) -> Image | None:
     sc = svc.require_scenario()
     if sc.features.reference_image:
+        sc.check_reference()  # no file: a configuration error, which no restart mends
         path = sc.resolve(sc.features.reference_image)
         bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
         if bgr is None:
             raise RuntimeError(f"cannot read the reference image {path}")
         rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-        return Image(seq=0, stamp=0.0, pose=np.zeros(3), pixels=rgb, render_ms=0.0)
+        lens = Lens.of_config(sc.camera).fields()  # taken with the live camera, whose lens counts
+        return Image(seq=0, stamp=0.0, pose=np.zeros(3), pixels=rgb, render_ms=0.0, **lens)
     svc.log.info("waiting for the reference image on %s", svc.bus.keys.reference)
     return svc.fetch(svc.bus.keys.reference, Image.decode, "reference", REFERENCE_TIMEOUT_S)
 
@@ -47,7 +50,13 @@ def loop(svc: Service) -> None:
     matches_pub = svc.bus.publisher(keys.matches)
     svc.ready()
     for image in svc.each(images):
-        fm = pipeline.process(image.pixels)
+        try:
+            lens = lens_of(image)
+        except ValueError as exc:
+            svc.counters["images_refused"] += 1
+            svc.notes["image"] = f"refused: {exc}"
+            continue
+        fm = pipeline.process(image.pixels, lens)
         matches_pub.put(
             Matches(
                 seq=image.seq,
@@ -58,10 +67,17 @@ def loop(svc: Service) -> None:
                 inlier=fm.inlier,
                 homography=fm.H,
                 keypoints_xy=fm.keypoints_xy,
+                camera_matrix=lens.K,
+                width=lens.width,
+                height=lens.height,
                 n_reference=len(pipeline.reference),
                 detector=sc.features.detector,
                 estimator=sc.features.estimator,
-                timings_ms={"render": image.render_ms, **fm.timings_ms},
+                # a real camera (no pose) renders nothing: its time is not 0 but none
+                timings_ms={
+                    **({"render": image.render_ms} if image.pose is not None else {}),
+                    **fm.timings_ms,
+                },  # fmt: skip
                 stop_reason=fm.stop_reason,
                 estimator_stats=fm.estimator_stats,
             )

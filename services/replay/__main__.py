@@ -13,6 +13,7 @@ import argparse
 
 import numpy as np
 
+from shared.geometry.lens import Lens
 from shared.messages import Image
 from shared.recording import RecordingError, entities, read_run
 from shared.runtime import Service, service_main
@@ -34,8 +35,8 @@ def loop(svc: Service) -> None:
         raise RuntimeError(str(exc)) from None
     if run.reference is None:
         raise RuntimeError(f"{svc.args.input}: the recording holds no reference image")
-    reference = Image(seq=0, stamp=0.0, pose=np.zeros(3), pixels=run.reference, render_ms=0.0)
-    encoded = reference.encode()
+    lens = (run.lens or Lens.of_config(sc.camera)).fields()  # the camera that took them
+    encoded = Image(seq=0, stamp=0.0, pose=np.zeros(3), pixels=run.reference, **lens).encode()
     svc.bus.queryable(keys.reference, lambda: encoded)
     state_pub, image_pub = svc.bus.publisher(keys.state), svc.bus.publisher(keys.image)
     commands = svc.inbox(depth=64)
@@ -49,7 +50,7 @@ def loop(svc: Service) -> None:
         pixels, ms = run.images[frame], run.value(entities.timing("render"), frame)
         state_pub.put(state)
         image_pub.put(Image(seq=frame, stamp=state.stamp, pose=state.pose, pixels=pixels,
-                            render_ms=ms))  # fmt: skip
+                            render_ms=ms, **lens))  # fmt: skip
         svc.seq = frame
         svc.counters["published"] += 1
 

@@ -1,5 +1,6 @@
 """Simulator: the robot's kinematics, ticking in lockstep or in real time by the rules of
-``shared.sim.ticking``. With ``--state-file`` the state survives a restart of this process."""
+``shared.sim.ticking``; in lockstep it holds at the run's last frame (``run.max_iterations``),
+so that the recording ends where the run does. ``--state-file``: survive a restart."""
 
 from __future__ import annotations
 
@@ -28,8 +29,7 @@ def loop(svc: Service) -> None:
     robot, mode = make_robot(sc, ticks.resumed_state), sc.run.mode
     ticks.start(robot.state, len(robot.limits))
     dt = sc.run.period_s
-    pub = svc.bus.publisher(svc.bus.keys.state)
-    commands = svc.inbox(depth=16)
+    pub, commands = svc.bus.publisher(svc.bus.keys.state), svc.inbox(depth=16)
     svc.ready()
     svc.wait_for_consumers("state", SERVICES)
 
@@ -57,9 +57,10 @@ def loop(svc: Service) -> None:
     publish()
     if mode == "lockstep":
         lockstep = Lockstep(sc.run.resend_s)
+        last = sc.run.max_iterations - 1  # a run of N iterations is frames 0…N − 1
         for cmd in svc.each(commands, lockstep.timeout):
             if cmd is not None and cmd.seq == ticks.seq:
-                if (twist := twist_of(cmd)) is not None:
+                if ticks.seq < last and (twist := twist_of(cmd)) is not None:
                     step(twist)
                     lockstep.sent_new()
                 continue

@@ -6,11 +6,14 @@ Timelines: ``frame`` (sequence: the simulator tick of the message) and ``sim_tim
 
 Entity tree (pixels: x right, y down, origin at the centre of the top-left pixel):
     scenario                          the effective scenario as TOML (static)
-    meta/camera                       intrinsics fx, fy, cx, cy, width, height (static)
+    meta/camera                       intrinsics fx, fy, cx, cy, width, height and the lens:
+                                      distortion_model, distortion (static; again if a ROS 2
+                                      camera's camera_info says otherwise than the scenario)
     reference/image                   the desired view (static); …/keypoints, …/target
     camera                            placed right of the reference in the composite view
     camera/image                      current image (raw, PNG or JPEG: ``[recording]``)
-    camera/image/keypoints            every current keypoint
+    camera/image/keypoints            every current keypoint (drawn where the lens put it:
+                                      the matches' ideal pixels distorted back)
     camera/image/inliers, …/outliers  matched points kept / rejected by the estimator
     camera/image/target               the target outline transferred by the estimated H
     matches/inliers, matches/outliers lines from reference to current points (composite view)
@@ -28,6 +31,7 @@ Entity tree (pixels: x right, y down, origin at the centre of the top-left pixel
     world/goal, world/camera          the desired and the current camera (Transform3D + Pinhole)
     world/arm                         an arm's links: base, joints, flange, camera (LineStrips3D)
     timing/<stage>_ms                 per-stage wall time
+    control/preflight                 the pre-flight check's report (text log)
     estimator/<stat>, estimator/stop_reason   robust estimator telemetry
     services/<name>                   status changes and restarts (text log)
 """
@@ -55,6 +59,7 @@ N_FEATURES = "servo/n_features"
 N_INLIERS = "servo/n_inliers"
 GAIN = "servo/gain"
 STOP_REASON = "estimator/stop_reason"
+PREFLIGHT = "control/preflight"
 TOP_TARGET = "top/target"
 TOP_GOAL = "top/goal"
 TOP_PATH = "top/path"

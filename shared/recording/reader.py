@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import rerun as rr
 
+from shared.geometry.lens import Lens
 from shared.messages import State
 from shared.recording import entities as E
 from shared.recording.salvage import complete_prefix
@@ -102,8 +103,9 @@ class RecordedRun:
     """What a run recorded, by frame. ``images``: frame → (H, W, 3) uint8; ``series``:
     entity path (``servo/mean_px``, ``command/vx_mps``, ``pose/x_m``, …) → {frame: value};
     ``stamps``: frame → sim time (s); ``scenario_toml``: the scenario it ran;
-    ``reference``: the desired view or None; ``truncated``: files cut short (read up to
-    their last whole message)."""
+    ``reference``: the desired view or None; ``lens``: the camera the images came from
+    (``meta/camera``; None in a recording without it); ``truncated``: files cut short (read
+    up to their last whole message)."""
 
     paths: list[Path]
     recording_id: str | None
@@ -113,6 +115,7 @@ class RecordedRun:
     stamps: dict[int, float]
     series: dict[str, dict[int, float]]
     truncated: list[Path]
+    lens: Lens | None = None
 
     @property
     def frames(self) -> list[int]:
@@ -182,6 +185,20 @@ def _decode_image(batch: Any, row: int) -> np.ndarray | None:
     return None
 
 
+def _lens(batch: Any) -> Lens | None:
+    """The lens of a ``meta/camera`` row (a recording from before lenses: a pinhole)."""
+    row = batch.to_pylist()[-1]
+    try:
+        fx, fy, cx, cy = (float(row[k][0]) for k in ("fx", "fy", "cx", "cy"))
+        K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+        model = row["distortion_model"][0] if row.get("distortion_model") else "plumb_bob"
+        coefficients = np.array(row.get("distortion") or [], dtype=np.float64)
+        size = int(row["width"][0]), int(row["height"][0])
+        return Lens(K, *size, model, coefficients)  # type: ignore[arg-type]  # checked there
+    except (KeyError, IndexError, TypeError, ValueError):
+        return None
+
+
 def read_run(path: str | Path) -> RecordedRun:
     """Read a recording and its later segments (``<name>.partN.rrd``); raise
     ``RecordingError`` with the file and the reason when one cannot be read."""
@@ -191,6 +208,7 @@ def read_run(path: str | Path) -> RecordedRun:
     series: dict[str, dict[int, float]] = defaultdict(dict)
     scenario = None
     reference = None
+    lens = None
     recording_id = None
     truncated = []
     for f in files:
@@ -207,6 +225,8 @@ def read_run(path: str | Path) -> RecordedRun:
                     scenario = batch.column("TextDocument:text")[0].as_py()[0]
                 elif entity == E.REFERENCE:
                     reference = _decode_image(batch, 0)
+                elif entity == E.CAMERA_META:
+                    lens = _lens(batch) or lens
                 continue
             if E.FRAME not in names:
                 continue
@@ -242,4 +262,5 @@ def read_run(path: str | Path) -> RecordedRun:
         stamps=stamps,
         series=dict(series),
         truncated=truncated,
+        lens=lens,
     )

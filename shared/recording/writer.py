@@ -15,9 +15,19 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from shared.config import Scenario, to_toml
-from shared.geometry.camera import intrinsic_matrix, project, target_corners
+from shared.geometry.camera import project, target_corners
 from shared.geometry.homography import transfer
-from shared.messages import Command, Image, Matches, Message, ServoError, State, Status
+from shared.geometry.lens import Lens, lens_of
+from shared.messages import (
+    Command,
+    Image,
+    Matches,
+    Message,
+    PreflightReport,
+    ServoError,
+    State,
+    Status,
+)
 from shared.recording import entities as E
 
 INLIER_COLOUR = (40, 220, 60)
@@ -28,6 +38,7 @@ GAP_PX = 16  # between the reference and the current image in the composite view
 
 
 HEADING_M = 0.08  # length of a heading arrow in the top-down view
+EDGE_POINTS = 16  # an outline drawn over a distorted image bends: points per edge
 EVERY_FRAME_SO_FAR = rrb.VisibleTimeRange(
     E.FRAME,
     start=rrb.TimeRangeBoundary.infinite(),
@@ -89,26 +100,52 @@ class RunRecording:
         if viewer_url:
             sinks.append(rr.GrpcSink(viewer_url))
         self.stream.set_sinks(*sinks, default_blueprint=blueprint())
-        cam = scenario.camera
-        self.K = intrinsic_matrix(cam)
-        self.width = cam.width
         self.stream.log(
             E.SCENARIO, rr.TextDocument(to_toml(scenario), media_type="text/plain"), static=True
         )
-        self.stream.log(
-            E.CAMERA_META,
-            rr.AnyValues(
-                fx=cam.fx, fy=cam.fy, cx=cam.cx, cy=cam.cy, width=cam.width, height=cam.height
-            ),
-            static=True,
-        )
-        self.stream.log(
-            E.CAMERA, rr.Transform3D(translation=[cam.width + GAP_PX, 0.0, 0.0]), static=True
-        )
-        self.target_ref = project(target_corners(scenario.target), self.K)  # (4, 2) pixels
+        self.lens = Lens.of_config(scenario.camera)
+        self._log_camera_meta()
         self._log_world()
         self.last_seq = -1
         self._status: dict[str, tuple[str, int]] = {}
+
+    def _log_camera_meta(self) -> None:
+        """The camera (static): its intrinsics and lens, where the composite view puts the
+        current image, and the outline of the target in the desired image."""
+        lens, rec = self.lens, self.stream
+        K = lens.K
+        meta = rr.AnyValues(
+            fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=lens.width, height=lens.height,
+            distortion_model=lens.model, distortion=list(lens.coefficients))  # fmt: skip
+        rec.log(E.CAMERA_META, meta, static=True)
+        rec.log(E.CAMERA, rr.Transform3D(translation=[lens.width + GAP_PX, 0.0, 0.0]), static=True)
+        self.target_ref = project(target_corners(self.scenario.target), K)  # (4, 2) ideal px
+        for path in (E.WORLD_GOAL, E.WORLD_CAMERA):
+            rec.log(path, rr.Pinhole(image_from_camera=K, resolution=[lens.width, lens.height],
+                                     image_plane_distance=0.2), static=True)  # fmt: skip
+
+    def set_lens(self, lens: Lens) -> None:
+        """The camera the images come from, when it is not ``[camera]``'s (intrinsics from a
+        ROS 2 camera_info): logged again, and drawn over from now on."""
+        if lens != self.lens:
+            self.lens = lens
+            self._log_camera_meta()
+
+    def _raw(self, ideal: np.ndarray) -> np.ndarray:
+        """Ideal pixels (N, 2) as drawn over the camera's (distorted) images."""
+        if not self.lens.distorted or len(ideal) == 0:
+            return np.asarray(ideal, dtype=np.float32)
+        return self.lens.distort(ideal).astype(np.float32)
+
+    def _outline(self, corners: np.ndarray) -> np.ndarray:
+        """A closed outline through ``corners`` (ideal pixels), as the lens bends it."""
+        closed = np.vstack([corners, corners[:1]])
+        if not self.lens.distorted:
+            return closed
+        t = np.linspace(0.0, 1.0, EDGE_POINTS, endpoint=False)[:, None]
+        edges = [a + t * (b - a) for a, b in zip(closed[:-1], closed[1:], strict=True)]
+        dense = np.vstack([*edges, closed[:1]])
+        return self._raw(dense)
 
     def _log_world(self) -> None:
         """The static parts of the top-down and the 3D view: the target and the goal."""
@@ -122,10 +159,6 @@ class RunRecording:
         rec.log(E.WORLD, rr.ViewCoordinates.RDF, static=True)
         rec.log(E.WORLD_TARGET, rr.LineStrips3D([np.vstack([corners, corners[:1]])],
                                                 colors=TARGET_COLOUR), static=True)  # fmt: skip
-        cam = sc.camera
-        for path in (E.WORLD_GOAL, E.WORLD_CAMERA):
-            rec.log(path, rr.Pinhole(image_from_camera=self.K, resolution=[cam.width, cam.height],
-                                     image_plane_distance=0.2), static=True)  # fmt: skip
         rec.log(E.WORLD_GOAL, rr.Transform3D(translation=[0.0, 0.0, 0.0]), static=True)
 
     def _log_pose(self, pose: np.ndarray) -> None:
@@ -172,10 +205,10 @@ class RunRecording:
         """The desired view and its features, once (static)."""
         rec = self.stream
         rec.log(E.REFERENCE, self._image(image.pixels), static=True)
-        if keypoints_xy is not None:
+        if keypoints_xy is not None:  # raw pixels: the recorder detects them itself
             rec.log(E.REFERENCE_KEYPOINTS, rr.Points2D(keypoints_xy, radii=1.5), static=True)
-        closed = np.vstack([self.target_ref, self.target_ref[:1]])
-        rec.log(E.REFERENCE_TARGET, rr.LineStrips2D([closed], colors=TARGET_COLOUR), static=True)
+        outline = self._outline(self.target_ref)
+        rec.log(E.REFERENCE_TARGET, rr.LineStrips2D([outline], colors=TARGET_COLOUR), static=True)
 
     def log(self, msg: Message) -> None:
         if isinstance(msg, Status):
@@ -200,6 +233,7 @@ class RunRecording:
             else:
                 self._log_pose(msg.pose)
         elif isinstance(msg, Image):
+            self.set_lens(lens_of(msg))
             rec.log(E.IMAGE, self._image(msg.pixels))
         elif isinstance(msg, Matches):
             self._log_matches(msg)
@@ -213,30 +247,29 @@ class RunRecording:
         elif isinstance(msg, Command):
             for name, value in zip(E.COMMAND_NAMES[msg.model], msg.values, strict=True):
                 rec.log(E.command(name), rr.Scalars(float(value)))
+        elif isinstance(msg, PreflightReport):
+            lines = [f"{axis}: {text}" for axis, text in msg.details.items()]
+            verdict = "passed" if msg.passed else f"failed {msg.failure}".rstrip()
+            text = "\n".join([f"pre-flight check {verdict}", *lines])
+            rec.log(E.PREFLIGHT, rr.TextLog(text, level="INFO" if msg.passed else "ERROR"))
 
     def _log_matches(self, msg: Matches) -> None:
         rec = self.stream
         inl = msg.inlier
-        rec.log(E.KEYPOINTS, rr.Points2D(msg.keypoints_xy, radii=1.5))
-        rec.log(
-            E.INLIERS,
-            rr.Points2D(msg.current_xy[inl], colors=INLIER_COLOUR, radii=3.0),
-        )
-        rec.log(
-            E.OUTLIERS,
-            rr.Points2D(msg.current_xy[~inl], colors=OUTLIER_COLOUR, radii=3.0),
-        )
-        shift = np.array([self.width + GAP_PX, 0.0], np.float32)
+        current, desired = self._raw(msg.current_xy), self._raw(msg.desired_xy)
+        rec.log(E.KEYPOINTS, rr.Points2D(self._raw(msg.keypoints_xy), radii=1.5))
+        rec.log(E.INLIERS, rr.Points2D(current[inl], colors=INLIER_COLOUR, radii=3.0))
+        rec.log(E.OUTLIERS, rr.Points2D(current[~inl], colors=OUTLIER_COLOUR, radii=3.0))
+        shift = np.array([self.lens.width + GAP_PX, 0.0], np.float32)
         for name, sel, colour in (
             ("inliers", inl, INLIER_COLOUR),
             ("outliers", ~inl, OUTLIER_COLOUR),
         ):
-            strips = np.stack([msg.desired_xy[sel], msg.current_xy[sel] + shift], axis=1)
+            strips = np.stack([desired[sel], current[sel] + shift], axis=1)
             rec.log(f"{E.MATCH_LINES}/{name}", rr.LineStrips2D(strips, colors=colour, radii=0.5))
-        if msg.homography is not None:
-            outline = transfer(msg.homography, self.target_ref)
-            closed = np.vstack([outline, outline[:1]])
-            rec.log(E.TARGET, rr.LineStrips2D([closed], colors=TARGET_COLOUR))
+        outline = None if msg.homography is None else transfer(msg.homography, self.target_ref)
+        if outline is not None and np.all(np.isfinite(outline)):
+            rec.log(E.TARGET, rr.LineStrips2D([self._outline(outline)], colors=TARGET_COLOUR))
         else:
             rec.log(E.TARGET, rr.Clear(recursive=False))
         for stage, ms in msg.timings_ms.items():
@@ -299,6 +332,7 @@ class SegmentedRecording:
         self.output, self.recording_id, self.scenario = output, recording_id, scenario
         self.segment_s, self.viewer_url = segment_s, viewer_url
         self._reference: tuple[Image, np.ndarray | None] | None = None
+        self._lens: Lens | None = None  # the images' camera, when it is not [camera]'s
         self._last_command = self._last_error = -1
         self.current = self._open()
 
@@ -306,6 +340,8 @@ class SegmentedRecording:
         self.path = segment_path(self.output)
         self._opened = self._clock()
         rec = RunRecording(self.path, self.recording_id, self.scenario, self.viewer_url)
+        if self._lens is not None:
+            rec.set_lens(self._lens)
         if self._reference is not None:
             rec.log_reference(*self._reference)
         return rec
@@ -321,6 +357,7 @@ class SegmentedRecording:
 
     def log(self, msg: Message) -> None:
         self.current.log(msg)
+        self._lens = self.current.lens
         if isinstance(msg, Command):
             self._last_command = max(self._last_command, msg.seq)
         elif isinstance(msg, ServoError):

@@ -1,17 +1,26 @@
 """What the simulated camera adds to the pinhole model (``shared.geometry.camera``): the
-renderer's projection matrix and the image perturbations.
+renderer's projection matrix, the lens's distortion and the image perturbations.
 
 Pixel coordinates: u right, v down, origin at the centre of the top-left pixel (OpenCV).
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from shared.config import CameraConfig, PerturbationConfig
+from shared.config import CameraConfig, ConfigError, PerturbationConfig, Scenario
+from shared.geometry.lens import Lens
+
+# A lens whose view needs a pinhole render of more than this many times its own pixels (a
+# fisheye of 150°, say) is too wide for a pinhole renderer.
+MAX_RENDER_AREA = 4.0
+MAX_HALF_ANGLE = math.radians(75.0)
 
 
 def gl_projection(
@@ -102,3 +111,67 @@ class FrameNoise:
 
     def __exit__(self, *exc: object) -> None:
         self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+def simulated_lens(scenario: Scenario) -> Lens:
+    """The lens the simulated camera really has: ``perturbations.distortion`` when given (a
+    wrong or missing calibration), else the one ``[camera]`` declares."""
+    pert, cam = scenario.perturbations, scenario.camera
+    if not pert.distortion:
+        return Lens.of_config(cam)
+    return dataclasses.replace(
+        Lens.of_config(cam), model=pert.distortion_model, coefficients=np.array(pert.distortion)
+    )
+
+
+@dataclass(frozen=True)
+class LensView:
+    """How the simulator draws a distorted lens: it renders ``render``, a pinhole camera with
+    the same focal lengths and a field of view wide enough for every pixel of the lens's
+    image, and looks each raw pixel up where the lens sees it (``cv2.remap``, bilinear).
+    ``map_x``, ``map_y``: (H, W) float32, the render's pixel for each raw one (−1 where the
+    lens model cannot invert the pixel: drawn black)."""
+
+    render: CameraConfig
+    map_x: np.ndarray
+    map_y: np.ndarray
+
+    def apply(self, rendered: np.ndarray) -> np.ndarray:
+        """The raw (distorted) (H, W, 3) uint8 image of a render of ``render``."""
+        return cv2.remap(rendered, self.map_x, self.map_y, cv2.INTER_LINEAR,
+                         borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))  # fmt: skip
+
+
+def lens_view(cam: CameraConfig, lens: Lens) -> LensView | None:
+    """The render and lookup that draw ``lens`` on a ``cam``-sized image; None for a pinhole.
+    ``ConfigError`` for a lens too wide for a pinhole render (beyond 75° off the axis)."""
+    if not lens.distorted:
+        return None
+    v, u = np.mgrid[0 : cam.height, 0 : cam.width]
+    raw = np.column_stack([u.ravel(), v.ravel()]).astype(np.float64)
+    xy = lens.undistort_normalised(raw)
+    valid = np.all(np.isfinite(xy), axis=1)
+    if not np.any(valid):
+        raise ConfigError(f"camera.distortion: the lens {lens.describe()} inverts no pixel")
+    angle = math.atan(float(np.max(np.linalg.norm(xy[valid], axis=1))))
+    if angle > MAX_HALF_ANGLE:
+        raise ConfigError(
+            f"camera.distortion: the lens {lens.describe()} sees {math.degrees(angle):.0f}° "
+            "off its axis: too "
+            f"wide for the simulator's pinhole render (at most {math.degrees(MAX_HALF_ANGLE):.0f}°)"
+        )
+    ideal = lens.ideal_from_normalised(np.where(valid[:, None], xy, 0.0))
+    lo = np.floor(ideal[valid].min(axis=0)) - 1
+    hi = np.ceil(ideal[valid].max(axis=0)) + 1
+    width, height = int(hi[0] - lo[0]) + 1, int(hi[1] - lo[1]) + 1
+    if width * height > MAX_RENDER_AREA * cam.width * cam.height or max(width, height) > 4096:
+        raise ConfigError(
+            f"camera.distortion: the lens {lens.describe()} needs a {width}×{height} render for a "
+            f"{cam.width}×{cam.height} image: too wide for the simulator"
+        )
+    render = dataclasses.replace(
+        cam, width=width, height=height, cx=cam.cx - lo[0], cy=cam.cy - lo[1], distortion=()
+    )
+    where = np.where(valid[:, None], ideal - lo, -1.0).astype(np.float32)
+    shape = (cam.height, cam.width)
+    return LensView(render, where[:, 0].reshape(shape), where[:, 1].reshape(shape))

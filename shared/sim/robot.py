@@ -3,11 +3,13 @@ robot's kinematics, and an arm's through ``shared.sim.arm``."""
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from typing import TypedDict
 
 import numpy as np
 
-from shared.config import ConfigError, RobotConfig, Scenario
+from shared.config import ConfigError, PerturbationConfig, RobotConfig, Scenario
 from shared.geometry.frames import pose_vector
 from shared.geometry.kinematics import camera_twist, integrate_planar, saturate
 from shared.sim.arm import ARM_JOINTS, arm_at_goal, camera_start
@@ -22,17 +24,33 @@ class Reading(TypedDict):
     links: np.ndarray | None
 
 
+def _faults(pert: PerturbationConfig, n: int) -> np.ndarray:
+    """The factor on each command component of a simulated robot with faults
+    (``perturbations.command_scale``; all 1 without)."""
+    return np.asarray(pert.command_scale, dtype=np.float64) if pert.command_scale else np.ones(n)
+
+
 class Robot:
     """A planar robot carrying the camera. ``pose`` (3,) = (x_m, z_m, theta_rad) in the
     ground frame of the desired pose (see ``shared.sim.kinematics``); it is also the ``state``
-    a restart resumes from."""
+    a restart resumes from. ``faults``: what the robot really does, when it is not what it
+    is told (``perturbations.command_scale``, ``perturbations.camera_yaw_error_rad``)."""
 
-    def __init__(self, config: RobotConfig, pose: np.ndarray) -> None:
+    def __init__(
+        self, config: RobotConfig, pose: np.ndarray, faults: PerturbationConfig | None = None
+    ) -> None:
         self.config = config
         self.pose = np.asarray(pose, dtype=np.float64).copy()
         self.limits = np.array(
             [config.max_linear_mps, config.max_linear_mps, config.max_angular_rps]
         )
+        faults = faults or PerturbationConfig()
+        self.scale = _faults(faults, 2 if config.model == "unicycle" else 3)
+        yaw = faults.camera_yaw_error_rad  # the camera looks this far right of forward
+        self.mounting = np.array(
+            [[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0],
+             [0.0, 0.0, 1.0]]
+        )  # fmt: skip
 
     def twist_for(self, model: str, values: np.ndarray) -> np.ndarray:
         """The camera twist (vx, vz, ωy) a command produces, saturated to the robot's limits
@@ -40,8 +58,9 @@ class Robot:
         non-finite command gives zero."""
         if model != self.config.model:
             raise ValueError(f"command for a {model} robot, this robot is {self.config.model}")
-        twist, _ = saturate(camera_twist(model, values, self.config.camera_offset_m), self.limits)
-        return twist
+        values = np.asarray(values, dtype=np.float64) * self.scale
+        twist = self.mounting @ camera_twist(model, values, self.config.camera_offset_m)
+        return saturate(twist, self.limits)[0]
 
     @property
     def state(self) -> np.ndarray:
@@ -83,6 +102,7 @@ class ArmRobot:
         else:
             self.arm.set_q(joints)
         self.limits = np.array([r.max_linear_mps] * 3 + [r.max_angular_rps] * 3)
+        self.scale = _faults(scenario.perturbations, 6)
         self.joint_velocities = np.zeros(ARM_JOINTS)
 
     def close(self) -> None:
@@ -114,7 +134,7 @@ class ArmRobot:
         direction kept; ``ValueError`` for another model's command, zero if not finite."""
         if model != "camera6":
             raise ValueError(f"command for a {model} robot, this robot is an arm (camera6)")
-        twist, _ = saturate(np.asarray(values, dtype=np.float64), self.limits)
+        twist, _ = saturate(np.asarray(values, dtype=np.float64) * self.scale, self.limits)
         return twist
 
     def step(self, twist: np.ndarray, dt: float) -> None:
@@ -124,9 +144,25 @@ class ArmRobot:
         self.joint_velocities = cmd.qdot
 
 
+def simulated_base(scenario: Scenario) -> Scenario:
+    """The scenario as vservo's simulated ROS 2 robot runs it: with the base
+    ``ros2.simulated_base`` says it has, when that is not the one ``[robot]`` describes — a
+    differential base (a unicycle whose camera is ``ros2.camera_xyz_m[0]`` ahead of the
+    axle) or a holonomic one (planar3): a real robot does what its base can, whatever vservo
+    was told."""
+    base, r = scenario.ros2.simulated_base, scenario.robot
+    if base == "differential" and r.model != "unicycle":
+        r = dataclasses.replace(r, model="unicycle", holonomic=False,
+                                camera_offset_m=scenario.ros2.camera_xyz_m[0])  # fmt: skip
+    elif base == "holonomic" and r.model != "planar3":
+        r = dataclasses.replace(r, model="planar3", holonomic=True)
+    return dataclasses.replace(scenario, robot=r)
+
+
 def make_robot(scenario: Scenario, state: np.ndarray | None = None) -> Robot | ArmRobot:
     """The scenario's simulated robot at its start, or at ``state`` (a restart's)."""
-    if scenario.robot.model == "panda":
+    if scenario.robot.model == "arm":
         return ArmRobot(scenario, state)
     s = scenario.start
-    return Robot(scenario.robot, np.array([s.x_m, s.z_m, s.theta_rad]) if state is None else state)
+    pose = np.array([s.x_m, s.z_m, s.theta_rad]) if state is None else state
+    return Robot(scenario.robot, pose, scenario.perturbations)

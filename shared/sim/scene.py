@@ -35,7 +35,7 @@ from shared.config import Scenario
 from shared.geometry.camera import target_corners
 from shared.geometry.frames import homogeneous, rotation_thetau, target_frame, thetau_quaternion
 from shared.sim.arm import Arm, arm_at_goal
-from shared.sim.camera import gl_projection
+from shared.sim.camera import gl_projection, lens_view, simulated_lens
 from shared.sim.room import build_room, poster_textures
 
 NEAR_M, FAR_M = 0.05, 30.0
@@ -115,10 +115,15 @@ f 1/1/1 3/3/1 4/4/1
 
 class Scene:
     """One pybullet DIRECT client holding the scenario's world. Use as a context manager.
-    ``renderer`` is the renderer in use: ``egl`` or ``tiny``."""
+    ``renderer`` is the renderer in use: ``egl`` or ``tiny``. ``lens`` is the camera's lens
+    (``shared.sim.camera.simulated_lens``); a distorted one is drawn by rendering a wider
+    pinhole view and remapping it (``LensView``)."""
 
     def __init__(self, scenario: Scenario) -> None:
         self.scenario = scenario
+        self.lens = simulated_lens(scenario)
+        self.view = lens_view(scenario.camera, self.lens)
+        self._render = self.view.render if self.view is not None else scenario.camera
         with _quiet_stdout():
             self._client = pybullet.connect(pybullet.DIRECT)
         if self._client < 0:
@@ -127,7 +132,7 @@ class Scene:
         try:
             self.renderer = self._choose_renderer(scenario.camera.renderer)
             offset = PIXEL_OFFSET[self.renderer]
-            P = gl_projection(scenario.camera, NEAR_M, FAR_M, pixel_offset=offset)
+            P = gl_projection(self._render, NEAR_M, FAR_M, pixel_offset=offset)
             self._projection = P.T.reshape(-1).tolist()  # pybullet takes column-major
             with _quiet_stdout():
                 self._build()
@@ -173,7 +178,7 @@ class Scene:
         if texture < 0:
             raise RuntimeError(f"pybullet could not load the texture {sc.texture_path()}")
         posters = poster_textures(sc, c, self._tmp)
-        if sc.robot.model == "panda":
+        if sc.robot.model == "arm":
             self.arm = arm_at_goal(sc.robot, client=c)
             self.goal_q = self.arm.q.copy()
             wTcd = self.arm.camera_pose()
@@ -281,7 +286,7 @@ class Scene:
     def _image(
         self, eye: list[float], ahead: list[float], up: list[float], started: float
     ) -> tuple[np.ndarray, float]:
-        cam = self.scenario.camera
+        cam = self._render
         view = pybullet.computeViewMatrix(eye, ahead, up, physicsClientId=self._client)
         # Every light parameter is passed every time: pybullet keeps them between calls.
         with _quiet_stdout():
@@ -302,6 +307,8 @@ class Scene:
                 physicsClientId=self._client,
             )
         rgb = np.asarray(rgba, dtype=np.uint8).reshape(cam.height, cam.width, 4)[:, :, :3]
+        if self.view is not None:
+            rgb = self.view.apply(rgb)
         return np.ascontiguousarray(rgb), (time.perf_counter() - started) * 1e3
 
     def target_corners_ground(self) -> np.ndarray:

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 
 from shared.config import FeaturesConfig
+from shared.geometry.lens import Lens
 from shared.vision import surf
 
 DETECTORS = ("surf", "sift", "orb")
@@ -36,6 +37,20 @@ class Features:
     @property
     def binary(self) -> bool:
         return self.descriptors.dtype == np.uint8
+
+    def undistorted(self, lens: Lens) -> Features:
+        """These features with ``xy`` in ``lens``'s ideal pixels (``Lens.undistort``), in the
+        same order; a keypoint the lens model cannot invert is dropped."""
+        if not lens.distorted:
+            return self
+        ideal = lens.undistort(self.xy)
+        keep = np.all(np.isfinite(ideal), axis=1)
+        return Features(
+            np.ascontiguousarray(ideal[keep], dtype=np.float32),
+            self.descriptors[keep],
+            self.response[keep],
+            None if self.laplacian is None else self.laplacian[keep],
+        )
 
 
 def to_gray(image: np.ndarray) -> np.ndarray:

@@ -1,5 +1,7 @@
 """The features stage as a pure function: current features against the reference, ratio
-test sorted best-first, robust homography (the paper's Figure 3)."""
+test sorted best-first, robust homography (the paper's Figure 3). Keypoints are undistorted
+to ideal pixels through the camera's lens first, the goal image's too (it was taken with the
+same camera), so that the homography of a planar target holds whatever the lens."""
 
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.config import FeaturesConfig
+from shared.geometry.lens import Lens
 from shared.vision import matching, robust
 from shared.vision.features import Detector, Features
 from shared.vision.robust import HomographyResult, estimate_homography
@@ -17,8 +20,9 @@ from shared.vision.robust import HomographyResult, estimate_homography
 @dataclass(frozen=True)
 class FrameMatches:
     """Correspondences of one frame, best first: ``desired_xy``/``current_xy`` (N, 2) float32
-    pixels, ``score`` (N,) ratio, ``inlier`` (N,) bool, ``H`` (3, 3) desired → current or None,
-    ``keypoints_xy`` (M, 2) current keypoints, ``timings_ms`` detect/match/estimate,
+    ideal pixels, ``score`` (N,) ratio, ``inlier`` (N,) bool, ``H`` (3, 3) desired → current
+    or None, ``keypoints_xy`` (M, 2) current keypoints (ideal pixels), ``timings_ms``
+    detect/undistort (a distorted lens's)/match/estimate,
     ``stop_reason`` and ``estimator_stats`` (telemetry, see ``messages.Matches``) of the
     estimator."""
 
@@ -34,7 +38,8 @@ class FrameMatches:
 
 
 class FeaturePipeline:
-    """Holds the detector and the reference features; ``process(image)`` per frame."""
+    """Holds the detector and the reference features (raw pixels of the goal image);
+    ``process(image, lens)`` per frame, ``lens`` the camera's (a pinhole when None)."""
 
     def __init__(self, config: FeaturesConfig, reference_image: np.ndarray) -> None:
         self.config = config
@@ -42,21 +47,34 @@ class FeaturePipeline:
         matching.warm_up()
         self.detector = Detector.of(config)
         self.reference: Features = self.detector.detect_and_describe(reference_image)
+        self._ideal: tuple[Lens | None, Features] = (None, self.reference)
 
-    def process(self, image: np.ndarray) -> FrameMatches:
+    def reference_in(self, lens: Lens | None) -> Features:
+        """The reference features in ``lens``'s ideal pixels (undistorted once per lens)."""
+        if lens is None or not lens.distorted:
+            return self.reference
+        if self._ideal[0] != lens:
+            self._ideal = (lens, self.reference.undistorted(lens))
+        return self._ideal[1]
+
+    def process(self, image: np.ndarray, lens: Lens | None = None) -> FrameMatches:
         cfg = self.config
         t0 = time.perf_counter()
         current = self.detector.detect_and_describe(image)
+        t_detect = time.perf_counter()
+        reference = self.reference_in(lens)
+        if lens is not None:
+            current = current.undistorted(lens)
         t1 = time.perf_counter()
         m = matching.match(
-            self.reference.descriptors,
+            reference.descriptors,
             current.descriptors,
             ratio=cfg.ratio,
-            laplacian_a=self.reference.laplacian if current.laplacian is not None else None,
-            laplacian_b=current.laplacian if self.reference.laplacian is not None else None,
+            laplacian_a=reference.laplacian if current.laplacian is not None else None,
+            laplacian_b=current.laplacian if reference.laplacian is not None else None,
             threads=cfg.threads,
         )
-        desired_xy = self.reference.xy[m.idx_a]
+        desired_xy = reference.xy[m.idx_a]
         current_xy = current.xy[m.idx_b]
         t2 = time.perf_counter()
         result = estimate_homography(
@@ -76,7 +94,8 @@ class FeaturePipeline:
             H=result.H,
             keypoints_xy=current.xy,
             timings_ms={
-                "detect": (t1 - t0) * 1e3,
+                "detect": (t_detect - t0) * 1e3,
+                **({"undistort": (t1 - t_detect) * 1e3} if lens and lens.distorted else {}),
                 "match": (t2 - t1) * 1e3,
                 "estimate": (t3 - t2) * 1e3,
             },
