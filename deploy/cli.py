@@ -1,5 +1,5 @@
-"""The ``vservo`` command: ``run``, ``up``, ``status``, ``replay``, ``view``, ``report``,
-``export``, ``ros2``, ``bench``."""
+"""The ``vservo`` command: ``run``, ``check``, ``up``, ``status``, ``servo``, ``capture``,
+``replay``, ``view``, ``report``, ``export``, ``ros2``, ``bench``."""
 
 from __future__ import annotations
 
@@ -8,15 +8,17 @@ import json
 import os
 import sys
 
-from deploy import bench, export, interrupt, replay, report, ros2, view
+from deploy import bench, capture, export, init, interrupt, replay, report, ros2, servo, view
 from deploy.catalogue import scenario_names
 from deploy.output import write_json
-from deploy.runner import RunFailed, RunOptions, format_summary, run
+from deploy.runner import RunFailed, RunOptions, format_check, format_summary, run
 from deploy.status import query_status
 from deploy.supervisor import SupervisorError, add_profile_argument
 from deploy.up import add_up_arguments, run_foreground
 from shared.bus import DEFAULT_ENDPOINT
 from shared.config import ConfigError
+
+EXIT_STOPPED = 4  # servoing stopped at a bound, or the pre-flight check failed
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -32,16 +34,26 @@ def cmd_run(args: argparse.Namespace) -> int:
         profile=args.profile,
         quiet_services=not args.verbose,
         view=args.view,
+        check=args.command == "check",
     )
     try:
         result = run(opts)
     except (RunFailed, SupervisorError) as exc:
-        print(f"vservo run: {exc}", file=sys.stderr)
+        print(f"vservo {args.command}: {exc}", file=sys.stderr)
         return 3
-    print(format_summary(result))
+    if opts.check:
+        assert result.preflight is not None
+        print(format_check(result.preflight))
+        print(f"recording     {result.summary['recording']}")
+    else:
+        print(format_summary(result))
     write_json(args.json, result.summary, say=False)
     if args.json:
         print(f"summary       {args.json}")
+    if opts.check:
+        return 0 if result.preflight is not None and result.preflight.passed else EXIT_STOPPED
+    if result.summary["stopped"]:
+        return EXIT_STOPPED
     return 0 if result.summary["converged"] else 1
 
 
@@ -86,6 +98,38 @@ def build_parser() -> argparse.ArgumentParser:
     endpoint_default = os.environ.get("VSERVO_ENDPOINT", DEFAULT_ENDPOINT)
 
     p = sub.add_parser("run", help="run a scenario headless until convergence or the limit")
+    _run_arguments(p, robot_default, endpoint_default)
+    p = sub.add_parser(
+        "check", help="the pre-flight check: probe each axis a little, report, servo nothing"
+    )
+    _run_arguments(p, robot_default, endpoint_default)
+
+    p = sub.add_parser("up", help="run the stack in the foreground until Ctrl-C")
+    add_up_arguments(p)
+    p.set_defaults(func=run_foreground)
+
+    p = sub.add_parser("status", help="ask the running supervisor for its services")
+    p.add_argument("--robot", default=robot_default)
+    p.add_argument("--endpoint", default=endpoint_default)
+    p.add_argument("--json", action="store_true")
+    p.add_argument("--timeout", type=float, default=3.0)
+    add_profile_argument(p)
+    p.set_defaults(func=cmd_status)
+
+    servo.add_parser(sub, robot_default, endpoint_default)
+    bench.add_parser(sub)
+    replay.add_parser(sub, robot_default, endpoint_default)
+    view.add_parser(sub)
+    report.add_parser(sub)
+    export.add_parser(sub)
+    ros2.add_parser(sub)
+    capture.add_parser(sub)
+    init.add_parser(sub)
+    return parser
+
+
+def _run_arguments(p: argparse.ArgumentParser, robot_default: str, endpoint_default: str) -> None:
+    """The options of ``vservo run`` and ``vservo check``."""
     p.add_argument(
         "--scenario",
         default="paper-exp1",
@@ -113,26 +157,6 @@ def build_parser() -> argparse.ArgumentParser:
         "--view", action="store_true", help="also stream live to a rerun viewer (web if no display)"
     )
     p.set_defaults(func=cmd_run)
-
-    p = sub.add_parser("up", help="run the stack in the foreground until Ctrl-C")
-    add_up_arguments(p)
-    p.set_defaults(func=run_foreground)
-
-    p = sub.add_parser("status", help="ask the running supervisor for its services")
-    p.add_argument("--robot", default=robot_default)
-    p.add_argument("--endpoint", default=endpoint_default)
-    p.add_argument("--json", action="store_true")
-    p.add_argument("--timeout", type=float, default=3.0)
-    add_profile_argument(p)
-    p.set_defaults(func=cmd_status)
-
-    bench.add_parser(sub)
-    replay.add_parser(sub, robot_default, endpoint_default)
-    view.add_parser(sub)
-    report.add_parser(sub)
-    export.add_parser(sub)
-    ros2.add_parser(sub)
-    return parser
 
 
 def main(argv: list[str] | None = None) -> int:

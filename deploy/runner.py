@@ -28,7 +28,7 @@ from shared.bus import DEFAULT_ENDPOINT
 from shared.geometry.camera import intrinsic_matrix, project, target_corners, target_in_view
 from shared.geometry.homography import transfer
 from shared.geometry.kinematics import camera_position, ground_to_camera, path_length, pose_error
-from shared.messages import Command, Matches, ServoError, State
+from shared.messages import Command, Matches, PreflightReport, ServoError, State
 from shared.runtime import parse_overrides
 from shared.sim.urdf import limit_margin
 
@@ -53,6 +53,8 @@ class RunOptions:
     # Called with each new frame's number and the supervisor, on the runner's thread (fault
     # injection in deploy/bench/faults.py); it must return quickly.
     on_frame: Callable[[int, Supervisor], None] | None = None
+    # `vservo check`: the pre-flight check at once, then the run ends (no servoing).
+    check: bool = False
 
 
 class RunFailed(RuntimeError):
@@ -73,6 +75,7 @@ class RunResult:
     iterations_per_s: float | None
     mismatches: int = 0  # kept inliers off the true homography (see ``count_mismatches``)
     max_velocity: tuple[float, ...] = ()  # largest |component| commanded, per component
+    preflight: PreflightReport | None = None  # the pre-flight check's report, if one ran
 
 
 def run(
@@ -114,6 +117,8 @@ def _run(
         overrides.append(f"run.max_iterations={opts.max_iterations}")
     if opts.realtime:
         overrides.append('run.mode="realtime"')
+    # `vservo run` is the user's "servo now"; `vservo check` probes the axes, then holds.
+    overrides.append('run.start="check"' if opts.check else 'run.start="running"')
     scenario = load_scenario(opts.scenario).with_overrides(**parse_overrides(overrides))
     stamp = time.strftime("%Y%m%d-%H%M%S")
     recording = (
@@ -156,6 +161,7 @@ def _run(
         matches = bus.subscribe({keys.matches: Matches}, depth=4096)
         states = bus.subscribe({keys.state: State}, depth=4096)
         commands = bus.subscribe({keys.command: Command}, depth=4096)
+        reports = bus.subscribe({keys.preflight: PreflightReport}, depth=16)
         supervisor.start()
     except SupervisorError as exc:
         supervisor.stop()
@@ -169,6 +175,8 @@ def _run(
     stage: dict[str, list[float]] = defaultdict(list)
     last: ServoError | None = None
     converged = False
+    stopped: str | None = None
+    report: PreflightReport | None = None
     lost_frames = 0
     peak: list[float] = []
     loop_started: float | None = None
@@ -190,6 +198,9 @@ def _run(
             err = errors.get(timeout=0.5)
             _keep(states, poses, joints)
             kept_matches += matches.drain()
+            report = next(iter(reports.drain()[-1:]), report)
+            if opts.check and report is not None:
+                break
             if err is None:
                 continue
             if last is not None and err.seq <= last.seq:
@@ -214,6 +225,9 @@ def _run(
             if err.converged:
                 converged = True
                 break
+            if err.servo == "stopped":
+                stopped = err.reason
+                break
             if err.seq + 1 >= max_it:
                 break
         loop_s = time.monotonic() - loop_started if loop_started else math.nan
@@ -228,6 +242,10 @@ def _run(
                     supervisor.hold([robot])
         # The last frame's matches left before its servo error, but the hub delivers each
         # subscription on a thread of its own: they may come just after it.
+        if last is None:  # `vservo check` on a robot that gave no frame: nothing to wait for
+            raise RunFailed("the stack gave no frame")
+        if report is None and (opts.check or scenario.run.preflight):  # on its own thread
+            report = next(iter(_until_seq(reports, last.seq, LAST_MATCHES_S)[-1:]), None)
         kept_matches += _until_seq(matches, last.seq, LAST_MATCHES_S)
         supervisor.wait_for_recorder(last.seq)
         if served is not None:
@@ -257,15 +275,17 @@ def _run(
         for name, ms in m.timings_ms.items():
             stage[name].append(ms)
     ratios = [float(m.inlier.mean()) for m in kept_matches if len(m.inlier)]
+    known = len(path) > 0  # a real robot's pose is not known
     summary: dict[str, Any] = {
         "scenario": scenario.name,
         "converged": converged,
+        "stopped": stopped,
         "iterations": iterations,
         "final_feature_error_px": last.mean_px if last.status == "ok" else None,
         "final_pose_error": pose_error(final_pose) if final_pose is not None else None,
         "lost_frames": lost_frames,
-        "path_length_m": path_length(path),
-        "straight_line_m": float(np.linalg.norm(camera_position(path[:1]))) if len(path) else 0.0,
+        "path_length_m": path_length(path) if known else None,
+        "straight_line_m": float(np.linalg.norm(camera_position(path[:1]))) if known else None,
         "min_target_in_view": min(
             (target_in_view(p, scenario.target, scenario.camera) for p in path), default=None
         ),
@@ -282,9 +302,18 @@ def _run(
         "stage_ms": {name: _median(v) for name, v in sorted(stage.items())},
         "wall_s": time.monotonic() - started,
     }
+    summary["preflight"] = (
+        None
+        if report is None
+        else {
+            "passed": report.passed,
+            "failure": report.failure or None,
+            "axes": dict(report.verdicts),
+        }  # fmt: skip
+    )
     rate = (iterations - 1) / loop_s if iterations > 1 and loop_s > 0 else None
     mismatches = sum(count_mismatches(m, poses.get(m.seq), scenario) for m in kept_matches)
-    return RunResult(summary, scenario.run.mode, rate, mismatches, tuple(peak))
+    return RunResult(summary, scenario.run.mode, rate, mismatches, tuple(peak), report)
 
 
 LAST_MATCHES_S = 5.0  # how long a run's end waits for its last frame's matches
@@ -368,15 +397,15 @@ def _keep(states: Any, poses: dict[int, Any], joints: dict[int, np.ndarray]) -> 
 def format_summary(result: RunResult) -> str:
     """The one-screen summary printed after a run."""
     summary = result.summary
-    pe = summary["final_pose_error"] or {}
+    pe = summary["final_pose_error"]
     fe = summary["final_feature_error_px"]
-    lines = [
-        f"scenario      {summary['scenario']} ({result.mode}, "
-        f"{summary['detector']} + {summary['estimator']})",
-        f"converged     {'yes' if summary['converged'] else 'NO'} after "
-        f"{summary['iterations']} iterations",
-        f"feature error {fe:.3f} px" if fe is not None else "feature error (target lost)",
-        "pose error    " + _pose_text(pe),
+    if summary["converged"]:
+        verdict = "yes"
+    elif summary["stopped"]:
+        verdict = f"NO: servoing stopped at frame {summary['iterations'] - 1}: {summary['stopped']}"
+    else:
+        verdict = "NO"
+    path = (
         f"path          {summary['path_length_m']:.2f} m for a start "
         f"{summary['straight_line_m']:.2f} m away; target in view ≥ "
         + (
@@ -384,6 +413,17 @@ def format_summary(result: RunResult) -> str:
             if summary["min_target_in_view"] is not None
             else "–"
         )
+        if summary["path_length_m"] is not None
+        else "path          unknown (a real robot: vservo does not know its pose)"
+    )
+    lines = [
+        f"scenario      {summary['scenario']} ({result.mode}, "
+        f"{summary['detector']} + {summary['estimator']})",
+        f"converged     {verdict}"
+        + ("" if summary["stopped"] else f" after {summary['iterations']} iterations"),
+        f"feature error {fe:.3f} px" if fe is not None else "feature error (target lost)",
+        "pose error    " + (_pose_text(pe) if pe is not None else "unknown (a real robot)"),
+        path
         + f"; {summary['lost_frames']} frame(s) lost"
         + (
             f"; joints ≥ {summary['joint_limit_margin_rad']:.2f} rad inside their limits"
@@ -399,4 +439,13 @@ def format_summary(result: RunResult) -> str:
         f"view it with  {_vservo_command()} view {summary['recording']}",
         "              (add --web where there is no display: it prints the URL to open)",
     ]
+    return "\n".join(lines)
+
+
+def format_check(report: PreflightReport) -> str:
+    """The pre-flight check's table: each axis's verdict and what was measured."""
+    verdict = "passed" if report.passed else "FAILED"
+    lines = [f"pre-flight check {verdict}" + (f": {report.failure}" if report.failure else "")]
+    width = max((len(a) for a in report.details), default=0)
+    lines += [f"  {axis:<{width}}  {text}" for axis, text in report.details.items()]
     return "\n".join(lines)

@@ -7,9 +7,9 @@ from __future__ import annotations
 
 from typing import Any
 
-from deploy.bench import campaign, faults, features, loop, matching, robust, servo, soak
+from deploy.bench import campaign, faults, features, lens, loop, matching, robust, servo, soak
 
-BENCHES = (features, robust, matching, loop, servo, campaign, faults, soak)
+BENCHES = (features, robust, matching, lens, loop, servo, campaign, faults, soak)
 
 
 def add_parser(sub: Any) -> None:

@@ -22,7 +22,8 @@ scheduler runs its runs again elsewhere. Each run's result is written atomically
 at any moment without doing a run twice or losing one.
 
 Failure causes: ``lost`` (the target was lost on the last frame), ``not-converged`` (the
-iteration limit came first), ``stack`` (the stack failed or stalled).
+iteration limit came first), ``wandering``, ``diverging`` or ``no-progress`` (a bound of the
+run stopped servoing: ``shared.control.safety``), ``stack`` (the stack failed or stalled).
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ PHOTOS = ("coffee", "chelsea", "rocket", "camera")
 # that every choice is compared against the same reference (M-estimator weights apply to
 # stacked inliers only).
 PAPER = ['control.features="inliers"', 'control.gain_mode="constant"']
+WIDE_ANGLE = "[-0.25, 0.0, 0.0, 0.0, 0.0]"  # plumb_bob: a wide-angle webcam's k1
 CONFIGURATIONS: dict[str, list[str]] = {
     "default": [],
     "paper": PAPER,
@@ -94,6 +96,21 @@ CONFIGURATIONS: dict[str, list[str]] = {
         "robot.camera_offset_m=0.1",
         'control.law="ibvs"',
     ],
+    # A wide-angle lens (k1 = −0.25): the pipeline undistorts the points through the camera's
+    # calibration ("lens"), or the camera has the lens and no calibration says so
+    # ("lens-uncorrected": the points stay where the lens put them); the same on the unicycle.
+    "lens": [f"camera.distortion={WIDE_ANGLE}"],
+    "lens-uncorrected": [f"perturbations.distortion={WIDE_ANGLE}"],
+    "unicycle-lens": [
+        'robot.model="unicycle"',
+        "robot.camera_offset_m=0.1",
+        f"camera.distortion={WIDE_ANGLE}",
+    ],  # fmt: skip
+    "unicycle-lens-uncorrected": [
+        'robot.model="unicycle"',
+        "robot.camera_offset_m=0.1",
+        f"perturbations.distortion={WIDE_ANGLE}",
+    ],  # fmt: skip
     # A Franka Panda with the camera on its flange (6-DOF law), on its own trials: starts
     # around ViSP's tutorial goal, the same perturbations and textures as the planar trials.
     "arm": [],
@@ -222,7 +239,9 @@ def run_trial(trial: dict[str, Any], supervisor: Any) -> dict[str, Any]:
         return {**row, "converged": False, "cause": "stack", "iterations": None, "error": str(exc)}
     s = r.summary
     cause = None
-    if not s["converged"]:
+    if s["stopped"]:  # a bound stopped it: "wandering: the camera has …" → "wandering"
+        cause = s["stopped"].split(":", 1)[0].replace(" ", "-")
+    elif not s["converged"]:
         cause = "lost" if s["final_feature_error_px"] is None else "not-converged"
     return {
         **row,

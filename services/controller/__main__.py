@@ -1,41 +1,53 @@
-"""Controller: V = −λ·L̂⁺·e from each frame's inlier matches (``shared.control.servo``);
-publishes the command, then the servo error. Too few inliers: zero velocity and ``lost``."""
+"""Controller: each frame's matches through the servo session (``shared.control.session``):
+V = −λ·L̂⁺·e within the robot's bounds, or held still while paused or stopped, or the
+pre-flight probes; publishes the command (when there is one), then the servo error. Requests
+(pause, resume, check) come from ``vservo servo`` and the ROS 2 bridge."""
 
 from __future__ import annotations
 
-from shared.control.servo import ServoController
-from shared.messages import Command, ServoError
+from shared.control.servo import Frame
+from shared.control.session import ServoSession
+from shared.geometry.lens import Lens
+from shared.messages import Command, Matches, PreflightReport, ServoError, ServoRequest
 from shared.runtime import Service, service_main
 
 
 def loop(svc: Service) -> None:
-    sc = svc.require_scenario()
-    keys = svc.bus.keys
-    servo = ServoController(sc)
-    frames = svc.inbox(depth=8)
-    error_pub = svc.bus.publisher(keys.servo_error)
-    command_pub = svc.bus.publisher(keys.command)
+    sc, keys = svc.require_scenario(), svc.bus.keys
+    session, model = ServoSession(sc), sc.robot.command_model
+    inbox = svc.inbox(depth=8)
+    error_pub, command_pub = svc.bus.publisher(keys.servo_error), svc.bus.publisher(keys.command)
+    report_pub, reported = svc.bus.publisher(keys.preflight), None
+    last: Matches | None = None
     svc.ready()
-    for m in svc.each(frames):
-        out = servo.step(m.desired_xy, m.current_xy, m.inlier, m.homography)
-        if out.status == "lost":
-            svc.counters["lost"] += 1
-        model = servo.settings.model  # the command first: the robot waits for it
-        command_pub.put(Command(seq=m.seq, stamp=m.stamp, model=model, values=out.values))
-        error_pub.put(
-            ServoError(
-                seq=m.seq,
-                stamp=m.stamp,
-                error=out.error,
-                error_norm=float((out.error**2).sum() ** 0.5),
-                mean_px=out.mean_px if out.mean_px is not None else 0.0,
-                n_features=out.n_features,
-                converged=out.converged,
-                status=out.status,
-                gain=out.gain,
-                control_ms=out.control_ms,
-            )
-        )
+    for m in svc.each(inbox):
+        if isinstance(m, ServoRequest):
+            zero = session.request(m.action, m.by)
+            if zero is not None and last is not None:  # a pause holds the robot at once
+                command_pub.put(Command(seq=last.seq, stamp=last.stamp, model=model, values=zero))
+            svc.notes["servo"] = f"{session.state}: {session.reason}".rstrip(": ")
+            svc.report()  # `vservo servo` waits for the controller to say so
+            continue
+        last, lens = m, Lens(m.camera_matrix, m.width, m.height)
+        d = session.step(Frame(m.seq, m.stamp, m.desired_xy, m.current_xy, m.inlier,
+                               m.homography, lens))  # fmt: skip
+        out = d.output
+        svc.counters["lost"] += out.status == "lost"
+        if d.command is not None:  # the command first: the robot waits for it
+            command_pub.put(Command(seq=m.seq, stamp=m.stamp, model=model, values=d.command))
+        if (result := session.checked) is not None and result is not reported:
+            reported = result
+            report_pub.put(PreflightReport(
+                seq=m.seq, stamp=m.stamp, passed=result.passed, failure=result.failure,
+                verdicts={a: r.verdict for a, r in result.axes.items()},
+                details={a: r.text() for a, r in result.axes.items()}))  # fmt: skip
+        norm = float((out.error**2).sum() ** 0.5)
+        error_pub.put(ServoError(
+            seq=m.seq, stamp=m.stamp, error=out.error, error_norm=norm,
+            mean_px=out.mean_px or 0.0, n_features=out.n_features, converged=out.converged,
+            status=out.status, servo=d.servo, reason=d.reason, gain=out.gain,
+            control_ms=out.control_ms))  # fmt: skip
+        svc.notes["servo"] = f"{d.servo}: {d.reason}".rstrip(": ")
         svc.seq = m.seq
         svc.counters["published"] += 1
 

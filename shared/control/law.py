@@ -179,16 +179,24 @@ class Ibvs:
 
 
 class ConvergenceMonitor:
-    """Converged once the mean feature error stayed below ``threshold_px`` for ``frames``
-    consecutive frames ; a lost frame resets the count."""
+    """Converged once, for ``frames`` consecutive frames, the mean feature error stayed below
+    ``threshold_px`` and the command below ``twist_fraction`` of the robot's limits (a robot
+    held off its goal by a command that compensates an error the image does not show is not
+    converged); a lost frame resets the count."""
 
-    def __init__(self, threshold_px: float, frames: int) -> None:
+    def __init__(self, threshold_px: float, frames: int, twist_fraction: float = 1.0) -> None:
         self.threshold_px = threshold_px
         self.frames = frames
+        self.twist_fraction = twist_fraction
         self._count = 0
 
-    def update(self, mean_px: float | None) -> bool:
-        if mean_px is not None and mean_px < self.threshold_px:
+    def reset(self) -> None:
+        self._count = 0
+
+    def update(self, mean_px: float | None, twist_fraction: float = 0.0) -> bool:
+        """``twist_fraction``: the largest |component| of the command over its limit."""
+        small = twist_fraction <= self.twist_fraction
+        if mean_px is not None and mean_px < self.threshold_px and small:
             self._count += 1
         else:
             self._count = 0

@@ -26,7 +26,8 @@ from shared.control.features import (
 )
 from shared.control.law import CommandResult, ConvergenceMonitor, Ibvs, LawSettings
 from shared.control.unicycle import FINAL_PX, UnicycleLaw, UnicycleSettings
-from shared.geometry.camera import intrinsic_matrix, project, target_corners
+from shared.geometry.camera import project, target_corners
+from shared.geometry.lens import Lens
 
 
 @dataclass(frozen=True)
@@ -46,17 +47,46 @@ class ServoOutput:
     control_ms: float
 
 
+@dataclass(frozen=True)
+class Frame:
+    """One frame's matches (``shared.messages.Matches``): ``seq``, ``stamp`` (s), pixels
+    (N, 2) of the desired and current points (ideal pixels of ``lens``), ``inlier`` (N,),
+    ``H`` (3, 3) or None."""
+
+    seq: int
+    stamp: float
+    desired_xy: np.ndarray
+    current_xy: np.ndarray
+    inlier: np.ndarray
+    H: np.ndarray | None
+    lens: Lens
+
+
+def target_grid(scenario: Scenario, K: np.ndarray, n: int) -> np.ndarray:
+    """n×n points (n², 2) on the target in the desired image (ideal pixels of K), inset by a
+    tenth of its size from the edges: the transferred features (``control.features =
+    "transferred"``) and the pre-flight check's points."""
+    corners = project(target_corners(scenario.target), K)  # TL, TR, BR, BL
+    u = np.linspace(0.1, 0.9, n)
+    a, b = np.meshgrid(u, u)
+    a, b = a.ravel()[:, None], b.ravel()[:, None]
+    tl, tr, br, bl = corners
+    return (1 - a) * (1 - b) * tl + a * (1 - b) * tr + a * b * br + (1 - a) * b * bl
+
+
 class ServoController:
     """Stateful in its convergence monitor and its law (the unicycle law's leg); everything
-    else is a function of the frame."""
+    else is a function of the frame. ``lens``: the camera whose ideal pixels the matches are
+    in (its K and image size; default ``[camera]``'s)."""
 
-    def __init__(self, scenario: Scenario) -> None:
+    def __init__(self, scenario: Scenario, lens: Lens | None = None) -> None:
         c, r = scenario.control, scenario.robot
         self.control = c
         self.model = r.model
-        self.K = intrinsic_matrix(scenario.camera)
+        self.lens = lens if lens is not None else Lens.of_config(scenario.camera)
+        self.K = self.lens.K
+        self.command_limits = np.asarray(r.command_limits)
         planar_limits = (r.max_linear_mps, r.max_linear_mps, r.max_angular_rps)
-        arm = r.model == "panda"
         self.settings = LawSettings(
             gain=c.gain,
             gain_mode=c.gain_mode,
@@ -66,24 +96,26 @@ class ServoController:
             max_condition=c.max_condition,
             model=r.command_model,
             camera_offset_m=r.camera_offset_m,
-            limits=(r.max_linear_mps,) * 3 + (r.max_angular_rps,) * 3 if arm else planar_limits,
+            limits=r.limits,
             sequencing_mu=c.sequencing_mu,
         )
-        self.monitor = ConvergenceMonitor(c.convergence_px, c.convergence_frames)
-        self.grid_xy = self._target_grid(scenario, c.grid)
+        self.monitor = ConvergenceMonitor(
+            c.convergence_px, c.convergence_frames, c.convergence_twist
+        )
+        self.grid_xy = target_grid(scenario, self.K, c.grid)
         camera = Camera(self.K, scenario.target.distance_m, c.depth)
         self.law: Callable[[Sequence[Feature]], CommandResult]
         self.source: Callable[..., tuple[Feature, ...] | Lost]
         if scenario.law == "unicycle":
-            cam = scenario.camera
+            width, cx, fx = self.lens.width, float(self.K[0, 2]), float(self.K[0, 0])
             self.source = HomographyPose(TransferredGrid(camera, self.grid_xy))
             self.law = UnicycleLaw(
                 UnicycleSettings(
                     gain=c.gain,
                     distance_m=scenario.target.distance_m,
                     camera_offset_m=r.camera_offset_m,
-                    psi_max_rad=UnicycleSettings.field_of_view(cam.width, cam.cx, cam.fx),
-                    phi_tol_rad=FINAL_PX * c.convergence_px / cam.fx,
+                    psi_max_rad=UnicycleSettings.field_of_view(width, cx, fx),
+                    phi_tol_rad=FINAL_PX * c.convergence_px / fx,
                     limits=planar_limits,
                 )
             )
@@ -94,16 +126,6 @@ class ServoController:
                 else InlierMatches(camera, c.weighting)
             )
             self.law = Ibvs(self.settings, scenario.run.period_s)
-
-    def _target_grid(self, scenario: Scenario, n: int) -> np.ndarray:
-        """``features = "transferred"``: n×n points (n², 2) on the target in the desired image,
-        inset by a tenth of its size from the edges."""
-        corners = project(target_corners(scenario.target), self.K)  # TL, TR, BR, BL
-        u = np.linspace(0.1, 0.9, n)
-        a, b = np.meshgrid(u, u)
-        a, b = a.ravel()[:, None], b.ravel()[:, None]
-        tl, tr, br, bl = corners
-        return (1 - a) * (1 - b) * tl + a * (1 - b) * tr + a * b * br + (1 - a) * b * bl
 
     def zero(self) -> np.ndarray:
         return np.zeros(len(self.settings.limits) if self.model != "unicycle" else 2)
@@ -133,7 +155,8 @@ class ServoController:
         result = self.law(features)
         points = [f for f in features if isinstance(f, PointFeatures)]
         mean_px = float(np.mean(np.concatenate([f.pixel_errors() for f in points])))
-        converged = self.monitor.update(mean_px)
+        twist = float(np.max(np.abs(result.values) / self.command_limits))
+        converged = self.monitor.update(mean_px, twist)
         ms = (time.perf_counter() - started) * 1e3
         return ServoOutput(
             result.values,

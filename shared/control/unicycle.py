@@ -68,7 +68,10 @@ ROOM = 0.5  # the back-off ends with this margin inside the approach's bound
 LEAVE = 1.5  # the approach ends when it needs this much more than the bound
 PSI_GAIN = 3.0  # k_ψ = PSI_GAIN·k
 FOV_FRACTION = 0.8  # ψ_max puts the target centre within this fraction of the half-width
-FINAL_PX = 10.0  # φ_tol = FINAL_PX·convergence_px/fx
+# φ_tol = FINAL_PX·convergence_px/fx. At 10 the final leg let a robot settle 0.95 cm to the
+# side with its heading compensating (0.4 px of image error: "converged"); at 4, on the same
+# 40 random starts, all converge within 0.29 cm and 0.003 rad, in as many iterations.
+FINAL_PX = 4.0
 FINAL_PSI = 0.05  # rad: the final leg starts with the target this close to the centre
 
 
