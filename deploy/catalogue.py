@@ -14,11 +14,17 @@ HERE = Path(__file__).resolve().parent
 SCENARIO_DIR = HERE / "scenarios"
 STACK_FILE = HERE / "stack.toml"  # the default stack
 REPLAY_STACK = HERE / "replay-stack.toml"  # replay in place of the simulator and the camera
+STACK_DIR = HERE / "stacks"  # stacks of one host's share, by name
 PROFILES = HERE / "zenoh"  # the Zenoh profiles, by name (multihost, secure)
+TEMPLATE_DIR = HERE / "templates"  # scenarios of real robots, to copy (``vservo init``)
 
 
 def scenario_names() -> list[str]:
     return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml"))
+
+
+def template_names() -> list[str]:
+    return sorted(p.stem for p in TEMPLATE_DIR.glob("*.toml"))
 
 
 def scenario_file(name_or_path: str | Path) -> Path:
@@ -40,5 +46,10 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
 
 
 def load_stack(path: str | Path | None = None) -> StackConfig:
-    """A stack file, the default one when ``path`` is None; raises ``ConfigError``."""
-    return load_stack_file(STACK_FILE if path is None else path)
+    """A stack file, the default one when ``path`` is None, or a packaged one by name
+    (``deploy/stacks/<name>.toml``: ``robot-host``, ``vision-host``, ``ros2-robot``); raises
+    ``ConfigError``."""
+    if path is None:
+        return load_stack_file(STACK_FILE)
+    packaged = STACK_DIR / f"{path}.toml"
+    return load_stack_file(packaged if not Path(path).exists() and packaged.exists() else path)

@@ -10,6 +10,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from shared.geometry.lens import Lens
+
 
 def write_atomic(path: str | Path, data: bytes) -> None:
     """``data`` at ``path`` in one step: written to a temporary file in the same folder,
@@ -36,3 +38,22 @@ def write_json(path: str | Path | None, data: Any, *, say: bool = True) -> None:
         write_atomic(path, (json.dumps(data, indent=2) + "\n").encode())
         if say:
             print(f"\nwrote {path}")
+
+
+def camera_section(lens: Lens, source: str) -> str:
+    """A ``[camera]`` section of ``lens`` for a scenario file, saying where it came from."""
+    K = lens.K
+    d = ", ".join(f"{c:.8g}" for c in lens.coefficients) if lens.distorted else ""
+    return "\n".join(
+        [
+            f"[camera]  # {source}",
+            f"width = {lens.width}",
+            f"height = {lens.height}",
+            f"fx = {K[0, 0]:.3f}",
+            f"fy = {K[1, 1]:.3f}",
+            f"cx = {K[0, 2]:.3f}",
+            f"cy = {K[1, 2]:.3f}",
+            f'distortion_model = "{lens.model}"',
+            f"distortion = [{d}]",
+        ]
+    )

@@ -11,13 +11,16 @@ from collections import defaultdict
 from typing import Any
 
 import cv2
+import numpy as np
 
+from deploy.output import camera_section
 from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
 from shared.config import Ros2Config
+from shared.geometry.lens import Lens
 from shared.keys import ROS2_GRAPH
 from shared.ros2 import convert
 from shared.ros2.node import Input, Ros2Node
-from shared.ros2.wire import CAMERA_INFO, IMAGE, SENSOR_QOS
+from shared.ros2.wire import CAMERA_INFO, DISTROS, IMAGE, SENSOR_QOS
 
 KINDS = {"NN": "node", "MP": "publisher", "MS": "subscription", "SS": "service", "SC": "client"}
 
@@ -85,34 +88,46 @@ def cmd_graph(args: argparse.Namespace) -> int:
     return 0
 
 
+def capture(
+    bus: Bus, cfg: Ros2Config, image: str, camera_info: str, timeout: float
+) -> tuple[np.ndarray | None, Lens | None]:
+    """One image of a ROS 2 camera (RGB) and the camera its camera_info describes (None for
+    what did not come within ``timeout`` seconds)."""
+    node = Ros2Node.of(bus, cfg, "vservo_capture")
+    inbox = node.subscribe(
+        {
+            image: Input(IMAGE, convert.image_pixels, SENSOR_QOS),
+            camera_info: Input(
+                CAMERA_INFO, lambda m: convert.lens_of_camera_info(m, cfg.rectified), SENSOR_QOS
+            ),
+        },
+        depth=8,
+    )
+    deadline, pixels, lens = time.monotonic() + timeout, None, None
+    while pixels is None or lens is None:
+        sample = inbox.get(max(0.0, deadline - time.monotonic()))
+        if sample is None:
+            break
+        if sample.topic == image:
+            pixels = sample.value
+        else:
+            lens = sample.value
+    return pixels, lens
+
+
 def cmd_capture(args: argparse.Namespace) -> int:
-    cfg = Ros2Config(domain_id=args.domain_id, namespace=args.namespace)
+    cfg = Ros2Config(domain_id=args.domain_id, namespace=args.namespace, distro=args.distro)
     try:
         with _bus(args) as bus:
-            node = Ros2Node.of(bus, cfg, "vservo_capture")
-            inbox = node.subscribe(
-                {
-                    args.image: Input(IMAGE, convert.image_pixels, SENSOR_QOS),
-                    args.camera_info: Input(CAMERA_INFO, lambda m: m, SENSOR_QOS),
-                },
-                depth=8,
-            )
-            deadline, pixels, info = time.monotonic() + args.timeout, None, None
-            while pixels is None or info is None:
-                sample = inbox.get(max(0.0, deadline - time.monotonic()))
-                if sample is None:
-                    break
-                if sample.topic == args.image:
-                    pixels = sample.value
-                else:
-                    info = sample.value
+            pixels, lens = capture(bus, cfg, args.image, args.camera_info, args.timeout)
+            rejected = bus.rejected()
     except BusError as exc:
         print(f"vservo ros2 capture: {exc}", file=sys.stderr)
         return 1
     if pixels is None:
         print(
             f"vservo ros2 capture: no image on {args.image} within {args.timeout:.0f} s "
-            f"(rejected: {bus.rejected() or 'none'})",
+            f"(rejected: {rejected or 'none'})",
             file=sys.stderr,
         )
         return 1
@@ -120,11 +135,10 @@ def cmd_capture(args: argparse.Namespace) -> int:
         print(f"vservo ros2 capture: cannot write {args.out}", file=sys.stderr)
         return 1
     print(f"wrote {args.out} ({pixels.shape[1]}×{pixels.shape[0]})")
-    if info is not None:
-        k = info.k
-        print("[camera]  # from camera_info")
-        print(f"width = {info.width}\nheight = {info.height}")
-        print(f"fx = {k[0]:.3f}\nfy = {k[4]:.3f}\ncx = {k[2]:.3f}\ncy = {k[5]:.3f}")
+    if lens is not None:
+        print(camera_section(lens, f"from {args.camera_info}: the run takes these from it"))
+    else:
+        print(f"no camera_info on {args.camera_info} within {args.timeout:.0f} s")
     return 0
 
 
@@ -149,3 +163,4 @@ def add_parser(sub: Any) -> None:
             q.add_argument("--namespace", default="")
             q.add_argument("--image", default="image_raw")
             q.add_argument("--camera-info", default="camera_info")
+        q.add_argument("--distro", choices=DISTROS, default="jazzy", help="the robot's ROS 2")

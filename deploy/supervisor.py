@@ -136,6 +136,8 @@ class Supervisor:
         self.endpoint = join or endpoint
         self._stack_config = stack or load_stack()
         self.stack = self._stack_config.for_scenario(sc)
+        if "features" in self.stack.order:  # it reads the goal image: fail before starting
+            sc.check_reference()
         self.log = log
         hub_file, service_file = profile_files(profile)
         if join:
@@ -215,6 +217,8 @@ class Supervisor:
         ``bus.keys`` now to miss no frame of it); ``start`` then announces it stage by stage.
         ``SupervisorError`` if the stack failed, or the scenario needs other services."""
         sc = load_scenario(scenario).with_overrides(**parse_overrides(overrides))
+        if "features" in self.stack.order:
+            sc.check_reference()
         if self.failure:
             raise SupervisorError(f"the stack failed: {self.failure}")
         if self._stack_config.for_scenario(sc).order != self.stack.order:

@@ -10,9 +10,9 @@ from typing import Any
 
 import numpy as np
 
-from shared.config import CameraConfig
 from shared.config.ros2 import Ros2Config
 from shared.geometry.frames import Frame, planar_pose_rep103, thetau_quaternion, yaw_quaternion
+from shared.geometry.lens import Lens
 from shared.messages import ServoError
 from shared.ros2.wire import (
     CAMERA_INFO,
@@ -32,6 +32,7 @@ CHANNELS = {"rgb8": 3, "bgr8": 3, "mono8": 1}
 MAX_SIDE = 8192
 FOCAL_TOLERANCE = 0.005  # relative: a calibration's focal lengths agree to 0.5 %
 CENTRE_TOLERANCE_PX = 1.0
+DISTORTION_TOLERANCE = 1e-4
 
 
 def _types(name: str) -> Any:
@@ -99,20 +100,22 @@ def image_message(rgb: np.ndarray, frame_id: str, ns: int | None = None) -> Any:
     )
 
 
-def camera_info_message(cam: CameraConfig, frame_id: str, ns: int | None = None) -> Any:
-    """A sensor_msgs/msg/CameraInfo of the pinhole ``cam`` (no distortion)."""
-    k = np.array([cam.fx, 0.0, cam.cx, 0.0, cam.fy, cam.cy, 0.0, 0.0, 1.0])
-    p = np.array([cam.fx, 0.0, cam.cx, 0.0, 0.0, cam.fy, cam.cy, 0.0, 0.0, 0.0, 1.0, 0.0])
+def camera_info_message(lens: Lens, frame_id: str, ns: int | None = None) -> Any:
+    """A sensor_msgs/msg/CameraInfo of ``lens``: its K, distortion model and coefficients
+    (plumb_bob with zeros for a pinhole, as ROS's camera drivers send it), R = I and P = K."""
+    K = lens.K
+    p = np.hstack([K, np.zeros((3, 1))]).reshape(-1)
     roi = _types("sensor_msgs/msg/RegionOfInterest")(
         x_offset=0, y_offset=0, height=0, width=0, do_rectify=False
     )
+    d = lens.coefficients if lens.distorted else np.zeros(5)
     return CAMERA_INFO.cls()(
         header=header(frame_id, ns),
-        height=cam.height,
-        width=cam.width,
-        distortion_model="plumb_bob",
-        d=np.zeros(5),
-        k=k,
+        height=lens.height,
+        width=lens.width,
+        distortion_model=lens.model if lens.distorted else "plumb_bob",
+        d=np.asarray(d, dtype=np.float64),
+        k=K.reshape(-1),
         r=np.eye(3).reshape(-1),
         p=p,
         binning_x=0,
@@ -121,43 +124,93 @@ def camera_info_message(cam: CameraConfig, frame_id: str, ns: int | None = None)
     )
 
 
-def camera_info_mismatch(msg: Any, cam: CameraConfig) -> str | None:
-    """Why a sensor_msgs/msg/CameraInfo disagrees with the scenario's camera, or None. The
-    law's interaction matrix is built from ``cam``: a camera that is not it is refused."""
+def lens_of_camera_info(msg: Any, rectified: bool = False) -> Lens:
+    """The camera a sensor_msgs/msg/CameraInfo describes: K (or, for a ``rectified`` image
+    topic such as image_proc's image_rect, P's left 3×3 and no distortion), the image size,
+    and the distortion model with its coefficients ``d``. ``Ros2Error`` for one that is no
+    camera: a K that is not [fx, 0, cx, 0, fy, cy, 0, 0, 1], a size out of 8…8192, an
+    unknown distortion model or the wrong number of coefficients."""
     k = np.asarray(msg.k, dtype=np.float64)
+    p = np.asarray(msg.p, dtype=np.float64)
     if k.shape != (9,) or not np.all(np.isfinite(k)):
-        return "camera_info K is not 9 finite numbers"
-    got = {
-        "width": float(msg.width),
-        "height": float(msg.height),
-        "fx": k[0],
-        "fy": k[4],
-        "cx": k[2],
-        "cy": k[5],
-    }
-    want = {
-        "width": cam.width,
-        "height": cam.height,
-        "fx": cam.fx,
-        "fy": cam.fy,
-        "cx": cam.cx,
-        "cy": cam.cy,
-    }
-    limits = {
-        "width": 0.0,
-        "height": 0.0,
-        "fx": FOCAL_TOLERANCE * cam.fx,
-        "fy": FOCAL_TOLERANCE * cam.fy,
-        "cx": CENTRE_TOLERANCE_PX,
-        "cy": CENTRE_TOLERANCE_PX,
-    }
-    bad = []
-    for name, value in got.items():
-        if abs(value - want[name]) > limits[name]:
-            bad.append(f"{name} {value:g} (scenario {want[name]:g})")
-    if bad:
-        return "camera_info disagrees with [camera]: " + ", ".join(bad)
-    return None
+        raise Ros2Error("camera_info K is not 9 finite numbers")
+    if rectified and (p.shape != (12,) or not np.all(np.isfinite(p))):
+        raise Ros2Error("camera_info P is not 12 finite numbers (ros2.rectified needs it)")
+    K = p.reshape(3, 4)[:, :3] if rectified else k.reshape(3, 3)
+    w, h = int(msg.width), int(msg.height)
+    if not (8 <= w <= MAX_SIDE and 8 <= h <= MAX_SIDE):
+        raise Ros2Error(f"camera_info of a {w}×{h} image is not a plausible camera")
+    d = np.zeros(0) if rectified else np.asarray(msg.d, dtype=np.float64)
+    model = str(msg.distortion_model) or "plumb_bob"
+    if not np.any(d):  # no distortion: the model's name does not matter
+        model, d = "plumb_bob", np.zeros(0)
+    try:
+        return Lens(K, w, h, model, d)  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise Ros2Error(f"camera_info: {exc}") from None
+
+
+class CameraInfoGate:
+    """Which camera the images of a ROS 2 camera are taken with. With ``expected`` (the
+    scenario's ``[camera]``, ``camera.intrinsics = "config"``) every camera_info must agree
+    with it (size exactly, focal lengths to 0.5 %, principal point to 1 px, distortion
+    coefficients to 1e-4); without, the first camera_info is the camera, and every later one
+    must be the same. ``lens``: the camera, once known; ``accepted``: whether the latest
+    camera_info agreed (images go on only then)."""
+
+    def __init__(self, expected: Lens | None) -> None:
+        self.expected = expected
+        self.lens: Lens | None = expected
+        self.accepted = False
+        self._first = expected is None
+
+    def offer(self, lens: Lens) -> str | None:
+        """Why the camera_info of ``lens`` is refused, or None (accepted)."""
+        if self._first:
+            self.lens, self._first = lens, False
+        why = self._mismatch(lens)
+        self.accepted = why is None
+        return why
+
+    def _mismatch(self, got: Lens) -> str | None:
+        want = self.lens
+        assert want is not None
+        if self.expected is None:
+            if got == want:
+                return None
+            return (
+                f"camera_info changed during the run: {_camera_text(got)}, the run's camera is "
+                f"{_camera_text(want)}; images are held (restart to take the new camera)"
+            )
+        bad = []
+        if (got.width, got.height) != (want.width, want.height):
+            bad.append(f"size {got.width}×{got.height} (scenario {want.width}×{want.height})")
+        for name, (i, j), tol in (("fx", (0, 0), FOCAL_TOLERANCE * want.K[0, 0]),
+                                  ("fy", (1, 1), FOCAL_TOLERANCE * want.K[1, 1]),
+                                  ("cx", (0, 2), CENTRE_TOLERANCE_PX),
+                                  ("cy", (1, 2), CENTRE_TOLERANCE_PX)):  # fmt: skip
+            if abs(got.K[i, j] - want.K[i, j]) > tol:
+                bad.append(f"{name} {got.K[i, j]:g} (scenario {want.K[i, j]:g})")
+        g = got.coefficients if got.distorted else np.zeros(0)
+        w = want.coefficients if want.distorted else np.zeros(0)
+        same_model = got.model == want.model or not (got.distorted or want.distorted)
+        if (
+            not same_model
+            or len(g) != len(w)
+            or np.any(np.abs(np.subtract(g, w)) > DISTORTION_TOLERANCE)
+        ):
+            bad.append(f"distortion {got.describe()} (scenario {want.describe()})")
+        if bad:
+            return "camera_info disagrees with [camera]: " + ", ".join(bad)
+        return None
+
+
+def _camera_text(lens: Lens) -> str:
+    K = lens.K
+    return (
+        f"{lens.width}×{lens.height}, fx {K[0, 0]:g} fy {K[1, 1]:g} cx {K[0, 2]:g} "
+        f"cy {K[1, 2]:g}, {lens.describe()}"
+    )
 
 
 # ----------------------------------------------------------------------------- twists
@@ -193,10 +246,13 @@ def command_values(
     model: str, linear: np.ndarray, angular: np.ndarray, camera: Frame
 ) -> np.ndarray:
     """The inverse of ``base_twist``: a vservo command of ``model`` from a base twist (what a
-    simulated ROS 2 robot does with ``cmd_vel``); the parts the model cannot follow drop."""
+    simulated ROS 2 robot does with ``cmd_vel``); the parts the model cannot follow drop (a
+    unicycle's linear.y and angular.x, angular.y)."""
     if model == "unicycle":
         return np.array([float(linear[0]), -float(angular[2])])
     v, w = camera.twist_from_parent(linear, angular)
+    if model == "camera6":
+        return np.concatenate([v, w])
     return np.array([v[0], v[2], w[1]])
 
 
@@ -253,8 +309,8 @@ def joint_state_message(
 def odometry_message(
     pose: np.ndarray, linear: np.ndarray, angular: np.ndarray, frame_id: str, child_frame_id: str
 ) -> Any:
-    """nav_msgs/msg/Odometry: the camera's ground pose in ``frame_id`` (origin at the goal)
-    and the base twist, covariances unknown (zero)."""
+    """nav_msgs/msg/Odometry: a ground ``pose`` (x_m, z_m, θ) in ``frame_id`` (REP-103 axes,
+    ``pose_message``) and the twist in ``child_frame_id``, covariances unknown (zero)."""
     ps = pose_message(pose, frame_id)
     cov = _types("geometry_msgs/msg/PoseWithCovariance")(pose=ps.pose, covariance=np.zeros(36))
     tw = _types("geometry_msgs/msg/TwistWithCovariance")(
@@ -273,15 +329,24 @@ def planar_pose_of(msg: Any) -> np.ndarray:
 
 
 def servo_state_message(err: ServoError, node: str) -> Any:
-    """diagnostic_msgs/msg/DiagnosticStatus of a servo error: level OK while servoing or
-    converged, WARN when the target is lost; its figures as key-value pairs."""
+    """diagnostic_msgs/msg/DiagnosticStatus of a servo error: level OK while servoing,
+    checking or converged, WARN when the target is lost or servoing is paused, ERROR when it
+    stopped at a bound (the message says why); its figures as key-value pairs."""
     kv = _types("diagnostic_msgs/msg/KeyValue")
-    message = (
-        "target lost" if err.status == "lost" else ("converged" if err.converged else "servoing")
-    )
+    if err.servo == "stopped":
+        level, message = 2, f"stopped: {err.reason}"
+    elif err.servo == "paused":
+        level, message = 1, "paused" + (f": {err.reason}" if err.reason else "")
+    elif err.servo == "checking":
+        level, message = 0, err.reason or "pre-flight check"
+    elif err.status == "lost":
+        level, message = 1, "target lost"
+    else:
+        level, message = 0, "converged" if err.converged else "servoing"
     values = {
         "frame": str(err.seq),
         "status": err.status,
+        "servo": err.servo,
         "converged": str(err.converged).lower(),
         "mean_error_px": f"{err.mean_px:.4f}",
         "error_norm": f"{err.error_norm:.6g}",
@@ -289,12 +354,18 @@ def servo_state_message(err: ServoError, node: str) -> Any:
         "gain": f"{err.gain:.4g}",
     }
     return DIAGNOSTIC.cls()(
-        level=bytes([0 if err.status == "ok" else 1])[0],
+        level=bytes([level])[0],
         name=f"{node}: visual servo",
         message=message,
         hardware_id=node,
         values=[kv(key=k, value=v) for k, v in values.items()],
     )
+
+
+def twist_of_odometry(msg: Any) -> tuple[np.ndarray, np.ndarray]:
+    """(linear, angular) of a nav_msgs/msg/Odometry's twist (in its child frame);
+    ``Ros2Error`` if not finite."""
+    return twist_of(msg.twist)
 
 
 def feature_error_message(err: ServoError) -> Any:

@@ -44,6 +44,7 @@ class Ros2Publisher:
     1. Best-effort topics drop under congestion, reliable ones block."""
 
     def __init__(self, node: Ros2Node, topic: str, ros_type: RosType, qos: QoS) -> None:
+        ros_type = ros_type.on(node.distro)
         self.ros_type = ros_type
         self.key = node.names.topic(topic, ros_type.dds, ros_type.hash)
         self.token = node.declare("MP", topic, ros_type, qos)
@@ -62,12 +63,14 @@ class Ros2Publisher:
 
 
 class Ros2Node:
-    """One node of the session ``bus``: node id 0, entity ids 1, 2, … in declaration
-    order. ``tokens`` lists every liveliness token it declared."""
+    """One node of the session ``bus`` on the ROS 2 release ``distro`` (``jazzy``,
+    ``humble``): node id 0, entity ids 1, 2, … in declaration order. ``tokens`` lists every
+    liveliness token it declared."""
 
-    def __init__(self, bus: Bus, names: Ros2Names) -> None:
+    def __init__(self, bus: Bus, names: Ros2Names, distro: str = "jazzy") -> None:
         self.bus = bus
         self.names = names
+        self.distro = distro
         self.tokens: list[str] = []
         self._ids = itertools.count(NODE_ID + 1)
         self._token(names.node_token(NODE_ID))
@@ -76,7 +79,7 @@ class Ros2Node:
     def of(cls, bus: Bus, cfg: Ros2Config, node: str | None = None) -> Ros2Node:
         """The node ``node`` (default ``cfg.node_name``) of ``cfg``'s domain and namespace
         on the session ``bus``."""
-        return cls(bus, cfg.names(bus.zid, node))
+        return cls(bus, cfg.names(bus.zid, node), cfg.distro)
 
     def _token(self, key: str) -> str:
         self.bus.declare_token(key)
@@ -85,6 +88,7 @@ class Ros2Node:
 
     def declare(self, kind: str, topic: str, ros_type: RosType, qos: QoS) -> str:
         """Declare the token of a publisher (``MP``) or subscription (``MS``)."""
+        ros_type = ros_type.on(self.distro)
         token = self.names.entity_token(
             NODE_ID, next(self._ids), kind, topic, ros_type.dds, ros_type.hash, qos.token
         )
@@ -94,19 +98,27 @@ class Ros2Node:
         return Ros2Publisher(self, topic, ros_type, qos)
 
     def subscribe(
-        self, inputs: Mapping[str, Input], *, depth: int, max_bytes: int | None = None
+        self,
+        inputs: Mapping[str, Input],
+        *,
+        depth: int,
+        max_bytes: int | None = None,
+        into: Inbox[Any] | None = None,
     ) -> Inbox[Received]:
         """One inbox of every topic of ``inputs``. The Zenoh subscription hears the topic
         under any type, so that a sample of another type or definition (hash) is counted as
         rejected under the topic's key, as is one without a valid attachment, malformed CDR
         or content its input's ``convert`` refuses. The tokens follow the subscription: a
-        publisher that sees them reaches it."""
+        publisher that sees them reaches it. ``into``: deliver into an existing inbox (the
+        service's own, so that one loop hears vservo's messages and ROS 2's)."""
 
         def decoder(topic: str, spec: Input) -> Callable[[str, bytes, bytes | None], Received]:
+            ros_type = spec.ros_type.on(self.distro)
+
             def decode(key: str, payload: bytes, attachment: bytes | None) -> Received:
-                check_key(key, spec.ros_type)
+                check_key(key, ros_type)
                 meta = Attachment.decode(attachment)
-                return Received(topic, spec.convert(spec.ros_type.deserialize(payload)), meta)
+                return Received(topic, spec.convert(ros_type.deserialize(payload)), meta)
 
             return decode
 
@@ -114,6 +126,7 @@ class Ros2Node:
             {self.names.topic_any_type(t): decoder(t, spec) for t, spec in inputs.items()},
             depth=depth,
             max_bytes=max_bytes,
+            into=into,
         )
         for topic, spec in inputs.items():
             self.declare("MS", topic, spec.ros_type, spec.qos)

@@ -1,8 +1,10 @@
 """The ROS 2 wire format as rmw_zenoh speaks it (ros2/rmw_zenoh, docs/design.md).
 
 - Payloads are CDR (little-endian, with the 4-byte encapsulation header), serialised and
-  checked by rosbags' typestore of ROS 2 Jazzy, which also computes the REP-2016 type hashes
-  (``RIHS01_…``) that key expressions carry.
+  checked by rosbags' typestore of the robot's ROS 2 release, which also computes the
+  REP-2016 type hashes (``RIHS01_…``) that key expressions carry from Jazzy on. Humble has no
+  type hashes: rmw_zenoh's Humble branch writes the constant ``TypeHashNotSupported`` in
+  their place, in data keys and liveliness tokens alike (its docs/design.md).
 - Every sample carries a 33-byte attachment: the publisher's sequence number (int64 LE), the
   source timestamp (int64 LE, ns since the Unix epoch), the GID length (one byte, 16) and
   the 16-byte GID. rmw_zenoh drops samples without it; so do we.
@@ -17,7 +19,7 @@
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cache
 from typing import Any, Literal
 
@@ -27,7 +29,13 @@ from rosbags.typesys import Stores, get_typestore
 
 from shared.messages import MessageError
 
-TYPESTORE = get_typestore(Stores.ROS2_JAZZY)
+DISTROS = ("jazzy", "humble")
+TYPESTORES = {
+    "jazzy": get_typestore(Stores.ROS2_JAZZY),
+    "humble": get_typestore(Stores.ROS2_HUMBLE),
+}
+TYPESTORE = TYPESTORES["jazzy"]  # builds the messages: the two agree on every type used here
+NO_TYPE_HASH = "TypeHashNotSupported"  # Humble's placeholder for the hash
 ATTACHMENT = struct.Struct("<qqB16s")  # sequence number, source timestamp ns, GID length, GID
 GID_SIZE = 16
 MAX_CDR_BYTES = 64 * 1024 * 1024
@@ -40,10 +48,20 @@ class Ros2Error(MessageError):
 
 @dataclass(frozen=True)
 class RosType:
-    """A ROS 2 message type: ``name`` (``geometry_msgs/msg/Twist``), the DDS name keys carry
-    (``geometry_msgs::msg::dds_::Twist_``) and the RIHS01 hash of its definition."""
+    """A ROS 2 message type: ``name`` (``geometry_msgs/msg/Twist``) on the ROS 2 release
+    ``distro``; the DDS name keys carry (``geometry_msgs::msg::dds_::Twist_``) and the type
+    hash: RIHS01 of its definition, or Humble's ``TypeHashNotSupported``."""
 
     name: str
+    distro: str = "jazzy"
+
+    def __post_init__(self) -> None:
+        if self.distro not in DISTROS:
+            raise ValueError(f"unknown ROS 2 release {self.distro!r} ({', '.join(DISTROS)})")
+
+    def on(self, distro: str) -> RosType:
+        """This type on the release ``distro``."""
+        return replace(self, distro=distro)
 
     @property
     def dds(self) -> str:
@@ -52,19 +70,23 @@ class RosType:
 
     @property
     def hash(self) -> str:
-        return _type_hash(self.name)
+        return NO_TYPE_HASH if self.distro == "humble" else _type_hash(self.name)
+
+    @property
+    def _store(self) -> Any:
+        return TYPESTORES[self.distro]
 
     @property
     def msgdef(self) -> str:
         """The ``ros2msg`` definition with its dependencies (what MCAP schemas hold)."""
-        return str(TYPESTORE.generate_msgdef(self.name, ros_version=2)[0])
+        return str(self._store.generate_msgdef(self.name, ros_version=2)[0])
 
     def cls(self) -> Any:
         """The rosbags message class, to build a message: ``Twist.cls()(linear=…, …)``."""
-        return TYPESTORE.types[self.name]
+        return self._store.types[self.name]
 
     def serialize(self, msg: Any) -> bytes:
-        return bytes(TYPESTORE.serialize_cdr(msg, self.name))
+        return bytes(self._store.serialize_cdr(msg, self.name))
 
     def deserialize(self, payload: bytes) -> Any:
         """The message in ``payload``; ``Ros2Error`` for anything rosbags cannot read whole."""
@@ -73,7 +95,7 @@ class RosType:
         if len(payload) < 4 or payload[:2] not in (b"\x00\x01", b"\x00\x00"):
             raise Ros2Error(f"{self.name}: no CDR encapsulation header")
         try:
-            return TYPESTORE.deserialize_cdr(payload, self.name)
+            return self._store.deserialize_cdr(payload, self.name)
         except (SerdeError, ValueError, IndexError, struct.error, UnicodeDecodeError) as exc:
             raise Ros2Error(f"{self.name}: malformed CDR ({exc})") from None
 
@@ -92,6 +114,8 @@ ODOMETRY = RosType("nav_msgs/msg/Odometry")
 DIAGNOSTIC = RosType("diagnostic_msgs/msg/DiagnosticStatus")
 FLOAT64_ARRAY = RosType("std_msgs/msg/Float64MultiArray")
 JOINT_STATE = RosType("sensor_msgs/msg/JointState")
+BOOL = RosType("std_msgs/msg/Bool")
+COMPRESSED_IMAGE = RosType("sensor_msgs/msg/CompressedImage")
 
 
 @dataclass(frozen=True)
@@ -150,7 +174,12 @@ def check_key(key: str, ros_type: RosType) -> None:
     if len(parts) != 3 or parts[1] != ros_type.dds:
         raise Ros2Error(f"{key}: not a {ros_type.name}")
     if parts[2] != ros_type.hash:
+        other = "humble" if ros_type.distro == "jazzy" else "jazzy"
+        why = (
+            f"a ROS 2 {other} node's: set ros2.distro = {other!r}"
+            if parts[2] == ros_type.on(other).hash
+            else "another definition of the type"
+        )
         raise Ros2Error(
-            f"{key}: type hash {parts[2]} is not {ros_type.name}'s {ros_type.hash} "
-            "(another definition of the type)"
+            f"{key}: type hash {parts[2]} is not {ros_type.name}'s {ros_type.hash} ({why})"
         )

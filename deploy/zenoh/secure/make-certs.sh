@@ -11,7 +11,7 @@
 set -eu
 here="$(cd "$(dirname "$0")" && pwd)"
 out="$here/certs"
-identities="supervisor simulator camera features controller recorder replay operator ros2 ros2_camera ros2_robot"
+identities="supervisor simulator camera features controller recorder replay operator ros2 ros2_camera ros2_robot opencv_camera"
 days=825
 
 mkdir -p "$out"
