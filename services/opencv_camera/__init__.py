@@ -1,0 +1,1 @@
+"""The OpenCV camera service: a camera that is not ROS, through OpenCV's VideoCapture."""

@@ -1,0 +1,1 @@
+"""Devices the stack reads directly: cameras that are not ROS (``video``)."""
