@@ -20,13 +20,17 @@ import pytest
 from deploy.bench.common import free_port
 from deploy.catalogue import scenario_file
 from shared.bus import Bus, BusConfig
+from shared.config import CameraConfig
+from shared.geometry.lens import Lens
 from shared.messages import (
     Command,
     Episode,
     Image,
     Matches,
     Message,
+    PreflightReport,
     ServoError,
+    ServoRequest,
     State,
     Status,
 )
@@ -36,10 +40,16 @@ T = TypeVar("T")
 REPO = Path(__file__).resolve().parent.parent
 
 
+# The default camera (640×480, f 600 px, no distortion) as an Image's fields carry it.
+PINHOLE = Lens.of_config(CameraConfig()).fields()
+K = PINHOLE["camera_matrix"]
+
 # One valid example of every message that crosses the bus.
 VALID_MESSAGES: dict[type[Message], Message] = {
     State: State(seq=3, stamp=0.3, pose=np.array([0.1, -0.2, 0.05]), twist=np.zeros(3)),
-    Image: Image(seq=1, stamp=0.1, pose=np.zeros(3), pixels=np.zeros((8, 9, 3), np.uint8)),
+    Image: Image(
+        seq=1, stamp=0.1, pose=np.zeros(3), pixels=np.zeros((8, 9, 3), np.uint8), **PINHOLE
+    ),  # fmt: skip
     Matches: Matches(
         seq=2,
         stamp=0.2,
@@ -49,11 +59,18 @@ VALID_MESSAGES: dict[type[Message], Message] = {
         inlier=np.array([True, False, True, True]),
         homography=np.eye(3),
         keypoints_xy=np.zeros((5, 2), np.float32),
+        camera_matrix=K,
+        width=640,
+        height=480,
         timings_ms={"detect": 1.0},
         estimator_stats={"inliers": 3.0},
     ),
     ServoError: ServoError(seq=2, stamp=0.2, error=np.zeros(8), mean_px=1.5),
     Command: Command(seq=2, stamp=0.2, model="planar3", values=np.array([0.1, 0.0, -0.2])),
+    ServoRequest: ServoRequest(seq=0, stamp=1.0, action="pause", by="test"),
+    PreflightReport: PreflightReport(
+        seq=4, stamp=0.4, passed=False, verdicts={"turn": "inverted"}, details={"turn": "…"}
+    ),
     Status: Status(seq=0, stamp=1.0, service="camera", pid=12, counters={"published": 3}),
     Episode: Episode(seq=2, stamp=1.0, args={"camera": "--scenario a.toml", "simulator": ""}),
 }

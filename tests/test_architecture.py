@@ -18,7 +18,7 @@ PACKAGES = ("shared", "services", "deploy")
 ALLOWED = {
     "shared.keys": set(),
     "shared.messages": set(),
-    "shared.config": {"shared.keys"},
+    "shared.config": {"shared.keys", "shared.messages"},
     "shared.geometry": {"shared.config"},
     "shared.topology": {"shared.keys", "shared.messages"},
     "shared.bus": {"shared.keys", "shared.messages"},
@@ -26,6 +26,7 @@ ALLOWED = {
     "shared.vision": {"shared.config", "shared.geometry"},
     "shared.control": {"shared.config", "shared.geometry"},
     "shared.sim": {"shared.config", "shared.geometry"},
+    "shared.devices": {"shared.config"},
     "shared.recording": {"shared.config", "shared.geometry", "shared.messages"},
     "shared.ros2": {
         "shared.bus",

@@ -15,6 +15,7 @@ from deploy.supervisor import profile_files
 from shared.bus import BusConfig, BusError, Inbox, load_zenoh_file
 from shared.config import ConfigError
 from shared.messages import Image, Message, State
+from tests.conftest import PINHOLE
 
 
 def _put(inbox: Inbox[Any], key: str, cls: type[Message], payload: bytes) -> None:
@@ -28,7 +29,7 @@ def _state(k: int) -> bytes:
 
 def _image(k: int, side: int = 64) -> bytes:
     px = np.zeros((side, side, 3), np.uint8)
-    return Image(seq=k, stamp=0.1 * k, pose=np.zeros(3), pixels=px).encode()
+    return Image(seq=k, stamp=0.1 * k, pose=np.zeros(3), pixels=px, **PINHOLE).encode()
 
 
 def test_a_depth_one_inbox_keeps_the_latest_and_counts_the_rest() -> None:

@@ -37,7 +37,7 @@ def test_arm_trials_start_within_15_cm_and_20_degrees_of_the_goal() -> None:
     for k in range(60):
         arm = scenario_from_toml(trial_scenario(1, k, textures, 300, arm=True))
         planar = scenario_from_toml(trial_scenario(1, k, textures, 300))
-        assert arm.robot.model == "panda" and arm.perturbations == planar.perturbations
+        assert arm.robot.model == "arm" and arm.perturbations == planar.perturbations
         assert arm.target.texture == planar.target.texture
         d = arm.target.distance_m
         cTo = homogeneous(thetau_rotation(np.radians(arm.start.cMo[3:])), arm.start.cMo[:3])
@@ -88,7 +88,7 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
     assert result["configurations"]["default"]["joint_limit_margin_rad"] is None
     assert "|Δt| mm" in r.stdout and "|θu| °" in r.stdout
     assert tomllib.loads((tmp_path / "c" / "trial-1-arm.toml").read_text())["robot"]["model"] == (
-        "panda"
+        "arm"
     )
     default = result["configurations"]["default"]
     for c in result["configurations"].values():  # the path's measures, from the poses

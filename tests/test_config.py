@@ -77,11 +77,7 @@ def _write(tmp_path: Path, text: str) -> Path:
         ('name = "x"\ncontrol = 3\n', "control", "expected a table"),
         ('description = "no name"\n', "name", "required field is missing"),
         ('name = "x"\n[target]\ntexture = "nope.png"\n', "target.texture", "no file"),
-        (
-            'name = "x"\n[features]\nreference_image = "none.png"\n',
-            "features.reference_image",
-            "no file",
-        ),
+        ('name = "x"\n[camera]\ncalibration = "no.yaml"\n', "camera.calibration", "no file"),
     ],
 )
 def test_bad_scenario_names_file_field_and_reason(
@@ -93,6 +89,23 @@ def test_bad_scenario_names_file_field_and_reason(
     message = str(info.value)
     assert message.startswith(f"{path}: {field}"), message
     assert reason in message, message
+
+
+def test_a_missing_goal_image_is_refused_where_it_is_read_not_where_it_is_taken(
+    tmp_path: Path,
+) -> None:
+    """``vservo capture`` takes the goal image a scenario names: loading the scenario must
+    not need it. A stack that runs the features service refuses it before it starts."""
+    from deploy.supervisor import Supervisor
+
+    path = _write(tmp_path, 'name = "x"\n[features]\nreference_image = "goal.png"\n')
+    sc = load_scenario(str(path))
+    with pytest.raises(ConfigError, match=r"features.reference_image: no file .*goal.png"):
+        sc.check_reference()
+    with pytest.raises(ConfigError, match=r"bad.toml: features.reference_image: no file"):
+        Supervisor(str(path))
+    (tmp_path / "goal.png").write_bytes(b"")
+    sc.check_reference()
 
 
 def test_unreadable_files(tmp_path: Path) -> None:

@@ -17,13 +17,14 @@ from mcap_ros2.decoder import DecoderFactory
 from deploy.catalogue import load_scenario
 from shared.config import scenario_from_toml
 from shared.geometry.frames import Frame
+from shared.geometry.lens import Lens
 from shared.messages import Command, Image, ServoError, State
 from shared.recording import entities as E
 from shared.recording import read_run
 from shared.recording.reader import _decode_image, _read
 from shared.recording.writer import RunRecording
 from shared.ros2 import convert
-from tests.conftest import REPO
+from tests.conftest import PINHOLE, REPO
 
 GOLDEN = REPO / "tests" / "data" / "golden.rrd"
 
@@ -71,7 +72,7 @@ def test_the_mcap_file_says_what_the_recording_says(tmp_path: Path) -> None:
         pixels = np.frombuffer(bytes(img.data), np.uint8).reshape(img.height, img.width, 3)
         np.testing.assert_array_equal(pixels, run.images[frame])
         _, info = by_topic["/camera_info"][k]
-        assert convert.camera_info_mismatch(info, sc.camera) is None
+        assert convert.lens_of_camera_info(info) == Lens.of_config(sc.camera)
         _, twist = by_topic["/cmd_vel"][k]
         values = np.array([run.value(E.command(n), frame) for n in names])
         lin, ang = convert.base_twist(sc.robot.model, values, camera)
@@ -144,7 +145,7 @@ def test_an_arms_run_exports_its_camera_pose_and_joint_states(tmp_path: Path) ->
         pixels = rng.integers(0, 256, (480, 640, 3), dtype=np.uint8)
         rec.log(State(seq=k, stamp=0.1 * k, pose=pose, twist=np.zeros(6), joints=q,
                       joint_velocities=dq))  # fmt: skip
-        rec.log(Image(seq=k, stamp=0.1 * k, pose=pose, pixels=pixels))
+        rec.log(Image(seq=k, stamp=0.1 * k, pose=pose, pixels=pixels, **PINHOLE))
         rec.log(Command(seq=k, stamp=0.1 * k, model="camera6", values=v))
         rec.log(ServoError(seq=k, stamp=0.1 * k, error=np.zeros(4), mean_px=1.0, status="ok"))
         sent.append((pose, q, dq, v))

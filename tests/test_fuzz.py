@@ -28,7 +28,9 @@ from shared.messages import (
     Image,
     Matches,
     Message,
+    PreflightReport,
     ServoError,
+    ServoRequest,
     State,
     Status,
 )
@@ -57,8 +59,10 @@ def malformed(cls: type[Message], kind: str, rng: np.random.Generator) -> bytes:
     elif kind == "shape" and arrays:
         name = str(rng.choice(arrays))
         body[name] = {**body[name], "shape": [*body[name]["shape"], 1, 2]}
-    elif kind == "shape":  # Status and Episode have no arrays: a map's value of no kind
-        body[next(k for k, v in body.items() if isinstance(v, dict))] = {"published": 0.5}
+    elif kind == "shape" and (maps := [k for k, v in body.items() if isinstance(v, dict)]):
+        body[maps[0]] = {"published": [0.5]}  # no arrays: a map's value of no kind
+    elif kind == "shape":  # no arrays, no maps (a servo request): a name that is a number
+        body[next(k for k, v in body.items() if isinstance(v, str) and k != "schema")] = 5
     elif kind == "nan-inf":
         body["stamp"] = float(rng.choice([np.nan, np.inf, -np.inf]))
     elif kind == "absurd-size" and arrays:
@@ -66,8 +70,12 @@ def malformed(cls: type[Message], kind: str, rng: np.random.Generator) -> bytes:
         body[name] = {**body[name], "shape": [2**31] * len(body[name]["shape"])}
     elif "service" in body:  # absurd-size without arrays: a 10 kB name
         body["service"] = "x" * 10_000
-    else:  # …or command line
+    elif "args" in body:  # …or command line
         body["args"] = {"camera": "x" * 10_000}
+    else:  # …or any text
+        body[next(k for k, v in body.items() if isinstance(v, str) and k != "schema")] = (
+            "x" * 10_000
+        )
     return msgpack.packb(body, use_bin_type=True)
 
 
@@ -111,6 +119,8 @@ def test_every_malformed_message_is_refused_and_counted_during_a_run(tmp_path: P
         keys.command: (Command, {"simulator": keys.command, "recorder": keys.command}),
         keys.status("fuzzer"): (Status, {"recorder": keys.status_all}),
         keys.episodes: (Episode, {name: keys.episodes for name in SERVICES}),
+        keys.servo_request: (ServoRequest, {"controller": keys.servo_request}),
+        keys.preflight: (PreflightReport, {"recorder": keys.preflight}),
     }
     try:
         assert wait_for(

@@ -18,6 +18,7 @@ from shared.messages import (
     State,
     Status,
 )
+from tests.conftest import K
 
 
 def samples() -> list[Message]:
@@ -32,6 +33,9 @@ def samples() -> list[Message]:
             stamp=0.4,
             pose=np.zeros(3),
             pixels=rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
+            camera_matrix=K,
+            distortion=np.array([-0.25, 0.1, 0.001, -0.002, 0.0]),
+            distortion_model="plumb_bob",
             render_ms=12.5,
         ),
         Matches(
@@ -43,6 +47,9 @@ def samples() -> list[Message]:
             inlier=np.array([True, False] * 3 + [True]),
             homography=np.eye(3),
             keypoints_xy=np.zeros((11, 2), np.float32),
+            camera_matrix=K,
+            width=640,
+            height=480,
             n_reference=900,
             detector="sift",
             estimator="opencv-prosac",
@@ -57,6 +64,9 @@ def samples() -> list[Message]:
             inlier=np.zeros(0, bool),
             homography=None,
             keypoints_xy=np.zeros((0, 2), np.float32),
+            camera_matrix=K,
+            width=64,
+            height=48,
         ),
         ServoError(
             seq=7,

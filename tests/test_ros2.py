@@ -22,6 +22,9 @@ from deploy.catalogue import SCENARIO_DIR
 from deploy.ros2 import graph, parse_token
 from shared.bus import Bus, BusConfig
 from shared.config import Scenario
+from shared.geometry.camera import project, target_corners
+from shared.geometry.homography import transfer
+from shared.geometry.kinematics import ground_to_camera
 from shared.messages import Command, Matches, ServoError, Status
 from shared.sim.scene import Scene
 from tests.conftest import gather, resend_until_answered, wait_for
@@ -37,6 +40,18 @@ INFO_KEY = "0/camera_info/sensor_msgs::msg::dds_::CameraInfo_/" + (
     "RIHS01_b3dfd68ff46c9d56c80fd3bd4ed22c7a4ddce8c8348f2f59c299e73118e7e275"
 )
 GID = bytes(range(16))
+HOLONOMIC = ("--set", "robot.holonomic=true")  # paper-exp1's planar3 robot on ROS 2
+ROS2_CAMERA = (
+    *HOLONOMIC,
+    "--set",
+    "ros2.enabled=true",
+    "--set",
+    'camera.source="ros2"',
+    "--set",
+    'run.mode="realtime"',
+    "--set",
+    f'features.reference_image="{SCENARIO_DIR / "ros2-loop-goal.png"}"',
+)
 
 
 class Peer:
@@ -135,7 +150,9 @@ def test_the_bridge_sends_cmd_vel_a_ros2_subscriber_decodes_and_holds_the_robot(
     hub: Bus, peer: Peer, start_service: Any
 ) -> None:
     peer.hear(TWIST_KEY)
-    bridge = start_service("ros2", "--set", "ros2.enabled=true", "--set", "run.stale_command_s=0.3")
+    bridge = start_service(
+        "ros2", "--set", "ros2.enabled=true", "--set", "run.stale_command_s=0.3", *HOLONOMIC
+    )
     # the graph shows the node and its publisher as rmw_zenoh would announce them
     g = graph(hub, 0)
     assert "/vservo" in g["nodes"], g
@@ -209,6 +226,50 @@ def test_an_arms_camera_twist_goes_to_moveit_servo_as_twist_stamped(
     assert bridge.wait() == 0, bridge.output()
 
 
+def test_a_humble_robot_is_spoken_to_without_type_hashes(
+    hub: Bus, peer: Peer, start_service: Any, goal_view: np.ndarray
+) -> None:
+    """``ros2.distro = "humble"``: keys and tokens as rmw_zenoh's Humble branch writes them
+    (docs/design.md there: ``TypeHashNotSupported`` where Jazzy puts the hash), CDR that
+    Humble's typestore reads; a Humble camera's images go through, a Jazzy-hashed one is
+    refused and counted."""
+    humble_ts: Any = get_typestore(Stores.ROS2_HUMBLE)
+    twist_key = "0/cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported"
+    image_key = "0/image_raw/sensor_msgs::msg::dds_::Image_/TypeHashNotSupported"
+    info_key = "0/camera_info/sensor_msgs::msg::dds_::CameraInfo_/TypeHashNotSupported"
+    peer.hear(twist_key)
+    humble = ("--set", 'ros2.distro="humble"')
+    bridge = start_service("ros2", "--set", "ros2.enabled=true", *HOLONOMIC, *humble)
+    tokens = [t for t in hub.tokens("@ros2_lv/0/**", 1.0) if "%cmd_vel/" in t]
+    assert tokens and tokens[0].endswith("::Twist_/TypeHashNotSupported/::,10:,:,:,,"), tokens
+    hub.publisher(hub.keys.command).put(
+        Command(seq=0, stamp=0.0, model="planar3", values=np.array([0.1, 0.2, 0.3]))
+    )
+    assert peer.wait(lambda got: len(got) >= 1, 10.0), bridge.output()
+    key, payload, _ = peer.samples[0]
+    msg = humble_ts.deserialize_cdr(payload, "geometry_msgs/msg/Twist")
+    assert key == twist_key
+    np.testing.assert_allclose([msg.linear.x, msg.linear.y], [0.2, -0.1], atol=1e-12)
+    statuses = _statuses(hub)
+    cam = start_service("ros2_camera", *ROS2_CAMERA, *humble)
+    assert peer.wait_token("/MS/%/%/vservo_camera/%image_raw/sensor_msgs::msg::dds_::Image_/"
+                           "TypeHashNotSupported/")  # fmt: skip
+    peer.put(info_key, _info())
+    peer.put(IMAGE_KEY, _image(goal_view))  # a Jazzy node's: refused, with the reason
+    seen: list[Status] = []
+
+    def published() -> Status | None:
+        peer.put(image_key, _image(goal_view))
+        gather(seen, statuses)
+        cams = [x for x in seen if x.service == "ros2_camera" and x.counters.get("published")]
+        return cams[-1] if cams else None
+
+    status = wait_for(published, 30.0, 0.25)
+    assert status, cam.output()
+    assert status.rejected == {"0/image_raw/*/*": 1}, status.rejected
+    assert "set ros2.distro = 'jazzy'" in cam.output(), cam.output()
+
+
 def test_the_bridge_joins_a_ros2_graphs_own_router(
     hub: Bus, robot: str, start_service: Any
 ) -> None:
@@ -221,8 +282,11 @@ def test_the_bridge_joins_a_ros2_graphs_own_router(
         peer = Peer(router)
         try:
             peer.hear(TWIST_KEY)
-            start_service("ros2", "--set", "ros2.enabled=true", "--set", f'ros2.router="{router}"')
-            assert "/vservo" in graph(ros_router, 0)["nodes"]
+            start_service("ros2", "--set", "ros2.enabled=true", "--set", f'ros2.router="{router}"',
+                          *HOLONOMIC)  # fmt: skip
+            # The bridge's tokens reach the robot's router on a session of their own: its
+            # liveliness token on the hub may come first.
+            assert wait_for(lambda: "/vservo" in graph(ros_router, 0, 0.5)["nodes"], 20.0)
             assert graph(hub, 0)["nodes"] == []  # nothing of ROS 2 on vservo's hub
             hub.publisher(hub.keys.command).put(
                 Command(seq=0, stamp=0.0, model="unicycle", values=np.array([0.2, 0.4]))
@@ -233,7 +297,13 @@ def test_the_bridge_joins_a_ros2_graphs_own_router(
             peer.close()
 
 
-def _info(width: int = 640, height: int = 480, fx: float = 600.0) -> bytes:
+def _info(
+    width: int = 640,
+    height: int = 480,
+    fx: float = 600.0,
+    model: str = "plumb_bob",
+    d: tuple[float, ...] = (0.0,) * 5,
+) -> bytes:
     cls = TS.types
     msg = cls["sensor_msgs/msg/CameraInfo"](
         header=cls["std_msgs/msg/Header"](
@@ -241,8 +311,8 @@ def _info(width: int = 640, height: int = 480, fx: float = 600.0) -> bytes:
         ),
         height=height,
         width=width,
-        distortion_model="plumb_bob",
-        d=np.zeros(5),
+        distortion_model=model,
+        d=np.array(d, dtype=np.float64),
         k=np.array([fx, 0, 319.5, 0, fx, 239.5, 0, 0, 1.0]),
         r=np.eye(3).reshape(-1),
         p=np.zeros(12),
@@ -291,14 +361,9 @@ def test_a_ros2_camera_drives_the_features_service_and_bad_input_is_counted(
     hub: Bus, peer: Peer, start_service: Any, goal_view: np.ndarray
 ) -> None:
     ros2 = [
+        *ROS2_CAMERA,
         "--set",
-        "ros2.enabled=true",
-        "--set",
-        'camera.source="ros2"',
-        "--set",
-        'run.mode="realtime"',
-        "--set",
-        f'features.reference_image="{SCENARIO_DIR / "ros2-loop-goal.png"}"',
+        'camera.intrinsics="config"',  # pinned: every camera_info must agree with [camera]
     ]
     matches = hub.subscribe({hub.keys.matches: Matches}, depth=64)
     statuses = _statuses(hub)
@@ -365,11 +430,63 @@ def test_a_ros2_camera_drives_the_features_service_and_bad_input_is_counted(
     assert cam.proc.poll() is None and feat.proc.poll() is None
 
 
+def test_a_ros2_cameras_camera_info_gives_its_lens_and_a_changed_one_holds_the_images(
+    hub: Bus, peer: Peer, start_service: Any, tmp_path: Path
+) -> None:
+    """camera.intrinsics = "camera_info" (a ROS 2 camera's default): K and the distortion
+    are the first camera_info's, so that the features service undistorts a wide-angle
+    camera's points (the matches' homography is the true one in ideal pixels); a
+    camera_info that changes later is refused, counted and said, and images are held."""
+    d = (-0.25, 0.05, 0.0, 0.0, 0.0)
+    sc = Scenario("view").with_overrides(camera={"renderer": "tiny", "distortion": list(d)})
+    pose = np.array([0.05, 0.0, 0.02])
+    with Scene(sc) as scene:
+        view = scene.render(pose)[0]
+        goal = scene.render_goal()[1]
+    goal_file = tmp_path / "goal.png"
+    cv2.imwrite(str(goal_file), cv2.cvtColor(goal, cv2.COLOR_RGB2BGR))
+    args = [*ROS2_CAMERA, "--set", f'features.reference_image="{goal_file}"']
+    matches = hub.subscribe({hub.keys.matches: Matches}, depth=64)
+    statuses = _statuses(hub)
+    cam = start_service("ros2_camera", *args)
+    feat = start_service("features", *args)
+    assert peer.wait_token("/MS/%/%/vservo_camera/%camera_info/")
+    peer.put(INFO_KEY, _info(d=d))
+    got: list[Matches] = resend_until_answered(
+        lambda: peer.put(IMAGE_KEY, _image(view)), matches, 60.0
+    )
+    assert got, cam.output() + feat.output()
+    m = got[0]
+    K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
+    np.testing.assert_array_equal(m.camera_matrix, K)
+    assert m.homography is not None and m.inlier.sum() >= 50
+    corners = target_corners(sc.target)
+    want = project(ground_to_camera(corners, pose), K)  # where a pinhole would see them
+    got_corners = transfer(m.homography, project(corners, K))
+    assert np.abs(got_corners - want).max() < 1.5, got_corners - want
+    peer.put(INFO_KEY, _info(d=d, fx=640.0))  # another camera: refused, the images held
+    seen: list[Status] = []
+
+    def held() -> Status | None:
+        peer.put(IMAGE_KEY, _image(view))
+        gather(seen, statuses)
+        cams = [s for s in seen if s.service == "ros2_camera"]
+        if not cams or cams[-1].counters.get("camera_info_refused") != 1:
+            return None
+        return cams[-1] if cams[-1].counters.get("images_held", 0) >= 1 else None
+
+    status = wait_for(held, 30.0)
+    assert status, cam.output()
+    assert "camera_info changed during the run" in status.notes["camera_info"]
+    assert "fx 640" in status.notes["camera_info"] and "fx 600" in status.notes["camera_info"]
+
+
 def test_the_whole_loop_through_ros2_converges(tmp_path: Path, endpoint: str) -> None:
     """``vservo up --scenario ros2-loop``: the simulated robot speaks only ROS 2, and vservo
-    servoes it through image_raw, camera_info and cmd_vel. A ROS 2 listener that joins the
-    hub hears the servo state say converged, the robot's odom at the goal, and a zero
-    cmd_vel once the stack stops."""
+    servoes it through image_raw, camera_info and cmd_vel. A ROS 2 participant that joins
+    the hub hears the servo state say paused (a real camera: ``vservo up`` waits to be told),
+    resumes it on ``/vservo/enable`` (std_msgs/msg/Bool), then hears it say converged, the
+    robot's odom at the goal, and a zero cmd_vel once the stack stops."""
     import signal
     import subprocess
     import sys
@@ -410,13 +527,18 @@ def test_the_whole_loop_through_ros2_converges(tmp_path: Path, endpoint: str) ->
         for key in (odom_key, state_key, TWIST_KEY):
             peer.hear(key)
 
-        def converged(samples: list[tuple[str, bytes, bytes | None]]) -> bool:
-            return any(
-                k == state_key and TS.deserialize_cdr(p, state_type).message == "converged"
+        def said(what: str) -> Any:
+            return lambda samples: any(
+                k == state_key and TS.deserialize_cdr(p, state_type).message.startswith(what)
                 for k, p, _ in samples
             )
 
-        assert peer.wait(converged, 240.0), "".join(lines[-40:])
+        assert peer.wait(said("paused"), 120.0), "".join(lines[-40:])
+        assert set(twists([x for x in peer.samples if x[0] == TWIST_KEY])) <= {(0.0,) * 6}
+        enable = TS.serialize_cdr(TS.types["std_msgs/msg/Bool"](data=True), "std_msgs/msg/Bool")
+        bool_hash = TS.hash_rihs01("std_msgs/msg/Bool")
+        peer.put(f"0/vservo/enable/std_msgs::msg::dds_::Bool_/{bool_hash}", bytes(enable))
+        assert peer.wait(said("converged"), 240.0), "".join(lines[-40:])
         odom = [p for k, p, _ in peer.samples if k == odom_key][-1]
         pose = TS.deserialize_cdr(odom, "nav_msgs/msg/Odometry").pose.pose.position
         assert abs(pose.x) < 0.01 and abs(pose.y) < 0.01, (pose.x, pose.y)  # at the goal

@@ -6,19 +6,23 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any
 
 import numpy as np
 import pytest
 from mcap.records import Schema
 from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
+from rosbags.typesys import Stores, get_typestore
 
 from shared.config import CameraConfig, ConfigError, Scenario, load_stack
-from shared.config.ros2 import OPTICAL_RPY
+from shared.config.ros2 import OPTICAL_RPY, Ros2Config
 from shared.geometry.frames import Frame, rotation_rpy
+from shared.geometry.lens import Lens
 from shared.keys import Ros2Names
 from shared.messages import ServoError
 from shared.ros2 import convert
+from shared.ros2.odometry import OdometryCheck
 from shared.ros2.wire import (
     CAMERA_INFO,
     DIAGNOSTIC,
@@ -138,7 +142,7 @@ def _examples() -> dict[RosType, object]:
         TWIST: convert.twist_message(np.array([0.1, 0.2, 0.3]), np.array([0, 0, -0.4]), False, "b"),
         TWIST_STAMPED: convert.twist_message(np.ones(3), np.zeros(3), True, "base_link"),
         IMAGE: convert.image_message(rgb, "camera", 123),
-        CAMERA_INFO: convert.camera_info_message(CameraConfig(), "camera", 5),
+        CAMERA_INFO: convert.camera_info_message(Lens.of_config(CameraConfig()), "camera", 5),
         ODOMETRY: convert.odometry_message(
             np.array([0.1, 0.5, 0.2]), np.ones(3), np.zeros(3), "odom", "base_link"
         ),
@@ -259,12 +263,18 @@ def test_images_that_disagree_with_their_fields_are_refused() -> None:
             convert.image_pixels(msg)
 
 
-def test_camera_info_must_agree_with_the_scenarios_camera() -> None:
-    cam = CameraConfig()
-    assert convert.camera_info_mismatch(convert.camera_info_message(cam, "c"), cam) is None
-    other = CameraConfig(fx=640.0, fy=640.0)
-    why = convert.camera_info_mismatch(convert.camera_info_message(other, "c"), cam)
-    assert why is not None and "fx 640" in why and "fy 640" in why
+def test_camera_info_must_agree_with_the_scenarios_camera_when_it_is_pinned() -> None:
+    lens = Lens.of_config(CameraConfig())
+    gate = convert.CameraInfoGate(lens)
+    info = convert.camera_info_message(lens, "c")
+    assert gate.offer(convert.lens_of_camera_info(info)) is None and gate.accepted
+    other = Lens.of_config(CameraConfig(fx=640.0, fy=640.0))
+    why = gate.offer(convert.lens_of_camera_info(convert.camera_info_message(other, "c")))
+    assert why is not None and "fx 640" in why and "fy 640" in why and not gate.accepted
+    distorted = Lens.of_config(CameraConfig(distortion=(-0.2, 0.0, 0.0, 0.0, 0.0)))
+    why = gate.offer(convert.lens_of_camera_info(convert.camera_info_message(distorted, "c")))
+    assert why is not None and "distortion plumb_bob [-0.2" in why
+    assert gate.offer(convert.lens_of_camera_info(info)) is None and gate.lens == lens
 
 
 def test_twists_change_frame_as_rigid_bodies_do() -> None:
@@ -322,20 +332,105 @@ def test_poses_go_out_in_rep103_axes_and_come_back() -> None:
 def test_scenario_rules_for_a_ros2_camera_and_the_stack_it_runs() -> None:
     with pytest.raises(ConfigError, match="ros2.enabled"):
         Scenario("x").with_overrides(camera={"source": "ros2"})
+    holonomic = {"model": "planar3", "holonomic": True}
     sc = Scenario("x").with_overrides(
+        robot=holonomic,
         ros2={"enabled": True, "simulate_robot": True},
         camera={"source": "ros2"},
         run={"mode": "realtime"},
         features={"reference_image": "astronaut.png"},
     )
+    assert sc.camera.from_camera_info and sc.starts_paused  # a real camera: its own K, paused
     stack = load_stack("deploy/stack.toml").for_scenario(sc)
     assert stack.stages == (
         ("recorder", "features", "controller", "ros2_camera", "ros2"),
         ("ros2_robot",),
     )
     mirrored = load_stack("deploy/stack.toml").for_scenario(
-        Scenario("x").with_overrides(ros2={"enabled": True})
+        Scenario("x").with_overrides(robot=holonomic, ros2={"enabled": True})
     )
     assert mirrored.order == ("recorder", "camera", "features", "controller", "ros2", "simulator")
+    opencv = Scenario("x").with_overrides(
+        camera={"source": "opencv", "device": "0"},
+        run={"mode": "realtime"},
+        features={"reference_image": "astronaut.png"},
+    )
+    assert load_stack("deploy/stack.toml").for_scenario(opencv).stages == (
+        ("recorder", "features", "controller", "opencv_camera"),
+    )
+
+
+def test_a_ros2_robot_must_say_what_its_base_can_do_and_where_its_camera_is() -> None:
+    """What users got wrong on a real robot is refused at load: a planar3 law (which sends
+    linear.y) on a base not said to be holonomic, and a unicycle whose two camera positions
+    (ahead of the axle for the law, in base_link for the bridge) disagree."""
+    with pytest.raises(ConfigError, match=r"robot.model: 'planar3' commands the lateral.*unicycle"):
+        Scenario("x").with_overrides(ros2={"enabled": True})
+    with pytest.raises(ConfigError, match=r"ros2.camera_xyz_m: puts the camera 0.2 m ahead.*0.1"):
+        Scenario("x").with_overrides(
+            robot={"model": "unicycle", "camera_offset_m": 0.1},
+            ros2={"enabled": True, "camera_xyz_m": [0.2, 0.0, 0.3]},
+        )
+    agreed = Scenario("x").with_overrides(
+        robot={"model": "unicycle", "camera_offset_m": 0.1},
+        ros2={"enabled": True, "camera_xyz_m": [0.1, 0.0, 0.3]},
+    )
+    assert agreed.law == "unicycle"
+    with pytest.raises(ConfigError, match="holonomic: only a planar3 robot is holonomic"):
+        Scenario("x").with_overrides(robot={"model": "unicycle", "holonomic": True})
+    with pytest.raises(ConfigError, match="intrinsics: 'camera_info' needs a ROS 2 camera"):
+        Scenario("x").with_overrides(camera={"intrinsics": "camera_info"})
+    with pytest.raises(ConfigError, match="device: is the OpenCV camera"):
+        Scenario("x").with_overrides(camera={"source": "opencv"})
+    with pytest.raises(ConfigError, match="distortion: plumb_bob takes 4 or 5 coefficients, got 3"):
+        Scenario("x").with_overrides(camera={"distortion": [0.1, 0.0, 0.0]})
+    with pytest.raises(ConfigError, match="distortion: equidistant takes 4 coefficients"):
+        Scenario("x").with_overrides(
+            camera={"distortion_model": "equidistant", "distortion": [0.1, 0, 0, 0, 0]}
+        )
+
     with pytest.raises(ConfigError, match="namespace"):
         Scenario("x").with_overrides(ros2={"namespace": "no/leading/slash"})
+
+
+def test_odometry_says_once_which_commanded_axis_the_base_ignores_or_inverts() -> None:
+    """A differential base told to move sideways, whose turns are also wired backwards: the
+    twist it reports in odom, against the one sent on cmd_vel."""
+    check = OdometryCheck()
+    found: list[str] = []
+    for k in range(60):
+        t = 0.1 * k
+        check.commanded(t, np.array([0.1, 0.05, 0.0]), np.array([0.0, 0.0, 0.3]))
+        found += check.measured(t, np.array([0.1, 0.0, 0.0]), np.array([0.0, 0.0, -0.3]))
+    assert len(found) == 2, found
+    assert any("ignores linear.y" in f and "robot.model = 'unicycle'" in f for f in found)
+    assert any("moves angular.z the other way" in f for f in found)
+    quiet = OdometryCheck()  # a base that follows: nothing to say; small commands say nothing
+    for k in range(60):
+        quiet.commanded(0.1 * k, np.array([0.1, 0.001, 0.0]), np.array([0.0, 0.0, 0.3]))
+        assert quiet.measured(0.1 * k, np.array([0.1, 0.0, 0.0]), np.array([0.0, 0.0, 0.3])) == []
+
+
+def test_humble_keys_and_tokens_carry_no_type_hash_as_rmw_zenohs_humble_branch_writes() -> None:
+    """rmw_zenoh's Humble design doc: ``<domain>/<name>/<type>/TypeHashNotSupported`` for data,
+    and the same placeholder where a liveliness token carries the hash; the CDR is Humble's."""
+    humble = TWIST.on("humble")
+    assert humble.hash == "TypeHashNotSupported" and TWIST.hash.startswith("RIHS01_")
+    names = Ros2Config(distro="humble", namespace="/robot1").names("aac3178e")
+    assert names.topic("cmd_vel", humble.dds, humble.hash) == (
+        "0/robot1/cmd_vel/geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported"
+    )
+    token = names.entity_token(0, 10, "MP", "cmd_vel", humble.dds, humble.hash, "::,10:,:,:,,")
+    assert token == (
+        "@ros2_lv/0/aac3178e/0/10/MP/%/%robot1/vservo/%robot1%cmd_vel/"
+        "geometry_msgs::msg::dds_::Twist_/TypeHashNotSupported/::,10:,:,:,,"
+    )
+    msg = convert.twist_message(np.array([0.1, 0, 0]), np.array([0, 0, 0.2]), False, "base")
+    humble_store: Any = get_typestore(Stores.ROS2_HUMBLE)
+    back = humble_store.deserialize_cdr(humble.serialize(msg), "geometry_msgs/msg/Twist")
+    assert (back.linear.x, back.angular.z) == (0.1, 0.2)
+    with pytest.raises(Ros2Error, match="a ROS 2 jazzy node's: set ros2.distro = 'jazzy'"):
+        check_key(f"0/cmd_vel/{TWIST.dds}/{TWIST.hash}", humble)
+    with pytest.raises(Ros2Error, match="a ROS 2 humble node's: set ros2.distro = 'humble'"):
+        check_key(f"0/cmd_vel/{TWIST.dds}/TypeHashNotSupported", TWIST)
+    assert Ros2Config(node_name="vservo").names("z").qualified("~/enable") == "/vservo/enable"

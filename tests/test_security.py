@@ -155,16 +155,13 @@ def test_only_the_controller_identity_moves_the_robot(profile: Path, robot_host:
     assert seen[-1].pose[0] > seen[0].pose[0]  # it did drive sideways
 
 
-def _cmd_vel_heard(profile: Path, endpoint: str, forger: str) -> list[str]:
-    """What a ROS 2 robot (the ros2_robot identity) hears on cmd_vel when ``forger`` puts a
-    Twist there and then a status — allowed for everyone, on the same link, so it comes
-    after the Twist if the Twist passed the hub."""
-    from shared.ros2.wire import TWIST
-
-    key = f"0/cmd_vel/{TWIST.dds}/{TWIST.hash}"
+def _heard(profile: Path, endpoint: str, forger: str, key: str, listener: str) -> list[str]:
+    """What ``listener`` hears on ``key`` when ``forger`` puts a sample there and then a
+    status — allowed for everyone, on the same link, so it comes after the sample if the
+    sample passed the hub."""
     heard: list[str] = []
-    with _client(profile, endpoint, "ros2_robot") as robot:
-        cmd = robot.subscribe_raw({key: lambda k, p, a: "cmd_vel"}, depth=100)
+    with _client(profile, endpoint, listener) as robot:
+        got = robot.subscribe_raw({key: lambda k, p, a: "heard"}, depth=100)
         marks = robot.subscribe_raw({robot.keys.status(forger): lambda k, p, a: "mark"}, depth=100)
         with _client(profile, endpoint, forger) as bus:
             bus.publisher(key).put_bytes(b"\x00\x01\x00\x00" + bytes(48), bytes(33))
@@ -177,11 +174,36 @@ def _cmd_vel_heard(profile: Path, endpoint: str, forger: str) -> list[str]:
 
             wait_for(marked, 20.0, 0.2)
             assert seen, f"{forger}'s own status never came through"
-        heard = cmd.drain()
+        heard = got.drain()
     return heard
+
+
+def _cmd_vel_heard(profile: Path, endpoint: str, forger: str) -> list[str]:
+    """What a ROS 2 robot (the ros2_robot identity) hears on cmd_vel from ``forger``."""
+    from shared.ros2.wire import TWIST
+
+    return _heard(profile, endpoint, forger, f"0/cmd_vel/{TWIST.dds}/{TWIST.hash}", "ros2_robot")
+
+
+def test_only_the_operator_and_the_ros2_bridge_pause_and_resume_servoing(
+    profile: Path, robot_host: str
+) -> None:
+    """``vservo servo resume`` lets the controller move the robot: only the operator's and
+    the ROS 2 bridge's identities may send it (and ``~/enable``)."""
+    from shared.keys import Keys
+    from shared.ros2.wire import BOOL
+
+    request = Keys("secure").servo_request
+    enable = f"0/vservo/enable/{BOOL.dds}/{BOOL.hash}"
+    for forger in ("camera", "simulator", "features"):
+        assert _heard(profile, robot_host, forger, request, "controller") == [], forger
+        assert _heard(profile, robot_host, forger, enable, "ros2") == [], forger
+    for sender in ("operator", "ros2"):
+        assert _heard(profile, robot_host, sender, request, "controller") == ["heard"], sender
+    assert _heard(profile, robot_host, "operator", enable, "ros2") == ["heard"]
 
 
 def test_only_the_ros2_bridge_identity_publishes_cmd_vel(profile: Path, robot_host: str) -> None:
     for forger in ("operator", "controller", "ros2_camera"):
         assert _cmd_vel_heard(profile, robot_host, forger) == [], forger
-    assert _cmd_vel_heard(profile, robot_host, "ros2") == ["cmd_vel"]
+    assert _cmd_vel_heard(profile, robot_host, "ros2") == ["heard"]

@@ -20,7 +20,7 @@ from shared.geometry.kinematics import ground_to_camera, integrate_planar
 from shared.messages import Command, Image, Matches, ServoError, State, Status
 from shared.sim.camera import perturb, sensor_noise
 from shared.sim.scene import Scene
-from tests.conftest import resend_until_answered, wait_for
+from tests.conftest import PINHOLE, resend_until_answered, wait_for
 
 GRID = np.array([[x, y, 1.0] for x in np.linspace(-0.3, 0.3, 5) for y in np.linspace(-0.2, 0.2, 4)])
 
@@ -89,7 +89,7 @@ def test_features_matches_a_rendered_view(hub: Bus, start_service, tmp_path: Pat
     start_service("features", "--set", f'features.reference_image="{ref_file}"')
     pub = hub.publisher(hub.keys.image, latest=True)
     assert pub.wait_for_subscribers(10.0)
-    image = Image(seq=3, stamp=0.3, pose=np.zeros(3), pixels=cur, render_ms=1.0)
+    image = Image(seq=3, stamp=0.3, pose=np.zeros(3), pixels=cur, render_ms=1.0, **PINHOLE)
     got = resend_until_answered(lambda: pub.put(image), out, 30.0)
     assert got, "no matches came"
     m = got[0]
@@ -127,6 +127,9 @@ def _geometric_matches(seq: int, pose: np.ndarray, n_inliers: int | None = None)
         inlier=inl,
         homography=H,
         keypoints_xy=cur,
+        camera_matrix=K,
+        width=640,
+        height=480,
         n_reference=len(GRID),
     )
 
@@ -259,6 +262,7 @@ def test_recorder_writes_a_readable_recording(hub: Bus, start_service, tmp_path:
                 stamp=k * 0.1,
                 pose=np.zeros(3),
                 pixels=rng.integers(0, 255, (48, 64, 3), dtype=np.uint8),
+                **PINHOLE,
             )
         )
         pubs["servo_error"].put(

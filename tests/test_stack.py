@@ -33,6 +33,7 @@ from tests.conftest import REPO, free_port, gather, wait_for
 SUMMARY_FIELDS = {
     "scenario",
     "converged",
+    "stopped",
     "iterations",
     "final_feature_error_px",
     "final_pose_error",
@@ -49,6 +50,7 @@ SUMMARY_FIELDS = {
     "restarts",
     "stage_ms",
     "wall_s",
+    "preflight",
 }
 VSERVO = [sys.executable, "-m", "deploy.cli"]
 
