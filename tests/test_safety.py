@@ -28,8 +28,14 @@ def test_the_progress_checker_fails_an_error_that_stops_falling() -> None:
         t, e = t + 1.0, e * 0.98
     stuck = [check.update(t + dt, e) for dt in np.arange(0.0, 12.0, 1.0)]
     reason = next(r for r in stuck if r is not None)
-    assert reason.startswith("no progress: the feature error is") and "10.0 s" not in reason
+    assert reason.startswith("no progress: the feature error has not fallen 10% in 1")
     assert "run.progress_window_s = 10" in reason
+    backing_off = ProgressChecker(fraction=0.1, window_s=10.0, floor_px=1.0)
+    errors = [20.0 + 20 * k for k in range(8)] + [160.0 - 15 * k for k in range(10)]
+    # up for 8 s (a unicycle backing off), then down: progress counts from the peak
+    assert all(backing_off.update(float(t), e) is None for t, e in enumerate(errors))
+    flat = [backing_off.update(18.0 + 0.5 * k, 25.0 + (k % 2)) for k in range(30)]
+    assert any(r is not None for r in flat)  # a stall after it is still found
     check.reset()
     assert check.update(0.0, 0.8) is None and check.update(50.0, 0.9) is None  # at the goal
 

@@ -31,11 +31,13 @@ PROGRESS_FLOOR = 2.0  # × convergence_px: an error this small is progress enoug
 
 
 class ProgressChecker:
-    """Fails when the error has not fallen by ``fraction`` of its value at the last progress
-    within ``window_s``: the baseline moves to every frame whose error is at least that much
-    lower (or below ``floor_px``: near the goal the error only wavers), and the check fails
-    once the baseline is older than the window (nav2's SimpleProgressChecker, with the image
-    error for the distance)."""
+    """Fails when the error has not fallen by ``fraction`` within ``window_s``: the baseline
+    moves to every frame whose error is at least that much below it (or below ``floor_px``:
+    near the goal the error only wavers), and the check fails once the baseline is older than
+    the window (nav2's SimpleProgressChecker, with the image error for the distance). While
+    the error rises the baseline rises with it, keeping its time: a law that backs off before
+    it approaches (the unicycle's) makes progress as it comes back down, and a stall — the
+    error flat — is found a window after the last fall."""
 
     def __init__(self, fraction: float, window_s: float, floor_px: float) -> None:
         self.fraction, self.window_s, self.floor_px = fraction, window_s, floor_px
@@ -52,11 +54,14 @@ class ProgressChecker:
         if error_px <= (1.0 - self.fraction) * e0:
             self._baseline = (t_s, error_px)
             return None
+        if error_px > e0:  # progress counts from the peak, the stall from the last fall
+            self._baseline = (t0, error_px)
         if t_s - t0 > self.window_s:
             return (
-                f"no progress: the feature error is {error_px:.1f} px, not {self.fraction:.0%} "
-                f"below the {e0:.1f} px of {t_s - t0:.1f} s ago (run.progress_fraction = "
-                f"{self.fraction:g} within run.progress_window_s = {self.window_s:g})"
+                f"no progress: the feature error has not fallen {self.fraction:.0%} in "
+                f"{t_s - t0:.1f} s (now {error_px:.1f} px, {max(e0, error_px):.1f} px at most "
+                f"since; run.progress_fraction = {self.fraction:g} within "
+                f"run.progress_window_s = {self.window_s:g})"
             )
         return None
 
