@@ -13,7 +13,7 @@ from shared.config import Scenario
 from shared.control.servo import Frame
 from shared.control.session import Decision, ServoSession
 from shared.geometry.lens import Lens
-from shared.sim.camera import perturb
+from shared.sim.camera import FrameNoise, perturb
 from shared.sim.robot import make_robot
 from shared.sim.scene import Scene
 from shared.vision.pipeline import FeaturePipeline
@@ -51,7 +51,8 @@ def drive(
     robot = make_robot(sc)
     lens = Lens.of_config(sc.camera)
     model = sc.robot.command_model
-    with Scene(sc) as scene:
+    shape = (sc.camera.height, sc.camera.width, 3)
+    with Scene(sc) as scene, FrameNoise(sc.seed, sc.perturbations, shape) as noise:
         goal = scene.render_goal()[1]
         pipeline = FeaturePipeline(sc.features, goal)
         loop = Loop(ServoSession(sc))
@@ -60,7 +61,8 @@ def drive(
             if on_frame is not None:
                 on_frame(k, loop.session)
             joints = robot.reading()["joints"]
-            rgb = perturb(scene.render_state(robot.pose, joints)[0], sc.perturbations, None)
+            rendered = scene.render_state(robot.pose, joints)[0]
+            rgb = perturb(rendered, sc.perturbations, noise.take(k))  # as the camera does
             fm = pipeline.process(rgb, lens)
             d = loop.session.step(
                 Frame(k, k * dt, fm.desired_xy, fm.current_xy, fm.inlier, fm.H, lens)
