@@ -14,12 +14,11 @@ import threading
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from deploy import ros2
 from deploy.catalogue import load_scenario
-from deploy.output import camera_section
+from deploy.output import save_goal_image
 from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
 from shared.config import ConfigError, Scenario
 from shared.devices.video import STALL_S, Frame, VideoSource
@@ -85,13 +84,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
         print(f"vservo capture: no image from {source} within {args.timeout:g} s",
               file=sys.stderr)  # fmt: skip
         return 1
-    if not cv2.imwrite(args.out, cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR)):
-        print(f"vservo capture: cannot write {args.out}", file=sys.stderr)
-        return 1
-    print(f"wrote {args.out} ({pixels.shape[1]}×{pixels.shape[0]}) from {source}")
-    if lens is not None:
-        print(camera_section(lens, f"the camera of {args.scenario}"))
-    return 0
+    return save_goal_image("capture", args.out, pixels, lens, source)
 
 
 def add_parser(sub: Any) -> None:

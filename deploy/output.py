@@ -6,9 +6,13 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 import tempfile
 from pathlib import Path
 from typing import Any
+
+import cv2
+import numpy as np
 
 from shared.geometry.lens import Lens
 
@@ -57,3 +61,17 @@ def camera_section(lens: Lens, source: str) -> str:
             f"distortion = [{d}]",
         ]
     )
+
+
+def save_goal_image(
+    command: str, out: str, pixels: np.ndarray, lens: Lens | None, source: str
+) -> int:
+    """Write a goal image (RGB (H, W, 3)) at ``out`` and print the ``[camera]`` section it goes
+    with; the exit code of ``vservo <command>``."""
+    if not cv2.imwrite(out, cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR)):
+        print(f"vservo {command}: cannot write {out}", file=sys.stderr)
+        return 1
+    print(f"wrote {out} ({pixels.shape[1]}×{pixels.shape[0]}) from {source}")
+    if lens is not None:
+        print(camera_section(lens, source))
+    return 0

@@ -10,10 +10,9 @@ import time
 from collections import defaultdict
 from typing import Any
 
-import cv2
 import numpy as np
 
-from deploy.output import camera_section
+from deploy.output import save_goal_image
 from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
 from shared.config import Ros2Config
 from shared.geometry.lens import Lens
@@ -131,15 +130,9 @@ def cmd_capture(args: argparse.Namespace) -> int:
             file=sys.stderr,
         )
         return 1
-    if not cv2.imwrite(args.out, cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR)):
-        print(f"vservo ros2 capture: cannot write {args.out}", file=sys.stderr)
-        return 1
-    print(f"wrote {args.out} ({pixels.shape[1]}×{pixels.shape[0]})")
-    if lens is not None:
-        print(camera_section(lens, f"from {args.camera_info}: the run takes these from it"))
-    else:
+    if lens is None:
         print(f"no camera_info on {args.camera_info} within {args.timeout:.0f} s")
-    return 0
+    return save_goal_image("ros2 capture", args.out, pixels, lens, args.camera_info)
 
 
 def add_parser(sub: Any) -> None:
