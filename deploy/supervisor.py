@@ -132,6 +132,7 @@ class Supervisor:
     ) -> None:
         self.scenario = scenario
         sc = load_scenario(scenario).with_overrides(**parse_overrides(overrides))  # fail fast
+        self.config = sc  # the scenario as the services run it
         self.robot = robot
         self.endpoint = join or endpoint
         self._stack_config = stack or load_stack()

@@ -59,6 +59,10 @@ def run_foreground(args: argparse.Namespace) -> int:
         f"[supervisor] {names} up {where} (robot {args.robot}){recorded}; Ctrl-C stops it",
         flush=True,
     )
+    if "controller" in supervisor.stack.order and supervisor.config.starts_paused:
+        print(f"[supervisor] servoing is paused (a real camera: run.start): `vservo servo resume "
+              f"--robot {args.robot}` starts it, `vservo servo pause` holds the robot again",
+              flush=True)  # fmt: skip
     supervisor.wait()
     supervisor.stop()
     recording.with_suffix(".sim-state").unlink(missing_ok=True)
