@@ -29,7 +29,7 @@ typecheck: $(STAMP)
 	$(BIN)/mypy shared services deploy tests
 
 test: lint typecheck
-	$(BIN)/python -m pytest -q tests
+	$(BIN)/python -m pytest -q --durations=25 tests
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

@@ -114,7 +114,7 @@ def _from_zero(
         r = vservo("capture", "goal.png", "--scenario", "my-robot.toml", "--endpoint", endpoint,
                    "--timeout", "30", cwd=tmp_path)  # fmt: skip
         assert r.returncode == 0, r.stdout + r.stderr + up.told()
-        assert "[camera]  # the camera of my-robot.toml" in r.stdout, r.stdout
+        assert "[camera]  # camera_info" in r.stdout, r.stdout
         lens = [line for line in r.stdout.splitlines() if line.startswith("distortion =")]
         want = sim.get("camera", {}).get("distortion", [])  # camera_info's lens, printed
         assert lens == [f"distortion = [{', '.join(f'{c:g}' for c in want)}]"], r.stdout

@@ -660,7 +660,7 @@ def test_ros2_capture_saves_a_ros2_cameras_image_and_prints_its_intrinsics(
         assert peer.wait_token("/MS/%/%/vservo_capture/%image_raw/")
         assert peer.wait_token("/MS/%/%/vservo_capture/%camera_info/")
         peer.put(IMAGE_KEY, _image(goal_view, encoding="yuv422"))
-        peer.put(INFO_KEY, _info(fx=612.5))
+        peer.put(INFO_KEY, _info(fx=612.5, model="rational_polynomial", d=(-0.3, 0.1) + (0.0,) * 6))
         peer.put(IMAGE_KEY, _image(goal_view, pad=4))
         text, _ = proc.communicate(timeout=120)
     finally:
@@ -673,3 +673,4 @@ def test_ros2_capture_saves_a_ros2_cameras_image_and_prints_its_intrinsics(
     assert bgr is not None, text
     np.testing.assert_array_equal(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), goal_view)
     assert "width = 640\nheight = 480\nfx = 612.500" in text, text
+    assert 'distortion_model = "rational_polynomial"\ndistortion = [-0.3, 0.1, 0, 0' in text, text

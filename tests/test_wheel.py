@@ -97,6 +97,9 @@ def test_the_installed_wheel_runs_replays_reports_and_serves(
                     "--endpoint", f"tcp/127.0.0.1:{free_port()}")  # fmt: skip
     assert check.returncode == 0, check.stdout + check.stderr
 
+    init = _vservo(installed, work, "init", "turtlebot", "robot.toml")  # a packaged template
+    assert init.returncode == 0 and "MEASURE" in (work / "robot.toml").read_text(), init.stderr
+
     report = _vservo(installed, work, "report", "run.rrd", "--out", "report")
     assert report.returncode == 0, report.stdout + report.stderr
     assert (work / "report" / "summary.md").read_text().count("run") >= 1
