@@ -381,7 +381,7 @@ class RunConfig:
     ``max_error_growth`` × its first value (at least a tenth of the image's width). The
     defaults hold with margin for every law here: on 40 random starts the unicycle law,
     which backs off before it approaches, travelled up to 5.7 × its start's distance, grew
-    its error up to 4.1 × and went 7 s without progress.
+    its error up to 4.1 × and went 3.3 s without progress.
 
     ``start``: servoing at the start — ``running``, ``paused`` (a zero twist, then nothing,
     until resumed: ``vservo servo resume``, the ROS 2 topic ``~/enable``), ``check`` (the
