@@ -8,7 +8,6 @@ from __future__ import annotations
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import cv2
@@ -63,9 +62,7 @@ def test_a_video_file_plays_at_its_frame_rate_and_its_end_is_a_clear_error(
     got: list[Frame] = []
     with VideoSource(str(robot_files["video"]), 640, 480, got.append) as video:
         assert video.file and video.period_s == pytest.approx(1 / FPS)
-        started = time.monotonic()
-        while video.error is None and time.monotonic() - started < 30:
-            time.sleep(0.05)
+        assert wait_for(lambda: video.error is not None, 30.0), "the video never ended"
         with pytest.raises(DeviceError, match="the video file ended"):
             video.check()
     assert [f.index for f in got] == list(range(120))
