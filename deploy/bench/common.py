@@ -1,5 +1,5 @@
 """What every bench shares: the machine it ran on, its JSON output, a network of its own for
-each run, arrival stamps and percentiles."""
+each run, arrival stamps, percentiles and the median time of a call."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ import platform
 import random
 import socket
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -97,6 +98,16 @@ def percentiles(values: list[float]) -> dict[str, float | None]:
         "p99": float(np.percentile(a, 99)),
         "n": len(values),
     }
+
+
+def median_ms(fn: Callable[[], Any], repeats: int) -> float:
+    """The median wall time (ms) of ``repeats`` calls of ``fn`` (perf_counter)."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)) * 1e3
 
 
 def fmt(v: Any, spec: str) -> str:

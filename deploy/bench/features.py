@@ -5,19 +5,18 @@ one thread: repeatability, matching score, precision, homographies recovered, ti
 from __future__ import annotations
 
 import argparse
-import time
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from deploy.bench.common import machine_info
+from deploy.bench.common import machine_info, median_ms
 from deploy.bench.evaluation import CORNER_ERROR_PX, PairScore, score_pair
 from deploy.bench.photos import (
     N_FEATURES,
     PHOTOS,
-    Extract,
     Pair,
     detectors,
     oxford_pairs,
@@ -29,15 +28,6 @@ from shared.vision import surf
 # Homographies from every detector's matches: OpenCV's USAC_PROSAC (the reference, which
 # decides "H ok") and ours, on the same matches.
 ESTIMATORS = ("opencv-prosac", "prosac")
-
-
-def _time_ms(extract: Extract, image: np.ndarray, repeats: int) -> float:
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        extract(image)
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)) * 1e3
 
 
 def evaluate(pairs: list[Pair], names: list[str], repeats: int) -> dict[str, Any]:
@@ -56,7 +46,7 @@ def evaluate(pairs: list[Pair], names: list[str], repeats: int) -> dict[str, Any
             s = score_pair(xa, da, xb, db, p.H, p.a.shape, p.b.shape, estimators=ESTIMATORS)
             rows.append({"source": p.source, "family": p.family, "case": p.name, **_row(s)})
         sources = {id(p.a): p.a for p in pairs}
-        ms = [_time_ms(extract, img, repeats) for img in sources.values()]
+        ms = [median_ms(partial(extract, img), repeats) for img in sources.values()]
         results[name] = {
             "pairs": rows,
             "ms_per_image": float(np.median(ms)),

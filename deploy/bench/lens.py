@@ -6,13 +6,12 @@ wide-angle lens's corners), with the worst error of each (distorting the result 
 from __future__ import annotations
 
 import argparse
-import time
 from typing import Any
 
 import cv2
 import numpy as np
 
-from deploy.bench.common import machine_info
+from deploy.bench.common import machine_info, median_ms
 from deploy.output import write_json
 from shared.geometry.lens import Lens
 
@@ -27,13 +26,8 @@ POINTS = (500, 1000, 2000)
 
 
 def _time_ms(fn: Any, repeats: int) -> float:
-    fn()  # warm
-    times = []
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t)
-    return float(np.median(times) * 1e3)
+    fn()  # warm: OpenCV's first call allocates
+    return median_ms(fn, repeats)
 
 
 def _reference(lens: Lens, uv: np.ndarray) -> np.ndarray:
