@@ -36,11 +36,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from shared.config import Scenario
-from shared.control.interaction import PLANAR3_COLUMNS, point_interaction
+from shared.control.features import Camera, Lost, PointFeatures
+from shared.control.interaction import PLANAR3_COLUMNS
 from shared.control.servo import Frame, target_grid
-from shared.geometry.camera import normalise
-from shared.geometry.homography import depths_from_homography, euclidean_homography, transfer
-from shared.geometry.kinematics import unicycle_jacobian
+from shared.geometry.homography import transfer
+from shared.geometry.kinematics import camera_twist
 
 # The linear probes' length (m): at a target a metre away, 5 mm forward grows the image by a
 # pixel at its corners, which a real-time loop resolved with residuals of 0.4–0.7 of the
@@ -180,30 +180,27 @@ class Preflight:
         return self._probe(+1.0)
 
     # ------------------------------------------------------------------ the verdict
-    def _twist(self, values: np.ndarray, offset_m: float | None = None) -> np.ndarray:
-        """The 6-DOF camera twist of a command (unicycle: through J with ``offset_m``)."""
+    def _twist(self, values: np.ndarray) -> np.ndarray:
+        """The 6-DOF camera twist of a command (a unicycle's through J, ``camera_twist``)."""
         if self.model == "camera6":
             return values.copy()
-        planar = values
-        if self.model == "unicycle":
-            l_m = self.scenario.robot.camera_offset_m if offset_m is None else offset_m
-            planar = unicycle_jacobian(l_m) @ values
         twist = np.zeros(6)
+        planar = camera_twist(self.model, values, self.scenario.robot.camera_offset_m)
         twist[list(PLANAR3_COLUMNS)] = planar
         return twist
 
     def _interaction(self, points: np.ndarray, frame: Frame) -> np.ndarray:
-        """L (2M, 6) of the grid points at ``points`` (ideal pixels), depths from the
-        frame's homography."""
-        assert self._grid is not None
-        K = self._grid[1]
-        s, s_star = normalise(points, K), normalise(self._grid[0], K)
-        z_star = np.full(len(s_star), self.scenario.target.distance_m)
-        He = None if frame.H is None else euclidean_homography(frame.H, K)
-        z = depths_from_homography(He, s_star, z_star) if He is not None else z_star
-        if not np.all(np.isfinite(z)) or np.any(z <= 0):
-            z = z_star
-        L = point_interaction(s, z)
+        """L (2M, 6), pixels per m or rad, of the grid points at ``points`` (ideal pixels):
+        the point features' (``shared.control.features.Camera``), their depths from the
+        frame's homography, or the target plane's where it gives none."""
+        assert self._grid is not None and frame.H is not None
+        grid, K = self._grid
+        distance = self.scenario.target.distance_m
+        features = Camera(K, distance, "homography").features(grid, points, frame.H)
+        if isinstance(features, Lost):
+            features = Camera(K, distance, "desired").features(grid, points, frame.H)
+        assert isinstance(features, PointFeatures)
+        L = features.interaction("current")
         L[0::2] *= K[0, 0]  # normalised → pixels
         L[1::2] *= K[1, 1]
         return L

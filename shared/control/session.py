@@ -18,7 +18,7 @@ Times are the frames' stamps (s); a frame re-sent with an older stamp counts one
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -26,8 +26,9 @@ from shared.config import Scenario
 from shared.control.preflight import Preflight, PreflightResult
 from shared.control.safety import AccelerationLimit, Bounds
 from shared.control.servo import Frame, ServoController, ServoOutput
+from shared.geometry.frames import rotation_thetau
 from shared.geometry.homography import euclidean_homography, homography_pose
-from shared.geometry.kinematics import unicycle_jacobian
+from shared.geometry.kinematics import camera_twist
 
 
 @dataclass(frozen=True)
@@ -114,9 +115,7 @@ class ServoSession:
         """The camera's linear speed (m/s) under the command ``values``."""
         if self.model == "camera6":
             return float(np.linalg.norm(values[:3]))
-        twist = values
-        if self.model == "unicycle":
-            twist = unicycle_jacobian(self.scenario.robot.camera_offset_m) @ values
+        twist = camera_twist(self.model, values, self.scenario.robot.camera_offset_m)
         return float(np.hypot(twist[0], twist[1]))
 
     def start_distance(self, frame: Frame) -> float | None:
@@ -132,7 +131,7 @@ class ServoSession:
         T = None if He is None else homography_pose(He, distance)
         if T is None:
             return None
-        angle = float(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+        angle = float(np.linalg.norm(rotation_thetau(T[:3, :3])))
         return float(np.linalg.norm(T[:3, 3])) + distance * angle
 
     def step(self, frame: Frame) -> Decision:
@@ -191,8 +190,4 @@ class ServoSession:
 
 def _not_converged(out: ServoOutput) -> ServoOutput:
     """``out`` as reported while the law does not drive the robot: not converged."""
-    if not out.converged:
-        return out
-    from dataclasses import replace
-
-    return replace(out, converged=False)
+    return replace(out, converged=False) if out.converged else out
