@@ -508,7 +508,7 @@ class Scenario:
             planar = robot.model != "arm" and not self.perturbations.command_scale
             require(planar, "ros2.simulated_base",
                     "is a planar robot's, without command_scale")  # fmt: skip
-        n_command = {"planar3": 3, "unicycle": 2, "camera6": 6}[robot.command_model]
+        n_command = len(robot.command_limits)
         require(len(self.perturbations.command_scale) in (0, n_command),
                 "perturbations.command_scale",
                 f"a {robot.model} robot's command has {n_command} components")  # fmt: skip

@@ -86,7 +86,6 @@ class ServoController:
         self.lens = lens if lens is not None else Lens.of_config(scenario.camera)
         self.K = self.lens.K
         self.command_limits = np.asarray(r.command_limits)
-        planar_limits = (r.max_linear_mps, r.max_linear_mps, r.max_angular_rps)
         self.settings = LawSettings(
             gain=c.gain,
             gain_mode=c.gain_mode,
@@ -116,7 +115,7 @@ class ServoController:
                     camera_offset_m=r.camera_offset_m,
                     psi_max_rad=UnicycleSettings.field_of_view(width, cx, fx),
                     phi_tol_rad=FINAL_PX * c.convergence_px / fx,
-                    limits=planar_limits,
+                    limits=(r.max_linear_mps, r.max_linear_mps, r.max_angular_rps),
                 )
             )
         else:
@@ -128,7 +127,7 @@ class ServoController:
             self.law = Ibvs(self.settings, scenario.run.period_s)
 
     def zero(self) -> np.ndarray:
-        return np.zeros(len(self.settings.limits) if self.model != "unicycle" else 2)
+        return np.zeros(len(self.command_limits))
 
     def _lost(self, reason: str, started: float) -> ServoOutput:
         self.monitor.update(None)

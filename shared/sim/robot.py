@@ -41,11 +41,9 @@ class Robot:
     ) -> None:
         self.config = config
         self.pose = np.asarray(pose, dtype=np.float64).copy()
-        self.limits = np.array(
-            [config.max_linear_mps, config.max_linear_mps, config.max_angular_rps]
-        )
+        self.limits = np.array(config.limits)
         faults = faults or PerturbationConfig()
-        self.scale = _faults(faults, 2 if config.model == "unicycle" else 3)
+        self.scale = _faults(faults, len(config.command_limits))
         yaw = faults.camera_yaw_error_rad  # the camera looks this far right of forward
         self.mounting = np.array(
             [[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0],
@@ -101,8 +99,8 @@ class ArmRobot:
                 ) from None
         else:
             self.arm.set_q(joints)
-        self.limits = np.array([r.max_linear_mps] * 3 + [r.max_angular_rps] * 3)
-        self.scale = _faults(scenario.perturbations, 6)
+        self.limits = np.array(r.limits)
+        self.scale = _faults(scenario.perturbations, len(r.command_limits))
         self.joint_velocities = np.zeros(ARM_JOINTS)
 
     def close(self) -> None:
