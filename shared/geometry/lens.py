@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 
 from shared.config.scenario import CameraConfig, DistortionModel, check_distortion
+from shared.geometry.camera import intrinsic_matrix, normalise
 
 # OpenCV undistorts the pinhole models by a fixed-point iteration (linear convergence): 20
 # steps bring a k1 = −0.25 lens to 1e-8 px in the image corners in 0.3 ms per 1000 points;
@@ -91,8 +92,8 @@ class Lens:
     @classmethod
     def of_config(cls, cam: CameraConfig) -> Lens:
         """The lens ``[camera]`` describes."""
-        K = np.array([[cam.fx, 0.0, cam.cx], [0.0, cam.fy, cam.cy], [0.0, 0.0, 1.0]])
-        return cls(K, cam.width, cam.height, cam.distortion_model, np.array(cam.distortion))
+        K, d = intrinsic_matrix(cam), np.array(cam.distortion)
+        return cls(K, cam.width, cam.height, cam.distortion_model, d)
 
     def fields(self) -> dict[str, Any]:
         """The fields of a ``shared.messages.Image`` that carry this lens."""
@@ -118,13 +119,9 @@ class Lens:
         return f"{self.model} [{', '.join(f'{c:.6g}' for c in self.coefficients)}]"
 
     # --------------------------------------------------------------------- points
-    def normalised_from_ideal(self, uv: np.ndarray) -> np.ndarray:
-        """Ideal pixels (N, 2) → normalised coordinates (N, 2): x = (u − cx)/fx, y = (v − cy)/fy."""
-        uv = _pixels(uv, "ideal pixels")
-        K = self.K
-        return np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]])
-
     def ideal_from_normalised(self, xy: np.ndarray) -> np.ndarray:
+        """Normalised coordinates (N, 2) → ideal pixels (N, 2): u = fx·x + cx, v = fy·y + cy
+        (the inverse of ``shared.geometry.camera.normalise``)."""
         xy = _pixels(xy, "normalised points")
         K = self.K
         return np.column_stack([xy[:, 0] * K[0, 0] + K[0, 2], xy[:, 1] * K[1, 1] + K[1, 2]])
@@ -159,7 +156,7 @@ class Lens:
 
     def distort(self, uv: np.ndarray) -> np.ndarray:
         """Ideal pixels (N, 2) → raw pixels (N, 2)."""
-        return self.distort_normalised(self.normalised_from_ideal(uv))
+        return self.distort_normalised(normalise(uv, self.K))
 
     def _undistort_normalised(self, uv: np.ndarray, iterations: int) -> np.ndarray:
         src = np.ascontiguousarray(uv.reshape(-1, 1, 2))
@@ -188,7 +185,7 @@ class Lens:
         if len(uv) == 0:
             return np.zeros((0, 2))
         if not self.distorted:
-            return self.normalised_from_ideal(uv)
+            return normalise(uv, self.K)
         xy = self._undistort_normalised(uv, ITERATIONS)
         bad = self._invalid(xy, uv)
         if np.any(bad):
