@@ -83,11 +83,12 @@ class Lens:
             (self.width, self.height) == (other.width, other.height)
             and np.array_equal(self.K, other.K)
             and (not self.distorted and not other.distorted or self.model == other.model)
-            and np.array_equal(self._effective(), other._effective())
+            and np.array_equal(self.effective_coefficients, other.effective_coefficients)
         )
 
     def __hash__(self) -> int:
-        return hash((self.width, self.height, self.K.tobytes(), self._effective().tobytes()))
+        d = self.effective_coefficients
+        return hash((self.width, self.height, self.K.tobytes(), d.tobytes()))
 
     @classmethod
     def of_config(cls, cam: CameraConfig) -> Lens:
@@ -100,7 +101,9 @@ class Lens:
         return {"camera_matrix": self.K, "distortion": self.coefficients,
                 "distortion_model": self.model}  # fmt: skip
 
-    def _effective(self) -> np.ndarray:
+    @property
+    def effective_coefficients(self) -> np.ndarray:
+        """The coefficients (n,), or none for a lens that does not distort (all zero)."""
         return self.coefficients if self.distorted else np.zeros(0)
 
     @property

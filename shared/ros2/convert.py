@@ -191,8 +191,7 @@ class CameraInfoGate:
                                   ("cy", (1, 2), CENTRE_TOLERANCE_PX)):  # fmt: skip
             if abs(got.K[i, j] - want.K[i, j]) > tol:
                 bad.append(f"{name} {got.K[i, j]:g} (scenario {want.K[i, j]:g})")
-        g = got.coefficients if got.distorted else np.zeros(0)
-        w = want.coefficients if want.distorted else np.zeros(0)
+        g, w = got.effective_coefficients, want.effective_coefficients
         same_model = got.model == want.model or not (got.distorted or want.distorted)
         if (
             not same_model
