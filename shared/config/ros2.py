@@ -41,7 +41,7 @@ class Ros2Config:
     the image topic is already rectified (image_proc's ``image_rect``): its intrinsics are
     camera_info's P and it has no distortion. ``odom`` (nav_msgs/msg/Odometry), when the
     robot publishes it: the base's measured twist, compared with the commanded one
-    (``shared.control.checks``). ``enable`` (std_msgs/msg/Bool, relative to the node:
+    (``shared.ros2.odometry``). ``enable`` (std_msgs/msg/Bool, relative to the node:
     ``/vservo/enable``): true resumes servoing, false pauses it.
 
     ``simulate_robot``: also start vservo's simulated robot, which subscribes to

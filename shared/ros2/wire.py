@@ -115,7 +115,6 @@ DIAGNOSTIC = RosType("diagnostic_msgs/msg/DiagnosticStatus")
 FLOAT64_ARRAY = RosType("std_msgs/msg/Float64MultiArray")
 JOINT_STATE = RosType("sensor_msgs/msg/JointState")
 BOOL = RosType("std_msgs/msg/Bool")
-COMPRESSED_IMAGE = RosType("sensor_msgs/msg/CompressedImage")
 
 
 @dataclass(frozen=True)
