@@ -33,6 +33,15 @@ DISTORTION_COEFFICIENTS: dict[str, tuple[int, ...]] = {
 }
 
 
+def distortion_count_error(model: str, n: int) -> str | None:
+    """Why ``n`` coefficients cannot be the lens model ``model``'s (none is a pinhole), or
+    None; ``model`` one of ``DISTORTION_COEFFICIENTS``."""
+    counts = DISTORTION_COEFFICIENTS[model]
+    if n and n not in counts:
+        return f"{model} takes {' or '.join(map(str, counts))} coefficients, got {n}"
+    return None
+
+
 class MessageError(ValueError):
     """A payload that is not a valid message of the expected schema."""
 
@@ -285,12 +294,8 @@ class Image(Message):
         if not (8 <= h <= 8192 and 8 <= w <= 8192):
             raise MessageError(f"{self.SCHEMA}.pixels: {w}x{h} is not a plausible image size")
         _check_camera_matrix(f"{self.SCHEMA}.camera_matrix", self.camera_matrix)
-        n, counts = len(self.distortion), DISTORTION_COEFFICIENTS[self.distortion_model]
-        if n and n not in counts:
-            raise MessageError(
-                f"{self.SCHEMA}.distortion: {self.distortion_model} takes "
-                f"{' or '.join(map(str, counts))} coefficients, got {n}"
-            )
+        if (why := distortion_count_error(self.distortion_model, len(self.distortion))) is not None:
+            raise MessageError(f"{self.SCHEMA}.distortion: {why}")
 
 
 @dataclass(kw_only=True)

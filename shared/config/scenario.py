@@ -15,7 +15,7 @@ from typing import Any, Literal
 from shared.config.calibration import read_calibration
 from shared.config.ros2 import Ros2Config
 from shared.config.toml import ConfigError, FieldError, build, load_toml, require
-from shared.messages import DISTORTION_COEFFICIENTS
+from shared.messages import DISTORTION_COEFFICIENTS, distortion_count_error
 
 ASSET_DIR = Path(__file__).resolve().parent.parent / "assets"
 
@@ -27,9 +27,8 @@ def check_distortion(model: str, coefficients: Any) -> str | None:
     if model not in DISTORTION_COEFFICIENTS:  # the lens models of ROS's camera_info
         return f"unknown distortion model {model!r} (known: {', '.join(DISTORTION_COEFFICIENTS)})"
     d = [float(c) for c in coefficients]
-    if d and len(d) not in DISTORTION_COEFFICIENTS[model]:
-        counts = " or ".join(map(str, DISTORTION_COEFFICIENTS[model]))
-        return f"{model} takes {counts} coefficients, got {len(d)}"
+    if (why := distortion_count_error(model, len(d))) is not None:
+        return why
     if not all(math.isfinite(c) for c in d):
         return "distortion coefficients must be finite"
     if any(abs(c) > 1e3 for c in d):
