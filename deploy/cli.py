@@ -11,14 +11,12 @@ import sys
 from deploy import bench, capture, export, init, interrupt, replay, report, ros2, servo, view
 from deploy.catalogue import scenario_names
 from deploy.output import write_json
-from deploy.runner import RunFailed, RunOptions, format_check, format_summary, run
+from deploy.runner import EXIT_STOPPED, RunFailed, RunOptions, format_check, format_summary, run
 from deploy.status import query_status
 from deploy.supervisor import SupervisorError, add_profile_argument
 from deploy.up import add_up_arguments, run_foreground
 from shared.bus import DEFAULT_ENDPOINT
 from shared.config import ConfigError
-
-EXIT_STOPPED = 4  # servoing stopped at a bound, or the pre-flight check failed
 
 
 def cmd_run(args: argparse.Namespace) -> int:

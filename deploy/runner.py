@@ -57,6 +57,9 @@ class RunOptions:
     check: bool = False
 
 
+EXIT_STOPPED = 4  # the exit code: servoing stopped at a bound, or the pre-flight check failed
+
+
 class RunFailed(RuntimeError):
     """The stack could not run (not: the run did not converge)."""
 

@@ -9,7 +9,7 @@ import sys
 import time
 from typing import Any
 
-from deploy.runner import format_check
+from deploy.runner import EXIT_STOPPED, format_check
 from deploy.supervisor import add_profile_argument, profile_files
 from shared.bus import Bus, BusConfig, BusError
 from shared.messages import PreflightReport, ServoRequest, Status
@@ -64,7 +64,7 @@ def _request(bus: Bus, args: argparse.Namespace) -> int:
         print(f"vservo servo: no pre-flight report within {CHECK_TIMEOUT_S:g} s", file=sys.stderr)
         return 1
     print(format_check(report))
-    return 0 if report.passed else 4
+    return 0 if report.passed else EXIT_STOPPED
 
 
 def add_parser(sub: Any, robot_default: str, endpoint_default: str) -> None:
