@@ -12,6 +12,12 @@ from shared.messages import Command, Matches, PreflightReport, ServoError, Servo
 from shared.runtime import Service, service_main
 
 
+def _note(state: str, reason: str) -> str:
+    """The status note ``servo``: the servo state, and why (``vservo servo`` reads the state
+    before the colon)."""
+    return f"{state}: {reason}" if reason else state
+
+
 def loop(svc: Service) -> None:
     sc, keys = svc.require_scenario(), svc.bus.keys
     session, model = ServoSession(sc), sc.robot.command_model
@@ -25,7 +31,7 @@ def loop(svc: Service) -> None:
             zero = session.request(m.action, m.by)
             if zero is not None and last is not None:  # a pause holds the robot at once
                 command_pub.put(Command(seq=last.seq, stamp=last.stamp, model=model, values=zero))
-            svc.notes["servo"] = f"{session.state}: {session.reason}".rstrip(": ")
+            svc.notes["servo"] = _note(session.state, session.reason)
             svc.report()  # `vservo servo` waits for the controller to say so
             continue
         last, lens = m, Lens(m.camera_matrix, m.width, m.height)
@@ -47,7 +53,7 @@ def loop(svc: Service) -> None:
             mean_px=out.mean_px or 0.0, n_features=out.n_features, converged=out.converged,
             status=out.status, servo=d.servo, reason=d.reason, gain=out.gain,
             control_ms=out.control_ms))  # fmt: skip
-        svc.notes["servo"] = f"{d.servo}: {d.reason}".rstrip(": ")
+        svc.notes["servo"] = _note(d.servo, d.reason)
         svc.seq = m.seq
         svc.counters["published"] += 1
 
