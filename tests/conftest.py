@@ -247,6 +247,18 @@ def cmdline(pid: int) -> str:
         return ""
 
 
+def vservo(
+    *args: str, cwd: Path = REPO, timeout: float = 300.0
+) -> subprocess.CompletedProcess[str]:
+    """``vservo ARGS`` from this repository's code, run to its end in ``cwd``, its output
+    captured (``timeout`` s at most)."""
+    return subprocess.run(
+        [sys.executable, "-m", "deploy.cli", *args], cwd=cwd, capture_output=True, text=True,
+        timeout=timeout, stdin=subprocess.DEVNULL,
+        env=dict(os.environ, PYTHONPATH=str(REPO)),
+    )  # fmt: skip
+
+
 class VservoProcess:
     """``vservo ARGS`` in a process group of its own, as a terminal starts it; its output is
     collected and its descendants remembered while it runs."""

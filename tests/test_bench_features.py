@@ -4,21 +4,15 @@ out like the Oxford sequences."""
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
+from functools import partial
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from tests.conftest import vservo
 
-def _vservo(*args: str) -> subprocess.CompletedProcess:
-    return subprocess.run(
-        [sys.executable, "-m", "deploy.cli", *args],
-        capture_output=True,
-        text=True,
-        timeout=600,
-    )
+_vservo = partial(vservo, timeout=600)
 
 
 def _oxford_folder(root: Path, image: np.ndarray) -> None:

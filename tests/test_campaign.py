@@ -6,9 +6,8 @@ from __future__ import annotations
 import json
 import math
 import os
-import subprocess
-import sys
 import tomllib
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -19,16 +18,12 @@ from deploy.cli import build_parser
 from deploy.output import write_atomic
 from shared.config import scenario_from_toml
 from shared.geometry.frames import homogeneous, rotation_thetau, thetau_rotation
-from tests.conftest import free_port
+from tests.conftest import free_port, vservo
 
 REPO = Path(__file__).resolve().parents[1]
 
 
-def _vservo(*args: str, timeout: float = 600.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "deploy.cli", *args],
-        cwd=REPO, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL,
-    )  # fmt: skip
+_vservo = partial(vservo, timeout=600.0)
 
 
 def test_arm_trials_start_within_15_cm_and_20_degrees_of_the_goal() -> None:

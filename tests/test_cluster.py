@@ -13,12 +13,21 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from tests.conftest import REPO, VservoProcess, alive, cmdline, descendants, free_port, wait_for
+from tests.conftest import (
+    VservoProcess,
+    alive,
+    cmdline,
+    descendants,
+    free_port,
+    vservo,
+    wait_for,
+)
 
 SEED, ITERATIONS = 11, "12"
 COMPARED = (
@@ -28,11 +37,7 @@ COMPARED = (
 )  # fmt: skip
 
 
-def _vservo(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "deploy.cli", *args],
-        cwd=REPO, capture_output=True, text=True, timeout=600, stdin=subprocess.DEVNULL,
-    )  # fmt: skip
+_vservo = partial(vservo, timeout=600)
 
 
 def _results(path: Path) -> dict[tuple[int, str], dict[str, Any]]:

@@ -6,24 +6,15 @@ Each case is one ``vservo bench faults`` (deploy/bench/faults.py) with real proc
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from shared.keys import SERVICES
 from shared.recording import read_run
-from tests.conftest import REPO, free_port
+from tests.conftest import free_port, vservo
 
 IN_LOOP = ("camera", "features", "controller", "simulator")
-
-
-def _vservo(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "deploy.cli", *args],
-        cwd=REPO, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL,
-    )  # fmt: skip
 
 
 @pytest.mark.slow
@@ -38,7 +29,7 @@ def test_a_service_killed_mid_run_is_restarted_and_the_run_converges(
     # to converge after it (a loaded machine's real-time loop drops stale commands).
     slower = ["--set", "control.gain=0.4", "--set", "run.max_iterations=900"]
     slower = slower if service == "recorder" else []
-    r = _vservo(
+    r = vservo(
         "bench", "faults", "--services", service, "--modes", mode, "--kill-frame", "15",
         "--out", str(tmp_path), "--json", str(out), *slower,
     )  # fmt: skip
@@ -60,11 +51,11 @@ def test_a_service_killed_mid_run_is_restarted_and_the_run_converges(
         run = read_run(rec)
         assert run.paths[0] == rec and len(run.paths) >= 2, run.paths
         assert 0 in run.frames and max(run.frames) >= row["iterations"] - 2
-        rep = _vservo("report", str(rec), "--out", str(tmp_path / "report"))
+        rep = vservo("report", str(rec), "--out", str(tmp_path / "report"))
         assert rep.returncode == 0, rep.stdout + rep.stderr
         if mode == "lockstep":
             # Every recorded frame, in both parts, is recomputed to the same command.
-            chk = _vservo("replay", str(rec), "--check", "--endpoint",
+            chk = vservo("replay", str(rec), "--check", "--endpoint",
                           f"tcp/127.0.0.1:{free_port()}", "--robot", f"rp{mode}")  # fmt: skip
             assert chk.returncode == 0, chk.stdout + chk.stderr
 
@@ -82,7 +73,7 @@ def test_a_hung_service_is_found_by_the_watchdog_and_restarted(
     # to converge after it (a loaded machine's real-time loop drops stale commands).
     slower = ["--set", "control.gain=0.4", "--set", "run.max_iterations=900"]
     slower = slower if service == "recorder" else []
-    r = _vservo(
+    r = vservo(
         "bench", "faults", "--services", service, "--modes", "realtime", "--faults", "hang",
         "--kill-frame", "15", "--out", str(tmp_path), "--json", str(out), *slower,
     )  # fmt: skip

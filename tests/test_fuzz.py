@@ -11,6 +11,7 @@ import subprocess
 import sys
 import threading
 from collections import Counter
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +35,7 @@ from shared.messages import (
     State,
     Status,
 )
-from tests.conftest import REPO, free_port, wait_for
+from tests.conftest import REPO, free_port, vservo, wait_for
 from tests.conftest import VALID_MESSAGES as VALID
 
 PER_KEY = 1000  # malformed messages on each key
@@ -79,11 +80,7 @@ def malformed(cls: type[Message], kind: str, rng: np.random.Generator) -> bytes:
     return msgpack.packb(body, use_bin_type=True)
 
 
-def _vservo(*args: str, timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "deploy.cli", *args],
-        cwd=REPO, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL,
-    )  # fmt: skip
+_vservo = partial(vservo, timeout=60.0)
 
 
 def _rejected(endpoint: str, robot: str) -> dict[str, dict[str, int]] | None:

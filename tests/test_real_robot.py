@@ -23,19 +23,9 @@ from deploy.bench.common import free_port
 from deploy.status import query_status
 from shared.bus import Bus, BusConfig
 from shared.messages import Command, ServoError
-from tests.conftest import REPO, wait_for
+from tests.conftest import REPO, vservo, wait_for
 
 WIDE = "[-0.25, 0.0, 0.0, 0.0, 0.0]"
-
-
-def vservo(
-    *args: str, cwd: Path = REPO, timeout: float = 300.0
-) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "deploy.cli", *args], cwd=cwd, capture_output=True, text=True,
-        timeout=timeout, stdin=subprocess.DEVNULL,
-        env=dict(os.environ, PYTHONPATH=str(REPO)),
-    )  # fmt: skip
 
 
 class Up:

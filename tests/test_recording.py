@@ -16,22 +16,10 @@ import pytest
 
 from shared.config import scenario_from_toml
 from shared.recording import RecordingError, read_run
-from tests.conftest import free_port, wait_for
+from tests.conftest import REPO, free_port, vservo, wait_for
 
-REPO = Path(__file__).resolve().parents[1]
 GOLDEN = REPO / "tests" / "data" / "golden.rrd"
 GOLDEN_SCENARIO = REPO / "tests" / "data" / "golden.toml"
-
-
-def _vservo(*args: str, timeout: float = 300.0) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "deploy.cli", *args],
-        cwd=REPO,
-        capture_output=True,
-        text=True,
-        timeout=timeout,
-        stdin=subprocess.DEVNULL,
-    )
 
 
 def _endpoint() -> list[str]:
@@ -78,7 +66,7 @@ def test_cut_short_corrupt_foreign_and_missing_files(tmp_path: Path) -> None:
 def test_replay_check_reproduces_the_golden_run(tmp_path: Path) -> None:
     out = tmp_path / "check.json"
     again = tmp_path / "again.rrd"
-    r = _vservo(
+    r = vservo(
         "replay", str(GOLDEN), "--check", "--json", str(out), "--record", str(again), *_endpoint()
     )
     assert r.returncode == 0, r.stdout + r.stderr
@@ -89,7 +77,7 @@ def test_replay_check_reproduces_the_golden_run(tmp_path: Path) -> None:
     # libraries. (The golden run was recorded by an older build: another numpy or CPU may
     # round its last bit differently, which is what --check's tolerance is for.)
     twice = tmp_path / "twice.rrd"
-    r = _vservo("replay", str(again), "--check", "--record", str(twice), *_endpoint())
+    r = vservo("replay", str(again), "--check", "--record", str(twice), *_endpoint())
     assert r.returncode == 0, r.stdout + r.stderr
     a, b = read_run(again), read_run(twice)
     for name in ("command/vx_mps", "command/vz_mps", "command/wy_rps", "servo/mean_px"):
@@ -124,7 +112,7 @@ def test_replay_check_fails_when_the_recorded_commands_are_not_the_pipelines(
     rec.flush(timeout_sec=10.0)
     rec.disconnect()
     out = tmp_path / "check.json"
-    r = _vservo("replay", str(tampered), "--check", "--json", str(out), *_endpoint())
+    r = vservo("replay", str(tampered), "--check", "--json", str(out), *_endpoint())
     assert r.returncode == 1, r.stdout + r.stderr
     assert "OUT OF TOLERANCE" in r.stdout and "check: FAILED" in r.stdout
     signals = json.loads(out.read_text())["signals"]
@@ -135,7 +123,7 @@ def test_lockstep_runs_are_bit_for_bit_repeatable(tmp_path: Path) -> None:
     runs = []
     for k in range(2):
         rec = tmp_path / f"run{k}.rrd"
-        r = _vservo(
+        r = vservo(
             "run", "--scenario", str(GOLDEN_SCENARIO), "--max-iterations", "6",
             "--record", str(rec), *_endpoint(),
         )  # fmt: skip
@@ -161,7 +149,7 @@ def test_lockstep_runs_are_bit_for_bit_repeatable(tmp_path: Path) -> None:
 
 def test_report_draws_the_paper_figures_and_a_summary(tmp_path: Path) -> None:
     out = tmp_path / "report"
-    r = _vservo("report", str(GOLDEN), str(GOLDEN), "--out", str(out))
+    r = vservo("report", str(GOLDEN), str(GOLDEN), "--out", str(out))
     assert r.returncode == 0, r.stderr
     for name in ("positioning_errors.png", "velocities.png", "feature_error.png", "path.png"):
         png = (out / name).read_bytes()
@@ -170,7 +158,7 @@ def test_report_draws_the_paper_figures_and_a_summary(tmp_path: Path) -> None:
     assert (
         "golden-paper-exp1" in summary and "| golden |" in summary and "| golden (2) |" in summary
     )
-    bad = _vservo("report", str(tmp_path / "nope.rrd"))
+    bad = vservo("report", str(tmp_path / "nope.rrd"))
     assert bad.returncode == 2 and "no such file" in bad.stderr
 
 
@@ -191,7 +179,7 @@ def test_a_killed_recorder_loses_at_most_its_last_second_and_continues(tmp_path:
     )  # fmt: skip
 
     def status() -> dict | None:
-        s = _vservo("status", "--json", "--endpoint", endpoint, "--robot", robot, timeout=30)
+        s = vservo("status", "--json", "--endpoint", endpoint, "--robot", robot, timeout=30)
         return json.loads(s.stdout) if s.returncode == 0 else None
 
     try:
@@ -249,7 +237,7 @@ def test_real_time_records_jpeg_under_a_megabyte_a_second_lockstep_stays_lossles
     tmp_path: Path,
 ) -> None:
     rt, lock = tmp_path / "rt.rrd", tmp_path / "lock.rrd"
-    r = _vservo("run", "--realtime", "--record", str(rt), "--json", str(tmp_path / "rt.json"),
+    r = vservo("run", "--realtime", "--record", str(rt), "--json", str(tmp_path / "rt.json"),
                 *_endpoint())  # fmt: skip
     assert r.returncode == 0, r.stdout + r.stderr
     run = read_run(rt)
@@ -259,7 +247,7 @@ def test_real_time_records_jpeg_under_a_megabyte_a_second_lockstep_stays_lossles
     seconds = (max(run.frames) + 1) / sc.run.rate_hz  # of run: frames at the tick rate
     size = sum(p.stat().st_size for p in run.paths)
     assert size / seconds <= 1e6, f"{size / seconds / 1e6:.2f} MB per second of run"
-    r = _vservo("run", "--max-iterations", "3", "--record", str(lock), *_endpoint())
+    r = vservo("run", "--max-iterations", "3", "--record", str(lock), *_endpoint())
     assert r.returncode in (0, 1), r.stdout + r.stderr
     assert "Image:buffer" in _image_columns(lock)  # raw: what the pipeline saw, exactly
 
@@ -282,7 +270,7 @@ def test_low_disk_stops_the_images_keeps_the_rest_and_says_so(tmp_path: Path) ->
     reader.start()
 
     def recorder() -> dict | None:
-        s = _vservo("status", "--json", "--endpoint", endpoint, "--robot", robot, timeout=30)
+        s = vservo("status", "--json", "--endpoint", endpoint, "--robot", robot, timeout=30)
         rows = json.loads(s.stdout)["services"] if s.returncode == 0 else []
         row = next((r for r in rows if r["name"] == "recorder"), None)
         ok = row and row["notes"].get("disk") and row["counters"].get("images_skipped", 0) >= 5
@@ -291,7 +279,7 @@ def test_low_disk_stops_the_images_keeps_the_rest_and_says_so(tmp_path: Path) ->
     try:
         row = wait_for(recorder, 120.0, interval=0.5)
         assert row, "".join(lines)
-        human = _vservo("status", "--endpoint", endpoint, "--robot", robot)
+        human = vservo("status", "--endpoint", endpoint, "--robot", robot)
         assert "recorder: disk low:" in human.stdout, human.stdout
     finally:
         up.send_signal(signal.SIGINT)

@@ -28,7 +28,7 @@ from shared.messages import State
 from shared.recording import entities as E
 from shared.recording import read_run
 from shared.topology import inputs
-from tests.conftest import REPO, free_port, gather, wait_for
+from tests.conftest import REPO, free_port, gather, vservo, wait_for
 
 SUMMARY_FIELDS = {
     "scenario",
@@ -59,14 +59,7 @@ def _vservo(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[s
     """Run the CLI; ``vservo run`` with the services' logs, which a failure then shows."""
     verbose = ["--verbose"] if args[0] == "run" else []
     try:
-        return subprocess.run(
-            [*VSERVO, *args, *verbose],
-            cwd=REPO,
-            capture_output=True,
-            text=True,
-            timeout=timeout,
-            stdin=subprocess.DEVNULL,
-        )
+        return vservo(*args, *verbose, timeout=timeout)
     except subprocess.TimeoutExpired as exc:
         out = exc.stdout.decode() if isinstance(exc.stdout, bytes) else (exc.stdout or "")
         raise AssertionError(
