@@ -13,7 +13,9 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test]'
-	$(BIN)/python -c "from shared.vision import robust, surf; surf.warm_up(); robust.warm_up()"  # compile the kernels once
+	# compile the kernels once (the caches of an older checkout name its modules otherwise)
+	find shared -path '*/__pycache__/*.nb[ic]' -delete
+	$(BIN)/python -c "from vservo.shared.vision import robust, surf; surf.warm_up(); robust.warm_up()"
 	touch $(STAMP)
 
 setup: $(STAMP)
@@ -26,10 +28,15 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check shared services deploy tests
 
 typecheck: $(STAMP)
-	$(BIN)/mypy shared services deploy tests
+	$(BIN)/mypy vservo tests  # the code by its installed name (vservo/ links to the folders)
 
 test: lint typecheck
 	$(BIN)/python -m pytest -q --durations=25 tests
+
+# Everyday work: the tests not marked slow (no whole stack, no long bench), in a few minutes.
+# CI runs `make test`, every test.
+unit: $(STAMP)
+	$(BIN)/python -m pytest -q -m "not slow" tests
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .mypy_cache .ruff_cache

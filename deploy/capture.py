@@ -16,14 +16,14 @@ from typing import Any
 
 import numpy as np
 
-from deploy import ros2
-from deploy.catalogue import load_scenario
-from deploy.output import save_goal_image
-from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
-from shared.config import ConfigError, Scenario
-from shared.devices.video import STALL_S, Frame, VideoSource
-from shared.geometry.lens import Lens
-from shared.runtime import parse_overrides
+from vservo.deploy import ros2
+from vservo.deploy.catalogue import load_scenario
+from vservo.deploy.output import save_goal_image
+from vservo.shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
+from vservo.shared.config import ConfigError, Scenario
+from vservo.shared.devices.video import STALL_S, Frame, VideoSource
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.runtime import parse_overrides
 
 SKIP_FRAMES = 5  # a live camera's first frames, while its exposure settles
 
@@ -55,7 +55,7 @@ def _from_ros2(
 
 
 def _from_sim(sc: Scenario) -> np.ndarray:
-    from shared.sim.scene import Scene
+    from vservo.shared.sim.scene import Scene
 
     with Scene(sc) as scene:
         return scene.render_goal()[1]
@@ -68,8 +68,11 @@ def cmd_capture(args: argparse.Namespace) -> int:
         cam = dataclasses.replace(sc.camera, source="opencv", device=args.device)
         sc = dataclasses.replace(sc, camera=cam)
     lens: Lens | None = Lens.of_config(sc.camera)
-    source = {"opencv": f"camera.device {sc.camera.device}", "ros2": "camera_info",
-              "sim": "the simulated camera"}[sc.camera.source]  # fmt: skip
+    source = {
+        "opencv": f"camera.device {sc.camera.device}",
+        "ros2": "camera_info",
+        "sim": "the simulated camera",
+    }[sc.camera.source]
     try:
         if sc.camera.source == "opencv":
             pixels: np.ndarray | None = _from_device(sc)
@@ -81,8 +84,7 @@ def cmd_capture(args: argparse.Namespace) -> int:
         print(f"vservo capture: {exc}", file=sys.stderr)
         return 1
     if pixels is None:
-        print(f"vservo capture: no image from {source} within {args.timeout:g} s",
-              file=sys.stderr)  # fmt: skip
+        print(f"vservo capture: no image from {source} within {args.timeout:g} s", file=sys.stderr)
         return 1
     return save_goal_image("capture", args.out, pixels, lens, source)
 

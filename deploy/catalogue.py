@@ -6,9 +6,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from shared.config import ConfigError, Scenario, StackConfig
-from shared.config import load_scenario as load_scenario_file
-from shared.config import load_stack as load_stack_file
+from vservo.shared.config import ConfigError, Scenario, StackConfig
+from vservo.shared.config import load_scenario as load_scenario_file
+from vservo.shared.config import load_stack as load_stack_file
 
 HERE = Path(__file__).resolve().parent
 SCENARIO_DIR = HERE / "scenarios"

@@ -8,15 +8,22 @@ import json
 import os
 import sys
 
-from deploy import bench, capture, export, init, interrupt, replay, report, ros2, servo, view
-from deploy.catalogue import scenario_names
-from deploy.output import write_json
-from deploy.runner import EXIT_STOPPED, RunFailed, RunOptions, format_check, format_summary, run
-from deploy.status import query_status
-from deploy.supervisor import SupervisorError, add_profile_argument
-from deploy.up import add_up_arguments, run_foreground
-from shared.bus import DEFAULT_ENDPOINT
-from shared.config import ConfigError
+from vservo.deploy import bench, capture, export, init, interrupt, replay, report, ros2, servo, view
+from vservo.deploy.catalogue import scenario_names
+from vservo.deploy.output import write_json
+from vservo.deploy.runner import (
+    EXIT_STOPPED,
+    RunFailed,
+    RunOptions,
+    format_check,
+    format_summary,
+    run,
+)
+from vservo.deploy.status import query_status
+from vservo.deploy.supervisor import SupervisorError, add_profile_argument
+from vservo.deploy.up import add_up_arguments, run_foreground
+from vservo.shared.bus import DEFAULT_ENDPOINT
+from vservo.shared.config import ConfigError
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -42,7 +49,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     if opts.check:
         assert result.preflight is not None
         print(format_check(result.preflight))
-        print(f"recording     {result.summary['recording']}")
+        print(f"recording     {result.summary.recording}")
     else:
         print(format_summary(result))
     write_json(args.json, result.summary, say=False)
@@ -50,9 +57,9 @@ def cmd_run(args: argparse.Namespace) -> int:
         print(f"summary       {args.json}")
     if opts.check:
         return 0 if result.preflight is not None and result.preflight.passed else EXIT_STOPPED
-    if result.summary["stopped"]:
+    if result.summary.stopped:
         return EXIT_STOPPED
-    return 0 if result.summary["converged"] else 1
+    return 0 if result.summary.converged else 1
 
 
 def cmd_status(args: argparse.Namespace) -> int:

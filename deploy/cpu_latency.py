@@ -25,7 +25,7 @@ import os
 import struct
 from pathlib import Path
 
-from shared.config.stack import NO_CPU_LATENCY_REQUEST
+from vservo.shared.config.stack import NO_CPU_LATENCY_REQUEST
 
 PM_QOS_FILE = Path("/dev/cpu_dma_latency")
 _VALUE = struct.Struct("=i")  # the kernel reads and returns a native s32

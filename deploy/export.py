@@ -22,14 +22,14 @@ from typing import Any
 import numpy as np
 from mcap.writer import CompressionType, Writer
 
-from shared.config import ConfigError, Scenario, scenario_from_toml
-from shared.geometry.lens import Lens
-from shared.keys import Ros2Names
-from shared.messages import ServoError
-from shared.recording import RecordingError, read_run
-from shared.recording import entities as E
-from shared.ros2 import convert
-from shared.ros2.wire import (
+from vservo.shared.config import ConfigError, Scenario, scenario_from_toml
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.keys import Ros2Names
+from vservo.shared.messages import ServoError
+from vservo.shared.recording import RecordingError, read_run
+from vservo.shared.recording import entities as E
+from vservo.shared.ros2 import convert
+from vservo.shared.ros2.wire import (
     CAMERA_INFO,
     DIAGNOSTIC,
     IMAGE,
@@ -38,7 +38,7 @@ from shared.ros2.wire import (
     TWIST,
     RosType,
 )
-from shared.sim.urdf import arm_joints
+from vservo.shared.sim.urdf import arm_joints
 
 CAMERA_FRAME = "camera_optical_frame"
 POSE_FRAME = "goal"

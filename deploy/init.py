@@ -10,7 +10,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from deploy.catalogue import TEMPLATE_DIR, template_names
+from vservo.deploy.catalogue import TEMPLATE_DIR, template_names
 
 
 def cmd_init(args: argparse.Namespace) -> int:

@@ -67,7 +67,7 @@ def keep_on_interrupt(path: str | None, results: Callable[[], dict[str, Any]]) -
         yield
     except KeyboardInterrupt:
         if path:
-            from deploy.output import write_json
+            from vservo.deploy.output import write_json
 
             write_json(path, {**results(), "interrupted": True})
         raise
@@ -110,7 +110,10 @@ class Progress:
         step = max(1, self.total // 10)
         if self.done == self.total or self.done % step == 0:
             meter = tqdm.format_meter(
-                self.done, self.total, time.monotonic() - self._started, unit=self.unit,
+                self.done,
+                self.total,
+                time.monotonic() - self._started,
+                unit=self.unit,
                 bar_format="{n_fmt}/{total_fmt} {unit}s done, {rate_fmt}, {remaining} left",
-            )  # fmt: skip
+            )
             print(f"  {meter}", file=self._out, flush=True)

@@ -14,7 +14,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from shared.geometry.lens import Lens
+from vservo.deploy.results import to_json
+from vservo.shared.geometry.lens import Lens
 
 
 def write_atomic(path: str | Path, data: bytes) -> None:
@@ -37,9 +38,10 @@ def write_atomic(path: str | Path, data: bytes) -> None:
 
 
 def write_json(path: str | Path | None, data: Any, *, say: bool = True) -> None:
-    """Save numbers at ``--json PATH`` (if given), and say where unless ``say`` is false."""
+    """Save results at ``--json PATH`` (if given; through ``to_json``), and say where unless
+    ``say`` is false."""
     if path:
-        write_atomic(path, (json.dumps(data, indent=2) + "\n").encode())
+        write_atomic(path, (json.dumps(to_json(data), indent=2) + "\n").encode())
         if say:
             print(f"\nwrote {path}")
 

@@ -25,13 +25,13 @@ import time
 from pathlib import Path
 from typing import Any, Literal
 
-from deploy.catalogue import REPLAY_STACK, load_stack
-from deploy.supervisor import Supervisor, SupervisorError
-from shared.bus import DEFAULT_ENDPOINT, Inbox
-from shared.config import ASSET_DIR, ConfigError, Ros2Config, scenario_from_toml, to_toml
-from shared.messages import Command, ServoError
-from shared.recording import COMMAND_NAMES, RecordingError, read_run
-from shared.recording import entities as E
+from vservo.deploy.catalogue import REPLAY_STACK, load_stack
+from vservo.deploy.supervisor import Supervisor, SupervisorError
+from vservo.shared.bus import DEFAULT_ENDPOINT, Inbox
+from vservo.shared.config import ASSET_DIR, ConfigError, Ros2Config, scenario_from_toml, to_toml
+from vservo.shared.messages import Command, ServoError
+from vservo.shared.recording import COMMAND_NAMES, RecordingError, read_run
+from vservo.shared.recording import entities as E
 
 TOLERANCES = {"command": 1e-3, E.MEAN_PX: 0.05, E.ERROR_NORM: 1e-3}
 STALL_S = 60.0  # no new command for this long: the replay failed
@@ -193,7 +193,7 @@ def replay(args: argparse.Namespace) -> int:
                 )
             return 3
         finally:
-            sup.stop()  # also on Ctrl-C: the stack stops before the interrupt goes on
+            sup.shutdown()  # also on Ctrl-C: the stack stops before the interrupt goes on
     elapsed = time.monotonic() - started
     signals = _compare(run.series, computed, frames)
     missing = [f for f in frames if f not in done_frames]

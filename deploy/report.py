@@ -14,16 +14,17 @@ from __future__ import annotations
 
 import argparse
 import sys
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from shared.config import ConfigError, scenario_from_toml
-from shared.geometry.frames import thetau_rotation
-from shared.geometry.kinematics import camera_position, path_length, pose_error
-from shared.recording import RecordedRun, RecordingError, read_run
-from shared.recording import entities as E
+from vservo.shared.config import ConfigError, scenario_from_toml
+from vservo.shared.geometry.frames import thetau_rotation
+from vservo.shared.geometry.kinematics import PoseError, camera_position, path_length, pose_error
+from vservo.shared.recording import RecordedRun, RecordingError, read_run
+from vservo.shared.recording import entities as E
 
 
 def _plot(runs: dict[str, RecordedRun], out: Path) -> list[Path]:
@@ -42,11 +43,15 @@ def _plot(runs: dict[str, RecordedRun], out: Path) -> list[Path]:
         ]
     if any(r.arm for r in runs.values()):  # cdMc: translation in cm, θu in degrees
         panels += [
-            (E.pose(n), f"{label} ({'cm' if n.endswith('_m') else '°'})",
-             100.0 if n.endswith("_m") else 180.0 / np.pi)
-            for n, label in zip(E.ARM_POSE_NAMES, ("Δtx", "Δty", "Δtz", "θux", "θuy", "θuz"),
-                                strict=True)
-        ]  # fmt: skip
+            (
+                E.pose(n),
+                f"{label} ({'cm' if n.endswith('_m') else '°'})",
+                100.0 if n.endswith("_m") else 180.0 / np.pi,
+            )
+            for n, label in zip(
+                E.ARM_POSE_NAMES, ("Δtx", "Δty", "Δtz", "θux", "θuy", "θuz"), strict=True
+            )
+        ]
     fig, axes = plt.subplots(len(panels), 1, figsize=(7, 2.3 * len(panels)), sharex=True)
     for ax, (name, label, scale) in zip(axes, panels, strict=True):
         for run_name, run in runs.items():
@@ -161,8 +166,16 @@ def _plot_path(plt: Any, runs: dict[str, RecordedRun], where: Path) -> None:
         (line,) = ax.plot(xz[:, 0], xz[:, 1], label=run_name, linewidth=1.2)
         pick = np.linspace(0, len(poses) - 1, min(ARROWS, len(poses))).astype(int)
         heading = _headings(poses[pick])
-        ax.quiver(xz[pick, 0], xz[pick, 1], heading[:, 0], heading[:, 1],
-                  color=line.get_color(), angles="xy", scale=25, width=0.004)  # fmt: skip
+        ax.quiver(
+            xz[pick, 0],
+            xz[pick, 1],
+            heading[:, 0],
+            heading[:, 1],
+            color=line.get_color(),
+            angles="xy",
+            scale=25,
+            width=0.004,
+        )
         ax.plot(xz[0, 0], xz[0, 1], "o", color=line.get_color(), markersize=4)
         if run.scenario_toml:
             try:
@@ -171,10 +184,16 @@ def _plot_path(plt: Any, runs: dict[str, RecordedRun], where: Path) -> None:
             except ConfigError:
                 pass
     for width, distance in targets:
-        ax.plot([-width / 2, width / 2], [distance, distance], color="goldenrod", linewidth=4,
-                label="target")  # fmt: skip
-    ax.quiver([0.0], [0.0], [0.0], [1.0], color="green", angles="xy", scale=25, width=0.006,
-              label="goal")  # fmt: skip
+        ax.plot(
+            [-width / 2, width / 2],
+            [distance, distance],
+            color="goldenrod",
+            linewidth=4,
+            label="target",
+        )
+    ax.quiver(
+        [0.0], [0.0], [0.0], [1.0], color="green", angles="xy", scale=25, width=0.006, label="goal"
+    )
     ax.set_xlabel("x (m, right)")
     ax.set_ylabel("z (m, forward)")
     ax.set_title("Path, seen from above")
@@ -186,9 +205,27 @@ def _plot_path(plt: Any, runs: dict[str, RecordedRun], where: Path) -> None:
     plt.close(fig)
 
 
-def _row(name: str, run: RecordedRun) -> dict[str, Any]:
-    """A run's row: its final errors, and its path length against the straight line from
-    its start to the goal."""
+@dataclass(frozen=True)
+class ReportRow:
+    """A recorded run's row of the report: its final errors (px; the pose error None for a
+    real robot), its path length against the straight line from its start to the goal (m),
+    the estimator's median hypotheses and inliers, and the files of a recording cut short."""
+
+    run: str
+    scenario: str | None
+    frames: int
+    first_below_threshold: int | None
+    final_feature_error_px: float | None
+    final_pose_error: PoseError | None
+    path_length_m: float | None
+    straight_line_m: float | None
+    median_hypotheses: float | None
+    median_inliers: float | None
+    truncated: list[str]
+
+
+def _row(name: str, run: RecordedRun) -> ReportRow:
+    """A run's row (see ``ReportRow``)."""
     scenario = None
     threshold = None
     if run.scenario_toml:
@@ -199,28 +236,26 @@ def _row(name: str, run: RecordedRun) -> dict[str, Any]:
             scenario = "(unreadable scenario)"
     f, err = run.signal(E.MEAN_PX)
     poses = _poses(run)
-    final = pose_error(poses[-1]) if len(poses) else {}
+    final = pose_error(poses[-1]) if len(poses) else None
     hyp = run.signal(E.estimator("hypotheses"))[1]
     inl = run.signal(E.estimator("inliers"))[1]
     converged_at = None
     if threshold is not None and len(err):
         below = np.flatnonzero(err < threshold)
         converged_at = int(f[below[0]]) if len(below) else None
-    return {
-        "run": name,
-        "scenario": scenario,
-        "frames": len(run.frames),
-        "first_below_threshold": converged_at,
-        "final_feature_error_px": float(err[-1]) if len(err) else None,
-        "final_pose_error": final,
-        "path_length_m": path_length(poses) if len(poses) else None,
-        "straight_line_m": float(np.linalg.norm(camera_position(poses[:1])))
-        if len(poses)
-        else None,
-        "median_hypotheses": float(np.median(hyp)) if len(hyp) else None,
-        "median_inliers": float(np.median(inl)) if len(inl) else None,
-        "truncated": [str(p) for p in run.truncated],
-    }
+    return ReportRow(
+        run=name,
+        scenario=scenario,
+        frames=len(run.frames),
+        first_below_threshold=converged_at,
+        final_feature_error_px=float(err[-1]) if len(err) else None,
+        final_pose_error=final,
+        path_length_m=path_length(poses) if len(poses) else None,
+        straight_line_m=float(np.linalg.norm(camera_position(poses[:1]))) if len(poses) else None,
+        median_hypotheses=float(np.median(hyp)) if len(hyp) else None,
+        median_inliers=float(np.median(inl)) if len(inl) else None,
+        truncated=[str(p) for p in run.truncated],
+    )
 
 
 def _fmt(v: float | None, spec: str) -> str:
@@ -252,27 +287,21 @@ def cmd_report(args: argparse.Namespace) -> int:
         "| ---: | ---: |",
     ]
     for r in rows:
-        pe = {"x_m": None, "z_m": None, "theta_rad": None, "translation_m": None,
-              "rotation_rad": None, **r["final_pose_error"]}  # fmt: skip
-        t_mm = None if pe["translation_m"] is None else pe["translation_m"] * 1e3
-        r_deg = None if pe["rotation_rad"] is None else float(np.degrees(pe["rotation_rad"]))
+        pe = r.final_pose_error.cells() if r.final_pose_error is not None else {}
         lines.append(
-            f"| {r['run']} | {r['scenario']} | {r['frames']} "
-            f"| {_fmt(r['first_below_threshold'], 'd')} "
-            f"| {_fmt(r['final_feature_error_px'], '.3f')} "
-            f"| {_fmt(None if pe['x_m'] is None else pe['x_m'] * 100, '+.2f')} "
-            f"| {_fmt(None if pe['z_m'] is None else pe['z_m'] * 100, '+.2f')} "
-            f"| {_fmt(pe['theta_rad'], '+.4f')} "
-            f"| {_fmt(t_mm, '.2f')} | {_fmt(r_deg, '.3f')} "
-            f"| {_fmt(r['path_length_m'], '.2f')} "
-            f"| {_fmt(r['straight_line_m'], '.2f')} | {_fmt(r['median_hypotheses'], '.0f')} "
-            f"| {_fmt(r['median_inliers'], '.0f')} |"
+            f"| {r.run} | {r.scenario} | {r.frames} "
+            f"| {_fmt(r.first_below_threshold, 'd')} "
+            f"| {_fmt(r.final_feature_error_px, '.3f')} "
+            f"| {_fmt(pe.get('x_cm'), '+.2f')} | {_fmt(pe.get('z_cm'), '+.2f')} "
+            f"| {_fmt(pe.get('theta_rad'), '+.4f')} "
+            f"| {_fmt(pe.get('translation_mm'), '.2f')} | {_fmt(pe.get('rotation_deg'), '.3f')} "
+            f"| {_fmt(r.path_length_m, '.2f')} "
+            f"| {_fmt(r.straight_line_m, '.2f')} | {_fmt(r.median_hypotheses, '.0f')} "
+            f"| {_fmt(r.median_inliers, '.0f')} |"
         )
     for r in rows:
-        if r["truncated"]:
-            lines.append(
-                f"\n{r['run']}: cut short ({', '.join(r['truncated'])}); read up to the cut."
-            )
+        if r.truncated:
+            lines.append(f"\n{r.run}: cut short ({', '.join(r.truncated)}); read up to the cut.")
     lines += [""] + [f"![{p.stem}]({p.name})" for p in pictures] + [""]
     (out / "summary.md").write_text("\n".join(lines), encoding="utf-8")
     print(f"report in {out}/: summary.md, " + ", ".join(p.name for p in pictures))

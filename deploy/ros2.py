@@ -12,14 +12,14 @@ from typing import Any
 
 import numpy as np
 
-from deploy.output import save_goal_image
-from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
-from shared.config import Ros2Config
-from shared.geometry.lens import Lens
-from shared.keys import ROS2_GRAPH
-from shared.ros2 import convert
-from shared.ros2.node import Input, Ros2Node
-from shared.ros2.wire import CAMERA_INFO, DISTROS, IMAGE, SENSOR_QOS
+from vservo.deploy.output import save_goal_image
+from vservo.shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
+from vservo.shared.config import Ros2Config
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.keys import ROS2_GRAPH
+from vservo.shared.ros2 import convert
+from vservo.shared.ros2.node import Input, Ros2Node
+from vservo.shared.ros2.wire import CAMERA_INFO, DISTROS, IMAGE, SENSOR_QOS
 
 KINDS = {"NN": "node", "MP": "publisher", "MS": "subscription", "SS": "service", "SC": "client"}
 

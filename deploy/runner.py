@@ -22,15 +22,21 @@ from typing import Any, TextIO
 import cv2
 import numpy as np
 
-from deploy.catalogue import load_scenario
-from deploy.supervisor import Supervisor, SupervisorError, recording_args
-from shared.bus import DEFAULT_ENDPOINT
-from shared.geometry.camera import intrinsic_matrix, project, target_corners, target_in_view
-from shared.geometry.homography import transfer
-from shared.geometry.kinematics import camera_position, ground_to_camera, path_length, pose_error
-from shared.messages import Command, Matches, PreflightReport, ServoError, State
-from shared.runtime import parse_overrides
-from shared.sim.urdf import limit_margin
+from vservo.deploy.catalogue import load_scenario
+from vservo.deploy.results import PreflightSummary, RunSummary
+from vservo.deploy.supervisor import Supervisor, SupervisorError, recording_args
+from vservo.shared.bus import DEFAULT_ENDPOINT
+from vservo.shared.geometry.camera import intrinsic_matrix, project, target_corners, target_in_view
+from vservo.shared.geometry.homography import transfer
+from vservo.shared.geometry.kinematics import (
+    camera_position,
+    ground_to_camera,
+    path_length,
+    pose_error,
+)
+from vservo.shared.messages import Command, Matches, PreflightReport, ServoError, State
+from vservo.shared.runtime import parse_overrides
+from vservo.shared.sim.urdf import limit_margin
 
 
 @dataclass
@@ -70,10 +76,10 @@ def _median(values: list[float]) -> float:
 
 @dataclass
 class RunResult:
-    """``summary``: exactly the fields of the summary JSON (see the README); ``mode``
-    lockstep or realtime; ``iterations_per_s`` over the servo loop (None for one iteration)."""
+    """``summary`` the summary JSON's fields (see the README); ``mode`` lockstep or realtime;
+    ``iterations_per_s`` over the servo loop (None for one iteration)."""
 
-    summary: dict[str, Any]
+    summary: RunSummary
     mode: str
     iterations_per_s: float | None
     mismatches: int = 0  # kept inliers off the true homography (see ``count_mismatches``)
@@ -114,7 +120,6 @@ def run(
 def _run(
     opts: RunOptions, out: TextIO, log: Callable[[str], None], served: Supervisor | None
 ) -> RunResult:
-    tty = out.isatty()
     overrides = list(opts.overrides)
     if opts.max_iterations is not None:
         overrides.append(f"run.max_iterations={opts.max_iterations}")
@@ -132,9 +137,43 @@ def _run(
     recording.parent.mkdir(parents=True, exist_ok=True)
     state_file = recording.with_suffix(".sim-state")
     state_file.unlink(missing_ok=True)
+    started = time.monotonic()
+    try:
+        stack = _open_stack(opts, overrides, recording, out, log, served)
+        seen = _observe(stack, opts, scenario, out, deadline=started + scenario.run.timeout_s)
+    finally:
+        state_file.unlink(missing_ok=True)
+    return _summarise(seen, stack.supervisor, scenario, recording, started)
+
+
+@dataclass
+class _Stack:
+    """A started stack and the runner's subscriptions to it (made before any service
+    started: no frame is missed)."""
+
+    supervisor: Supervisor
+    served: bool  # an episode of a stack that serves on after the run
+    mark: Any  # the bus's state before this run (a served stack's bus keeps nothing of it)
+    errors: Any
+    matches: Any
+    states: Any
+    commands: Any
+    reports: Any
+
+
+def _open_stack(
+    opts: RunOptions,
+    overrides: list[str],
+    recording: Path,
+    out: TextIO,
+    log: Callable[[str], None],
+    served: Supervisor | None,
+) -> _Stack:
+    """Start the run's stack (or the next episode of ``served``), recording into
+    ``recording``, with the runner subscribed to what it watches."""
     service_args = recording_args(recording)
     if opts.view:
-        from deploy.view import start_live_viewer
+        from vservo.deploy.view import start_live_viewer
 
         _, viewer_url, where = start_live_viewer()
         service_args["recorder"] += ["--viewer", viewer_url]
@@ -151,29 +190,59 @@ def _run(
         )
     else:
         supervisor, supervisor.log = served, log
-    started = time.monotonic()
     bus = supervisor.bus
-    ok = False
     try:
         supervisor.open()
         if served is not None:
             supervisor.begin_episode(opts.scenario, overrides, service_args)
-        mark = bus.mark()  # a served stack's bus keeps nothing of this run
-        keys = bus.keys  # subscribed before any service starts: no frame is missed
-        errors = bus.subscribe({keys.servo_error: ServoError}, depth=4096)
-        matches = bus.subscribe({keys.matches: Matches}, depth=4096)
-        states = bus.subscribe({keys.state: State}, depth=4096)
-        commands = bus.subscribe({keys.command: Command}, depth=4096)
-        reports = bus.subscribe({keys.preflight: PreflightReport}, depth=16)
+        keys = bus.keys
+        stack = _Stack(
+            supervisor,
+            served is not None,
+            bus.mark(),
+            bus.subscribe({keys.servo_error: ServoError}, depth=4096),
+            bus.subscribe({keys.matches: Matches}, depth=4096),
+            bus.subscribe({keys.state: State}, depth=4096),
+            bus.subscribe({keys.command: Command}, depth=4096),
+            bus.subscribe({keys.preflight: PreflightReport}, depth=16),
+        )
         supervisor.start()
     except SupervisorError as exc:
-        supervisor.stop()
+        supervisor.shutdown()
         raise RunFailed(str(exc)) from None
     except BaseException:
-        supervisor.stop()
+        supervisor.shutdown()
         raise
+    return stack
+
+
+@dataclass
+class _Seen:
+    """What the runner saw of a run, frames 0…``last.seq``."""
+
+    last: ServoError
+    converged: bool
+    stopped: str | None
+    report: PreflightReport | None
+    lost_frames: int
+    peak: list[float]  # the largest |component| commanded, per component
+    loop_s: float  # from the first frame's servo error to the last's
+    poses: dict[int, Any]
+    joints: dict[int, np.ndarray]  # an arm's
+    matches: list[Matches]
+    stage: dict[str, list[float]]  # ms per frame, by stage
+
+
+def _observe(stack: _Stack, opts: RunOptions, scenario: Any, out: TextIO, deadline: float) -> _Seen:
+    """Watch the run to its end — converged, stopped by a bound, the iteration limit, the
+    pre-flight check's report (``vservo check``) — showing progress; then hold the robot,
+    wait for the last frame's matches and for the recorder. A stack that fails, stalls or
+    outlives ``run.timeout_s`` raises ``RunFailed``; it is stopped unless it is a served
+    stack that ran to the end, which serves on, its services idle. ``deadline``: the
+    monotonic time ``run.timeout_s`` after the run began."""
+    supervisor, tty = stack.supervisor, out.isatty()
     poses: dict[int, Any] = {}
-    joints: dict[int, np.ndarray] = {}  # an arm's
+    joints: dict[int, np.ndarray] = {}
     kept_matches: list[Matches] = []
     stage: dict[str, list[float]] = defaultdict(list)
     last: ServoError | None = None
@@ -183,9 +252,9 @@ def _run(
     lost_frames = 0
     peak: list[float] = []
     loop_started: float | None = None
-    deadline = started + scenario.run.timeout_s
     progressed = time.monotonic()
     max_it = scenario.run.max_iterations
+    ok = False
     try:
         while True:
             if supervisor.failure:
@@ -198,10 +267,10 @@ def _run(
                     f"after frame {last.seq if last else 'none'}; services:\n"
                     + _table_text(supervisor.table())
                 )
-            err = errors.get(timeout=0.5)
-            _keep(states, poses, joints)
-            kept_matches += matches.drain()
-            report = next(iter(reports.drain()[-1:]), report)
+            err = stack.errors.get(timeout=0.5)
+            _keep(stack.states, poses, joints)
+            kept_matches += stack.matches.drain()
+            report = next(iter(stack.reports.drain()[-1:]), report)
             if opts.check and report is not None:
                 break
             if err is None:
@@ -216,7 +285,7 @@ def _run(
             if opts.on_frame is not None:
                 opts.on_frame(err.seq, supervisor)
             stage["control"].append(err.control_ms)
-            for cmd in commands.drain():
+            for cmd in stack.commands.drain():
                 vals = np.abs(np.asarray(cmd.values, dtype=np.float64))
                 peak = list(np.maximum(peak, vals)) if peak else list(vals)
             if tty:
@@ -239,84 +308,95 @@ def _run(
         # the bridge sends its zero twist as it stops, then the simulated one stops.
         for robot in ("simulator", "ros2", "ros2_robot"):
             if robot in supervisor.stack.order:
-                if served is None:
-                    supervisor.stop_service(robot)
+                if stack.served:
+                    supervisor.idle([robot])
                 else:
-                    supervisor.hold([robot])
+                    supervisor.retire(robot)
         # The last frame's matches left before its servo error, but the hub delivers each
         # subscription on a thread of its own: they may come just after it.
         if last is None:  # `vservo check` on a robot that gave no frame: nothing to wait for
             raise RunFailed("the stack gave no frame")
         if report is None and (opts.check or scenario.run.preflight):  # on its own thread
-            report = next(iter(_until_seq(reports, last.seq, LAST_MATCHES_S)[-1:]), None)
-        kept_matches += _until_seq(matches, last.seq, LAST_MATCHES_S)
+            report = next(iter(_until_seq(stack.reports, last.seq, LAST_MATCHES_S)[-1:]), None)
+        kept_matches += _until_seq(stack.matches, last.seq, LAST_MATCHES_S)
         supervisor.wait_for_recorder(last.seq)
-        if served is not None:
-            supervisor.hold()  # every loop ended: the recording is closed
+        if stack.served:
+            supervisor.idle()  # every loop ended: the recording is closed
         ok = True
     except SupervisorError as exc:
         raise RunFailed(str(exc)) from None
     finally:
-        if served is None or not ok:
-            supervisor.stop()
+        if not stack.served or not ok:
+            supervisor.shutdown()
         else:
-            bus.release(mark)
-        state_file.unlink(missing_ok=True)
+            supervisor.bus.release(stack.mark)
     if tty:
         out.write("\n")
-    _keep(states, poses, joints)
+    _keep(stack.states, poses, joints)
     # The run is frames 0…last.seq: a state or matches of a frame after it (the simulator's
     # step on the last command, before it was stopped) may or may not have arrived, so they
     # count in nothing — the summary of a lockstep run is the same every time.
-    poses = {k: v for k, v in poses.items() if k <= last.seq}
-    joints = {k: v for k, v in joints.items() if k <= last.seq}
+    return _Seen(
+        last=last,
+        converged=converged,
+        stopped=stopped,
+        report=report,
+        lost_frames=lost_frames,
+        peak=peak,
+        loop_s=loop_s,
+        poses={k: v for k, v in poses.items() if k <= last.seq},
+        joints={k: v for k, v in joints.items() if k <= last.seq},
+        matches=[m for m in kept_matches if m.seq <= last.seq],
+        stage=stage,
+    )
+
+
+def _summarise(
+    seen: _Seen, supervisor: Supervisor, scenario: Any, recording: Path, started: float
+) -> RunResult:
+    """The run's summary and the bench's extras from what the runner saw."""
+    last, poses = seen.last, seen.poses
     final_pose = poses.get(last.seq)
     iterations = last.seq + 1
     path = np.array([poses[k] for k in sorted(poses)], dtype=np.float64)
-    kept_matches = [m for m in kept_matches if m.seq <= last.seq]
-    for m in kept_matches:
+    stage = defaultdict(list, {k: list(v) for k, v in seen.stage.items()})
+    for m in seen.matches:
         for name, ms in m.timings_ms.items():
             stage[name].append(ms)
-    ratios = [float(m.inlier.mean()) for m in kept_matches if len(m.inlier)]
+    # The share of each frame's matches that the estimator kept (the median frame's, the
+    # least): what it had to reject.
+    ratios = [float(m.inlier.mean()) for m in seen.matches if len(m.inlier)]
     known = len(path) > 0  # a real robot's pose is not known
-    summary: dict[str, Any] = {
-        "scenario": scenario.name,
-        "converged": converged,
-        "stopped": stopped,
-        "iterations": iterations,
-        "final_feature_error_px": last.mean_px if last.status == "ok" else None,
-        "final_pose_error": pose_error(final_pose) if final_pose is not None else None,
-        "lost_frames": lost_frames,
-        "path_length_m": path_length(path) if known else None,
-        "straight_line_m": float(np.linalg.norm(camera_position(path[:1]))) if known else None,
-        "min_target_in_view": min(
+    summary = RunSummary(
+        scenario=scenario.name,
+        converged=seen.converged,
+        stopped=seen.stopped,
+        iterations=iterations,
+        final_feature_error_px=last.mean_px if last.status == "ok" else None,
+        final_pose_error=pose_error(final_pose) if final_pose is not None else None,
+        lost_frames=seen.lost_frames,
+        path_length_m=path_length(path) if known else None,
+        straight_line_m=float(np.linalg.norm(camera_position(path[:1]))) if known else None,
+        min_target_in_view=min(
             (target_in_view(p, scenario.target, scenario.camera) for p in path), default=None
         ),
-        # The share of each frame's matches that the estimator kept (the median frame's, the
-        # least): what it had to reject.
-        "inlier_ratio": float(statistics.median(ratios)) if ratios else None,
-        "inlier_ratio_min": min(ratios) if ratios else None,
+        inlier_ratio=float(statistics.median(ratios)) if ratios else None,
+        inlier_ratio_min=min(ratios) if ratios else None,
         # An arm: how close any joint came to its limits, on any frame (rad).
-        "joint_limit_margin_rad": limit_margin(np.array(list(joints.values()))) if joints else None,
-        "recording": str(recording),
-        "detector": scenario.features.detector,
-        "estimator": scenario.features.estimator,
-        "restarts": supervisor.restarts(),
-        "stage_ms": {name: _median(v) for name, v in sorted(stage.items())},
-        "wall_s": time.monotonic() - started,
-    }
-    summary["preflight"] = (
-        None
-        if report is None
-        else {
-            "passed": report.passed,
-            "failure": report.failure or None,
-            "axes": dict(report.verdicts),
-        }  # fmt: skip
+        joint_limit_margin_rad=(
+            limit_margin(np.array(list(seen.joints.values()))) if seen.joints else None
+        ),
+        recording=str(recording),
+        detector=scenario.features.detector,
+        estimator=scenario.features.estimator,
+        restarts=supervisor.restarts(),
+        stage_ms={name: _median(v) for name, v in sorted(stage.items())},
+        wall_s=time.monotonic() - started,
+        preflight=None if seen.report is None else PreflightSummary.of(seen.report),
     )
-    rate = (iterations - 1) / loop_s if iterations > 1 and loop_s > 0 else None
-    mismatches = sum(count_mismatches(m, poses.get(m.seq), scenario) for m in kept_matches)
-    return RunResult(summary, scenario.run.mode, rate, mismatches, tuple(peak), report)
+    rate = (iterations - 1) / seen.loop_s if iterations > 1 and seen.loop_s > 0 else None
+    mismatches = sum(count_mismatches(m, poses.get(m.seq), scenario) for m in seen.matches)
+    return RunResult(summary, scenario.run.mode, rate, mismatches, tuple(seen.peak), seen.report)
 
 
 LAST_MATCHES_S = 5.0  # how long a run's end waits for its last frame's matches
@@ -360,23 +440,6 @@ def _vservo_command() -> str:
         return str(beside)
 
 
-def _pose_text(pe: dict[str, float]) -> str:
-    """A final pose error as the summary prints it: a planar robot's x, z, θ; an arm's
-    translation (mm) and rotation (degrees), with their components."""
-    if not pe:
-        return "(unknown)"
-    if "translation_m" in pe:
-        t = "  ".join(f"{pe[k] * 1e3:+.2f}" for k in ("tx_m", "ty_m", "tz_m"))
-        r = "  ".join(f"{math.degrees(pe[k]):+.3f}" for k in ("tux_rad", "tuy_rad", "tuz_rad"))
-        return (
-            f"{pe['translation_m'] * 1e3:.2f} mm ({t})   "
-            f"{math.degrees(pe['rotation_rad']):.3f}° (θu {r})"
-        )
-    return (
-        f"x {pe['x_m'] * 100:+.2f} cm   z {pe['z_m'] * 100:+.2f} cm   θ {pe['theta_rad']:+.4f} rad"
-    )
-
-
 def _until_seq(inbox: Any, seq: int, timeout: float) -> list[Any]:
     """What ``inbox`` holds now, and what comes until a message of frame ``seq`` (or later)
     is among it, ``timeout`` seconds at most."""
@@ -399,47 +462,40 @@ def _keep(states: Any, poses: dict[int, Any], joints: dict[int, np.ndarray]) -> 
 
 def format_summary(result: RunResult) -> str:
     """The one-screen summary printed after a run."""
-    summary = result.summary
-    pe = summary["final_pose_error"]
-    fe = summary["final_feature_error_px"]
-    if summary["converged"]:
+    s = result.summary
+    fe = s.final_feature_error_px
+    if s.converged:
         verdict = "yes"
-    elif summary["stopped"]:
-        verdict = f"NO: servoing stopped at frame {summary['iterations'] - 1}: {summary['stopped']}"
+    elif s.stopped:
+        verdict = f"NO: servoing stopped at frame {s.iterations - 1}: {s.stopped}"
     else:
         verdict = "NO"
-    path = (
-        f"path          {summary['path_length_m']:.2f} m for a start "
-        f"{summary['straight_line_m']:.2f} m away; target in view ≥ "
-        + (
-            f"{summary['min_target_in_view']:.0%}"
-            if summary["min_target_in_view"] is not None
-            else "–"
+    if s.path_length_m is None or s.straight_line_m is None:
+        path = "path          unknown (a real robot: vservo does not know its pose)"
+    else:
+        in_view = "–" if s.min_target_in_view is None else f"{s.min_target_in_view:.0%}"
+        path = (
+            f"path          {s.path_length_m:.2f} m for a start {s.straight_line_m:.2f} m away;"
+            f" target in view ≥ {in_view}"
         )
-        if summary["path_length_m"] is not None
-        else "path          unknown (a real robot: vservo does not know its pose)"
+    joints = (
+        ""
+        if s.joint_limit_margin_rad is None
+        else f"; joints ≥ {s.joint_limit_margin_rad:.2f} rad inside their limits"
     )
+    rate = f"   ({result.iterations_per_s:.1f} iterations/s)" if result.iterations_per_s else ""
+    pose = "unknown (a real robot)" if s.final_pose_error is None else s.final_pose_error.text()
     lines = [
-        f"scenario      {summary['scenario']} ({result.mode}, "
-        f"{summary['detector']} + {summary['estimator']})",
-        f"converged     {verdict}"
-        + ("" if summary["stopped"] else f" after {summary['iterations']} iterations"),
+        f"scenario      {s.scenario} ({result.mode}, {s.detector} + {s.estimator})",
+        f"converged     {verdict}" + ("" if s.stopped else f" after {s.iterations} iterations"),
         f"feature error {fe:.3f} px" if fe is not None else "feature error (target lost)",
-        "pose error    " + (_pose_text(pe) if pe is not None else "unknown (a real robot)"),
-        path
-        + f"; {summary['lost_frames']} frame(s) lost"
-        + (
-            f"; joints ≥ {summary['joint_limit_margin_rad']:.2f} rad inside their limits"
-            if summary.get("joint_limit_margin_rad") is not None
-            else ""
-        ),
-        "stages (median ms)  " + "  ".join(f"{k} {v:.1f}" for k, v in summary["stage_ms"].items()),
-        f"wall time     {summary['wall_s']:.1f} s"
-        + (f"   ({result.iterations_per_s:.1f} iterations/s)" if result.iterations_per_s else ""),
-        "restarts      "
-        + (", ".join(f"{k} {v}" for k, v in summary["restarts"].items() if v) or "none"),
-        f"recording     {summary['recording']}",
-        f"view it with  {_vservo_command()} view {summary['recording']}",
+        f"pose error    {pose}",
+        f"{path}; {s.lost_frames} frame(s) lost{joints}",
+        "stages (median ms)  " + "  ".join(f"{k} {v:.1f}" for k, v in s.stage_ms.items()),
+        f"wall time     {s.wall_s:.1f} s{rate}",
+        "restarts      " + (", ".join(f"{k} {v}" for k, v in s.restarts.items() if v) or "none"),
+        f"recording     {s.recording}",
+        f"view it with  {_vservo_command()} view {s.recording}",
         "              (add --web where there is no display: it prints the URL to open)",
     ]
     return "\n".join(lines)

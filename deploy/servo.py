@@ -9,10 +9,10 @@ import sys
 import time
 from typing import Any
 
-from deploy.runner import EXIT_STOPPED, format_check
-from deploy.supervisor import add_profile_argument, profile_files
-from shared.bus import Bus, BusConfig, BusError
-from shared.messages import PreflightReport, ServoRequest, Status
+from vservo.deploy.runner import EXIT_STOPPED, format_check
+from vservo.deploy.supervisor import add_profile_argument, profile_files
+from vservo.shared.bus import Bus, BusConfig, BusError
+from vservo.shared.messages import PreflightReport, ServoRequest, Status
 
 # The controller's state once a request took effect (``Status.notes["servo"]``).
 TAKES_EFFECT = {"pause": ("paused",), "resume": ("running", "checking"), "check": ("checking",)}
@@ -25,8 +25,9 @@ def _state(status: Status) -> str:
 
 def cmd_servo(args: argparse.Namespace) -> int:
     _, service_file = profile_files(args.profile)
-    conf = BusConfig(robot=args.robot, connect=(args.endpoint,), config_file=service_file,
-                     name="operator")  # fmt: skip
+    conf = BusConfig(
+        robot=args.robot, connect=(args.endpoint,), config_file=service_file, name="operator"
+    )
     try:
         with Bus(conf) as bus:
             return _request(bus, args)
@@ -52,8 +53,11 @@ def _request(bus: Bus, args: argparse.Namespace) -> int:
         status = statuses.get(max(0.0, deadline - time.monotonic()))
         if status is None:
             said = state or "nothing"
-            print(f"vservo servo: the controller did not {args.action} within "
-                  f"{args.timeout:g} s (it says {said})", file=sys.stderr)  # fmt: skip
+            print(
+                f"vservo servo: the controller did not {args.action} within "
+                f"{args.timeout:g} s (it says {said})",
+                file=sys.stderr,
+            )
             return 1
         state, note = _state(status), status.notes.get("servo", "")
     print(f"servo {note}")

@@ -6,8 +6,8 @@ from typing import Any
 
 import msgpack
 
-from deploy.supervisor import SupervisorError, profile_files
-from shared.bus import Bus, BusConfig, BusError
+from vservo.deploy.supervisor import SupervisorError, profile_files
+from vservo.shared.bus import Bus, BusConfig, BusError
 
 
 def query_status(

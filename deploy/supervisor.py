@@ -23,29 +23,28 @@ from __future__ import annotations
 import argparse
 import os
 import shlex
-import signal
 import subprocess
 import sys
 import threading
 import time
 import uuid
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import msgpack
 
-from deploy import THREADS
-from deploy.catalogue import PROFILES, load_scenario, load_stack, scenario_file
-from deploy.cpu_latency import CpuLatencyRequest
-from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
-from shared.config import ConfigError, StackConfig
-from shared.config.stack import NO_CPU_LATENCY_REQUEST
-from shared.messages import Episode, Status
-from shared.runtime import EXIT_CONFIG, parse_overrides
+from vservo.deploy import THREADS
+from vservo.deploy.catalogue import PROFILES, load_scenario, load_stack, scenario_file
+from vservo.deploy.children import SETTLED, Act, Child, ChildState, decide
+from vservo.deploy.cpu_latency import CpuLatencyRequest
+from vservo.deploy.processes import STOP_TIMEOUT_S, cpu_seconds, exit_text, terminate
+from vservo.shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError
+from vservo.shared.config import ConfigError, StackConfig
+from vservo.shared.config.stack import NO_CPU_LATENCY_REQUEST
+from vservo.shared.messages import Episode, Status
+from vservo.shared.runtime import parse_overrides
 
-STOP_TIMEOUT_S = 10.0
 RECORDER_CATCH_UP_S = 15.0  # how long a run's end waits for the recorder to log its last frame
 # The environment of every service (an environment that sets these itself wins): one thread
 # for BLAS and OpenCV (``deploy.THREADS``), and large freed blocks kept — glibc's allocator
@@ -79,31 +78,32 @@ def profile_files(profile: str | None) -> tuple[str | None, str | None]:
     return str(files[0]), str(files[1])
 
 
-@dataclass
-class Child:
-    """One supervised service: its command line, process, state and restart bookkeeping."""
+class EpisodeAnnouncer:
+    """The supervisor's side of episodes: what it last announced to each service (its
+    command line for the current episode, or "" to idle), published on the stack's episode
+    key and answered to a service that asks (one started or restarted during an episode)."""
 
-    name: str
-    argv: list[str]
-    proc: subprocess.Popen[str] | None = None
-    state: str = "starting"  # starting, ready, restarting, exited, failed, stopped
-    restarts: int = 0
-    exit_code: int | None = None
-    restart_at: float | None = None
-    status: dict[str, Any] = field(default_factory=dict)
-    last_line: str = ""  # the last line it logged: what it was doing
-    error_line: str = ""  # the last error it logged
-    forwarder: threading.Thread | None = None  # copies its output to the log, until EOF
-    drain_until: float | None = None  # after its exit: how long to wait for its last lines
-    last_beat: float | None = None  # monotonic time of its last status (or of becoming ready)
-    loop_age_s: float = 0.0  # from its last status
-    hung: str | None = None  # why the watchdog killed the current process
-    reason: str | None = None  # why it was last restarted
-    ready_at: float | None = None  # monotonic time its liveliness token was last seen
+    def __init__(self, bus: Bus) -> None:
+        self._bus = bus
+        self._lock = threading.Lock()
+        self.seq = 0
+        self.args: dict[str, str] = {}
 
-    @property
-    def pid(self) -> int | None:
-        return self.proc.pid if self.proc else None
+    def open(self) -> None:
+        self._pub = self._bus.publisher(self._bus.keys.episodes)
+        self._bus.queryable(self._bus.keys.episodes, self._answer)
+
+    def announce(self, seq: int, args: dict[str, str]) -> None:
+        """Episode ``seq`` to the services of ``args``: run it with that command line, or
+        ("") end their loops."""
+        with self._lock:
+            self.seq = seq
+            self.args.update(args)
+        self._pub.put(Episode(seq=seq, stamp=time.time(), args=args))
+
+    def _answer(self) -> bytes:
+        with self._lock:
+            return Episode(seq=self.seq, stamp=time.time(), args=dict(self.args)).encode()
 
 
 class Supervisor:
@@ -142,23 +142,26 @@ class Supervisor:
         self.log = log
         hub_file, service_file = profile_files(profile)
         if join:
-            conf = BusConfig(robot=robot, connect=(join,), config_file=service_file,
-                             name="supervisor")  # fmt: skip
+            conf = BusConfig(
+                robot=robot, connect=(join,), config_file=service_file, name="supervisor"
+            )
         else:
-            conf = BusConfig(robot=robot, listen=(endpoint,), connect=(), config_file=hub_file,
-                             name="supervisor")  # fmt: skip
+            conf = BusConfig(
+                robot=robot, listen=(endpoint,), connect=(), config_file=hub_file, name="supervisor"
+            )
         self.bus = Bus(conf)
         self._service_file = service_file
         self.children = {name: Child(name, []) for name in self.stack.order}
         self._set_argv(scenario, overrides, service_args or {})
         self.episode = 0  # the run the stack serves (begin_episode)
-        self._announced = {name: self._line(c) for name, c in self.children.items()}
+        self._episodes = EpisodeAnnouncer(self.bus)
+        self._episodes.args = {name: self._line(c) for name, c in self.children.items()}
         self._spawned = False
         self._alive_watch: Any = None
         self.failure: str | None = None
         self._alive: set[str] = set()
         self._cond = threading.Condition()
-        self._stop = threading.Event()
+        self._shutdown = threading.Event()
         self._monitor: threading.Thread | None = None
         self.cpu_latency = CpuLatencyRequest(self.stack.cpu_latency_us)
 
@@ -179,29 +182,39 @@ class Supervisor:
             )
         self.bus.declare_alive("supervisor")
         self._alive_watch = self.bus.watch_alive(self._on_alive_in(0))
-        self._episode_pub = self.bus.publisher(self.bus.keys.episodes)
-        self.bus.queryable(self.bus.keys.episodes, self._answer_episode)
+        self._episodes.open()
         status_inbox = self.bus.subscribe({self.bus.keys.status_all: Status}, depth=256)
         threading.Thread(
             target=self._collect_status, args=(status_inbox,), daemon=True, name="status"
         ).start()
         self.bus.queryable(self.bus.keys.supervisor, self._answer_status)
-        self._monitor = threading.Thread(target=self._watch, name="monitor", daemon=True)
+        self._monitor = threading.Thread(target=self._monitor_loop, name="monitor", daemon=True)
         self._monitor.start()
 
     def _set_argv(
         self, scenario: str, overrides: Sequence[str], service_args: dict[str, list[str]]
     ) -> None:
         """Every child's command line for a run of ``scenario``."""
-        common = ["--scenario", str(scenario_file(scenario)), "--robot", self.robot,
-                  "--connect", self.endpoint]  # fmt: skip
+        common = [
+            "--scenario",
+            str(scenario_file(scenario)),
+            "--robot",
+            self.robot,
+            "--connect",
+            self.endpoint,
+        ]
         for item in overrides:
             common += ["--set", item]
         if self._service_file:
             common += ["--zenoh-config", self._service_file]
         for name, child in self.children.items():
-            child.argv = [sys.executable, "-m", f"services.{name}", *common,
-                          *service_args.get(name, [])]  # fmt: skip
+            child.argv = [
+                sys.executable,
+                "-m",
+                f"vservo.services.{name}",
+                *common,
+                *service_args.get(name, []),
+            ]
 
     @staticmethod
     def _line(child: Child) -> str:
@@ -231,8 +244,8 @@ class Supervisor:
             for child in self.children.values():
                 child.argv += ["--episode", str(self.episode)]  # for a restart during it
                 child.status = {}
-                if child.state == "ready":
-                    child.state = "starting"
+                if child.state == ChildState.READY:
+                    child.state = ChildState.STARTING
             self._alive.clear()
             self.bus.keys = self.bus.keys.of_episode(self.episode)
         old = self._alive_watch
@@ -241,16 +254,10 @@ class Supervisor:
             self.bus.undeclare(old)
 
     def _announce(self, names: Sequence[str], *, idle: bool = False) -> None:
-        """Publish the current episode to ``names``: run it, or (``idle``) end their loops."""
+        """Announce the current episode to ``names``: run it, or (``idle``) end their loops."""
         with self._cond:
             args = {n: "" if idle else self._line(self.children[n]) for n in names}
-            self._announced.update(args)
-        self._episode_pub.put(Episode(seq=self.episode, stamp=time.time(), args=args))
-
-    def _answer_episode(self) -> bytes:
-        with self._cond:
-            args = dict(self._announced)
-        return Episode(seq=self.episode, stamp=time.time(), args=args).encode()
+        self._episodes.announce(self.episode, args)
 
     def wait_for_recorder(self, seq: int, timeout: float = RECORDER_CATCH_UP_S) -> None:
         """Give the recorder time (at most ``timeout``) to log frame ``seq`` whole before it is
@@ -259,27 +266,27 @@ class Supervisor:
 
         def caught_up() -> bool:
             row = next((r for r in self.table() if r["name"] == "recorder"), None)
-            if row is None or row["state"] not in ("ready", "starting", "restarting"):
+            if row is None or row["state"] in SETTLED:
                 return True
             return row["seq"] is not None and row["seq"] >= seq
 
         self.wait(caught_up, timeout=timeout)
 
-    def hold(self, names: Sequence[str] | None = None, timeout: float = STOP_TIMEOUT_S) -> None:
-        """End the loops of ``names`` (default: every service) without stopping them, and
-        wait until each says it idles (the recorder: its file closed) or is not running;
-        ``SupervisorError`` if one does not within ``timeout``."""
+    def idle(self, names: Sequence[str] | None = None, timeout: float = STOP_TIMEOUT_S) -> None:
+        """End the loops of ``names`` (default: every service) without stopping their
+        processes, and wait until each says it idles (the recorder: its file closed) or is
+        not running; ``SupervisorError`` if one does not within ``timeout``."""
         names = list(names or self.stack.order)
         self._announce(names, idle=True)
 
-        def idle() -> bool:
+        def idling() -> bool:
             return all(
                 (c.proc is None or c.proc.poll() is not None)
                 or (c.status.get("service_state") == "idle")
                 for c in (self.children[n] for n in names)
             )
 
-        if not self.wait(idle, timeout) or not idle():
+        if not self.wait(idling, timeout) or not idling():
             raise SupervisorError(
                 f"{', '.join(n for n in names)} did not end episode {self.episode} in time"
                 + (f": {self.failure}" if self.failure else "")
@@ -302,7 +309,7 @@ class Supervisor:
                 self._wait_ready(stage, timeout)
             self._spawned = True
         except SupervisorError:
-            self.stop()
+            self.shutdown()
             raise
 
     def _wait_ready(self, stage: Sequence[str], timeout: float) -> None:
@@ -314,8 +321,8 @@ class Supervisor:
                     return
                 if self.failure:
                     raise SupervisorError(self.failure)
-                if self._stop.is_set():
-                    raise SupervisorError("stopped while the stack was starting")
+                if self._shutdown.is_set():
+                    raise SupervisorError("shut down while the stack was starting")
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     raise SupervisorError(
@@ -333,66 +340,56 @@ class Supervisor:
             return f"  {child.name}: not started"
         code = proc.poll()
         if code is not None:
-            where = f"exited ({_exit_text(code)})"
+            where = f"exited ({exit_text(code)})"
         else:
-            where = f"running, {_cpu_seconds(proc.pid):.1f} s of CPU"
+            where = f"running, {cpu_seconds(proc.pid):.1f} s of CPU"
         said = child.last_line or "(nothing logged)"
         return f"  {child.name} (pid {proc.pid}, {child.state}, {where}): last said {said!r}"
 
     @property
-    def stopped(self) -> bool:
-        """Asked to stop (``stop``, ``request_stop``): it serves no further run."""
-        return self._stop.is_set()
+    def shutting_down(self) -> bool:
+        """Asked to shut down (``shutdown``, ``request_shutdown``): it serves no further run."""
+        return self._shutdown.is_set()
 
-    def request_stop(self) -> None:
-        """Ask ``wait`` and a starting stack to give up (from a signal watcher); ``stop``
+    def request_shutdown(self) -> None:
+        """Ask ``wait`` and a starting stack to give up (from a signal watcher); ``shutdown``
         then stops the children."""
-        self._stop.set()
+        self._shutdown.set()
         with self._cond:
             self._cond.notify_all()
 
-    def stop(self) -> None:
-        """SIGTERM every child (last stage first), SIGKILL what has not exited after
-        ``STOP_TIMEOUT_S``; close the bus. Safe to call twice."""
-        self.request_stop()
+    def shutdown(self) -> None:
+        """Stop every child (last stage first: SIGTERM, SIGKILL what has not exited after
+        ``STOP_TIMEOUT_S``) and close the bus. Safe to call twice."""
+        self.request_shutdown()
         if self._monitor is not None and self._monitor is not threading.current_thread():
             self._monitor.join(timeout=5.0)
         with self._cond:
-            children = [self.children[n] for n in reversed(self.stack.order)]
-        for child in children:
-            if child.proc and child.proc.poll() is None:
-                child.proc.send_signal(signal.SIGTERM)
-        deadline = time.monotonic() + STOP_TIMEOUT_S
-        for child in children:
-            if child.proc is None:
-                continue
-            try:
-                child.proc.wait(timeout=max(0.1, deadline - time.monotonic()))
-            except subprocess.TimeoutExpired:
-                self.log(f"[supervisor] {child.name} did not stop in time; killing it")
-                child.proc.kill()
-                child.proc.wait(timeout=5.0)
+            children = [c for c in map(self.children.get, reversed(self.stack.order)) if c]
+        running = [c for c in children if c.proc is not None]
+
+        def killing(i: int) -> None:
+            self.log(f"[supervisor] {running[i].name} did not stop in time; killing it")
+
+        terminate([c.proc for c in running if c.proc], on_kill=killing)
+        for child in running:
+            assert child.proc is not None
             child.exit_code = child.proc.returncode
-            if child.state != "failed":
-                child.state = "stopped"
+            if child.state != ChildState.FAILED:
+                child.state = ChildState.STOPPED
         self.cpu_latency.release()
         self.bus.close()
 
-    def stop_service(self, name: str) -> None:
-        """Stop one service for good (SIGTERM, then SIGKILL after ``STOP_TIMEOUT_S``) without
-        a restart: the runner holds the simulator still once the run is over."""
+    def retire(self, name: str) -> None:
+        """Stop one service for good (SIGTERM, then SIGKILL after ``STOP_TIMEOUT_S``), never
+        to be restarted: the runner holds the simulator still once the run is over."""
         with self._cond:
             child = self.children[name]
-            child.state = "stopped"  # the monitor leaves stopped children alone
+            child.state = ChildState.STOPPED  # the monitor leaves stopped children alone
             child.restart_at = None
-        if child.proc is None or child.proc.poll() is not None:
+        if child.proc is None:
             return
-        child.proc.send_signal(signal.SIGTERM)
-        try:
-            child.proc.wait(timeout=STOP_TIMEOUT_S)
-        except subprocess.TimeoutExpired:
-            child.proc.kill()
-            child.proc.wait(timeout=5.0)
+        terminate([child.proc])
         child.exit_code = child.proc.returncode
 
     def wait(
@@ -403,7 +400,7 @@ class Supervisor:
         whether it ended before the timeout."""
         with self._cond:
             return self._cond.wait_for(
-                lambda: self._stop.is_set() or bool(self.failure) or stop_when(), timeout
+                lambda: self._shutdown.is_set() or bool(self.failure) or stop_when(), timeout
             )
 
     # ------------------------------------------------------------------ internals
@@ -419,9 +416,9 @@ class Supervisor:
             env=env,
             start_new_session=True,
             # No preexec_fn: Python code between fork and exec in this multi-threaded process
-            # can hang the child on a lock another thread held at the fork (a benchmark hung
-            # so in its 38th spawn). Each service asks for its parent-death signal itself
-            # (shared.runtime.die_with_parent); the niceness is set from here.
+            # can hang the child on a lock another thread held at the fork. Each service asks
+            # for its parent-death signal itself (shared.runtime.die_with_parent); the
+            # niceness is set from here.
         )
         nice = self.stack.policy(child.name).nice
         if nice:
@@ -429,7 +426,7 @@ class Supervisor:
                 os.setpriority(os.PRIO_PROCESS, child.proc.pid, nice)
             except OSError as exc:
                 self.log(f"[supervisor] cannot renice {child.name}: {exc}")
-        child.state = "starting"
+        child.state = ChildState.STARTING
         child.restart_at = None
         child.last_beat, child.loop_age_s, child.hung = None, 0.0, None
         child.forwarder = threading.Thread(
@@ -461,8 +458,8 @@ class Supervisor:
             if alive:
                 self._alive.add(name)
                 child = self.children.get(name)
-                if child and child.state in ("starting", "restarting"):
-                    child.state = "ready"
+                if child and child.state in (ChildState.STARTING, ChildState.RESTARTING):
+                    child.state = ChildState.READY
                     child.ready_at = child.last_beat = time.monotonic()  # the watchdog's baseline
             else:
                 self._alive.discard(name)
@@ -485,81 +482,53 @@ class Supervisor:
                     }
                 self._cond.notify_all()
 
-    def _watch(self) -> None:
-        """Reap exits and restart with backoff; runs until ``stop``."""
-        while not self._stop.wait(0.1):
+    def _monitor_loop(self) -> None:
+        """Every 0.1 s until shutdown: each child's next step (``decide``), carried out."""
+        while not self._shutdown.wait(0.1):
             with self._cond:
                 for child in self.children.values():
-                    self._check(child)
+                    self._carry_out(child, time.monotonic())
                 self._cond.notify_all()
 
-    def _check(self, child: Child) -> None:
-        now = time.monotonic()
-        if child.restart_at is not None:
-            if now >= child.restart_at:
-                child.restarts += 1
-                self.log(f"[supervisor] restarting {child.name} (restart {child.restarts})")
-                self._spawn(child)
-                child.state = "restarting"
+    def _carry_out(self, child: Child, now: float) -> None:
+        """Do what ``decide`` says for ``child`` at ``now``: respawn it, kill it as hung, wait
+        for its last lines, or take its exit as its policy says."""
+        code = child.proc.poll() if child.proc is not None else None
+        output_open = child.forwarder is not None and child.forwarder.is_alive()
+        d = decide(child, self.stack.policy(child.name), now, code, output_open)
+        if d.act == Act.WAIT:
             return
-        if child.proc is None or child.state in ("exited", "failed", "stopped"):
+        if d.act == Act.RESPAWN:
+            child.restarts += 1
+            self.log(f"[supervisor] restarting {child.name} (restart {child.restarts})")
+            self._spawn(child)
+            child.state = ChildState.RESTARTING
             return
-        code = child.proc.poll()
-        if code is None:
-            self._watchdog(child, now)
+        if d.act == Act.KILL:
+            child.hung = d.why
+            self.log(f"[supervisor] {child.name} is hung: {d.why}; killing it")
+            assert child.proc is not None
+            child.proc.kill()  # SIGKILL also ends a stopped process
             return
-        if child.forwarder is not None and child.forwarder.is_alive():  # lines still in the pipe
-            child.drain_until = child.drain_until or now + 1.0
-            if now < child.drain_until:
-                return
+        if d.act == Act.DRAIN:
+            child.drain_until = d.at
+            return
         child.drain_until = None
         child.exit_code = code
         self._alive.discard(child.name)
-        policy = self.stack.policy(child.name)
-        wants = policy.restart == "always" or (policy.restart == "on-failure" and code != 0)
-        how = f"hung: {child.hung}; killed" if child.hung else _exit_text(code)
-        if code == EXIT_CONFIG and not child.hung:  # a restart would refuse it again
-            child.state = "failed"
-            said = child.error_line.partition(": ")[2] or how
-            self.failure = f"{child.name} refused the configuration: {said}"
+        if d.act == Act.FAIL:
+            child.state = ChildState.FAILED
+            self.failure = d.why
             self.log(f"[supervisor] {self.failure}")
-            return
-        if not wants:
-            child.state = "exited"
-            self.log(f"[supervisor] {child.name} exited ({how})")
-            return
-        if child.restarts >= policy.max_restarts:
-            child.state = "failed"
-            self.failure = (
-                f"{child.name} keeps failing ({how}; "
-                f"{child.restarts} restarts, limit {policy.max_restarts})"
-            )
-            self.log(f"[supervisor] {self.failure}")
-            return
-        delay = min(policy.backoff_max_s, policy.backoff_s * 2**child.restarts)
-        self.log(f"[supervisor] {child.name} died ({how}); restarting in {delay:.1f} s")
-        child.reason = how
-        child.state = "restarting"
-        child.restart_at = now + delay
-
-    def _watchdog(self, child: Child, now: float) -> None:
-        """Kill a ready child that is hung (see ``ServiceConfig.watchdog_s``): its loop has
-        not come back for input, or its heartbeat stopped (the whole process is stopped or
-        frozen). The exit is then handled as a death, so the restart policy applies."""
-        limit = self.stack.policy(child.name).watchdog_s
-        if not limit or child.state != "ready" or child.hung or child.last_beat is None:
-            return
-        silent = now - child.last_beat
-        if silent > limit:
-            why = f"no heartbeat for {silent:.1f} s (stopped or frozen)"
-        elif child.loop_age_s > limit:
-            why = f"its loop made no progress for {child.loop_age_s:.1f} s"
+        elif d.act == Act.EXIT:
+            child.state = ChildState.EXITED
+            self.log(f"[supervisor] {child.name} exited ({d.why})")
         else:
-            return
-        child.hung = why
-        self.log(f"[supervisor] {child.name} is hung: {why}; killing it")
-        assert child.proc is not None
-        child.proc.kill()  # SIGKILL also ends a stopped process
+            assert d.act == Act.RESTART and d.at is not None
+            self.log(f"[supervisor] {child.name} died ({d.why}); restarting in {d.at - now:.1f} s")
+            child.reason = d.why
+            child.state = ChildState.RESTARTING
+            child.restart_at = d.at
 
     # ------------------------------------------------------------------ status
     def table(self) -> list[dict[str, Any]]:
@@ -570,7 +539,7 @@ class Supervisor:
                 {
                     "name": c.name,
                     "pid": c.pid,
-                    "state": c.state,
+                    "state": c.state.value,
                     "restarts": c.restarts,
                     "reason": c.reason,
                     "exit_code": c.exit_code,
@@ -603,20 +572,6 @@ class Supervisor:
     def restarts(self) -> dict[str, int]:
         with self._cond:
             return {c.name: c.restarts for c in self.children.values()}
-
-
-def _exit_text(code: int) -> str:
-    """A process's end as ``Popen.returncode`` tells it: ``exit code 1``, ``signal SIGKILL``."""
-    return f"exit code {code}" if code >= 0 else f"signal {signal.Signals(-code).name}"
-
-
-def _cpu_seconds(pid: int) -> float:
-    """User + system CPU time of a process so far (``/proc/<pid>/stat``); NaN if unknown."""
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return float("nan")
 
 
 def recording_args(recording: Path) -> dict[str, list[str]]:

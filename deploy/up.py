@@ -1,5 +1,5 @@
 """``vservo up``: the stack in the foreground until SIGINT/SIGTERM, recorded, optionally
-watched live (also ``python -m deploy.up``)."""
+watched live (also ``python -m vservo.deploy.up``)."""
 
 from __future__ import annotations
 
@@ -10,10 +10,15 @@ import sys
 import time
 from pathlib import Path
 
-from deploy.catalogue import load_stack
-from deploy.supervisor import Supervisor, SupervisorError, add_profile_argument, recording_args
-from shared.bus import DEFAULT_ENDPOINT
-from shared.runtime import SignalLatch
+from vservo.deploy.catalogue import load_stack
+from vservo.deploy.supervisor import (
+    Supervisor,
+    SupervisorError,
+    add_profile_argument,
+    recording_args,
+)
+from vservo.shared.bus import DEFAULT_ENDPOINT
+from vservo.shared.runtime import SignalLatch
 
 
 def run_foreground(args: argparse.Namespace) -> int:
@@ -25,7 +30,7 @@ def run_foreground(args: argparse.Namespace) -> int:
     recording = Path(args.record) if args.record else run_dir / f"{name}-{stamp}.rrd"
     service_args = recording_args(recording)
     if args.view:
-        from deploy.view import start_live_viewer
+        from vservo.deploy.view import start_live_viewer
 
         _, viewer_url, where = start_live_viewer()
         service_args["recorder"] += ["--viewer", viewer_url]
@@ -43,7 +48,7 @@ def run_foreground(args: argparse.Namespace) -> int:
 
     def on_signal(signum: int) -> None:
         supervisor.log(f"[supervisor] {signal.Signals(signum).name}: stopping the stack")
-        supervisor.request_stop()
+        supervisor.request_shutdown()
 
     latch = SignalLatch(on_signal)
     latch.install()
@@ -60,11 +65,13 @@ def run_foreground(args: argparse.Namespace) -> int:
         flush=True,
     )
     if "controller" in supervisor.stack.order and supervisor.config.starts_paused:
-        print(f"[supervisor] servoing is paused (a real camera: run.start): `vservo servo resume "
-              f"--robot {args.robot}` starts it, `vservo servo pause` holds the robot again",
-              flush=True)  # fmt: skip
+        print(
+            f"[supervisor] servoing is paused (a real camera: run.start): `vservo servo resume "
+            f"--robot {args.robot}` starts it, `vservo servo pause` holds the robot again",
+            flush=True,
+        )
     supervisor.wait()
-    supervisor.stop()
+    supervisor.shutdown()
     recording.with_suffix(".sim-state").unlink(missing_ok=True)
     if supervisor.failure:
         print(f"vservo up: {supervisor.failure}", file=sys.stderr)
@@ -102,6 +109,6 @@ def add_up_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 if __name__ == "__main__":
-    parser = argparse.ArgumentParser(prog="python -m deploy.up")
+    parser = argparse.ArgumentParser(prog="python -m vservo.deploy.up")
     add_up_arguments(parser)
     raise SystemExit(run_foreground(parser.parse_args()))

@@ -17,7 +17,8 @@ import urllib.parse
 from pathlib import Path
 from typing import Any
 
-from shared.recording import RecordingError, rrd_version, segments
+from vservo.deploy.processes import terminate
+from vservo.shared.recording import RecordingError, rrd_version, segments
 
 DEFAULT_WEB_PORT = 9090
 DEFAULT_GRPC_PORT = 9876
@@ -108,13 +109,7 @@ def cmd_view(args: argparse.Namespace) -> int:
     try:
         return proc.wait()
     finally:  # Ctrl-C or SIGTERM (deploy.interrupt): the viewer stops with us
-        if proc.poll() is None:
-            proc.terminate()
-            try:
-                proc.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
+        terminate([proc], 5.0)
 
 
 def wait_listening(port: int, timeout: float = 20.0) -> bool:

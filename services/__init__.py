@@ -1,1 +1,1 @@
-"""vservo's services, one process each: ``python -m services.<name>``."""
+"""vservo's services, one process each: ``python -m vservo.services.<name>``."""

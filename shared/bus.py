@@ -33,8 +33,8 @@ from typing import Any, Generic, TypeVar
 
 import zenoh
 
-from shared.keys import Keys
-from shared.messages import Message, MessageError
+from vservo.shared.keys import Keys
+from vservo.shared.messages import Message, MessageError
 
 DEFAULT_ENDPOINT = "tcp/127.0.0.1:7447"
 HUB_BLOCK_WAIT_US = 1_000_000  # see BusConfig.to_zenoh

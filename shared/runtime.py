@@ -13,7 +13,7 @@ configuration.
 
 Episodes: a stack can serve one run after another without restarting its processes
 (``deploy.supervisor``, the campaigns' stacks). The supervisor announces each run as an
-``Episode``; a service ends its loop as it would on a stop (``stopping`` turns true, its
+``Episode``; a service ends its loop as it would on a shutdown (``loop_ending`` turns true, its
 inboxes close), undeclares what the loop declared on the bus (subscriptions, queryables, its
 liveliness token), and runs its loop again from the start with the episode's command line:
 its scenario, its files, the episode's keys (``Keys.of_episode``). Everything a loop builds
@@ -37,10 +37,10 @@ from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import Future
 from typing import Any, TypeVar, overload
 
-from shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError, Inbox
-from shared.config import ConfigError, Scenario, load_scenario
-from shared.messages import Episode, Message, MessageError, Status
-from shared.topology import consumers, inputs
+from vservo.shared.bus import DEFAULT_ENDPOINT, Bus, BusConfig, BusError, Inbox
+from vservo.shared.config import ConfigError, Scenario, load_scenario
+from vservo.shared.messages import Episode, Message, MessageError, Status
+from vservo.shared.topology import consumers, inputs
 
 QUERY_TIMEOUT_S = 2.0  # how long one query waits for its answer
 QUERY_RETRY_S = 0.1  # the least time between two queries of Service.fetch
@@ -148,14 +148,14 @@ class SignalLatch:
     """SIGINT/SIGTERM → ``on_signal(signum)`` called once, from a watcher thread.
 
     A signal handler must take no lock, because the code it interrupts may hold it:
-    ``Event.set()`` and logging both lock, and a second SIGTERM arriving inside the first
-    handler's ``Event.set()`` once deadlocked a service for good. The Python handler here only
-    writes an attribute. The watcher thread blocks on a pipe into which the interpreter's
-    C-level handler writes each signal's number (``signal.set_wakeup_fd``, the self-pipe
-    idiom), so it wakes at once even when the main thread is parked in native code, where the
-    Python handler would not run until it returns: a service whose supervisor was SIGKILLed
-    (its Zenoh router gone with it) once missed the parent-death SIGTERM that way and lived
-    on. The signal's number comes from the byte itself, so the watcher never waits for the
+    ``Event.set()`` and logging both lock, so a second SIGTERM arriving inside the first
+    handler's ``Event.set()`` would deadlock the service. The Python handler here only writes
+    an attribute. The watcher thread blocks on a pipe into which the interpreter's C-level
+    handler writes each signal's number (``signal.set_wakeup_fd``, the self-pipe idiom), so it
+    wakes at once even when the main thread is parked in native code, where the Python handler
+    would not run until it returns (a service whose supervisor was SIGKILLed, its Zenoh router
+    gone with it, would otherwise miss the parent-death SIGTERM and live on). The signal's
+    number comes from the byte itself, so the watcher never waits for the
     Python handler; a burst of signals fills the pipe and the rest are dropped, not nested.
     ``received`` is readable at any time."""
 
@@ -185,6 +185,86 @@ class SignalLatch:
         threading.Thread(target=self._watch, name="signals", daemon=True).start()
 
 
+class EpisodeSwitch:
+    """A service's side of episodes: the newest announcement it heard for it, and the switch
+    from the episode whose loop ended to the next (``Keys.of_episode``). ``current`` is the
+    episode the service runs (0: none announced yet)."""
+
+    def __init__(self, name: str, current: int) -> None:
+        self.name = name
+        self.current = current
+        self._cond = threading.Condition()
+        self._next: tuple[int, str] | None = None  # (episode, its command line) announced
+        self._shutdown = False
+
+    def heard(self, ep: Episode) -> bool:
+        """An announcement; True if the running loop must end: a newer episode for this
+        service (to run it), or an idle one (no command line) for this episode or an older one
+        (to idle)."""
+        line = ep.args.get(self.name)
+        if line is None:
+            return False
+        with self._cond:
+            newest = max(self.current, self._next[0] if self._next else 0)
+            if line and ep.seq > newest:
+                self._next = (ep.seq, line)
+            elif not line and ep.seq >= newest:
+                self._next = None
+            else:
+                return False
+            self._cond.notify_all()
+            return True
+
+    @property
+    def pending(self) -> bool:
+        """An episode is announced that the service has not begun."""
+        with self._cond:
+            return self._next is not None
+
+    def take(self, begin: Callable[[], None]) -> tuple[int, str] | None:
+        """Wait for the next episode (or the shutdown: None); ``begin()`` runs under the lock
+        that ``heard`` takes, so an announcement that comes as it is taken ends the new loop
+        rather than being lost."""
+        with self._cond:
+            self._cond.wait_for(lambda: self._next is not None or self._shutdown)
+            if self._shutdown or self._next is None:
+                return None
+            nxt, self._next = self._next, None
+            self.current = nxt[0]
+            begin()
+            return nxt
+
+    def shut_down(self) -> None:
+        with self._cond:
+            self._shutdown = True
+            self._cond.notify_all()
+
+
+class LoopLiveness:
+    """How long a service's loop has been busy: since it last waited for input or checked
+    ``Service.loop_ending`` on its own thread (0 while it waits). The heartbeat reports it
+    (``Status.loop_age_s``) for the supervisor's watchdog."""
+
+    def __init__(self) -> None:
+        self.thread: int | None = None  # the loop's thread, while it runs
+        self.seen: float | None = None  # monotonic time the loop last checked in
+        self.idle = False  # the loop is waiting for its input
+
+    def check_in(self) -> None:
+        self.seen = time.monotonic()
+
+    def check_in_from_loop(self) -> None:
+        """A check-in, if made on the loop's own thread."""
+        if threading.get_ident() == self.thread:
+            self.seen = time.monotonic()
+
+    def age_s(self, ready: bool) -> float:
+        seen = self.seen
+        if seen is None or not ready or self.idle:
+            return 0.0
+        return max(0.0, time.monotonic() - seen)
+
+
 class Service:
     """One service process. ``counters`` are reported in the heartbeat, with the bus's
     ``inbox_queued``/``inbox_dropped``; ``seq`` is the last tick handled."""
@@ -196,7 +276,7 @@ class Service:
         extra_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
     ) -> None:
         self.name = name
-        parser = argparse.ArgumentParser(prog=f"python -m services.{name}")
+        parser = argparse.ArgumentParser(prog=f"python -m vservo.services.{name}")
         parser.add_argument(
             "--scenario", required=True, help="the scenario TOML file (the supervisor passes it)"
         )
@@ -219,18 +299,15 @@ class Service:
         self._parser = parser
         self.args = parser.parse_args(argv)
         self.log = setup_logging(name)
-        self.stop_event = threading.Event()  # the loop is asked to end: a stop, an episode
-        self._exit = threading.Event()  # the process is asked to stop
+        self._loop_end = threading.Event()  # the loop is asked to end: shutdown, an episode
+        self._shutdown = threading.Event()  # the process is asked to end
         self._report = threading.Event()  # a status is wanted before the next heartbeat
-        self._episodes = threading.Condition()
-        self._next: tuple[int, str] | None = None  # (episode, its command line) announced
         self.episode = self.args.episode
+        self._switch = EpisodeSwitch(name, self.episode)
         self._signals = SignalLatch(self._on_signal)
         self.counters: collections.Counter[str] = collections.Counter()
         self.notes: dict[str, str] = {}  # conditions reported in the status (Status.notes)
-        self._loop_thread: int | None = None
-        self._loop_seen: float | None = None  # monotonic time the loop last checked in
-        self._idle = False  # the loop is waiting for its input
+        self._liveness = LoopLiveness()
         self._inboxes: list[Inbox[Any]] = []  # closed when the service stops
         self.seq = 0
         self.state = "starting"
@@ -252,39 +329,25 @@ class Service:
         return bus
 
     def _on_signal(self, signum: int) -> None:
-        self.log.info("received %s, stopping", signal.Signals(signum).name)
-        self.stop()
+        self.log.info("received %s, shutting down", signal.Signals(signum).name)
+        self.shut_down()
 
-    def stop(self) -> None:
-        """Ask the process to stop: ``stopping`` turns true and every inbox the loop iterates
-        closes."""
-        self._exit.set()
+    def shut_down(self) -> None:
+        """Ask the process to end: its loop ends (``loop_ending`` turns true, every inbox the
+        loop iterates closes) and no episode follows."""
+        self._shutdown.set()
         self._report.set()
         self._end_loop()
-        with self._episodes:
-            self._episodes.notify_all()
+        self._switch.shut_down()
 
     def _end_loop(self) -> None:
-        self.stop_event.set()
+        self._loop_end.set()
         for inbox in list(self._inboxes):
             inbox.close()
 
     def _on_episode(self, ep: Episode) -> None:
-        """An announcement: a newer episode for this service ends the loop, to run that one;
-        an idle one (no command line) ends the loop of this episode or an older one."""
-        line = ep.args.get(self.name)
-        if line is None:
-            return
-        with self._episodes:
-            newest = max(self.episode, self._next[0] if self._next else 0)
-            if line and ep.seq > newest:
-                self._next = (ep.seq, line)
-            elif not line and ep.seq >= newest:
-                self._next = None
-            else:
-                return
+        if self._switch.heard(ep):
             self._end_loop()
-            self._episodes.notify_all()
 
     def _listen_for_episodes(self, inbox: Inbox[Episode]) -> None:
         """Episode announcements, and first the current one (a process started during an
@@ -297,23 +360,17 @@ class Service:
 
     def _between_episodes(self) -> tuple[int, str] | None:
         """After the loop ended: the next episode to run, waiting while idle; None if the
-        process is to stop, or its loop ended on its own (its work done)."""
-        with self._episodes:
-            if self._exit.is_set() or not self.stop_event.is_set():
-                return None
-            waiting = self._next is None
-        if waiting:
+        process is to end, or its loop ended on its own (its work done)."""
+        if self._shutdown.is_set() or not self._loop_end.is_set():
+            return None
+        if not self._switch.pending:
             self.state = "idle"
             self._publish_status()
-        with self._episodes:
-            self._idle = True
-            self._episodes.wait_for(lambda: self._next is not None or self._exit.is_set())
-            self._idle = False
-            if self._exit.is_set() or self._next is None:
-                return None
-            nxt, self._next = self._next, None
-            self.stop_event.clear()
-            return nxt
+        self._liveness.idle = True
+        try:
+            return self._switch.take(begin=self._loop_end.clear)
+        finally:
+            self._liveness.idle = False
 
     def _begin(self, episode: int, line: str) -> None:
         """Start ``episode`` with its command line: its scenario, files and keys; the loop's
@@ -325,7 +382,7 @@ class Service:
         self.counters.clear()
         self.notes.clear()
         self._inboxes = []
-        self.seq, self.state, self._loop_seen = 0, "starting", None
+        self.seq, self.state, self._liveness.seen = 0, "starting", None
         self.log.info("episode %d: %s", episode, args.scenario)
         self._publish_status()
 
@@ -338,20 +395,20 @@ class Service:
     def each(
         self, inbox: Inbox[T], timeout: Callable[[], float] | None = None
     ) -> Iterator[T | None]:
-        """The messages of ``inbox`` as they come, until the service stops (which closes the
+        """The messages of ``inbox`` as they come, until the loop ends (which closes the
         inbox). With ``timeout`` (seconds, asked before each wait), None comes whenever that
         long passes without a message: a loop with deadlines of its own (a tick, a flush)."""
         self._inboxes.append(inbox)
-        if self.stopping:
+        if self.loop_ending:
             inbox.close()
-        while not self.stopping:
-            self._idle = True
+        while not self.loop_ending:
+            self._liveness.idle = True
             try:
                 msg = inbox.get(None if timeout is None else max(0.0, timeout()))
             finally:
-                self._idle = False
-                self._loop_seen = time.monotonic()
-            if inbox.closed or self.stopping:
+                self._liveness.idle = False
+                self._liveness.check_in()
+            if inbox.closed or self.loop_ending:
                 return
             if msg is not None or timeout is not None:
                 yield msg
@@ -362,42 +419,39 @@ class Service:
         return self.bus.subscribe(keys, depth=depth, max_bytes=max_bytes)
 
     def wait_for_consumers(self, output: str, among: Sequence[str]) -> None:
-        """Wait (stoppably, at most ``CONSUMERS_TIMEOUT_S``) until the services of ``among``
-        that subscribe to ``output`` are up: do not publish into the void. Something lost
-        while they link up is re-sent by the caller."""
+        """Wait (until the loop ends, at most ``CONSUMERS_TIMEOUT_S``) until the services of
+        ``among`` that subscribe to ``output`` are up: do not publish into the void. Something
+        lost while they link up is re-sent by the caller."""
         names = consumers(output, tuple(among))
-        missing = self.bus.wait_alive(names, CONSUMERS_TIMEOUT_S, stop=lambda: self.stopping)
-        if missing and not self.stopping:
+        missing = self.bus.wait_alive(names, CONSUMERS_TIMEOUT_S, stop=lambda: self.loop_ending)
+        if missing and not self.loop_ending:
             self.log.warning("%s not up yet; publishing anyway", ", ".join(sorted(missing)))
 
-    def wait_until_stopped(self) -> None:
-        """Idle until the service is asked to stop (a loop whose work is done)."""
-        self._idle = True
+    def wait_for_loop_end(self) -> None:
+        """Idle until the loop is asked to end (a loop whose work is done)."""
+        self._liveness.idle = True
         try:
-            self.stop_event.wait()
+            self._loop_end.wait()
         finally:
-            self._idle = False
+            self._liveness.idle = False
 
     @property
-    def stopping(self) -> bool:
-        """True once asked to stop. Asked from the loop's thread, it also marks the loop as
-        alive (``Status.loop_age_s``): a loop with no inbox (a start-up wait) checks it."""
-        if threading.get_ident() == self._loop_thread:
-            self._loop_seen = time.monotonic()
-        return self._signals.received is not None or self.stop_event.is_set()
+    def loop_ending(self) -> bool:
+        """True once the loop is asked to end (the process shuts down, or an episode ends).
+        Asked from the loop's thread, it also marks the loop as alive (``Status.loop_age_s``):
+        a loop with no inbox (a start-up wait) checks it."""
+        self._liveness.check_in_from_loop()
+        return self._signals.received is not None or self._loop_end.is_set()
 
     def loop_age_s(self) -> float:
         """Seconds the loop has been busy since it last waited for input or checked
-        ``stopping`` (0 while it waits, and until it is ready)."""
-        seen = self._loop_seen
-        if seen is None or self.state != "ready" or self._idle:
-            return 0.0
-        return max(0.0, time.monotonic() - seen)
+        ``loop_ending`` (0 while it waits, and until it is ready)."""
+        return self._liveness.age_s(self.state == "ready")
 
     def ready(self) -> None:
         """Declare the liveliness token: the supervisor starts the next service on it."""
         self.bus.declare_alive(self.name)
-        self._loop_seen = time.monotonic()  # what came before (a compile, a render) is start-up
+        self._liveness.check_in()  # what came before (a compile, a render) is start-up
         self.state = "ready"
         self._publish_status()
         self.log.info("ready")
@@ -425,9 +479,9 @@ class Service:
         self._report.set()
 
     def _heartbeat(self) -> None:
-        while not self._exit.is_set():
+        while not self._shutdown.is_set():
             asked = self._report.wait(HEARTBEAT_S)
-            if self._exit.is_set():
+            if self._shutdown.is_set():
                 return
             self._report.clear()
             try:
@@ -435,11 +489,12 @@ class Service:
             except Exception as exc:  # the session may be closing
                 self.log.debug("status not published: %s", exc)
             if asked:
-                self._exit.wait(REPORT_S)
+                self._shutdown.wait(REPORT_S)
 
     def run(self, loop: Callable[[Service], None]) -> int:
         """Load the scenario, open the bus, run ``loop(self)`` until it returns or a signal
-        asks to stop, and again for every episode announced; return the process exit code."""
+        asks the process to end, and again for every episode announced; return the process
+        exit code."""
         self._signals.install()
         die_with_parent()
         try:
@@ -461,10 +516,12 @@ class Service:
                 beat.start()
                 episodes = self.bus.subscribe({self.bus.keys.episodes: Episode}, depth=16)
                 threading.Thread(
-                    target=self._listen_for_episodes, args=(episodes,), name="episodes",
+                    target=self._listen_for_episodes,
+                    args=(episodes,),
+                    name="episodes",
                     daemon=True,
-                ).start()  # fmt: skip
-                self._loop_thread = threading.get_ident()
+                ).start()
+                self._liveness.thread = threading.get_ident()
                 try:
                     while True:
                         mark = self.bus.mark()
@@ -479,9 +536,9 @@ class Service:
                             break
                         self._begin(*nxt)
                 finally:
-                    self._loop_thread = None
+                    self._liveness.thread = None
                     self.state = "stopping"
-                    self.stop()
+                    self.shut_down()
                     try:
                         self._publish_status()
                     except Exception:  # shutting down: the status is best effort
@@ -514,16 +571,15 @@ class Service:
     ) -> T | None:
         """``ask`` until an answer comes, the service stops or ``deadline_s`` passes, at most
         once every ``QUERY_RETRY_S``. A key that nobody serves yet is answered at once with
-        nothing: asked in a tight loop (5000 queries a second) it floods the hub, which then
-        admitted no new session — a campaign's first stacks lost their camera and recorder
-        so, each features service spinning while it waited for the camera's reference."""
+        nothing: asked in a tight loop, thousands of queries a second flood the hub until it
+        admits no new session."""
         end = None if deadline_s is None else time.monotonic() + deadline_s
-        while not self.stopping and (end is None or time.monotonic() < end):
+        while not self.loop_ending and (end is None or time.monotonic() < end):
             asked = time.monotonic()
             answer = self.ask(key, decode, what)
             if answer is not None:
                 return answer
-            self.stop_event.wait(max(0.0, QUERY_RETRY_S - (time.monotonic() - asked)))
+            self._loop_end.wait(max(0.0, QUERY_RETRY_S - (time.monotonic() - asked)))
         return None
 
     def fetch_later(self, key: str, decode: Callable[[bytes], T], what: str) -> Future[T | None]:
@@ -554,5 +610,5 @@ def service_main(
     loop: Callable[[Service], None],
     extra_arguments: Callable[[argparse.ArgumentParser], None] | None = None,
 ) -> None:
-    """Entry point of ``python -m services.<name>``."""
+    """Entry point of ``python -m vservo.services.<name>``."""
     raise SystemExit(Service(name, extra_arguments=extra_arguments).run(loop))

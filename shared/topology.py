@@ -9,8 +9,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from shared.keys import Keys
-from shared.messages import (
+from vservo.shared.keys import Keys
+from vservo.shared.messages import (
     Command,
     Image,
     Matches,

@@ -9,14 +9,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.config import Scenario
-from shared.control.servo import Frame
-from shared.control.session import Decision, ServoSession
-from shared.geometry.lens import Lens
-from shared.sim.camera import FrameNoise, perturb
-from shared.sim.robot import make_robot
-from shared.sim.scene import Scene
-from shared.vision.pipeline import FeaturePipeline
+from vservo.shared.config import Scenario
+from vservo.shared.control.servo import Frame
+from vservo.shared.control.session import Decision, ServoSession
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.sim.camera import FrameNoise, perturb
+from vservo.shared.sim.robot import make_robot
+from vservo.shared.sim.scene import Scene
+from vservo.shared.vision.pipeline import FeaturePipeline
 
 
 @dataclass

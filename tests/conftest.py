@@ -17,12 +17,12 @@ from typing import Any, TypeVar
 import numpy as np
 import pytest
 
-from deploy.bench.common import free_port
-from deploy.catalogue import scenario_file
-from shared.bus import Bus, BusConfig
-from shared.config import CameraConfig
-from shared.geometry.lens import Lens
-from shared.messages import (
+from vservo.deploy.bench.common import free_port
+from vservo.deploy.catalogue import scenario_file
+from vservo.shared.bus import Bus, BusConfig
+from vservo.shared.config import CameraConfig
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.messages import (
     Command,
     Episode,
     Image,
@@ -49,7 +49,7 @@ VALID_MESSAGES: dict[type[Message], Message] = {
     State: State(seq=3, stamp=0.3, pose=np.array([0.1, -0.2, 0.05]), twist=np.zeros(3)),
     Image: Image(
         seq=1, stamp=0.1, pose=np.zeros(3), pixels=np.zeros((8, 9, 3), np.uint8), **PINHOLE
-    ),  # fmt: skip
+    ),
     Matches: Matches(
         seq=2,
         stamp=0.2,
@@ -94,7 +94,7 @@ def hub(endpoint: str, robot: str) -> Iterator[Bus]:
 
 
 class ServiceProcess:
-    """A real ``python -m services.<name>`` process; its output is collected in ``lines``."""
+    """A real ``python -m vservo.services.<name>`` process; its output is collected in ``lines``."""
 
     def __init__(self, name: str, args: list[str]) -> None:
         self.name = name
@@ -102,7 +102,7 @@ class ServiceProcess:
         if "--scenario" not in args:  # what the supervisor passes when it starts one
             args = ["--scenario", str(scenario_file("paper-exp1")), *args]
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", f"services.{name}", *args],
+            [sys.executable, "-m", f"vservo.services.{name}", *args],
             cwd=REPO,
             stdout=subprocess.PIPE,
             stderr=subprocess.STDOUT,
@@ -253,10 +253,14 @@ def vservo(
     """``vservo ARGS`` from this repository's code, run to its end in ``cwd``, its output
     captured (``timeout`` s at most)."""
     return subprocess.run(
-        [sys.executable, "-m", "deploy.cli", *args], cwd=cwd, capture_output=True, text=True,
-        timeout=timeout, stdin=subprocess.DEVNULL,
+        [sys.executable, "-m", "vservo.deploy.cli", *args],
+        cwd=cwd,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        stdin=subprocess.DEVNULL,
         env=dict(os.environ, PYTHONPATH=str(REPO)),
-    )  # fmt: skip
+    )
 
 
 class VservoProcess:
@@ -265,11 +269,15 @@ class VservoProcess:
 
     def __init__(self, args: list[str], cwd: Path) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", *args],
-            cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-            stdin=subprocess.DEVNULL, start_new_session=True,
+            [sys.executable, "-m", "vservo.deploy.cli", *args],
+            cwd=cwd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            stdin=subprocess.DEVNULL,
+            start_new_session=True,
             env=dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(REPO)),
-        )  # fmt: skip
+        )
         self.out: list[str] = []
         self.err: list[str] = []
         self.seen: set[int] = set()

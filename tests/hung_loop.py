@@ -7,13 +7,13 @@ from __future__ import annotations
 import sys
 import threading
 
-from shared.runtime import Service
+from vservo.shared.runtime import Service
 
 
 def loop(svc: Service) -> None:
     svc.ready()
     svc.log.info("ready; now the loop blocks for good")
-    threading.Event().wait()  # never checks svc.stopping again
+    threading.Event().wait()  # never checks svc.loop_ending again
 
 
 if __name__ == "__main__":

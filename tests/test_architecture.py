@@ -10,8 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from shared.topology import FLOW
 from tests.conftest import REPO
+from vservo.shared.topology import FLOW
 
 PACKAGES = ("shared", "services", "deploy")
 # What each part of the library may import from the rest of it (besides itself).
@@ -51,9 +51,9 @@ def _modules() -> dict[str, Path]:
 MODULES = _modules()
 
 
-def _imports(path: Path) -> set[str]:
-    """The project modules a file imports, at any depth of its code (``from pkg import mod``
-    counts as ``pkg.mod``, not as the package)."""
+def _imported(path: Path) -> set[str]:
+    """Every module a file imports, at any depth of its code (``from pkg import mod`` counts
+    as ``pkg.mod``, not as the package)."""
     found = set()
     for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
         if isinstance(node, ast.Import):
@@ -61,8 +61,15 @@ def _imports(path: Path) -> set[str]:
         elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
             for alias in node.names:
                 sub = f"{node.module}.{alias.name}"
-                found.add(sub if sub in MODULES else node.module)
-    return {m for m in found if m.split(".")[0] in PACKAGES}
+                found.add(sub if sub.removeprefix("vservo.") in MODULES else node.module)
+    return found
+
+
+def _imports(path: Path) -> set[str]:
+    """The project modules a file imports, named by their folder in the repository
+    (``vservo.shared.keys`` → ``shared.keys``)."""
+    named = {m.removeprefix("vservo.") for m in _imported(path) if m.startswith("vservo.")}
+    return {m for m in named if m.split(".")[0] in PACKAGES}
 
 
 GRAPH = {
@@ -87,6 +94,19 @@ def _layer(module: str) -> int:
     if module.startswith("deploy.bench"):
         return 3
     return {"shared": 0, "services": 1, "deploy": 2}[module.split(".")[0]]
+
+
+def test_the_code_is_imported_by_its_installed_name_only() -> None:
+    """``vservo.shared``, never ``shared``: the repository's folders are installed as parts of
+    the one package ``vservo``, and a bare name would load a second copy of a module (or none,
+    outside the repository)."""
+    bare = sorted(
+        f"{path.relative_to(REPO)} imports {m}"
+        for path in [*MODULES.values(), *(REPO / "tests").rglob("*.py")]
+        for m in _imported(path)
+        if m.split(".")[0] in PACKAGES
+    )
+    assert not bare, "\n".join(bare)
 
 
 def test_layers_import_downwards_only() -> None:

@@ -10,8 +10,8 @@ import numpy as np
 import pybullet
 import pytest
 
-from shared.sim.arm import ARM_JOINTS, Arm, damped_least_squares
-from shared.sim.urdf import arm_joints
+from vservo.shared.sim.arm import ARM_JOINTS, Arm, damped_least_squares
+from vservo.shared.sim.urdf import arm_joints
 
 # A camera 5 cm ahead of the flange along its z axis, its axes the flange's.
 EMC = np.eye(4)
@@ -77,6 +77,7 @@ def test_the_joints_read_from_the_urdf_are_pybullets(arm: Arm) -> None:
     np.testing.assert_array_equal(limits.velocity, [i[11] for i in info])
 
 
+@pytest.mark.slow
 def test_the_cli_does_not_print_pybullets_banner() -> None:
     """pybullet prints a line when imported: the command line's modules must not import it,
     or that line would open the output that programs read (``vservo status --json``, the
@@ -133,19 +134,20 @@ def test_the_inverse_is_damped_at_a_singularity() -> None:
 
 
 @pytest.mark.parametrize("name", ["arm-visp-tutorial", "arm-illumination", "arm-occlusion"])
+@pytest.mark.slow
 def test_the_arm_servoes_from_visps_tutorial_start_in_process(name: str) -> None:
     """The whole loop without the services: pybullet renders the flange camera, the
     scenario's perturbations apply as the camera service applies them, SURF and PROSAC match
     it against the goal image, the 6-DOF law commands the camera, the arm turns it into joint
     velocities. From ViSP's tutorial start it reaches the goal, in the dark and behind an
     occluder too."""
-    from deploy.catalogue import load_scenario
-    from shared.control.servo import ServoController
-    from shared.geometry.frames import pose_vector
-    from shared.sim.arm import camera_start
-    from shared.sim.camera import perturb, sensor_noise
-    from shared.sim.scene import Scene
-    from shared.vision.pipeline import FeaturePipeline
+    from vservo.deploy.catalogue import load_scenario
+    from vservo.shared.control.servo import ServoController
+    from vservo.shared.geometry.frames import pose_vector
+    from vservo.shared.sim.arm import camera_start
+    from vservo.shared.sim.camera import perturb, sensor_noise
+    from vservo.shared.sim.scene import Scene
+    from vservo.shared.vision.pipeline import FeaturePipeline
 
     sc = load_scenario(name)
     with Scene(sc) as scene:

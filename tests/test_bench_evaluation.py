@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from deploy.bench.evaluation import score_pair, synthetic_warps
-from shared.vision.features import Detector
+from vservo.deploy.bench.evaluation import score_pair, synthetic_warps
+from vservo.shared.vision.features import Detector
 
 
 def test_identity_pair_scores_one_and_a_wrong_homography_scores_nothing(photos: dict) -> None:
@@ -39,7 +39,7 @@ def test_synthetic_warps_are_seeded_and_cover_every_family(photos: dict) -> None
 
 
 def test_blur_kernels_are_the_shapes_they_model() -> None:
-    from deploy.bench.evaluation import defocus_kernel, jpeg, motion_kernel
+    from vservo.deploy.bench.evaluation import defocus_kernel, jpeg, motion_kernel
 
     disc = defocus_kernel(3.0)
     assert disc.shape == (7, 7) and np.isclose(disc.sum(), 1.0)

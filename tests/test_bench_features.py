@@ -9,6 +9,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 
 from tests.conftest import vservo
 
@@ -26,13 +27,25 @@ def _oxford_folder(root: Path, image: np.ndarray) -> None:
         np.savetxt(seq / f"H1to{k}p", H)
 
 
+@pytest.mark.slow
 def test_bench_features_prints_a_table_and_writes_json(tmp_path: Path, photos: dict) -> None:
     _oxford_folder(tmp_path / "data", photos["camera"])
     out = tmp_path / "features.json"
     r = _vservo(
-        "bench", "features", "--photos", "camera", "--detectors", "surf", "orb",
-        "--repeats", "1", "--data", str(tmp_path / "data"), "--json", str(out),
-    )  # fmt: skip
+        "bench",
+        "features",
+        "--photos",
+        "camera",
+        "--detectors",
+        "surf",
+        "orb",
+        "--repeats",
+        "1",
+        "--data",
+        str(tmp_path / "data"),
+        "--json",
+        str(out),
+    )
     assert r.returncode == 0, r.stderr
     assert "matching score by family" in r.stdout and "surf" in r.stdout
     result = json.loads(out.read_text())
@@ -52,6 +65,7 @@ def test_bench_features_prints_a_table_and_writes_json(tmp_path: Path, photos: d
     assert data["homography_ok"] == 2 and data["matching_score"] > 0.2
 
 
+@pytest.mark.slow
 def test_bench_features_rejects_bad_arguments(tmp_path: Path) -> None:
     r = _vservo("bench", "features", "--data", str(tmp_path / "missing"))
     assert r.returncode != 0 and "not a directory" in r.stderr
@@ -59,12 +73,23 @@ def test_bench_features_rejects_bad_arguments(tmp_path: Path) -> None:
     assert r.returncode != 0 and "unknown detector" in r.stderr
 
 
+@pytest.mark.slow
 def test_bench_robust_compares_every_method_on_the_same_scenes(tmp_path: Path) -> None:
     out = tmp_path / "robust.json"
     r = _vservo(
-        "bench", "robust", "--trials", "4", "--sizes", "60",
-        "--methods", "prosac", "ransac", "opencv-prosac", "--json", str(out),
-    )  # fmt: skip
+        "bench",
+        "robust",
+        "--trials",
+        "4",
+        "--sizes",
+        "60",
+        "--methods",
+        "prosac",
+        "ransac",
+        "opencv-prosac",
+        "--json",
+        str(out),
+    )
     assert r.returncode == 0, r.stderr
     assert "success %" in r.stdout
     rows = json.loads(out.read_text())["rows"]
@@ -82,6 +107,7 @@ def test_bench_robust_compares_every_method_on_the_same_scenes(tmp_path: Path) -
     assert "hard family" in r.stdout
 
 
+@pytest.mark.slow
 def test_bench_matching_reproduces_figure_6_layout(tmp_path: Path) -> None:
     out = tmp_path / "matching.json"
     r = _vservo("bench", "matching", "--photos", "camera", "--json", str(out))
@@ -97,7 +123,8 @@ def test_bench_matching_reproduces_figure_6_layout(tmp_path: Path) -> None:
     assert {x["change"] for x in rows} == {"viewpoint", "scale", "illumination", "rotation"}
     assert all(0.0 <= x["efficiency"] <= 1.0 for x in rows)
     surf_light = next(
-        x for x in rows if x["detector"] == "surf" and x["estimator"] == "prosac"
-        and x["change"] == "illumination"
-    )  # fmt: skip
+        x
+        for x in rows
+        if x["detector"] == "surf" and x["estimator"] == "prosac" and x["change"] == "illumination"
+    )
     assert surf_light["homography_success"] == 1.0 and surf_light["paper_percent"] == 97

@@ -11,11 +11,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deploy.supervisor import profile_files
-from shared.bus import BusConfig, BusError, Inbox, load_zenoh_file
-from shared.config import ConfigError
-from shared.messages import Image, Message, State
 from tests.conftest import PINHOLE
+from vservo.deploy.supervisor import profile_files
+from vservo.shared.bus import BusConfig, BusError, Inbox, load_zenoh_file
+from vservo.shared.config import ConfigError
+from vservo.shared.messages import Image, Message, State
 
 
 def _put(inbox: Inbox[Any], key: str, cls: type[Message], payload: bytes) -> None:
@@ -128,7 +128,7 @@ def test_iterating_an_inbox_waits_for_each_message_and_ends_when_it_is_closed() 
 
 
 def test_a_runs_end_takes_what_is_queued_and_waits_for_its_last_frame() -> None:
-    from deploy.runner import _until_seq
+    from vservo.deploy.runner import _until_seq
 
     inbox: Inbox[State] = Inbox(depth=16)
     for k in (1, 2):

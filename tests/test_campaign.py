@@ -13,12 +13,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deploy.bench.campaign import CONFIGURATIONS, trial_scenario
-from deploy.cli import build_parser
-from deploy.output import write_atomic
-from shared.config import scenario_from_toml
-from shared.geometry.frames import homogeneous, rotation_thetau, thetau_rotation
 from tests.conftest import free_port, vservo
+from vservo.deploy.bench.campaign.sampling import CONFIGURATIONS, trial_scenario
+from vservo.deploy.cli import build_parser
+from vservo.deploy.output import write_atomic
+from vservo.shared.config import scenario_from_toml
+from vservo.shared.geometry.frames import homogeneous, rotation_thetau, thetau_rotation
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -66,10 +66,25 @@ def test_trials_are_seeded_and_inside_the_papers_ranges() -> None:
 def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> None:
     out = tmp_path / "campaign.json"
     r = _vservo(
-        "bench", "campaign", "--trials", "2", "--seed", "5", "--workers", "2",
-        "--configs", "default,unicycle,arm", "--max-iterations", "150",
-        "--out", str(tmp_path / "c"), "--keep", "all", "--json", str(out),
-    )  # fmt: skip
+        "bench",
+        "campaign",
+        "--trials",
+        "2",
+        "--seed",
+        "5",
+        "--workers",
+        "2",
+        "--configs",
+        "default,unicycle,arm",
+        "--max-iterations",
+        "150",
+        "--out",
+        str(tmp_path / "c"),
+        "--keep",
+        "all",
+        "--json",
+        str(out),
+    )
     print(r.stdout)  # the table, kept in the test's log
     assert r.returncode == 0, r.stdout + r.stderr
     result = json.loads(out.read_text())
@@ -100,31 +115,54 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
     # Each run's result beside its recording, as the table has it (file names relative).
     for c in result["configurations"].values():
         for row in c["trials"]:
-            stored = json.loads((tmp_path / "c" / f"trial-{row['trial']}-{row['config']}.json")
-                                .read_text())  # fmt: skip
-            assert stored == {**row, "recording": Path(row["recording"]).name,
-                              "log": Path(row["log"]).name}  # fmt: skip
+            stored = json.loads(
+                (tmp_path / "c" / f"trial-{row['trial']}-{row['config']}.json").read_text()
+            )
+            assert stored == {
+                **row,
+                "recording": Path(row["recording"]).name,
+                "log": Path(row["log"]).name,
+            }
     assert result["runs_per_hour"] > 0 and "runs per hour" in r.stdout
     # Each worker thread's stack served several runs; a run served after others gives what
     # a fresh stack's `vservo run` of its scenario gives.
     rows = [row for c in result["configurations"].values() for row in c["trials"]]
     assert sorted(row["episode"] for row in rows)[-1] >= 3, rows
     for arm in ("", "-arm"):  # a planar run and an arm's, each on a stack used before
-        row = max((r for r in rows if (r["config"] == "arm") == bool(arm)),
-                  key=lambda r: r["episode"])  # fmt: skip
+        row = max(
+            (r for r in rows if (r["config"] == "arm") == bool(arm)), key=lambda r: r["episode"]
+        )
         assert row["episode"] >= 2, rows
         config = row["config"]
         scenario = tmp_path / "c" / f"trial-{row['trial']}{arm}.toml"
         sets = [a for item in CONFIGURATIONS[config] for a in ("--set", item)]
-        fresh = _vservo("run", "--scenario", str(scenario), *sets,
-                        "--json", str(tmp_path / f"fresh-{config}.json"),
-                        "--record", str(tmp_path / f"fresh-{config}.rrd"),
-                        "--endpoint", f"tcp/127.0.0.1:{free_port()}")  # fmt: skip
+        fresh = _vservo(
+            "run",
+            "--scenario",
+            str(scenario),
+            *sets,
+            "--json",
+            str(tmp_path / f"fresh-{config}.json"),
+            "--record",
+            str(tmp_path / f"fresh-{config}.rrd"),
+            "--endpoint",
+            f"tcp/127.0.0.1:{free_port()}",
+        )
         assert fresh.returncode in (0, 1), fresh.stdout + fresh.stderr
         summary = json.loads((tmp_path / f"fresh-{config}.json").read_text())
-        for field in ("converged", "iterations", "final_feature_error_px", "final_pose_error",
-                      "lost_frames", "path_length_m", "straight_line_m", "min_target_in_view",
-                      "inlier_ratio", "inlier_ratio_min", "joint_limit_margin_rad"):  # fmt: skip
+        for field in (
+            "converged",
+            "iterations",
+            "final_feature_error_px",
+            "final_pose_error",
+            "lost_frames",
+            "path_length_m",
+            "straight_line_m",
+            "min_target_in_view",
+            "inlier_ratio",
+            "inlier_ratio_min",
+            "joint_limit_margin_rad",
+        ):
             assert row[field] == summary[field], (config, field)
     # The campaign's recordings overlay in one report, a row and a curve per run.
     recordings = sorted(str(p) for p in (tmp_path / "c").glob("trial-*.rrd"))
@@ -140,8 +178,9 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
     assert (tmp_path / "report" / "positioning_errors.png").stat().st_size > 10_000
     # The same folder again: refused before anything runs, saying the way out.
     before = sorted(p.name for p in (tmp_path / "c").iterdir())
-    again = _vservo("bench", "campaign", "--trials", "2", "--seed", "5", "--out",
-                    str(tmp_path / "c"))  # fmt: skip
+    again = _vservo(
+        "bench", "campaign", "--trials", "2", "--seed", "5", "--out", str(tmp_path / "c")
+    )
     assert again.returncode == 2, again.stdout + again.stderr
     assert "already holds a campaign's results" in again.stderr and "--resume" in again.stderr
     assert sorted(p.name for p in (tmp_path / "c").iterdir()) == before
@@ -173,9 +212,18 @@ def test_the_campaign_defaults_fit_the_common_question() -> None:
 def test_bench_servo_prints_the_table_with_the_papers_numbers(tmp_path: Path) -> None:
     out = tmp_path / "servo.json"
     r = _vservo(
-        "bench", "servo", "--scenarios", "paper-exp1", "--detectors", "surf",
-        "--estimators", "prosac", "ransac", "--json", str(out),
-    )  # fmt: skip
+        "bench",
+        "servo",
+        "--scenarios",
+        "paper-exp1",
+        "--detectors",
+        "surf",
+        "--estimators",
+        "prosac",
+        "ransac",
+        "--json",
+        str(out),
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     rows = json.loads(out.read_text())["rows"]
     assert [(x["detector"], x["estimator"]) for x in rows] == [
@@ -183,9 +231,16 @@ def test_bench_servo_prints_the_table_with_the_papers_numbers(tmp_path: Path) ->
         ("surf", "ransac"),
     ]
     keys = {
-        "scenario", "detector", "estimator", "converged", "iterations",
-        "final_feature_error_px", "final_pose_error", "mismatches", "ms_per_iteration",
-    }  # fmt: skip
+        "scenario",
+        "detector",
+        "estimator",
+        "converged",
+        "iterations",
+        "final_feature_error_px",
+        "final_pose_error",
+        "mismatches",
+        "ms_per_iteration",
+    }
     for x in rows:
         assert keys <= set(x) and x["converged"] and x["mismatches"] == 0
     assert "λ = 1" in r.stdout and "70" in r.stdout  # the paper's count beside ours

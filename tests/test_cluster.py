@@ -31,10 +31,19 @@ from tests.conftest import (
 
 SEED, ITERATIONS = 11, "12"
 COMPARED = (
-    "converged", "cause", "iterations", "final_feature_error_px", "final_pose_error",
-    "lost_frames", "path_length_m", "straight_line_m", "min_target_in_view", "mismatches",
-    "inlier_ratio", "inlier_ratio_min",
-)  # fmt: skip
+    "converged",
+    "cause",
+    "iterations",
+    "final_feature_error_px",
+    "final_pose_error",
+    "lost_frames",
+    "path_length_m",
+    "straight_line_m",
+    "min_target_in_view",
+    "mismatches",
+    "inlier_ratio",
+    "inlier_ratio_min",
+)
 
 
 _vservo = partial(vservo, timeout=600)
@@ -54,9 +63,22 @@ def _results(path: Path) -> dict[tuple[int, str], dict[str, Any]]:
 def local(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[int, str], dict[str, Any]]:
     """Six trials on this machine (Dask in this process), the reference."""
     d = tmp_path_factory.mktemp("local")
-    r = _vservo("bench", "campaign", "--trials", "6", "--seed", str(SEED), "--workers", "2",
-                "--max-iterations", ITERATIONS, "--out", str(d / "c"), "--json",
-                str(d / "c.json"))  # fmt: skip
+    r = _vservo(
+        "bench",
+        "campaign",
+        "--trials",
+        "6",
+        "--seed",
+        str(SEED),
+        "--workers",
+        "2",
+        "--max-iterations",
+        ITERATIONS,
+        "--out",
+        str(d / "c"),
+        "--json",
+        str(d / "c.json"),
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     assert "runs per hour on this machine" in r.stdout
     assert not (d / "c" / ".running").exists()
@@ -87,7 +109,7 @@ class Cluster:
                 "--name",
                 f"w{i}",
                 log=f"worker{i}",
-            )  # fmt: skip
+            )
             for i in range(2)
         ]
 
@@ -95,9 +117,12 @@ class Cluster:
         out = open(self.folder / f"{log or args[0]}.log", "wb")  # noqa: SIM115 - kept open
         proc = subprocess.Popen(
             [str(Path(sys.executable).parent / "dask"), *args],
-            cwd=self.folder, stdout=out, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            cwd=self.folder,
+            stdout=out,
+            stderr=subprocess.STDOUT,
+            stdin=subprocess.DEVNULL,
             start_new_session=True,
-        )  # fmt: skip
+        )
         self.procs.append(proc)
         return proc
 
@@ -130,7 +155,7 @@ def cluster(tmp_path: Path) -> Iterator[Cluster]:
 
 
 def _trial_processes(pid: int) -> list[int]:
-    return [p for p in descendants(pid) if "deploy.bench.campaign" in cmdline(p)]
+    return [p for p in descendants(pid) if "vservo.deploy.bench.campaign" in cmdline(p)]
 
 
 @pytest.mark.slow
@@ -139,23 +164,44 @@ def test_a_cluster_gives_the_local_results_though_a_worker_is_killed(
 ) -> None:
     out = tmp_path / "c"
     campaign = VservoProcess(
-        ["bench", "campaign", "--trials", "6", "--seed", str(SEED), "--max-iterations",
-         ITERATIONS, "--scheduler", cluster.address, "--files", "client", "--keep", "all",
-         "--out", str(out), "--json", str(tmp_path / "c.json")],
+        [
+            "bench",
+            "campaign",
+            "--trials",
+            "6",
+            "--seed",
+            str(SEED),
+            "--max-iterations",
+            ITERATIONS,
+            "--scheduler",
+            cluster.address,
+            "--files",
+            "client",
+            "--keep",
+            "all",
+            "--out",
+            str(out),
+            "--json",
+            str(tmp_path / "c.json"),
+        ],
         tmp_path,
-    )  # fmt: skip
+    )
     try:
         # A trial's stack at work on worker 0: kill that worker's process (its nanny starts
         # another), as an out-of-memory killer or a crash would.
         def stack_on_worker0() -> list[int]:
-            return [t for t in _trial_processes(cluster.workers[0].pid)
-                    if any("services.simulator" in cmdline(p) for p in descendants(t))]  # fmt: skip
+            simulator = "vservo.services.simulator"
+            return [
+                t
+                for t in _trial_processes(cluster.workers[0].pid)
+                if any(simulator in cmdline(p) for p in descendants(t))
+            ]
 
         trials = wait_for(stack_on_worker0, 300)
         assert trials, campaign.told() + cluster.log("worker0")
         worker = int(Path(f"/proc/{trials[0]}/stat").read_text().rsplit(")", 1)[1].split()[1])
         stack = descendants(worker)
-        assert any("services.features" in cmdline(p) for p in stack), stack
+        assert any("vservo.services.features" in cmdline(p) for p in stack), stack
         os.kill(worker, signal.SIGKILL)
         killed = time.monotonic()
         assert wait_for(lambda: not alive(stack), 30), {p: cmdline(p) for p in alive(stack)}
@@ -180,12 +226,24 @@ def test_resume_after_the_client_was_killed_redoes_and_loses_nothing(
     local: dict[tuple[int, str], dict[str, Any]], tmp_path: Path
 ) -> None:
     out = tmp_path / "c"
-    args = ["bench", "campaign", "--trials", "4", "--seed", str(SEED), "--workers", "2",
-            "--max-iterations", ITERATIONS, "--out", str(out)]  # fmt: skip
+    args = [
+        "bench",
+        "campaign",
+        "--trials",
+        "4",
+        "--seed",
+        str(SEED),
+        "--workers",
+        "2",
+        "--max-iterations",
+        ITERATIONS,
+        "--out",
+        str(out),
+    ]
     first = VservoProcess(args, tmp_path)
     try:
         assert wait_for(lambda: first.said("1/4 runs done"), 300), first.told()
-        assert wait_for(lambda: first.running("services.simulator"), 120), first.told()
+        assert wait_for(lambda: first.running("vservo.services.simulator"), 120), first.told()
         first.seen |= descendants(first.proc.pid)
         os.kill(first.proc.pid, signal.SIGKILL)  # the client alone, as kill -9 does
         first.proc.wait(timeout=10)
@@ -197,10 +255,16 @@ def test_resume_after_the_client_was_killed_redoes_and_loses_nothing(
     done = {p.name: (p.read_bytes(), p.stat().st_mtime_ns) for p in out.glob("trial-*.json")}
     assert 1 <= len(done) < 4, done
     # A run whose stack failed is no result: resuming runs it again.
-    failed = next(out / f"trial-{k}-default.json" for k in range(4)
-                  if f"trial-{k}-default.json" not in done)  # fmt: skip
-    stack = {"trial": int(failed.name.split("-")[1]), "config": "default", "converged": False,
-             "cause": "stack", "error": "the stack did not start"}  # fmt: skip
+    failed = next(
+        out / f"trial-{k}-default.json" for k in range(4) if f"trial-{k}-default.json" not in done
+    )
+    stack = {
+        "trial": int(failed.name.split("-")[1]),
+        "config": "default",
+        "converged": False,
+        "cause": "stack",
+        "error": "the stack did not start",
+    }
     failed.write_text(json.dumps(stack))
 
     again = _vservo(*args, "--resume", "--json", str(tmp_path / "c.json"))
@@ -213,21 +277,25 @@ def test_resume_after_the_client_was_killed_redoes_and_loses_nothing(
         assert (out / name).read_bytes() == data and (out / name).stat().st_mtime_ns == mtime
     assert not (out / ".running").exists()
     # Another seed in the same folder: refused, saying why.
-    other = _vservo("bench", "campaign", "--trials", "4", "--seed", "12", "--out", str(out),
-                    "--resume")  # fmt: skip
+    other = _vservo(
+        "bench", "campaign", "--trials", "4", "--seed", "12", "--out", str(out), "--resume"
+    )
     assert other.returncode == 2 and "--seed 11" in other.stderr, other.stderr
 
 
+@pytest.mark.slow
 def test_a_scheduler_that_does_not_answer_and_a_folder_without_a_campaign_are_refused(
     tmp_path: Path,
 ) -> None:
     nobody = f"tcp://127.0.0.1:{free_port()}"
-    r = _vservo("bench", "campaign", "--trials", "1", "--scheduler", nobody, "--out",
-                str(tmp_path / "c"))  # fmt: skip
+    r = _vservo(
+        "bench", "campaign", "--trials", "1", "--scheduler", nobody, "--out", str(tmp_path / "c")
+    )
     assert r.returncode == 2 and f"--scheduler {nobody}: no Dask scheduler answered" in r.stderr
     assert "Traceback" not in r.stderr, r.stderr
-    r = _vservo("bench", "campaign", "--trials", "1", "--scheduler", nobody, "--out",
-                str(tmp_path / "c"))  # fmt: skip
+    r = _vservo(
+        "bench", "campaign", "--trials", "1", "--scheduler", nobody, "--out", str(tmp_path / "c")
+    )
     assert "no Dask scheduler answered" in r.stderr, r.stderr  # not: the folder is taken
     r = _vservo("bench", "campaign", "--trials", "1", "--resume", "--out", str(tmp_path / "d"))
     assert r.returncode == 2 and "holds no campaign" in r.stderr, r.stderr

@@ -7,11 +7,11 @@ from pathlib import Path
 
 import pytest
 
-from deploy.catalogue import load_scenario, load_stack, scenario_names
-from shared.config import ConfigError, FeaturesConfig
-from shared.runtime import parse_overrides
-from shared.vision.features import DETECTORS
-from shared.vision.robust import METHODS
+from vservo.deploy.catalogue import load_scenario, load_stack, scenario_names
+from vservo.shared.config import ConfigError, FeaturesConfig
+from vservo.shared.runtime import parse_overrides
+from vservo.shared.vision.features import DETECTORS
+from vservo.shared.vision.robust import METHODS
 
 PAPER = ("paper-exp1", "table1-brightness", "table1-rotation", "table1-scale")
 
@@ -96,7 +96,7 @@ def test_a_missing_goal_image_is_refused_where_it_is_read_not_where_it_is_taken(
 ) -> None:
     """``vservo capture`` takes the goal image a scenario names: loading the scenario must
     not need it. A stack that runs the features service refuses it before it starts."""
-    from deploy.supervisor import Supervisor
+    from vservo.deploy.supervisor import Supervisor
 
     path = _write(tmp_path, 'name = "x"\n[features]\nreference_image = "goal.png"\n')
     sc = load_scenario(str(path))

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from deploy.cpu_latency import PM_QOS_FILE, CpuLatencyRequest, effective_latency_us
-from deploy.supervisor import Supervisor
-from shared.config.stack import NO_CPU_LATENCY_REQUEST
 from tests.conftest import REPO, free_port
+from vservo.deploy.cpu_latency import PM_QOS_FILE, CpuLatencyRequest, effective_latency_us
+from vservo.deploy.supervisor import Supervisor
+from vservo.shared.config.stack import NO_CPU_LATENCY_REQUEST
 
 LATENCY_US = 7  # a value nothing else asks for, so the kernel's answer shows our request
 
@@ -100,7 +100,7 @@ def test_the_supervisor_holds_the_stacks_request_while_it_runs(tmp_path: Path) -
     try:
         assert sup.cpu_latency.held and effective_latency_us() == 0
     finally:
-        sup.stop()
+        sup.shutdown()
     assert effective_latency_us() == baseline and not sup.cpu_latency.held
 
 
@@ -116,4 +116,4 @@ def test_a_supervisor_that_cannot_hold_the_request_runs_and_says_why(tmp_path: P
         assert [line for line in said if "CPU wake-up latency not held" in line], said
         assert str(tmp_path / "absent") in said[0]
     finally:
-        sup.stop()
+        sup.shutdown()

@@ -10,9 +10,9 @@ from pathlib import Path
 
 import pytest
 
-from shared.keys import SERVICES
-from shared.recording import read_run
 from tests.conftest import free_port, vservo
+from vservo.shared.keys import SERVICES
+from vservo.shared.recording import read_run
 
 IN_LOOP = ("camera", "features", "controller", "simulator")
 
@@ -30,9 +30,20 @@ def test_a_service_killed_mid_run_is_restarted_and_the_run_converges(
     slower = ["--set", "control.gain=0.4", "--set", "run.max_iterations=900"]
     slower = slower if service == "recorder" else []
     r = vservo(
-        "bench", "faults", "--services", service, "--modes", mode, "--kill-frame", "15",
-        "--out", str(tmp_path), "--json", str(out), *slower,
-    )  # fmt: skip
+        "bench",
+        "faults",
+        "--services",
+        service,
+        "--modes",
+        mode,
+        "--kill-frame",
+        "15",
+        "--out",
+        str(tmp_path),
+        "--json",
+        str(out),
+        *slower,
+    )
     told = r.stdout + r.stderr
     assert r.returncode == 0, told
     (row,) = json.loads(out.read_text())["rows"]
@@ -55,8 +66,15 @@ def test_a_service_killed_mid_run_is_restarted_and_the_run_converges(
         assert rep.returncode == 0, rep.stdout + rep.stderr
         if mode == "lockstep":
             # Every recorded frame, in both parts, is recomputed to the same command.
-            chk = vservo("replay", str(rec), "--check", "--endpoint",
-                          f"tcp/127.0.0.1:{free_port()}", "--robot", f"rp{mode}")  # fmt: skip
+            chk = vservo(
+                "replay",
+                str(rec),
+                "--check",
+                "--endpoint",
+                f"tcp/127.0.0.1:{free_port()}",
+                "--robot",
+                f"rp{mode}",
+            )
             assert chk.returncode == 0, chk.stdout + chk.stderr
 
 
@@ -74,9 +92,22 @@ def test_a_hung_service_is_found_by_the_watchdog_and_restarted(
     slower = ["--set", "control.gain=0.4", "--set", "run.max_iterations=900"]
     slower = slower if service == "recorder" else []
     r = vservo(
-        "bench", "faults", "--services", service, "--modes", "realtime", "--faults", "hang",
-        "--kill-frame", "15", "--out", str(tmp_path), "--json", str(out), *slower,
-    )  # fmt: skip
+        "bench",
+        "faults",
+        "--services",
+        service,
+        "--modes",
+        "realtime",
+        "--faults",
+        "hang",
+        "--kill-frame",
+        "15",
+        "--out",
+        str(tmp_path),
+        "--json",
+        str(out),
+        *slower,
+    )
     told = r.stdout + r.stderr
     assert r.returncode == 0, told
     (row,) = json.loads(out.read_text())["rows"]

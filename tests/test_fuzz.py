@@ -19,10 +19,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from deploy.status import query_status
-from shared.bus import Bus, BusConfig
-from shared.keys import SERVICES, Keys
-from shared.messages import (
+from tests.conftest import REPO, free_port, vservo, wait_for
+from tests.conftest import VALID_MESSAGES as VALID
+from vservo.deploy.status import query_status
+from vservo.shared.bus import Bus, BusConfig
+from vservo.shared.keys import SERVICES, Keys
+from vservo.shared.messages import (
     MAX_PAYLOAD_BYTES,
     Command,
     Episode,
@@ -35,8 +37,6 @@ from shared.messages import (
     State,
     Status,
 )
-from tests.conftest import REPO, free_port, vservo, wait_for
-from tests.conftest import VALID_MESSAGES as VALID
 
 PER_KEY = 1000  # malformed messages on each key
 KINDS = ("random-bytes", "truncated", "schema", "version", "shape", "nan-inf", "absurd-size")
@@ -88,6 +88,7 @@ def _rejected(endpoint: str, robot: str) -> dict[str, dict[str, int]] | None:
     return {r["name"]: r["rejected"] for r in s["services"]} if s else None
 
 
+@pytest.mark.slow
 def test_every_malformed_message_is_refused_and_counted_during_a_run(tmp_path: Path) -> None:
     for cls in VALID:  # the generator itself: every kind refused by the decoder
         for kind in KINDS:
@@ -97,13 +98,33 @@ def test_every_malformed_message_is_refused_and_counted_during_a_run(tmp_path: P
     keys = Keys(robot)
     out = tmp_path / "run.json"
     run = subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", "run", "--endpoint", endpoint, "--robot", robot,
-         "--record", str(tmp_path / "run.rrd"), "--json", str(out), "--max-iterations", "2000",
-         "--set", "control.gain=0.1", "--set", 'control.gain_mode="constant"'],
+        [
+            sys.executable,
+            "-m",
+            "vservo.deploy.cli",
+            "run",
+            "--endpoint",
+            endpoint,
+            "--robot",
+            robot,
+            "--record",
+            str(tmp_path / "run.rrd"),
+            "--json",
+            str(out),
+            "--max-iterations",
+            "2000",
+            "--set",
+            "control.gain=0.1",
+            "--set",
+            'control.gain_mode="constant"',
+        ],
         # a slow approach (about 440 iterations): the fuzzing happens mid-run
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
         stdin=subprocess.DEVNULL,
-    )  # fmt: skip
+    )
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(run.stdout or []), daemon=True)
     reader.start()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared.geometry.homography import transfer
+from vservo.shared.geometry.homography import transfer
 
 
 def test_transfer_maps_points_through_the_homography() -> None:
@@ -35,7 +35,7 @@ def test_other_shapes_are_refused(H: np.ndarray, xy: np.ndarray) -> None:
 def test_thetau_rotations_are_opencvs_rodrigues_and_invert() -> None:
     import cv2
 
-    from shared.geometry.frames import pose_vector, rotation_thetau, thetau_rotation
+    from vservo.shared.geometry.frames import pose_vector, rotation_thetau, thetau_rotation
 
     rng = np.random.default_rng(9)
     axes = rng.normal(size=(40, 3))

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared.control.interaction import planar3_interaction, point_interaction
-from shared.geometry.kinematics import (
+from vservo.shared.control.interaction import planar3_interaction, point_interaction
+from vservo.shared.geometry.kinematics import (
     camera_twist,
     ground_to_camera,
     integrate_planar,
@@ -87,6 +87,7 @@ def test_unicycle_map_matches_a_rigid_body_turning_about_its_axle(offset: float)
     np.testing.assert_allclose(camera_twist("unicycle", np.array([v, w]), offset), twist)
 
 
+@pytest.mark.slow
 def test_integration_is_exact_for_constant_twists() -> None:
     pose = np.array([0.1, -0.2, 0.3])
     twist = np.array([0.1, 0.2, -0.7])

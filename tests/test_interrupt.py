@@ -22,26 +22,58 @@ def _endpoint() -> list[str]:
 
 # command → (arguments, how to know it is at work)
 CASES: dict[str, tuple[list[str], tuple[str, str]]] = {
-    "run": (["run", "--max-iterations", "2000", "--set", "control.gain=0.05", *_endpoint()],
-            ("running", "services.simulator")),
+    "run": (
+        ["run", "--max-iterations", "2000", "--set", "control.gain=0.05", *_endpoint()],
+        ("running", "vservo.services.simulator"),
+    ),
     "up": (["up", "--record", "up.rrd", *_endpoint()], ("said", "Ctrl-C stops it")),
-    "replay": (["replay", str(GOLDEN), "--realtime", *_endpoint()],
-               ("running", "services.replay")),
-    "view": (["view", str(GOLDEN), "--web", "--web-port", str(free_port()),
-              "--port", str(free_port())], ("said", "web viewer: http")),
-    "bench loop": (["bench", "loop", *_endpoint()], ("running", "services.simulator")),
-    "bench servo": (["bench", "servo", "--scenarios", "paper-exp1", "--detectors", "surf",
-                     "--estimators", "prosac", "--json", "partial.json"],
-                    ("running", "services.simulator")),
-    "bench faults": (["bench", "faults", "--services", "camera", "--modes", "realtime",
-                      "--out", "faults", "--json", "partial.json"],
-                     ("running", "services.simulator")),
-    "bench soak": (["bench", "soak", "--minutes", "5", "--out", "soak", *_endpoint()],
-                   ("running", "services.simulator")),
+    "replay": (
+        ["replay", str(GOLDEN), "--realtime", *_endpoint()],
+        ("running", "vservo.services.replay"),
+    ),
+    "view": (
+        ["view", str(GOLDEN), "--web", "--web-port", str(free_port()), "--port", str(free_port())],
+        ("said", "web viewer: http"),
+    ),
+    "bench loop": (["bench", "loop", *_endpoint()], ("running", "vservo.services.simulator")),
+    "bench servo": (
+        [
+            "bench",
+            "servo",
+            "--scenarios",
+            "paper-exp1",
+            "--detectors",
+            "surf",
+            "--estimators",
+            "prosac",
+            "--json",
+            "partial.json",
+        ],
+        ("running", "vservo.services.simulator"),
+    ),
+    "bench faults": (
+        [
+            "bench",
+            "faults",
+            "--services",
+            "camera",
+            "--modes",
+            "realtime",
+            "--out",
+            "faults",
+            "--json",
+            "partial.json",
+        ],
+        ("running", "vservo.services.simulator"),
+    ),
+    "bench soak": (
+        ["bench", "soak", "--minutes", "5", "--out", "soak", *_endpoint()],
+        ("running", "vservo.services.simulator"),
+    ),
     "bench robust": (["bench", "robust", "--trials", "200"], ("said", "scenes per cell")),
     "bench features": (["bench", "features"], ("said", "SURF kernels ready")),
     "bench matching": (["bench", "matching"], ("said", "pairs …")),
-}  # fmt: skip
+}
 
 
 @pytest.mark.slow
@@ -70,13 +102,27 @@ def test_ctrl_c_stops_the_command_and_everything_it_started(name: str, tmp_path:
 def test_ctrl_c_on_a_campaign_keeps_the_trials_done(tmp_path: Path) -> None:
     out = tmp_path / "c.json"
     cmd = VservoProcess(
-        ["bench", "campaign", "--trials", "6", "--seed", "3", "--workers", "1",
-         "--max-iterations", "80", "--out", str(tmp_path / "c"), "--json", str(out)],
+        [
+            "bench",
+            "campaign",
+            "--trials",
+            "6",
+            "--seed",
+            "3",
+            "--workers",
+            "1",
+            "--max-iterations",
+            "80",
+            "--out",
+            str(tmp_path / "c"),
+            "--json",
+            str(out),
+        ],
         tmp_path,
-    )  # fmt: skip
+    )
     try:
         assert wait_for(lambda: cmd.said("1/6 runs done"), 300), cmd.told()
-        assert wait_for(lambda: cmd.running("services.simulator"), 120), cmd.told()
+        assert wait_for(lambda: cmd.running("vservo.services.simulator"), 120), cmd.told()
         code = cmd.ctrl_c()
     finally:
         if cmd.proc.poll() is None:

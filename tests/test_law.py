@@ -8,19 +8,23 @@ from typing import Literal
 import numpy as np
 import pytest
 
-from deploy.catalogue import load_scenario
-from shared.control.features import PointFeatures, m_estimator_weights
-from shared.control.law import (
+from vservo.deploy.catalogue import load_scenario
+from vservo.shared.control.features import PointFeatures, m_estimator_weights
+from vservo.shared.control.law import (
     ConvergenceMonitor,
     LawSettings,
     adaptive_gain,
     compute_command,
     damped_pinv,
 )
-from shared.control.servo import ServoController
-from shared.geometry.camera import intrinsic_matrix, project
-from shared.geometry.homography import depths_from_homography, euclidean_homography, plane_depths
-from shared.geometry.kinematics import ground_to_camera, integrate_planar, saturate
+from vservo.shared.control.servo import ServoController
+from vservo.shared.geometry.camera import intrinsic_matrix, project
+from vservo.shared.geometry.homography import (
+    depths_from_homography,
+    euclidean_homography,
+    plane_depths,
+)
+from vservo.shared.geometry.kinematics import ground_to_camera, integrate_planar, saturate
 
 # A planar grid of points 1 m ahead of the desired pose (ground frame: x, y down, z).
 GRID = np.array([[x, y, 1.0] for x in (-0.3, -0.1, 0.1, 0.3) for y in (-0.25, 0.0, 0.25)])
@@ -202,8 +206,8 @@ def test_a_zero_weight_feature_does_not_move_the_command() -> None:
 def test_transferred_features_follow_the_homography_not_the_matches() -> None:
     import dataclasses
 
-    from deploy.catalogue import load_scenario
-    from shared.control.servo import ServoController
+    from vservo.deploy.catalogue import load_scenario
+    from vservo.shared.control.servo import ServoController
 
     sc = load_scenario("paper-exp1")
     sc = dataclasses.replace(sc, control=dataclasses.replace(sc.control, features="transferred"))

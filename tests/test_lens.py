@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from rosbags.typesys import Stores, get_typestore
 
-from shared.config import CameraConfig, ConfigError, Scenario
-from shared.config.calibration import read_calibration
-from shared.geometry.lens import Lens
-from shared.ros2 import convert
-from shared.ros2.wire import Ros2Error
+from vservo.shared.config import CameraConfig, ConfigError, Scenario
+from vservo.shared.config.calibration import read_calibration
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.ros2 import convert
+from vservo.shared.ros2.wire import Ros2Error
 
 K = np.array([[600.0, 0.0, 319.5], [0.0, 610.0, 241.0], [0.0, 0.0, 1.0]])
 LENSES = {
@@ -129,7 +129,7 @@ def test_a_calibration_file_gives_the_scenario_its_camera(
         assert path.read_text().startswith("%YAML") and "!!opencv-matrix" in path.read_text()
     scenario = tmp_path / "robot.toml"
     scenario.write_text('name = "r"\n[camera]\ncalibration = "ost.yaml"\n')
-    from shared.config import load_scenario
+    from vservo.shared.config import load_scenario
 
     sc = load_scenario(scenario)
     assert Lens.of_config(sc.camera) == lens and sc.camera.calibration == ""
@@ -147,15 +147,25 @@ def test_an_old_ros_calibration_without_a_model_is_plumb_bob_and_bad_files_say_w
     for text, why in (
         ("image_width: 640\n", "no image_height"),
         ("[1, 2", "not valid YAML"),
-        (_ros_yaml(lens).replace("rows: 3\n  cols: 3\n  data: [600", "rows: 2\n  cols: 3\n"
-                                 "  data: [600", 1), "camera_matrix: 9 numbers for 2×3"),
-        (_ros_yaml(lens).replace("cols: 5", "cols: 3").replace(
-            "data: [-0.25000000, 0.06000000, 0.00100000, -0.00150000, -0.00500000]",
-            "data: [-0.25, 0.06, 0.001]"), "plumb_bob takes 4 or 5 coefficients, got 3"),
-    ):  # fmt: skip
+        (
+            _ros_yaml(lens).replace(
+                "rows: 3\n  cols: 3\n  data: [600", "rows: 2\n  cols: 3\n  data: [600", 1
+            ),
+            "camera_matrix: 9 numbers for 2×3",
+        ),
+        (
+            _ros_yaml(lens)
+            .replace("cols: 5", "cols: 3")
+            .replace(
+                "data: [-0.25000000, 0.06000000, 0.00100000, -0.00150000, -0.00500000]",
+                "data: [-0.25, 0.06, 0.001]",
+            ),
+            "plumb_bob takes 4 or 5 coefficients, got 3",
+        ),
+    ):
         path.write_text(text)
         scenario.write_text('name = "r"\n[camera]\ncalibration = "old.yaml"\n')
-        from shared.config import load_scenario
+        from vservo.shared.config import load_scenario
 
         with pytest.raises(ConfigError, match=why) as err:
             load_scenario(scenario)

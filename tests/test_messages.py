@@ -8,7 +8,8 @@ import msgpack
 import numpy as np
 import pytest
 
-from shared.messages import (
+from tests.conftest import K
+from vservo.shared.messages import (
     Command,
     Image,
     Matches,
@@ -18,7 +19,6 @@ from shared.messages import (
     State,
     Status,
 )
-from tests.conftest import K
 
 
 def samples() -> list[Message]:
@@ -244,7 +244,7 @@ def test_every_message_field_has_a_decoder_whatever_its_annotation_spelling() ->
     import dataclasses
     import typing
 
-    from shared import messages
+    from vservo.shared import messages
 
     for cls in (c for c in vars(messages).values() if isinstance(c, type)):
         if issubclass(cls, messages.Message) and cls is not messages.Message:

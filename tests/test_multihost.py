@@ -26,12 +26,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shared.bus import Bus, BusConfig, BusError
-from shared.messages import ServoError, State
 from tests.conftest import REPO, free_port, gather, wait_for
+from vservo.shared.bus import Bus, BusConfig, BusError
+from vservo.shared.messages import ServoError, State
 
 MULTIHOST = REPO / "deploy" / "zenoh" / "multihost"
-VSERVO = [sys.executable, "-m", "deploy.cli"]
+VSERVO = [sys.executable, "-m", "vservo.deploy.cli"]
 
 
 @dataclass
@@ -86,9 +86,13 @@ class Proc:
     def __init__(self, argv: list[str]) -> None:
         self.lines: list[str] = []
         self.proc = subprocess.Popen(
-            argv, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+            argv,
+            cwd=REPO,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
             stdin=subprocess.DEVNULL,
-        )  # fmt: skip
+        )
         threading.Thread(
             target=self.lines.extend, args=(self.proc.stdout or [],), daemon=True
         ).start()
@@ -138,22 +142,43 @@ EAVESDROP = textwrap.dedent(
 @pytest.mark.slow
 def test_the_default_stack_cannot_be_joined_from_another_host(hosts: Hosts, tmp_path: Path) -> None:
     port = free_port()
-    stack = Proc([*VSERVO, "up", "--endpoint", f"tcp/127.0.0.1:{port}", "--robot", "lonely",
-                  "--record", str(tmp_path / "lonely.rrd")])  # fmt: skip
+    stack = Proc(
+        [
+            *VSERVO,
+            "up",
+            "--endpoint",
+            f"tcp/127.0.0.1:{port}",
+            "--robot",
+            "lonely",
+            "--record",
+            str(tmp_path / "lonely.rrd"),
+        ]
+    )
     try:
-        opened = wait_for(lambda: _join(BusConfig(robot="lonely",
-                                                  connect=(f"tcp/127.0.0.1:{port}",))), 120.0,
-                          interval=0.5)  # fmt: skip
+        opened = wait_for(
+            lambda: _join(BusConfig(robot="lonely", connect=(f"tcp/127.0.0.1:{port}",))),
+            120.0,
+            interval=0.5,
+        )
         assert opened, stack.output()
         with opened as bus:
             states = bus.subscribe({bus.keys.state: State}, depth=64)
             assert wait_for(lambda: states.get(0.5) is not None, 120.0), stack.output()
         # The stack is live here; from the other namespace, every address of this host.
         spy = subprocess.run(
-            hosts.in_other(sys.executable, "-c", EAVESDROP, "5", f"tcp/{hosts.here}:{port}",
-                           f"tcp/127.0.0.1:{port}"),
-            capture_output=True, text=True, timeout=60, cwd=REPO,
-        )  # fmt: skip
+            hosts.in_other(
+                sys.executable,
+                "-c",
+                EAVESDROP,
+                "5",
+                f"tcp/{hosts.here}:{port}",
+                f"tcp/127.0.0.1:{port}",
+            ),
+            capture_output=True,
+            text=True,
+            timeout=60,
+            cwd=REPO,
+        )
         assert "received 0" in spy.stdout, spy.stdout + spy.stderr
     finally:
         assert stack.stop() == 130, stack.output()  # stopped by Ctrl-C
@@ -165,18 +190,22 @@ def test_a_run_across_two_hosts_converges_and_a_cut_link_stops_the_robot(
 ) -> None:
     port, robot = free_port(), "twohosts"
     hub = f"tcp/{hosts.here}:{port}"
-    common = [
-        "--profile",
-        str(MULTIHOST),
-        "--robot",
-        robot,
-        "--set",
-        'run.mode="realtime"',
-        "--set",
-        "control.gain=0.4",
-    ]  # fmt: skip  (a slower approach: time to cut)
-    robot_host = Proc([*VSERVO, "up", *common, "--stack", "deploy/stacks/robot-host.toml",
-                       "--endpoint", hub, "--record", str(tmp_path / "two.rrd")])  # fmt: skip
+    # A slower approach (a lower gain): time to cut the link mid-run.
+    common = ["--profile", str(MULTIHOST), "--robot", robot]
+    common += ["--set", 'run.mode="realtime"', "--set", "control.gain=0.4"]
+    robot_host = Proc(
+        [
+            *VSERVO,
+            "up",
+            *common,
+            "--stack",
+            "deploy/stacks/robot-host.toml",
+            "--endpoint",
+            hub,
+            "--record",
+            str(tmp_path / "two.rrd"),
+        ]
+    )
     compute = None
     conf = BusConfig(robot=robot, connect=(hub,), config_file=str(MULTIHOST / "service.json5"))
     try:
@@ -186,9 +215,17 @@ def test_a_run_across_two_hosts_converges_and_a_cut_link_stops_the_robot(
             states = bus.subscribe({bus.keys.state: State}, depth=100_000)
             errors = bus.subscribe({bus.keys.servo_error: ServoError}, depth=100_000)
             assert wait_for(lambda: states.get(0.5) is not None, 120.0), robot_host.output()
-            compute = Proc(hosts.in_other(
-                *VSERVO, "up", *common, "--stack", "deploy/stacks/vision-host.toml",
-                "--connect", hub))  # fmt: skip
+            compute = Proc(
+                hosts.in_other(
+                    *VSERVO,
+                    "up",
+                    *common,
+                    "--stack",
+                    "deploy/stacks/vision-host.toml",
+                    "--connect",
+                    hub,
+                )
+            )
             seen: list[ServoError] = []
 
             def moving() -> bool:

@@ -14,16 +14,16 @@ import cv2
 import numpy as np
 import pytest
 
-from deploy.bench.common import free_port
-from deploy.status import query_status
-from shared.bus import Bus, BusConfig
-from shared.config import Scenario
-from shared.devices.video import DeviceError, Frame, VideoSource
-from shared.geometry.lens import Lens
-from shared.messages import Matches, ServoError
-from shared.sim.scene import Scene
 from tests.conftest import REPO, wait_for
 from tests.test_lens import _ros_yaml
+from vservo.deploy.bench.common import free_port
+from vservo.deploy.status import query_status
+from vservo.shared.bus import Bus, BusConfig
+from vservo.shared.config import Scenario
+from vservo.shared.devices.video import DeviceError, Frame, VideoSource
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.messages import Matches, ServoError
+from vservo.shared.sim.scene import Scene
 
 WIDE = [-0.2, 0.04, 0.0, 0.0, 0.0]
 FPS = 10.0
@@ -56,6 +56,7 @@ def robot_files(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return {"video": video, "scenario": scenario, "folder": folder}
 
 
+@pytest.mark.slow
 def test_a_video_file_plays_at_its_frame_rate_and_its_end_is_a_clear_error(
     robot_files: dict[str, Path],
 ) -> None:
@@ -75,15 +76,27 @@ def test_a_video_file_plays_at_its_frame_rate_and_its_end_is_a_clear_error(
         VideoSource("/dev/video97", 640, 480, got.append)
 
 
+@pytest.mark.slow
 def test_capture_takes_the_goal_image_from_the_device_and_prints_its_calibration(
     robot_files: dict[str, Path], tmp_path: Path
 ) -> None:
     out = tmp_path / "goal.png"
     r = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "capture", str(out), "--scenario",
-         str(robot_files["scenario"])],
-        cwd=REPO, capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "vservo.deploy.cli",
+            "capture",
+            str(out),
+            "--scenario",
+            str(robot_files["scenario"]),
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=120,
+        stdin=subprocess.DEVNULL,
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     assert "from camera.device webcam.avi" in r.stdout, r.stdout
     assert 'distortion_model = "plumb_bob"' in r.stdout and "distortion = [-0.2, 0.04" in r.stdout
@@ -91,6 +104,7 @@ def test_capture_takes_the_goal_image_from_the_device_and_prints_its_calibration
     assert image is not None and image.shape == (480, 640, 3)
 
 
+@pytest.mark.slow
 def test_the_stack_servoes_from_the_device_holds_paused_and_stops_when_it_ends(
     robot_files: dict[str, Path], tmp_path: Path
 ) -> None:
@@ -100,11 +114,26 @@ def test_the_stack_servoes_from_the_device_holds_paused_and_stops_when_it_ends(
     restart reopens the device."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     up = subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", "up", "--scenario", str(robot_files["scenario"]),
-         "--endpoint", endpoint, "--robot", "webcam", "--record", str(tmp_path / "run.rrd")],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "vservo.deploy.cli",
+            "up",
+            "--scenario",
+            str(robot_files["scenario"]),
+            "--endpoint",
+            endpoint,
+            "--robot",
+            "webcam",
+            "--record",
+            str(tmp_path / "run.rrd"),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
         stdin=subprocess.DEVNULL,
-    )  # fmt: skip
+    )
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(up.stdout or []), daemon=True).start()
     try:

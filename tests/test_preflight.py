@@ -7,9 +7,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deploy.catalogue import load_scenario
-from shared.control.preflight import PROBE_M, PROBE_RAD
 from tests.closed_loop import drive
+from vservo.deploy.catalogue import load_scenario
+from vservo.shared.control.preflight import PROBE_M, PROBE_RAD
 
 
 def _check(name: str, **perturbations: object) -> tuple[object, list[np.ndarray]]:
@@ -21,6 +21,7 @@ def _check(name: str, **perturbations: object) -> tuple[object, list[np.ndarray]
 
 
 @pytest.mark.parametrize("name", ["paper-exp1", "unicycle-exp1", "arm-visp-tutorial"])
+@pytest.mark.slow
 def test_a_robot_that_does_what_it_is_told_passes_and_ends_where_it_began(name: str) -> None:
     loop, poses = _check(name)
     result = loop.session.checked  # type: ignore[attr-defined]
@@ -41,14 +42,30 @@ def test_a_robot_that_does_what_it_is_told_passes_and_ends_where_it_began(name: 
     [
         ("unicycle-exp1", {"command_scale": [1.0, -1.0]}, "turn", "inverted", "other way"),
         ("unicycle-exp1", {"command_scale": [-1.0, 1.0]}, "forward", "inverted", "other way"),
-        ("paper-exp1", {"command_scale": [0.0, 1.0, 1.0]}, "lateral", "ignored",
-         "robot.model = 'unicycle'"),
-        ("unicycle-exp1", {"camera_yaw_error_rad": 0.35}, "forward", "mis-mounted",
-         "° off its optical axis: it looks right"),
-        ("arm-visp-tutorial", {"command_scale": [1, 1, 1, 1, -1, 1]}, "ωy", "inverted",
-         "other way"),
+        (
+            "paper-exp1",
+            {"command_scale": [0.0, 1.0, 1.0]},
+            "lateral",
+            "ignored",
+            "robot.model = 'unicycle'",
+        ),
+        (
+            "unicycle-exp1",
+            {"camera_yaw_error_rad": 0.35},
+            "forward",
+            "mis-mounted",
+            "° off its optical axis: it looks right",
+        ),
+        (
+            "arm-visp-tutorial",
+            {"command_scale": [1, 1, 1, 1, -1, 1]},
+            "ωy",
+            "inverted",
+            "other way",
+        ),
     ],
-)  # fmt: skip
+)
+@pytest.mark.slow
 def test_a_robot_that_does_otherwise_is_caught_before_it_servoes(
     name: str, fault: dict[str, object], axis: str, verdict: str, fix: str
 ) -> None:

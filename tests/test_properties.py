@@ -18,16 +18,16 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from deploy.catalogue import load_scenario, load_stack
-from shared.config import ConfigError, Scenario, StackConfig, scenario_from_toml, to_toml
-from shared.messages import (
+from tests.conftest import VALID_MESSAGES as VALID
+from vservo.deploy.catalogue import load_scenario, load_stack
+from vservo.shared.config import ConfigError, Scenario, StackConfig, scenario_from_toml, to_toml
+from vservo.shared.messages import (
     Image,
     Matches,
     Message,
     MessageError,
 )
-from shared.runtime import parse_overrides
-from tests.conftest import VALID_MESSAGES as VALID
+from vservo.shared.runtime import parse_overrides
 
 PROPS = settings(
     derandomize=True,

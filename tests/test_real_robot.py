@@ -19,11 +19,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from deploy.bench.common import free_port
-from deploy.status import query_status
-from shared.bus import Bus, BusConfig
-from shared.messages import Command, ServoError
 from tests.conftest import REPO, vservo, wait_for
+from vservo.deploy.bench.common import free_port
+from vservo.deploy.status import query_status
+from vservo.shared.bus import Bus, BusConfig
+from vservo.shared.messages import Command, ServoError
 
 WIDE = "[-0.25, 0.0, 0.0, 0.0, 0.0]"
 
@@ -33,13 +33,18 @@ class Up:
 
     def __init__(self, *args: str, cwd: Path = REPO) -> None:
         self.proc = subprocess.Popen(
-            [sys.executable, "-m", "deploy.cli", "up", *args], cwd=cwd, stdout=subprocess.PIPE,
-            stderr=subprocess.STDOUT, text=True, stdin=subprocess.DEVNULL,
+            [sys.executable, "-m", "vservo.deploy.cli", "up", *args],
+            cwd=cwd,
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+            stdin=subprocess.DEVNULL,
             env=dict(os.environ, PYTHONPATH=str(REPO)),
-        )  # fmt: skip
+        )
         self.lines: list[str] = []
-        threading.Thread(target=lambda: self.lines.extend(self.proc.stdout or []),
-                         daemon=True).start()  # fmt: skip
+        threading.Thread(
+            target=lambda: self.lines.extend(self.proc.stdout or []), daemon=True
+        ).start()
 
     def told(self) -> str:
         return "".join(self.lines)
@@ -95,14 +100,24 @@ def _from_zero(
     _edit(scenario, {**sim, "ros2": {"router": "", "simulate_robot": True, **sim.get("ros2", {})}})
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     # the robot's own ROS 2 stack: here vservo's simulated robot alone, on its goal
-    up = Up("--scenario", str(scenario), "--stack", "ros2-robot", "--endpoint", endpoint,
-            cwd=tmp_path)  # fmt: skip
+    up = Up(
+        "--scenario", str(scenario), "--stack", "ros2-robot", "--endpoint", endpoint, cwd=tmp_path
+    )
     try:
         assert wait_for(lambda: query_status("robot0", endpoint, timeout=1.0), 120.0, 0.5), (
             up.told()
         )
-        r = vservo("capture", "goal.png", "--scenario", "my-robot.toml", "--endpoint", endpoint,
-                   "--timeout", "30", cwd=tmp_path)  # fmt: skip
+        r = vservo(
+            "capture",
+            "goal.png",
+            "--scenario",
+            "my-robot.toml",
+            "--endpoint",
+            endpoint,
+            "--timeout",
+            "30",
+            cwd=tmp_path,
+        )
         assert r.returncode == 0, r.stdout + r.stderr + up.told()
         assert "[camera]  # camera_info" in r.stdout, r.stdout
         lens = [line for line in r.stdout.splitlines() if line.startswith("distortion =")]
@@ -113,8 +128,17 @@ def _from_zero(
         up.kill()
     _edit(scenario, {"start": start})
     out = tmp_path / "run.json"
-    run = vservo("run", "--scenario", "my-robot.toml", "--endpoint", endpoint, "--json",
-                 str(out), "--verbose", cwd=tmp_path)  # fmt: skip
+    run = vservo(
+        "run",
+        "--scenario",
+        "my-robot.toml",
+        "--endpoint",
+        endpoint,
+        "--json",
+        str(out),
+        "--verbose",
+        cwd=tmp_path,
+    )
     return out, endpoint, run
 
 
@@ -125,8 +149,9 @@ def test_a_turtlebot_from_zero_with_a_wide_angle_lens(tmp_path: Path) -> None:
         "target": {"texture": "astronaut.png", "width_m": 0.8, "height_m": 0.8},
         "run": {"max_iterations": 600},
     }
-    out, _, run = _from_zero(tmp_path, "turtlebot", sim, {"x_m": 0.08, "z_m": 0.1,
-                                                          "theta_rad": 0.1})  # fmt: skip
+    out, _, run = _from_zero(
+        tmp_path, "turtlebot", sim, {"x_m": 0.08, "z_m": 0.1, "theta_rad": 0.1}
+    )
     told = run.stdout + run.stderr
     assert run.returncode == 0, told
     summary = json.loads(out.read_text())
@@ -147,13 +172,13 @@ def test_an_arm_through_moveit_servo_from_zero(tmp_path: Path) -> None:
             "camera_xyz_m": [0.0, 0.0, 0.13],
             "max_linear_mps": 0.25,
             "max_angular_rps": 0.6,
-        },  # fmt: skip
+        },
         "target": {
             "texture": "astronaut.png",
             "width_m": 0.4,
             "height_m": 0.4,
             "distance_m": 0.75,
-        },  # fmt: skip
+        },
         "run": {"max_iterations": 600},
     }
     start = {"cMo": [0.03, -0.02, 0.8, 3.0, -3.0, 10.0]}
@@ -172,13 +197,22 @@ def test_a_wide_angle_lens_converges_with_its_calibration_and_is_stopped_without
     scenario the run converges; left out, the robot drives off until the travel bound stops
     it, `vservo run` says why and exits 4, and the robot holds still."""
     common = ["--scenario", "unicycle-exp1", "--endpoint", f"tcp/127.0.0.1:{free_port()}"]
-    good = vservo("run", *common, "--set", f"camera.distortion={WIDE}", "--record",
-                  str(tmp_path / "good.rrd"))  # fmt: skip
+    good = vservo(
+        "run", *common, "--set", f"camera.distortion={WIDE}", "--record", str(tmp_path / "good.rrd")
+    )
     assert good.returncode == 0, good.stdout + good.stderr
     assert "undistort" in good.stdout
     out = tmp_path / "bad.json"
-    bad = vservo("run", *common, "--set", f"perturbations.distortion={WIDE}", "--record",
-                 str(tmp_path / "bad.rrd"), "--json", str(out))  # fmt: skip
+    bad = vservo(
+        "run",
+        *common,
+        "--set",
+        f"perturbations.distortion={WIDE}",
+        "--record",
+        str(tmp_path / "bad.rrd"),
+        "--json",
+        str(out),
+    )
     assert bad.returncode == 4, bad.stdout + bad.stderr
     summary = json.loads(out.read_text())
     assert summary["stopped"].startswith("wandering: the camera has travelled")
@@ -193,8 +227,14 @@ def test_check_passes_a_robot_and_catches_a_base_that_turns_the_wrong_way(
     ok = vservo("check", *common, "--record", str(tmp_path / "ok.rrd"))
     assert ok.returncode == 0, ok.stdout + ok.stderr
     assert "pre-flight check passed" in ok.stdout and "turn     right" in ok.stdout, ok.stdout
-    wrong = vservo("check", *common, "--set", "perturbations.command_scale=[1.0, -1.0]",
-                   "--record", str(tmp_path / "wrong.rrd"))  # fmt: skip
+    wrong = vservo(
+        "check",
+        *common,
+        "--set",
+        "perturbations.command_scale=[1.0, -1.0]",
+        "--record",
+        str(tmp_path / "wrong.rrd"),
+    )
     assert wrong.returncode == 4, wrong.stdout + wrong.stderr
     assert "pre-flight check FAILED" in wrong.stdout and "turn     inverted" in wrong.stdout
 
@@ -207,27 +247,57 @@ def test_a_differential_base_told_planar3_is_caught_by_odometry_and_the_progress
     law (said holonomic). The base ignores linear.y; the odometry check says so, naming the
     fix, and the progress checker stops the run instead of servoing on in silence."""
     out = tmp_path / "run.json"
-    run = vservo("run", "--scenario", "ros2-loop", "--endpoint", f"tcp/127.0.0.1:{free_port()}",
-                 "--set", 'ros2.simulated_base="differential"', "--set",
-                 "run.progress_window_s=5.0", "--record", str(tmp_path / "run.rrd"),
-                 "--json", str(out), "--verbose")  # fmt: skip
+    run = vservo(
+        "run",
+        "--scenario",
+        "ros2-loop",
+        "--endpoint",
+        f"tcp/127.0.0.1:{free_port()}",
+        "--set",
+        'ros2.simulated_base="differential"',
+        "--set",
+        "run.progress_window_s=5.0",
+        "--record",
+        str(tmp_path / "run.rrd"),
+        "--json",
+        str(out),
+        "--verbose",
+    )
     told = run.stdout + run.stderr
     assert run.returncode == 4, told
     assert json.loads(out.read_text())["stopped"].startswith("no progress"), told
     assert "the base ignores linear.y" in told and "robot.model = 'unicycle'" in told, told
-    checked = vservo("check", "--scenario", "ros2-loop", "--endpoint",
-                     f"tcp/127.0.0.1:{free_port()}", "--set",
-                     'ros2.simulated_base="differential"', "--record",
-                     str(tmp_path / "check.rrd"))  # fmt: skip
+    checked = vservo(
+        "check",
+        "--scenario",
+        "ros2-loop",
+        "--endpoint",
+        f"tcp/127.0.0.1:{free_port()}",
+        "--set",
+        'ros2.simulated_base="differential"',
+        "--record",
+        str(tmp_path / "check.rrd"),
+    )
     assert checked.returncode == 4 and "lateral  ignored" in checked.stdout, checked.stdout
 
 
 @pytest.mark.slow
 def test_servo_pauses_and_resumes_a_running_stack(tmp_path: Path) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    up = Up("--scenario", "paper-exp1", "--endpoint", endpoint, "--robot", "teleop", "--set",
-            'run.mode="realtime"', "--set", 'run.start="paused"', "--record",
-            str(tmp_path / "run.rrd"))  # fmt: skip
+    up = Up(
+        "--scenario",
+        "paper-exp1",
+        "--endpoint",
+        endpoint,
+        "--robot",
+        "teleop",
+        "--set",
+        'run.mode="realtime"',
+        "--set",
+        'run.start="paused"',
+        "--record",
+        str(tmp_path / "run.rrd"),
+    )
     servo = ["--robot", "teleop", "--endpoint", endpoint]
     try:
         assert wait_for(lambda: query_status("teleop", endpoint, timeout=1.0), 120.0, 0.5)
@@ -251,8 +321,17 @@ def test_servo_pauses_and_resumes_a_running_stack(tmp_path: Path) -> None:
             assert not [c for c in commands.drain() if np.any(c.values)]
         status = vservo("status", *servo, timeout=60)
         assert "controller: servo paused: paused (vservo servo)" in status.stdout, status.stdout
-        nobody = vservo("servo", "resume", "--robot", "nobody", "--endpoint", endpoint,
-                        "--timeout", "1", timeout=60)  # fmt: skip
+        nobody = vservo(
+            "servo",
+            "resume",
+            "--robot",
+            "nobody",
+            "--endpoint",
+            endpoint,
+            "--timeout",
+            "1",
+            timeout=60,
+        )
         assert nobody.returncode == 1, nobody.stdout + nobody.stderr
         assert "no controller of robot 'nobody' listens on" in nobody.stderr
         assert up.ctrl_c() == 130, up.told()

@@ -14,9 +14,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shared.config import scenario_from_toml
-from shared.recording import RecordingError, read_run
 from tests.conftest import REPO, free_port, vservo, wait_for
+from vservo.shared.config import scenario_from_toml
+from vservo.shared.recording import RecordingError, read_run
 
 GOLDEN = REPO / "tests" / "data" / "golden.rrd"
 GOLDEN_SCENARIO = REPO / "tests" / "data" / "golden.toml"
@@ -63,6 +63,7 @@ def test_cut_short_corrupt_foreign_and_missing_files(tmp_path: Path) -> None:
         read_run(garbled)
 
 
+@pytest.mark.slow
 def test_replay_check_reproduces_the_golden_run(tmp_path: Path) -> None:
     out = tmp_path / "check.json"
     again = tmp_path / "again.rrd"
@@ -88,6 +89,7 @@ def test_replay_check_reproduces_the_golden_run(tmp_path: Path) -> None:
         np.testing.assert_array_equal(va[np.isin(fa, common)], vb[np.isin(fb, common)])
 
 
+@pytest.mark.slow
 def test_replay_check_fails_when_the_recorded_commands_are_not_the_pipelines(
     tmp_path: Path,
 ) -> None:
@@ -119,14 +121,21 @@ def test_replay_check_fails_when_the_recorded_commands_are_not_the_pipelines(
     assert not signals["command/vx_mps"]["ok"] and signals["servo/mean_px"]["ok"]
 
 
+@pytest.mark.slow
 def test_lockstep_runs_are_bit_for_bit_repeatable(tmp_path: Path) -> None:
     runs = []
     for k in range(2):
         rec = tmp_path / f"run{k}.rrd"
         r = vservo(
-            "run", "--scenario", str(GOLDEN_SCENARIO), "--max-iterations", "6",
-            "--record", str(rec), *_endpoint(),
-        )  # fmt: skip
+            "run",
+            "--scenario",
+            str(GOLDEN_SCENARIO),
+            "--max-iterations",
+            "6",
+            "--record",
+            str(rec),
+            *_endpoint(),
+        )
         assert rec.exists(), r.stdout + r.stderr
         runs.append(read_run(rec))
     a, b = runs
@@ -147,6 +156,7 @@ def test_lockstep_runs_are_bit_for_bit_repeatable(tmp_path: Path) -> None:
         np.testing.assert_array_equal(va[keep_a], vb[keep_b], err_msg=name)
 
 
+@pytest.mark.slow
 def test_report_draws_the_paper_figures_and_a_summary(tmp_path: Path) -> None:
     out = tmp_path / "report"
     r = vservo("report", str(GOLDEN), str(GOLDEN), "--out", str(out))
@@ -173,10 +183,25 @@ def test_a_killed_recorder_loses_at_most_its_last_second_and_continues(tmp_path:
         GOLDEN_SCENARIO.read_text().replace("max_iterations = 15", "max_iterations = 1000")
     )
     up = subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", "up", "--scenario", str(scenario), "--endpoint",
-         endpoint, "--robot", robot, "--record", str(rec)],
-        cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, stdin=subprocess.DEVNULL,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "vservo.deploy.cli",
+            "up",
+            "--scenario",
+            str(scenario),
+            "--endpoint",
+            endpoint,
+            "--robot",
+            robot,
+            "--record",
+            str(rec),
+        ],
+        cwd=REPO,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        stdin=subprocess.DEVNULL,
+    )
 
     def status() -> dict | None:
         s = vservo("status", "--json", "--endpoint", endpoint, "--robot", robot, timeout=30)
@@ -237,8 +262,9 @@ def test_real_time_records_jpeg_under_a_megabyte_a_second_lockstep_stays_lossles
     tmp_path: Path,
 ) -> None:
     rt, lock = tmp_path / "rt.rrd", tmp_path / "lock.rrd"
-    r = vservo("run", "--realtime", "--record", str(rt), "--json", str(tmp_path / "rt.json"),
-                *_endpoint())  # fmt: skip
+    r = vservo(
+        "run", "--realtime", "--record", str(rt), "--json", str(tmp_path / "rt.json"), *_endpoint()
+    )
     assert r.returncode == 0, r.stdout + r.stderr
     run = read_run(rt)
     sc = scenario_from_toml(run.scenario_toml or "")
@@ -260,11 +286,26 @@ def test_low_disk_stops_the_images_keeps_the_rest_and_says_so(tmp_path: Path) ->
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     robot = f"low{os.getpid()}"
     up = subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", "up", "--endpoint", endpoint, "--robot", robot,
-         "--record", str(rec), "--set", "recording.min_free_mb=1e9"],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "vservo.deploy.cli",
+            "up",
+            "--endpoint",
+            endpoint,
+            "--robot",
+            robot,
+            "--record",
+            str(rec),
+            "--set",
+            "recording.min_free_mb=1e9",
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
         stdin=subprocess.DEVNULL,
-    )  # fmt: skip
+    )
     lines: list[str] = []
     reader = threading.Thread(target=lines.extend, args=(up.stdout or [],), daemon=True)
     reader.start()

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from deploy.bench.evaluation import corner_error, homography_scene
-from shared.vision import _robust_jit as jit
-from shared.vision.robust import METHODS, OWN_METHODS, estimate_homography
+from vservo.deploy.bench.evaluation import corner_error, homography_scene
+from vservo.shared.vision import _robust_jit as jit
+from vservo.shared.vision.robust import METHODS, OWN_METHODS, estimate_homography
 
 
 def _scene(w: float, seed: int, order: str = "sorted", n: int = 500):
@@ -232,7 +232,7 @@ def test_prosac_is_as_accurate_as_usac_prosac_on_the_hard_family(case: str) -> N
     """The median corner error over 40 seeded scenes of the robust bench's hard family, ours
     against OpenCV's USAC_PROSAC on the same scenes (docs/benchmarks.md has the 200-scene
     figures)."""
-    from deploy.bench.evaluation import HARD_CASES, hard_scene
+    from vservo.deploy.bench.evaluation import HARD_CASES, hard_scene
 
     errors: dict[str, list[float]] = {"prosac": [], "opencv-prosac": []}
     for t in range(40):

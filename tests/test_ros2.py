@@ -18,16 +18,16 @@ import pytest
 import zenoh
 from rosbags.typesys import Stores, get_typestore
 
-from deploy.catalogue import SCENARIO_DIR
-from deploy.ros2 import graph, parse_token
-from shared.bus import Bus, BusConfig
-from shared.config import Scenario
-from shared.geometry.camera import project, target_corners
-from shared.geometry.homography import transfer
-from shared.geometry.kinematics import ground_to_camera
-from shared.messages import Command, Matches, ServoError, Status
-from shared.sim.scene import Scene
 from tests.conftest import gather, resend_until_answered, wait_for
+from vservo.deploy.catalogue import SCENARIO_DIR
+from vservo.deploy.ros2 import graph, parse_token
+from vservo.shared.bus import Bus, BusConfig
+from vservo.shared.config import Scenario
+from vservo.shared.geometry.camera import project, target_corners
+from vservo.shared.geometry.homography import transfer
+from vservo.shared.geometry.kinematics import ground_to_camera
+from vservo.shared.messages import Command, Matches, ServoError, Status
+from vservo.shared.sim.scene import Scene
 
 TS: Any = get_typestore(Stores.ROS2_JAZZY)
 TWIST_KEY = "0/cmd_vel/geometry_msgs::msg::dds_::Twist_/" + (
@@ -196,13 +196,21 @@ def test_an_arms_camera_twist_goes_to_moveit_servo_as_twist_stamped(
     assert SERVO_KEY.endswith(TS.hash_rihs01("geometry_msgs/msg/TwistStamped"))
     peer.hear(SERVO_KEY)
     bridge = start_service(
-        "ros2", "--set", "ros2.enabled=true", "--set", "ros2.cmd_vel_stamped=true",
-        "--set", 'ros2.cmd_vel="/servo_node/delta_twist_cmds"',
-        "--set", 'ros2.frame_id="camera_color_optical_frame"',
-        "--set", "ros2.camera_xyz_m=[0.0, 0.0, 0.0]",
-        "--set", "ros2.camera_rpy_rad=[0.0, 0.0, 0.0]",
+        "ros2",
+        "--set",
+        "ros2.enabled=true",
+        "--set",
+        "ros2.cmd_vel_stamped=true",
+        "--set",
+        'ros2.cmd_vel="/servo_node/delta_twist_cmds"',
+        "--set",
+        'ros2.frame_id="camera_color_optical_frame"',
+        "--set",
+        "ros2.camera_xyz_m=[0.0, 0.0, 0.0]",
+        "--set",
+        "ros2.camera_rpy_rad=[0.0, 0.0, 0.0]",
         scenario="arm-visp-tutorial",
-    )  # fmt: skip
+    )
     topic = graph(hub, 0)["topics"]["/servo_node/delta_twist_cmds"]
     assert topic["publishers"] == ["/vservo"] and topic["type"].endswith("TwistStamped_")
     values = np.array([0.01, -0.02, 0.03, 0.1, -0.2, 0.3])
@@ -226,6 +234,7 @@ def test_an_arms_camera_twist_goes_to_moveit_servo_as_twist_stamped(
     assert bridge.wait() == 0, bridge.output()
 
 
+@pytest.mark.slow
 def test_a_humble_robot_is_spoken_to_without_type_hashes(
     hub: Bus, peer: Peer, start_service: Any, goal_view: np.ndarray
 ) -> None:
@@ -252,8 +261,9 @@ def test_a_humble_robot_is_spoken_to_without_type_hashes(
     np.testing.assert_allclose([msg.linear.x, msg.linear.y], [0.2, -0.1], atol=1e-12)
     statuses = _statuses(hub)
     cam = start_service("ros2_camera", *ROS2_CAMERA, *humble)
-    assert peer.wait_token("/MS/%/%/vservo_camera/%image_raw/sensor_msgs::msg::dds_::Image_/"
-                           "TypeHashNotSupported/")  # fmt: skip
+    assert peer.wait_token(
+        "/MS/%/%/vservo_camera/%image_raw/sensor_msgs::msg::dds_::Image_/TypeHashNotSupported/"
+    )
     peer.put(info_key, _info())
     peer.put(IMAGE_KEY, _image(goal_view))  # a Jazzy node's: refused, with the reason
     seen: list[Status] = []
@@ -275,15 +285,16 @@ def test_the_bridge_joins_a_ros2_graphs_own_router(
 ) -> None:
     """``ros2.router``: the ROS 2 side goes to another router (a robot's rmw_zenohd) as a
     client, while vservo's own messages stay on the hub."""
-    from deploy.bench.common import free_port
+    from vservo.deploy.bench.common import free_port
 
     router = f"tcp/127.0.0.1:{free_port()}"
     with Bus(BusConfig(robot="ros", listen=(router,), connect=())) as ros_router:
         peer = Peer(router)
         try:
             peer.hear(TWIST_KEY)
-            start_service("ros2", "--set", "ros2.enabled=true", "--set", f'ros2.router="{router}"',
-                          *HOLONOMIC)  # fmt: skip
+            start_service(
+                "ros2", "--set", "ros2.enabled=true", "--set", f'ros2.router="{router}"', *HOLONOMIC
+            )
             # The bridge's tokens reach the robot's router on a session of their own: its
             # liveliness token on the hub may come first.
             assert wait_for(lambda: "/vservo" in graph(ros_router, 0, 0.5)["nodes"], 20.0)
@@ -357,6 +368,7 @@ def _statuses(hub: Bus) -> Any:
     return hub.subscribe({hub.keys.status_all: Status}, depth=256)
 
 
+@pytest.mark.slow
 def test_a_ros2_camera_drives_the_features_service_and_bad_input_is_counted(
     hub: Bus, peer: Peer, start_service: Any, goal_view: np.ndarray
 ) -> None:
@@ -430,6 +442,7 @@ def test_a_ros2_camera_drives_the_features_service_and_bad_input_is_counted(
     assert cam.proc.poll() is None and feat.proc.poll() is None
 
 
+@pytest.mark.slow
 def test_a_ros2_cameras_camera_info_gives_its_lens_and_a_changed_one_holds_the_images(
     hub: Bus, peer: Peer, start_service: Any, tmp_path: Path
 ) -> None:
@@ -481,6 +494,7 @@ def test_a_ros2_cameras_camera_info_gives_its_lens_and_a_changed_one_holds_the_i
     assert "fx 640" in status.notes["camera_info"] and "fx 600" in status.notes["camera_info"]
 
 
+@pytest.mark.slow
 def test_the_whole_loop_through_ros2_converges(tmp_path: Path, endpoint: str) -> None:
     """``vservo up --scenario ros2-loop``: the simulated robot speaks only ROS 2, and vservo
     servoes it through image_raw, camera_info and cmd_vel. A ROS 2 participant that joins
@@ -491,8 +505,8 @@ def test_the_whole_loop_through_ros2_converges(tmp_path: Path, endpoint: str) ->
     import subprocess
     import sys
 
-    from deploy.status import query_status
     from tests.conftest import REPO
+    from vservo.deploy.status import query_status
 
     up = subprocess.Popen(
         [
@@ -550,9 +564,9 @@ def test_the_whole_loop_through_ros2_converges(tmp_path: Path, endpoint: str) ->
         assert twists(last) == [(0.0,) * 6]
         # The recording has the goal image (served by features from its file) and replays
         # through vservo's own services, with nothing of ROS 2.
-        from deploy.replay import _scenario_file
-        from shared.config import load_scenario as load_file
-        from shared.recording import read_run
+        from vservo.deploy.replay import _scenario_file
+        from vservo.shared.config import load_scenario as load_file
+        from vservo.shared.recording import read_run
 
         run = read_run(tmp_path / "loop.rrd")
         assert run.reference is not None and run.scenario_toml is not None
@@ -567,7 +581,7 @@ def test_the_whole_loop_through_ros2_converges(tmp_path: Path, endpoint: str) ->
 
 
 def test_the_packaged_goal_image_is_the_simulators_view_of_the_goal() -> None:
-    from deploy.catalogue import load_scenario
+    from vservo.deploy.catalogue import load_scenario
 
     sc = load_scenario("ros2-loop")
     with Scene(sc) as scene:
@@ -578,6 +592,7 @@ def test_the_packaged_goal_image_is_the_simulators_view_of_the_goal() -> None:
     np.testing.assert_array_equal(packaged, fresh)
 
 
+@pytest.mark.slow
 def test_the_simulated_ros2_robot_refuses_bad_cmd_vel_and_follows_a_good_one(
     hub: Bus, peer: Peer, start_service: Any
 ) -> None:
@@ -607,9 +622,13 @@ def test_the_simulated_ros2_robot_refuses_bad_cmd_vel_and_follows_a_good_one(
     stamped_key = "0/cmd_vel/geometry_msgs::msg::dds_::TwistStamped_/" + TS.hash_rihs01(
         "geometry_msgs/msg/TwistStamped"
     )
-    bad = [(TWIST_KEY, b"\x00\x01\x00\x00\x01"), (TWIST_KEY, twist(1.0)[:-8]),
-           (TWIST_KEY, twist(float("nan"))), (stamped_key, wrong_type),
-           (TWIST_KEY.rsplit("/", 1)[0] + "/RIHS01_" + "1" * 64, twist(1.0))]  # fmt: skip
+    bad = [
+        (TWIST_KEY, b"\x00\x01\x00\x00\x01"),
+        (TWIST_KEY, twist(1.0)[:-8]),
+        (TWIST_KEY, twist(float("nan"))),
+        (stamped_key, wrong_type),
+        (TWIST_KEY.rsplit("/", 1)[0] + "/RIHS01_" + "1" * 64, twist(1.0)),
+    ]
     for key, payload in bad:
         peer.put(key, payload)
     peer.put(TWIST_KEY, twist(1.0), attachment=None)
@@ -634,6 +653,7 @@ def test_the_simulated_ros2_robot_refuses_bad_cmd_vel_and_follows_a_good_one(
     assert robot.proc.poll() is None
 
 
+@pytest.mark.slow
 def test_ros2_capture_saves_a_ros2_cameras_image_and_prints_its_intrinsics(
     hub: Bus, endpoint: str, tmp_path: Path, goal_view: np.ndarray
 ) -> None:
@@ -646,7 +666,7 @@ def test_ros2_capture_saves_a_ros2_cameras_image_and_prints_its_intrinsics(
     from tests.conftest import REPO
 
     out = tmp_path / "goal.png"
-    cli = [sys.executable, "-m", "deploy.cli", "ros2", "capture", str(out)]
+    cli = [sys.executable, "-m", "vservo.deploy.cli", "ros2", "capture", str(out)]
     proc = subprocess.Popen(
         [*cli, "--router", endpoint, "--timeout", "120"],
         cwd=REPO,

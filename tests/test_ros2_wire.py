@@ -15,15 +15,15 @@ from mcap_ros2._dynamic import serialize_dynamic
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.typesys import Stores, get_typestore
 
-from shared.config import CameraConfig, ConfigError, Scenario, load_stack
-from shared.config.ros2 import OPTICAL_RPY, Ros2Config
-from shared.geometry.frames import Frame, rotation_rpy
-from shared.geometry.lens import Lens
-from shared.keys import Ros2Names
-from shared.messages import ServoError
-from shared.ros2 import convert
-from shared.ros2.odometry import OdometryCheck
-from shared.ros2.wire import (
+from vservo.shared.config import CameraConfig, ConfigError, Scenario, load_stack
+from vservo.shared.config.ros2 import OPTICAL_RPY, Ros2Config
+from vservo.shared.geometry.frames import Frame, rotation_rpy
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.keys import Ros2Names
+from vservo.shared.messages import ServoError
+from vservo.shared.ros2 import convert
+from vservo.shared.ros2.odometry import OdometryCheck
+from vservo.shared.ros2.wire import (
     CAMERA_INFO,
     DIAGNOSTIC,
     FLOAT64_ARRAY,

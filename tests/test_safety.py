@@ -7,15 +7,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from deploy.catalogue import load_scenario
-from shared.control.law import ConvergenceMonitor
-from shared.control.safety import (
+from tests.closed_loop import drive
+from vservo.deploy.catalogue import load_scenario
+from vservo.shared.control.law import ConvergenceMonitor
+from vservo.shared.control.safety import (
     AccelerationLimit,
     ErrorGrowth,
     ProgressChecker,
     TravelBound,
 )
-from tests.closed_loop import drive
 
 WIDE_ANGLE = [-0.25, 0.0, 0.0, 0.0, 0.0]
 
@@ -108,6 +108,7 @@ def test_the_session_holds_still_while_paused_and_resumes_on_request() -> None:
     np.testing.assert_array_equal(loop.poses[0], loop.poses[3])  # it did not move while paused
 
 
+@pytest.mark.slow
 def test_a_wide_angle_lens_left_uncorrected_makes_the_unicycle_wander_and_it_is_stopped() -> None:
     """The first real robot's failure: a k1 = −0.25 lens nobody told vservo about, on a
     differential base. The law's pose from the homography is wrong, and the robot drives off;

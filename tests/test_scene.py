@@ -11,13 +11,13 @@ import cv2
 import numpy as np
 import pytest
 
-from deploy.catalogue import load_scenario
-from shared.config import PerturbationConfig, Scenario, to_toml
-from shared.geometry.camera import intrinsic_matrix, project
-from shared.geometry.kinematics import ground_to_camera
-from shared.sim.camera import FrameNoise, perturb, sensor_noise
-from shared.sim.scene import Scene, _load_egl
 from tests.conftest import REPO
+from vservo.deploy.catalogue import load_scenario
+from vservo.shared.config import PerturbationConfig, Scenario, to_toml
+from vservo.shared.geometry.camera import intrinsic_matrix, project
+from vservo.shared.geometry.kinematics import ground_to_camera
+from vservo.shared.sim.camera import FrameNoise, perturb, sensor_noise
+from vservo.shared.sim.scene import Scene, _load_egl
 
 
 def _egl_missing() -> str | None:
@@ -98,6 +98,7 @@ def test_same_pose_renders_the_same_bytes(renderer: str) -> None:
     assert a.shape == (480, 640, 3) and a.dtype == np.uint8
 
 
+@pytest.mark.slow
 def test_a_texture_of_any_width_is_drawn_straight_and_the_same_in_every_process(
     tmp_path: Path, renderer: str
 ) -> None:
@@ -112,16 +113,21 @@ def test_a_texture_of_any_width_is_drawn_straight_and_the_same_in_every_process(
     scenario.write_text(to_toml(sc))
     code = (
         "import hashlib, sys, numpy as np\n"
-        "from shared.config import load_scenario\n"
-        "from shared.sim.scene import Scene\n"
+        "from vservo.shared.config import load_scenario\n"
+        "from vservo.shared.sim.scene import Scene\n"
         "with Scene(load_scenario(sys.argv[1])) as s:\n"
         "    print(hashlib.sha256(s.render(np.zeros(3))[0].tobytes()).hexdigest())\n"
     )
     digests = {
-        subprocess.run([sys.executable, "-c", code, str(scenario)], cwd=REPO, check=True,
-                       capture_output=True, text=True).stdout.split()[-1]
+        subprocess.run(
+            [sys.executable, "-c", code, str(scenario)],
+            cwd=REPO,
+            check=True,
+            capture_output=True,
+            text=True,
+        ).stdout.split()[-1]
         for _ in range(2)
-    }  # fmt: skip
+    }
     assert len(digests) == 1
     with Scene(sc) as scene:
         rgb, _ = scene.render(np.zeros(3))
@@ -145,8 +151,10 @@ def test_perturbations_are_seeded() -> None:
     pert = PerturbationConfig(
         noise_sigma=5.0, blur_sigma_px=1.0, occlusions=((0.0, 0.0, 0.5, 0.5),)
     )
-    a, b, c = (perturb(img, pert, sensor_noise(pert, img.shape, np.random.default_rng([1, k])))
-               for k in (7, 7, 8))  # fmt: skip
+    a, b, c = (
+        perturb(img, pert, sensor_noise(pert, img.shape, np.random.default_rng([1, k])))
+        for k in (7, 7, 8)
+    )
     assert np.array_equal(a, b) and not np.array_equal(a, c)
     assert abs(a[:24, :32].mean() - 128) < 3  # the occluded quarter is grey
     assert 4.0 < a[30:, 40:].astype(float).std() < 6.0
@@ -179,7 +187,7 @@ def test_the_cluttered_room_surrounds_the_target_and_renders_the_same_bytes() ->
     """``[world] room = "cluttered"``: walls, furniture and seeded posters appear around the
     target (the target itself is unchanged), two scenes render the same bytes, and another
     seed hangs other posters."""
-    from deploy.catalogue import load_scenario
+    from vservo.deploy.catalogue import load_scenario
 
     base = load_scenario("paper-exp1").with_overrides(camera={"renderer": "tiny"})
     room = base.with_overrides(world={"room": "cluttered"})
@@ -198,8 +206,8 @@ def test_the_cluttered_room_surrounds_the_target_and_renders_the_same_bytes() ->
 
 
 def test_the_room_is_validated_at_load() -> None:
-    from deploy.catalogue import load_scenario
-    from shared.config import ConfigError
+    from vservo.deploy.catalogue import load_scenario
+    from vservo.shared.config import ConfigError
 
     sc = load_scenario("paper-exp1")
     with pytest.raises(ConfigError, match="posters"):

@@ -23,9 +23,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shared.bus import Bus, BusConfig, BusError
-from shared.messages import Command, State
 from tests.conftest import REPO, free_port, gather, wait_for
+from vservo.shared.bus import Bus, BusConfig, BusError
+from vservo.shared.messages import Command, State
 
 SECURE = REPO / "deploy" / "zenoh" / "secure"
 
@@ -53,12 +53,30 @@ def robot_host(profile: Path, tmp_path_factory: pytest.TempPathFactory) -> Itera
     endpoint = f"tls/127.0.0.1:{free_port()}"
     rec = tmp_path_factory.mktemp("rec") / "secure.rrd"
     up = subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", "up", "--profile", str(profile), "--endpoint",
-         endpoint, "--robot", "secure", "--stack", "deploy/stacks/robot-host.toml",
-         "--record", str(rec), "--set", "run.resend_s=0.5"],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "vservo.deploy.cli",
+            "up",
+            "--profile",
+            str(profile),
+            "--endpoint",
+            endpoint,
+            "--robot",
+            "secure",
+            "--stack",
+            "deploy/stacks/robot-host.toml",
+            "--record",
+            str(rec),
+            "--set",
+            "run.resend_s=0.5",
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
         stdin=subprocess.DEVNULL,
-    )  # fmt: skip
+    )
     lines: list[str] = []
     threading.Thread(target=lines.extend, args=(up.stdout or [],), daemon=True).start()
     try:
@@ -85,6 +103,7 @@ def _states_seen(bus: Bus, n: int, timeout: float = 30.0) -> list[State]:
     return seen
 
 
+@pytest.mark.slow
 def test_without_valid_credentials_nothing_joins(
     profile: Path, robot_host: str, tmp_path: Path
 ) -> None:
@@ -143,6 +162,7 @@ def _forge(profile: Path, endpoint: str, identity: str, n: int) -> list[State]:
         return seen
 
 
+@pytest.mark.slow
 def test_only_the_controller_identity_moves_the_robot(profile: Path, robot_host: str) -> None:
     for identity in ("operator", "camera", "simulator"):
         seen = _forge(profile, robot_host, identity, 6)
@@ -180,18 +200,19 @@ def _heard(profile: Path, endpoint: str, forger: str, key: str, listener: str) -
 
 def _cmd_vel_heard(profile: Path, endpoint: str, forger: str) -> list[str]:
     """What a ROS 2 robot (the ros2_robot identity) hears on cmd_vel from ``forger``."""
-    from shared.ros2.wire import TWIST
+    from vservo.shared.ros2.wire import TWIST
 
     return _heard(profile, endpoint, forger, f"0/cmd_vel/{TWIST.dds}/{TWIST.hash}", "ros2_robot")
 
 
+@pytest.mark.slow
 def test_only_the_operator_and_the_ros2_bridge_pause_and_resume_servoing(
     profile: Path, robot_host: str
 ) -> None:
     """``vservo servo resume`` lets the controller move the robot: only the operator's and
     the ROS 2 bridge's identities may send it (and ``~/enable``)."""
-    from shared.keys import Keys
-    from shared.ros2.wire import BOOL
+    from vservo.shared.keys import Keys
+    from vservo.shared.ros2.wire import BOOL
 
     request = Keys("secure").servo_request
     enable = f"0/vservo/enable/{BOOL.dds}/{BOOL.hash}"

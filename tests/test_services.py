@@ -13,14 +13,14 @@ import msgpack
 import numpy as np
 import pytest
 
-from deploy.catalogue import load_scenario, scenario_file
-from shared.bus import Bus
-from shared.geometry.camera import intrinsic_matrix, project
-from shared.geometry.kinematics import ground_to_camera, integrate_planar
-from shared.messages import Command, Image, Matches, ServoError, State, Status
-from shared.sim.camera import perturb, sensor_noise
-from shared.sim.scene import Scene
 from tests.conftest import PINHOLE, resend_until_answered, wait_for
+from vservo.deploy.catalogue import load_scenario, scenario_file
+from vservo.shared.bus import Bus
+from vservo.shared.geometry.camera import intrinsic_matrix, project
+from vservo.shared.geometry.kinematics import ground_to_camera, integrate_planar
+from vservo.shared.messages import Command, Image, Matches, ServoError, State, Status
+from vservo.shared.sim.camera import perturb, sensor_noise
+from vservo.shared.sim.scene import Scene
 
 GRID = np.array([[x, y, 1.0] for x in np.linspace(-0.3, 0.3, 5) for y in np.linspace(-0.2, 0.2, 4)])
 
@@ -44,6 +44,7 @@ def _status_of(hub: Bus, name: str, predicate, timeout: float = 10.0) -> Status:
     raise AssertionError(f"no matching status from {name}; last: {last}")
 
 
+@pytest.mark.slow
 def test_camera_renders_each_state_and_serves_the_reference(hub: Bus, start_service) -> None:
     images = hub.subscribe({hub.keys.image: Image}, depth=8)
     cam = start_service("camera")
@@ -75,6 +76,7 @@ def test_camera_renders_each_state_and_serves_the_reference(hub: Bus, start_serv
     assert "dropped malformed message on" in cam.output()
 
 
+@pytest.mark.slow
 def test_features_matches_a_rendered_view(hub: Bus, start_service, tmp_path: Path) -> None:
     sc = load_scenario("paper-exp1")
     with Scene(sc) as scene:
@@ -134,6 +136,7 @@ def _geometric_matches(seq: int, pose: np.ndarray, n_inliers: int | None = None)
     )
 
 
+@pytest.mark.slow
 def test_controller_commands_toward_the_goal(hub: Bus, start_service) -> None:
     commands = hub.subscribe({hub.keys.command: Command}, depth=8)
     errors = hub.subscribe({hub.keys.servo_error: ServoError}, depth=8)
@@ -204,6 +207,7 @@ def test_simulator_lockstep(hub: Bus, start_service) -> None:
     assert sim.wait(timeout=10) == 0
 
 
+@pytest.mark.slow
 def test_simulator_realtime_holds_still_without_commands(hub: Bus, start_service) -> None:
     states = hub.subscribe({hub.keys.state: State}, depth=64)
     _stand_in_for_consumers(hub)
@@ -235,6 +239,7 @@ def test_simulator_realtime_holds_still_without_commands(hub: Bus, start_service
     assert not [s for s in states.drain() if s.twist.any()], "it moved again with no command"
 
 
+@pytest.mark.slow
 def test_recorder_writes_a_readable_recording(hub: Bus, start_service, tmp_path: Path) -> None:
     from rerun.chunk import RrdReader
 
@@ -339,6 +344,7 @@ def test_a_burst_of_signals_still_stops_a_service_cleanly(
     assert "stopped" in svc.output(), svc.output()
 
 
+@pytest.mark.slow
 def test_features_waiting_for_the_reference_does_not_flood_the_hub(hub: Bus, start_service) -> None:
     """Nobody serves the reference yet: each query is answered at once with nothing. The
     service used to ask again at once, 5000 times a second, which kept the hub from
@@ -346,7 +352,7 @@ def test_features_waiting_for_the_reference_does_not_flood_the_hub(hub: Bus, sta
     once every ``QUERY_RETRY_S`` now; the window is three of its heartbeats."""
     import zenoh
 
-    from shared.runtime import QUERY_RETRY_S
+    from vservo.shared.runtime import QUERY_RETRY_S
 
     asked: list[float] = []
 
@@ -370,6 +376,7 @@ def test_features_waiting_for_the_reference_does_not_flood_the_hub(hub: Bus, sta
         quiet.undeclare()
 
 
+@pytest.mark.slow
 def test_an_episode_ends_the_loop_and_runs_it_again_on_its_own_keys(
     hub: Bus, start_service, endpoint: str, robot: str
 ) -> None:
@@ -377,13 +384,23 @@ def test_an_episode_ends_the_loop_and_runs_it_again_on_its_own_keys(
     it declared on the bus, and runs the loop again with the episode's command line on the
     episode's keys: its old keys no longer reach it; an idle episode ends the loop and the
     process waits, its token gone, until a stop (exit code 0)."""
-    from shared.keys import Keys
-    from shared.messages import Episode
+    from vservo.shared.keys import Keys
+    from vservo.shared.messages import Episode
 
     ctl = start_service("controller", "--set", 'control.features="inliers"')
     e1 = Keys(robot, 1)
-    line = shlex.join(["--scenario", str(scenario_file("unicycle-exp1")), "--robot", robot,
-                       "--connect", endpoint, "--set", 'control.gain_mode="constant"'])  # fmt: skip
+    line = shlex.join(
+        [
+            "--scenario",
+            str(scenario_file("unicycle-exp1")),
+            "--robot",
+            robot,
+            "--connect",
+            endpoint,
+            "--set",
+            'control.gain_mode="constant"',
+        ]
+    )
     base_errors = hub.subscribe({hub.keys.servo_error: ServoError}, depth=8)
     errors = hub.subscribe({e1.servo_error: ServoError}, depth=8)
     commands = hub.subscribe({e1.command: Command}, depth=8)

@@ -13,22 +13,23 @@ import sys
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import msgpack
 import numpy as np
 import pytest
 
-from deploy.catalogue import load_scenario, scenario_file
-from deploy.cpu_latency import PM_QOS_FILE, effective_latency_us
-from deploy.supervisor import SERVICE_ENV, Supervisor
-from shared.bus import Bus, BusConfig
-from shared.geometry.camera import target_in_view
-from shared.keys import SERVICES, Keys
-from shared.messages import State
-from shared.recording import entities as E
-from shared.recording import read_run
-from shared.topology import inputs
 from tests.conftest import REPO, free_port, gather, vservo, wait_for
+from vservo.deploy.catalogue import load_scenario, scenario_file
+from vservo.deploy.cpu_latency import PM_QOS_FILE, effective_latency_us
+from vservo.deploy.supervisor import SERVICE_ENV, Supervisor
+from vservo.shared.bus import Bus, BusConfig
+from vservo.shared.geometry.camera import target_in_view
+from vservo.shared.keys import SERVICES, Keys
+from vservo.shared.messages import State
+from vservo.shared.recording import entities as E
+from vservo.shared.recording import read_run
+from vservo.shared.topology import inputs
 
 SUMMARY_FIELDS = {
     "scenario",
@@ -52,7 +53,7 @@ SUMMARY_FIELDS = {
     "wall_s",
     "preflight",
 }
-VSERVO = [sys.executable, "-m", "deploy.cli"]
+VSERVO = [sys.executable, "-m", "vservo.deploy.cli"]
 
 
 def _vservo(*args: str, timeout: float = 240.0) -> subprocess.CompletedProcess[str]:
@@ -116,6 +117,7 @@ def test_run_converges_and_lockstep_runs_repeat_exactly(tmp_path: Path) -> None:
     assert rows >= a["iterations"]
 
 
+@pytest.mark.slow
 def test_run_with_a_bad_scenario_names_the_field(tmp_path: Path) -> None:
     bad = tmp_path / "bad.toml"
     bad.write_text('name = "bad"\n[robot]\nmodel = "tank"\n')
@@ -294,7 +296,7 @@ def test_lockstep_robot_holds_still_while_the_controller_is_down(tmp_path: Path)
         assert len(by_seq[frozen_seq]) >= 2 or time.monotonic() - killed_at < 1.0
         assert sup.failure is None
     finally:
-        sup.stop()
+        sup.shutdown()
 
 
 @pytest.mark.slow
@@ -338,8 +340,9 @@ def test_a_unicycle_robot_reaches_the_pose_with_the_target_in_view(
             continue
         batch = chunk.to_record_batch()
         column = "Points2D:positions" if entity == E.TOP_PATH else "Transform3D:translation"
-        for frame, value in zip(batch.column(E.FRAME).to_pylist(),
-                                batch.column(column).to_pylist(), strict=True):  # fmt: skip
+        for frame, value in zip(
+            batch.column(E.FRAME).to_pylist(), batch.column(column).to_pylist(), strict=True
+        ):
             if value:
                 seen[entity][frame] = value[0]
     frames = sorted(run.series[E.pose("x_m")])
@@ -349,8 +352,7 @@ def test_a_unicycle_robot_reaches_the_pose_with_the_target_in_view(
         np.testing.assert_allclose(seen[E.TOP_PATH][f], [x, -z], atol=1e-6)
         np.testing.assert_allclose(seen[E.WORLD_CAMERA][f], [x, 0.0, z], atol=1e-6)
     if name == "unicycle-exp1":  # today's controller, legs and all, gives the recorded commands
-        again = _vservo("replay", str(rec), "--check", "--endpoint",
-                        f"tcp/127.0.0.1:{free_port()}")  # fmt: skip
+        again = _vservo("replay", str(rec), "--check", "--endpoint", f"tcp/127.0.0.1:{free_port()}")
         assert again.returncode == 0, again.stdout + again.stderr
 
 
@@ -361,12 +363,23 @@ def test_an_arm_reaches_visps_tutorial_goal_through_the_stack(tmp_path: Path) ->
     in 3D (rerun's own reader), and today's code replays the commands it recorded."""
     from rerun.chunk import RrdReader
 
-    from shared.sim.arm import Arm
+    from vservo.shared.sim.arm import Arm
 
     out, rec = tmp_path / "arm.json", tmp_path / "arm.rrd"
     endpoint = f"tcp/127.0.0.1:{free_port()}"
-    proc = _vservo("run", "--scenario", "arm-visp-tutorial", "--json", str(out), "--record",
-                   str(rec), "--endpoint", endpoint, "--robot", "arm")  # fmt: skip
+    proc = _vservo(
+        "run",
+        "--scenario",
+        "arm-visp-tutorial",
+        "--json",
+        str(out),
+        "--record",
+        str(rec),
+        "--endpoint",
+        endpoint,
+        "--robot",
+        "arm",
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     summary = json.loads(out.read_text())
     assert summary["converged"] and summary["final_feature_error_px"] < 0.5, summary
@@ -410,8 +423,15 @@ def test_an_arm_reaches_visps_tutorial_goal_through_the_stack(tmp_path: Path) ->
                 skeletons += 1
     assert cameras == skeletons == len(frames)
     replayed = tmp_path / "replayed.rrd"
-    again = _vservo("replay", str(rec), "--check", "--record", str(replayed),
-                    "--endpoint", f"tcp/127.0.0.1:{free_port()}")  # fmt: skip
+    again = _vservo(
+        "replay",
+        str(rec),
+        "--check",
+        "--record",
+        str(replayed),
+        "--endpoint",
+        f"tcp/127.0.0.1:{free_port()}",
+    )
     assert again.returncode == 0, again.stdout + again.stderr
     run_again = read_run(replayed)  # the replayed states are an arm's, joints and all
     assert run_again.arm and sorted(run_again.series[E.joint(E.JOINT_NAMES[0])]) == run.frames
@@ -419,6 +439,7 @@ def test_an_arm_reaches_visps_tutorial_goal_through_the_stack(tmp_path: Path) ->
         np.testing.assert_array_equal(run_again.joints(f), run.joints(f))
 
 
+@pytest.mark.slow
 def test_an_arm_start_out_of_reach_is_one_clear_error_not_a_restart_loop(tmp_path: Path) -> None:
     """2.25 m behind the goal camera is beyond the Panda's reach: the simulator says so once,
     the supervisor does not restart it, and ``vservo run`` names the field."""
@@ -496,8 +517,11 @@ def test_run_reports_a_stalled_loop_with_the_services_table(tmp_path: Path) -> N
 def _deterministic_series(recording: str, frames: int) -> dict[str, dict[int, float]]:
     """A recording's per-frame values of frames 0…frames−1, timings left out."""
     run = read_run(recording)
-    return {name: {k: v for k, v in values.items() if k < frames}
-            for name, values in run.series.items() if not name.startswith("timing/")}  # fmt: skip
+    return {
+        name: {k: v for k, v in values.items() if k < frames}
+        for name, values in run.series.items()
+        if not name.startswith("timing/")
+    }
 
 
 @pytest.mark.slow
@@ -506,18 +530,27 @@ def test_a_served_stack_runs_one_run_after_another_as_fresh_stacks_do(tmp_path: 
     first again with its camera SIGKILLed halfway): the same processes, and each run's summary
     and recorded frames are those of a fresh stack's run of the same scenario — no state and
     no message of one run reaches the next."""
-    from deploy.runner import RunOptions, run
+    from vservo.deploy.runner import RunOptions, run
 
-    def options(scenario: str, tag: str, **kw: object) -> RunOptions:
-        return RunOptions(scenario=scenario, max_iterations=20, record=str(tmp_path / f"{tag}.rrd"),
-                          quiet_services=True, service_log=str(tmp_path / f"{tag}.log"),
-                          **kw)  # type: ignore[arg-type]  # fmt: skip
+    def options(scenario: str, tag: str, **kw: Any) -> RunOptions:
+        return RunOptions(
+            scenario=scenario,
+            max_iterations=20,
+            record=str(tmp_path / f"{tag}.rrd"),
+            quiet_services=True,
+            service_log=str(tmp_path / f"{tag}.log"),
+            **kw,
+        )
 
     fresh = {
-        name: run(options(name, f"fresh-{name}", robot=f"fresh{i}",
-                          endpoint=f"tcp/127.0.0.1:{free_port()}"), out=io.StringIO())
+        name: run(
+            options(
+                name, f"fresh-{name}", robot=f"fresh{i}", endpoint=f"tcp/127.0.0.1:{free_port()}"
+            ),
+            out=io.StringIO(),
+        )
         for i, name in enumerate(("paper-exp1", "unicycle-exp1"))
-    }  # fmt: skip
+    }
     killed: list[int] = []
 
     def kill_camera(seq: int, sup: Supervisor) -> None:
@@ -525,47 +558,66 @@ def test_a_served_stack_runs_one_run_after_another_as_fresh_stacks_do(tmp_path: 
             killed.append(sup.children["camera"].pid or 0)
             os.kill(killed[0], signal.SIGKILL)
 
-    sup = Supervisor("paper-exp1", robot="served", endpoint=f"tcp/127.0.0.1:{free_port()}",
-                     log=lambda _line: None)  # fmt: skip
+    sup = Supervisor(
+        "paper-exp1",
+        robot="served",
+        endpoint=f"tcp/127.0.0.1:{free_port()}",
+        log=lambda _line: None,
+    )
     try:
         served = [run(options("paper-exp1", "served-a"), io.StringIO(), sup)]
         pids = {n: c.pid for n, c in sup.children.items()}
         for pid in pids.values():  # every service's environment as the supervisor sets it
-            env = dict(v.split(b"=", 1) for v in Path(f"/proc/{pid}/environ").read_bytes()
-                       .split(b"\0") if b"=" in v)  # fmt: skip
+            env = dict(
+                v.split(b"=", 1)
+                for v in Path(f"/proc/{pid}/environ").read_bytes().split(b"\0")
+                if b"=" in v
+            )
             for name, value in SERVICE_ENV.items():
                 assert env[name.encode()] == os.environ.get(name, value).encode(), name
         served.append(run(options("unicycle-exp1", "served-b"), io.StringIO(), sup))
         assert {n: c.pid for n, c in sup.children.items()} == pids  # the same processes
-        served.append(run(options("paper-exp1", "served-c", on_frame=kill_camera),
-                          io.StringIO(), sup))  # fmt: skip
+        served.append(
+            run(options("paper-exp1", "served-c", on_frame=kill_camera), io.StringIO(), sup)
+        )
         assert killed == [pids["camera"]] and sup.children["camera"].pid != pids["camera"]
         assert sup.episode == 3 and not sup.failure
     finally:
-        sup.stop()
+        sup.shutdown()
     compared = SUMMARY_FIELDS - {"recording", "wall_s", "stage_ms", "restarts"}
     for got, name in zip(served, ("paper-exp1", "unicycle-exp1", "paper-exp1"), strict=True):
         want = fresh[name].summary
-        assert {k: got.summary[k] for k in compared} == {k: want[k] for k in compared}, name
+        same = {k: getattr(got.summary, k) for k in compared}
+        assert same == {k: getattr(want, k) for k in compared}, name
         assert got.mismatches == fresh[name].mismatches
-        frames = want["iterations"]
-        assert _deterministic_series(got.summary["recording"], frames) == _deterministic_series(
-            want["recording"], frames
+        frames = want.iterations
+        assert _deterministic_series(got.summary.recording, frames) == _deterministic_series(
+            want.recording, frames
         ), name
-    assert served[2].summary["restarts"]["camera"] == 1
+    assert served[2].summary.restarts["camera"] == 1
     log = (tmp_path / "served-c.log").read_text()  # the restarted camera began in episode 3
     assert log.count("[camera] INFO vservo.camera: episode 3: ") == 2, log
 
 
+@pytest.mark.slow
 def test_the_cluttered_room_converges_with_outliers_rejected(tmp_path: Path) -> None:
     """Experiment 1 in the cluttered room (walls, furniture, distractor posters behind and
     around the target): the background's matches are outliers the estimator rejects, and
     the robot still reaches the goal."""
     out = tmp_path / "room.json"
     proc = _vservo(
-        "run", "--scenario", "paper-exp1", "--set", 'world.room="cluttered"', "--json", str(out),
-        "--endpoint", f"tcp/127.0.0.1:{free_port()}", "--robot", "room",
-    )  # fmt: skip
+        "run",
+        "--scenario",
+        "paper-exp1",
+        "--set",
+        'world.room="cluttered"',
+        "--json",
+        str(out),
+        "--endpoint",
+        f"tcp/127.0.0.1:{free_port()}",
+        "--robot",
+        "room",
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr
     summary = json.loads(out.read_text())
     assert summary["converged"], summary

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from deploy.bench.evaluation import score_pair
-from shared.vision.surf import (
+from vservo.deploy.bench.evaluation import score_pair
+from vservo.shared.vision.surf import (
     SurfKeypoints,
     SurfParams,
     describe,
@@ -160,8 +160,28 @@ def test_numba_path_agrees_with_numpy_path(
     np.testing.assert_allclose(fast.descriptors[same], ref.descriptors[same], atol=1e-5)
 
 
-def test_warm_up_makes_the_kernels_ready() -> None:
-    assert warm_up() >= 0.0
+def _compiled() -> dict[str, set[object]]:
+    """The signatures each numba kernel of SURF has been compiled (or loaded from the cache)
+    for so far."""
+    from numba.core.registry import CPUDispatcher
+
+    from vservo.shared.vision import _surf_jit
+
+    kernels = {n: k for n, k in vars(_surf_jit).items() if isinstance(k, CPUDispatcher)}
+    return {n: set(k.signatures) for n, k in kernels.items()}
+
+
+def test_warm_up_makes_the_kernels_ready(photo: np.ndarray) -> None:
+    """After ``warm_up`` a real photograph, as bytes or as floats, runs on kernels that are all
+    ready: the call compiles nothing new."""
+    warm_up()
+    ready = _compiled()
+    # The kernels called from Python (the others are compiled into them).
+    called = {"integral", "hessian_octave", "local_maxima", "refine", "orientation", "descriptors"}
+    assert called <= {n for n, s in ready.items() if s}
+    detect_and_describe(photo)
+    detect_and_describe(photo.astype(np.float64) / 255.0, SurfParams(upright=True))
+    assert _compiled() == ready
     with pytest.raises(ValueError, match="unknown SURF engine"):
         detect(np.zeros((64, 64), np.uint8), engine="cuda")  # type: ignore[arg-type]
 
@@ -182,8 +202,9 @@ QUALITY_FLOORS = {
 }
 
 
+@pytest.mark.slow
 def test_repeatability_and_matching_score_on_real_photos_stay_above_floors() -> None:
-    from deploy.bench.photos import detectors, photo_pairs
+    from vservo.deploy.bench.photos import detectors, photo_pairs
 
     extract = detectors()["surf"]
     by_family: dict[str, list] = {}
@@ -222,15 +243,14 @@ def test_a_uint8_image_is_the_float_image_of_its_levels(photo: np.ndarray, engin
 
 
 def test_orientation_directions_follow_atan2() -> None:
-    from shared.vision import _surf_jit
-    from shared.vision.surf import _angle
+    from vservo.shared.vision import _surf_jit, _surf_numpy
 
     rng = np.random.default_rng(5)
     dx = rng.normal(size=5000) * rng.choice([1e-3, 1.0, 1e3], 5000)
     dy = rng.normal(size=5000)
     dx[:4], dy[:4] = [0.0, -1.0, 1.0, 0.0], [0.0, 0.0, -0.0, 2.0]
     truth = np.mod(np.arctan2(dy, dx), 2 * np.pi)
-    fast = _angle(dx, dy)
+    fast = _surf_numpy.direction(dx, dy)
     assert np.all((fast >= 0) & (fast < 2 * np.pi))
     assert np.abs(fast - truth).max() < 0.0016
     assert fast[0] == 0.0 and np.isclose(fast[1], np.pi) and np.isclose(fast[3], np.pi / 2)
@@ -240,13 +260,14 @@ def test_orientation_directions_follow_atan2() -> None:
 
 
 @pytest.mark.parametrize("step", [1, 2, 4])
+@pytest.mark.slow
 def test_hessian_kernels_give_the_numpy_maps_bit_for_bit(photo: np.ndarray, step: int) -> None:
     # Each layer read contiguously (step 1; the integral image's halves at step 2) or through
     # strided views, and det_at's single samples (the outer layers): the numpy path's values.
-    from shared.vision import _surf_jit
-    from shared.vision.surf import HESSIAN_WEIGHT, _hessian_grid, _image, _Integral
+    from vservo.shared.vision import _surf_jit, _surf_numpy
+    from vservo.shared.vision.surf import HESSIAN_WEIGHT, _image, _Integral
 
-    ii = _Integral(_image(photo), 60, "numba", halves=True)
+    ii = _Integral(_image(photo), 60, _surf_jit, halves=True)
     assert ii.halves is not None
     for p in (0, 1):
         np.testing.assert_array_equal(
@@ -260,7 +281,22 @@ def test_hessian_kernels_give_the_numpy_maps_bit_for_bit(photo: np.ndarray, step
     rng = np.random.default_rng(0)
     ys, xs = rng.integers(0, ny, 50), rng.integers(0, nx, 50)
     for k, side in enumerate(sides):
-        want_det, want_sign = _hessian_grid(ii, int(side), step, ny, nx)
+        want_det, want_sign = np.empty((4, ny, nx)), np.empty((4, ny, nx), np.int8)
+        _surf_numpy.hessian_octave(
+            ii.ii,
+            ii.ii[None],
+            ii.pad,
+            sides,
+            step,
+            HESSIAN_WEIGHT,
+            want_det,
+            want_sign,
+            k,
+            k + 1,
+            0,
+            ny,
+        )
+        want_det, want_sign = want_det[k], want_sign[k]
         for name, view in ways.items():
             det, sign = np.empty((4, ny, nx)), np.empty((4, ny, nx), np.int8)
             _surf_jit.hessian_octave(

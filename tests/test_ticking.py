@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from shared.sim.ticking import Lockstep, RealTime
+from vservo.shared.sim.ticking import Lockstep, RealTime
 
 
 class FakeClock:

@@ -11,15 +11,20 @@ import cv2
 import numpy as np
 import pytest
 
-from deploy.catalogue import load_scenario
-from shared.config import ConfigError, Scenario, scenario_from_toml, to_toml
-from shared.control.features import PlanarPose
-from shared.control.servo import ServoController
-from shared.control.unicycle import polar
-from shared.geometry.camera import intrinsic_matrix, project, target_corners, visible_fraction
-from shared.geometry.homography import euclidean_homography, planar_pose
-from shared.geometry.kinematics import ground_to_camera, integrate_planar
-from shared.sim.robot import Robot
+from vservo.deploy.catalogue import load_scenario
+from vservo.shared.config import ConfigError, Scenario, scenario_from_toml, to_toml
+from vservo.shared.control.features import PlanarPose
+from vservo.shared.control.servo import ServoController
+from vservo.shared.control.unicycle import polar
+from vservo.shared.geometry.camera import (
+    intrinsic_matrix,
+    project,
+    target_corners,
+    visible_fraction,
+)
+from vservo.shared.geometry.homography import euclidean_homography, planar_pose
+from vservo.shared.geometry.kinematics import ground_to_camera, integrate_planar
+from vservo.shared.sim.robot import Robot
 
 OFFSET = 0.1
 

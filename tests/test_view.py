@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 import pytest
 
-from deploy.view import wait_listening
 from tests.conftest import free_port
+from vservo.deploy.view import wait_listening
 
 REPO = Path(__file__).resolve().parents[1]
 GOLDEN = REPO / "tests" / "data" / "golden.rrd"
@@ -85,11 +85,24 @@ def _watch(url: str, drawn: Callable[[np.ndarray], bool], timeout: float = 120.0
 def test_web_viewer_draws_the_camera_image_and_the_error_plot(tmp_path: Path) -> None:
     web_port, grpc_port = free_port(), free_port()
     viewer = subprocess.Popen(
-        [sys.executable, "-m", "deploy.cli", "view", str(GOLDEN), "--web",
-         "--web-port", str(web_port), "--port", str(grpc_port)],
-        cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+        [
+            sys.executable,
+            "-m",
+            "vservo.deploy.cli",
+            "view",
+            str(GOLDEN),
+            "--web",
+            "--web-port",
+            str(web_port),
+            "--port",
+            str(grpc_port),
+        ],
+        cwd=REPO,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
         stdin=subprocess.DEVNULL,
-    )  # fmt: skip
+    )
     try:
         assert viewer.stdout is not None
         line = viewer.stdout.readline()
@@ -119,11 +132,28 @@ def test_run_view_streams_live_to_the_web_viewer(tmp_path: Path) -> None:
 
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     run = subprocess.run(
-        [sys.executable, "-m", "deploy.cli", "run", "--view", "--scenario",
-         str(REPO / "tests" / "data" / "golden.toml"), "--max-iterations", "5",
-         "--record", str(tmp_path / "live.rrd"), "--endpoint", f"tcp/127.0.0.1:{free_port()}"],
-        cwd=REPO, capture_output=True, text=True, timeout=240, env=env, stdin=subprocess.DEVNULL,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-m",
+            "vservo.deploy.cli",
+            "run",
+            "--view",
+            "--scenario",
+            str(REPO / "tests" / "data" / "golden.toml"),
+            "--max-iterations",
+            "5",
+            "--record",
+            str(tmp_path / "live.rrd"),
+            "--endpoint",
+            f"tcp/127.0.0.1:{free_port()}",
+        ],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        timeout=240,
+        env=env,
+        stdin=subprocess.DEVNULL,
+    )
     first = run.stdout.splitlines()[0] if run.stdout else ""
     assert first.startswith("live web viewer: http://127.0.0.1:"), run.stdout + run.stderr
     url = first.split()[3]

@@ -6,11 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.config import FeaturesConfig
-from shared.vision.features import Detector, to_gray
-from shared.vision.matching import match
-from shared.vision.pipeline import FeaturePipeline
-from shared.vision.robust import METHODS, estimate_homography
+from vservo.shared.config import FeaturesConfig
+from vservo.shared.vision.features import Detector, to_gray
+from vservo.shared.vision.matching import match
+from vservo.shared.vision.pipeline import FeaturePipeline
+from vservo.shared.vision.robust import METHODS, estimate_homography
 
 
 def _known_homography(shape: tuple[int, int], angle_deg: float, scale: float) -> np.ndarray:
@@ -144,7 +144,7 @@ def test_matching_is_exact_and_the_same_on_any_number_of_threads(
     # Near-ties that float32 dot products cannot tell apart: rows of b one float32 ulp of
     # distance apart, and exact duplicates (the lower index wins, the ratio is 1: refused).
     # Every thread asked for gets a share, however small.
-    monkeypatch.setattr("shared.vision.matching.MIN_SHARE_PRODUCTS", 1)
+    monkeypatch.setattr("vservo.shared.vision.matching.MIN_SHARE_PRODUCTS", 1)
     rng = np.random.default_rng(7)
     a = rng.standard_normal((300, 64)).astype(np.float32)
     a /= np.linalg.norm(a, axis=1, keepdims=True)
@@ -238,7 +238,7 @@ def test_pipeline_on_a_real_photo(photos: dict) -> None:
 def test_parallel_parts_cover_every_index_once_largest_items_first(threads: int) -> None:
     import threading
 
-    from shared.vision import parallel
+    from vservo.shared.vision import parallel
 
     sizes = [7, 0, 240, 1, 60]
     seen: list[tuple[int, int, int]] = []
@@ -265,7 +265,7 @@ def test_parallel_parts_cover_every_index_once_largest_items_first(threads: int)
 
 
 def test_a_failing_part_raises_in_the_caller() -> None:
-    from shared.vision import parallel
+    from vservo.shared.vision import parallel
 
     def work(i: int, lo: int, hi: int) -> None:
         if lo == 0:

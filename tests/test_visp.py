@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.control.features import Interaction, PointFeatures
-from shared.control.law import Ibvs, LawSettings, adaptive_gain, compute_command
+from vservo.shared.control.features import Interaction, PointFeatures
+from vservo.shared.control.law import Ibvs, LawSettings, adaptive_gain, compute_command
 
 SOURCE = Path(__file__).parent / "visp" / "vpservo_reference.cpp"
 RELATIVE = 1e-9
@@ -85,6 +85,7 @@ def _close(ours: np.ndarray, theirs: np.ndarray) -> float:
 
 
 @pytest.mark.parametrize("kind", ["current", "desired", "mean"])
+@pytest.mark.slow
 def test_the_6dof_law_is_vpservos_on_random_point_sets(visp: Reference, kind: Interaction) -> None:
     rng = np.random.default_rng(16)
     sets = [_points(rng, int(rng.integers(4, 40))) for _ in range(40)]

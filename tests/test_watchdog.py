@@ -8,19 +8,24 @@ import sys
 
 import pytest
 
-from deploy.supervisor import Supervisor, SupervisorError
-from shared.config import ServiceConfig, StackConfig
 from tests.conftest import REPO
+from vservo.deploy.supervisor import Supervisor, SupervisorError
+from vservo.shared.config import ServiceConfig, StackConfig
 
 
+@pytest.mark.slow
 def test_a_service_whose_loop_is_stuck_is_killed_and_restarted(endpoint: str, robot: str) -> None:
     policy = ServiceConfig(watchdog_s=2.0, max_restarts=1, backoff_s=0.1, backoff_max_s=0.1)
     stack = StackConfig(stages=(("controller",),), services={"controller": policy})
     lines: list[str] = []
     sup = Supervisor("paper-exp1", robot=robot, endpoint=endpoint, stack=stack, log=lines.append)
     child = sup.children["controller"]
-    child.argv = [sys.executable, str(REPO / "tests" / "hung_loop.py"), "controller",
-                  *child.argv[3:]]  # fmt: skip
+    child.argv = [
+        sys.executable,
+        str(REPO / "tests" / "hung_loop.py"),
+        "controller",
+        *child.argv[3:],
+    ]
     try:
         sup.start()
         # Hung twice (max_restarts 1): the supervisor gives up and says why.
@@ -33,7 +38,7 @@ def test_a_service_whose_loop_is_stuck_is_killed_and_restarted(endpoint: str, ro
         assert any("is hung: its loop made no progress" in x for x in lines), "\n".join(lines)
         assert any("ready; now the loop blocks for good" in x for x in lines)
     finally:
-        sup.stop()
+        sup.shutdown()
     assert child.proc is not None and child.proc.poll() is not None
 
 

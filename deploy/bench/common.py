@@ -14,8 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from shared.bus import Bus
-from shared.messages import Message
+from vservo.shared.bus import Bus
+from vservo.shared.messages import Message
 
 
 def machine_info() -> dict[str, Any]:
@@ -74,7 +74,7 @@ def stamp_arrivals(bus: Bus, key: str, cls: type[Message], arrivals: dict[int, f
     """Record in ``arrivals`` when each message of ``key`` first reaches this process
     (perf_counter, as Zenoh hands over the sample, before it is decoded), so that what is
     measured is the system's latency and not the measuring process's own decoding and
-    thread hand-overs (those took 1 ms of a loop's 25, measured). Zenoh's thread adds to
+    thread hand-overs. Zenoh's thread adds to
     ``arrivals`` meanwhile: copy its keys (``list(…)``) before iterating. The inbox keeps
     only the latest message: nothing reads it."""
 

@@ -23,9 +23,9 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from shared.geometry.homography import transfer
-from shared.vision.matching import match
-from shared.vision.robust import estimate_homography
+from vservo.shared.geometry.homography import transfer
+from vservo.shared.vision.matching import match
+from vservo.shared.vision.robust import estimate_homography
 
 TOLERANCE_PX = 3.0
 CORNER_ERROR_PX = 5.0

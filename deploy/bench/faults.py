@@ -4,9 +4,8 @@ that it hangs — and watch the robot.
 Each case is a ``vservo run`` of a scenario (lockstep or real time) during which the named
 service is killed (``kill``) or stopped (``hang``: the process stays, its heartbeat and loop
 stop, so only the supervisor's watchdog can tell) once the loop has reached ``kill_frame``.
-The supervisor restarts it; this
-module watches the simulator's states on the bus, stamped on arrival with this process's
-monotonic clock, and measures:
+The supervisor restarts it; this module watches the simulator's states on the bus, stamped on
+arrival with this process's monotonic clock, and measures:
 
 - ``downtime_s``: from the kill until the restarted service has declared its liveliness token;
 - ``zero_velocity_after_s`` (real time): from the kill until the first state whose applied
@@ -40,15 +39,16 @@ from typing import Any
 
 import numpy as np
 
-from deploy.bench.common import fmt, free_endpoint, machine_info
-from deploy.catalogue import load_scenario
-from deploy.interrupt import keep_on_interrupt
-from deploy.output import write_json
-from deploy.runner import RunOptions, run
-from deploy.supervisor import Supervisor
-from shared.keys import SERVICES
-from shared.messages import State
-from shared.runtime import parse_overrides
+from vservo.deploy.bench.common import fmt, free_endpoint, machine_info
+from vservo.deploy.catalogue import load_scenario
+from vservo.deploy.interrupt import keep_on_interrupt
+from vservo.deploy.output import write_json
+from vservo.deploy.results import RunRow
+from vservo.deploy.runner import RunOptions, run
+from vservo.deploy.supervisor import Supervisor
+from vservo.shared.keys import SERVICES
+from vservo.shared.messages import State
+from vservo.shared.runtime import parse_overrides
 
 IN_LOOP = ("camera", "features", "controller", "simulator")  # the recorder only listens
 FAULTS = ("kill", "hang")
@@ -176,6 +176,26 @@ def measure(w: _Watch, mode: str) -> dict[str, Any]:
     return out
 
 
+@dataclass(frozen=True, kw_only=True)
+class FaultRow(RunRow):
+    """One case: which service was killed or hung in which mode, at which frame, the run's row
+    with its restarts per service, and ``measure``'s numbers (see the module docstring)."""
+
+    service: str
+    mode: str
+    fault: str
+    kill_frame: int | None
+    restart_reason: str | None
+    restarts: dict[str, int]
+    recording: str
+    killed: bool
+    downtime_s: float | None
+    zero_velocity_after_s: float | None
+    moved_while_down_m: float | None
+    ticks_while_down: int | None
+    held_still: bool | None
+
+
 def run_with_kill(
     service: str,
     mode: str,
@@ -187,10 +207,9 @@ def run_with_kill(
     robot: str | None = None,
     overrides: list[str] | None = None,
     fault: str = "kill",
-) -> dict[str, Any]:
+) -> FaultRow:
     """One case: a run of ``scenario`` in ``mode`` with ``service`` SIGKILLed (``fault``
-    kill) or SIGSTOPped (hang) at ``kill_frame``; returns the run's summary fields and
-    ``measure``'s numbers."""
+    kill) or SIGSTOPped (hang) at ``kill_frame``."""
     if fault not in FAULTS:
         raise ValueError(f"fault must be one of {', '.join(FAULTS)}, got {fault!r}")
     if service not in SERVICES:
@@ -213,59 +232,60 @@ def run_with_kill(
         quiet_services=True,
         on_frame=watch.on_frame,
     )
-    log = io.StringIO()
     try:
-        result = run(opts, out=log)
+        result = run(opts, out=io.StringIO())
     finally:
         watch.close()
-    s = result.summary
-    return {
-        "service": service,
-        "mode": mode,
-        "fault": fault,
-        "kill_frame": watch.kill_seq,
-        "restart_reason": watch.reason,
-        "converged": s["converged"],
-        "iterations": s["iterations"],
-        "final_feature_error_px": s["final_feature_error_px"],
-        "restarts": s["restarts"],
-        "recording": str(record),
+    return FaultRow(
+        service=service,
+        mode=mode,
+        fault=fault,
+        kill_frame=watch.kill_seq,
+        restart_reason=watch.reason,
+        restarts=result.summary.restarts,
+        recording=str(record),
+        **RunRow.outcome(result.summary, result.mismatches),
         **measure(watch, mode),
-        "log": log.getvalue(),
-    }
+    )
 
 
 def cmd_faults(args: argparse.Namespace) -> int:
     services = args.services.split(",") if args.services else list(SERVICES)
     modes = args.modes.split(",")
     faults = args.faults.split(",")
-    rows: list[dict[str, Any]] = []
-    print(f"{'service':<11}{'mode':<10}{'fault':<6}{'conv.':>6}{'iter.':>6}{'restarts':>9}"
-          f"{'down s':>8}{'zero-v s':>10}{'ticks':>7}{'moved mm':>10}")  # fmt: skip
+    rows: list[FaultRow] = []
+    print(
+        f"{'service':<11}{'mode':<10}{'fault':<6}{'conv.':>6}{'iter.':>6}{'restarts':>9}"
+        f"{'down s':>8}{'zero-v s':>10}{'ticks':>7}{'moved mm':>10}"
+    )
     cases = [(s, m, f) for s in services for m in modes for f in faults]
     partial = keep_on_interrupt(args.json, lambda: {"benchmark": "faults", "rows": rows})
     with partial:
         _run_cases(cases, args, rows)
     write_json(args.json, {"benchmark": "faults", "machine": machine_info(), "rows": rows})
-    return 0 if all(r["converged"] for r in rows) else 1
+    return 0 if all(r.converged for r in rows) else 1
 
 
 def _run_cases(
-    cases: list[tuple[str, str, str]], args: argparse.Namespace, rows: list[dict[str, Any]]
+    cases: list[tuple[str, str, str]], args: argparse.Namespace, rows: list[FaultRow]
 ) -> None:
     for service, mode, fault in cases:
         r = run_with_kill(
-            service, mode, folder=Path(args.out), kill_frame=args.kill_frame,
-            scenario=args.scenario, overrides=args.set, fault=fault,
-        )  # fmt: skip
-        r.pop("log")
+            service,
+            mode,
+            folder=Path(args.out),
+            kill_frame=args.kill_frame,
+            scenario=args.scenario,
+            overrides=args.set,
+            fault=fault,
+        )
         rows.append(r)
-        moved = None if r["moved_while_down_m"] is None else 1e3 * r["moved_while_down_m"]
+        moved = None if r.moved_while_down_m is None else 1e3 * r.moved_while_down_m
         print(
-            f"{service:<11}{mode:<10}{fault:<6}{'yes' if r['converged'] else 'NO':>6}"
-            f"{r['iterations']:>6}{r['restarts'][service]:>9}"
-            f"{fmt(r['downtime_s'], '.2f'):>8}{fmt(r['zero_velocity_after_s'], '.2f'):>10}"
-            f"{fmt(r['ticks_while_down'], 'd'):>7}{fmt(moved, '.1f'):>10}",
+            f"{service:<11}{mode:<10}{fault:<6}{'yes' if r.converged else 'NO':>6}"
+            f"{r.iterations:>6}{r.restarts[service]:>9}"
+            f"{fmt(r.downtime_s, '.2f'):>8}{fmt(r.zero_velocity_after_s, '.2f'):>10}"
+            f"{fmt(r.ticks_while_down, 'd'):>7}{fmt(moved, '.1f'):>10}",
             flush=True,
         )
 
@@ -279,8 +299,13 @@ def add_parser(bsub: Any) -> None:
     p.add_argument("--faults", default="kill", help="comma list of kill (SIGKILL), hang (SIGSTOP)")
     p.add_argument("--kill-frame", type=int, default=15)
     p.add_argument("--scenario", default="paper-exp1")
-    p.add_argument("--set", action="append", default=[], metavar="SECTION.FIELD=VALUE",
-                   help="scenario overrides for every run")  # fmt: skip
+    p.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="SECTION.FIELD=VALUE",
+        help="scenario overrides for every run",
+    )
     p.add_argument("--out", default="runs/faults", help="folder for the recordings")
     p.add_argument("--json", default=None)
     p.set_defaults(func=cmd_faults)

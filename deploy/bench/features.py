@@ -12,9 +12,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from deploy.bench.common import machine_info, median_ms
-from deploy.bench.evaluation import CORNER_ERROR_PX, PairScore, score_pair
-from deploy.bench.photos import (
+from vservo.deploy.bench.common import machine_info, median_ms
+from vservo.deploy.bench.evaluation import CORNER_ERROR_PX, PairScore, score_pair
+from vservo.deploy.bench.photos import (
     N_FEATURES,
     PHOTOS,
     Pair,
@@ -22,8 +22,8 @@ from deploy.bench.photos import (
     oxford_pairs,
     photo_pairs,
 )
-from deploy.output import write_json
-from shared.vision import surf
+from vservo.deploy.output import write_json
+from vservo.shared.vision import surf
 
 # Homographies from every detector's matches: OpenCV's USAC_PROSAC (the reference, which
 # decides "H ok") and ours, on the same matches.

@@ -11,9 +11,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from deploy.bench.common import machine_info, median_ms
-from deploy.output import write_json
-from shared.geometry.lens import Lens
+from vservo.deploy.bench.common import machine_info, median_ms
+from vservo.deploy.output import write_json
+from vservo.shared.geometry.lens import Lens
 
 K = np.array([[600.0, 0.0, 319.5], [0.0, 600.0, 239.5], [0.0, 0.0, 1.0]])
 LENSES = {
@@ -67,12 +67,16 @@ def bench_lens(repeats: int, seed: int) -> list[dict[str, Any]]:
 
 def cmd_lens(args: argparse.Namespace) -> int:
     rows = bench_lens(args.repeats, args.seed)
-    print(f"{'lens':<34} {'points':>6} {'ms':>7} {'ref ms':>7} {'ratio':>6} "
-          f"{'max err px':>11} {'ref err px':>11}")  # fmt: skip
+    print(
+        f"{'lens':<34} {'points':>6} {'ms':>7} {'ref ms':>7} {'ratio':>6} "
+        f"{'max err px':>11} {'ref err px':>11}"
+    )
     for r in rows:
-        print(f"{r['lens']:<34} {r['points']:>6} {r['ms']:>7.3f} {r['reference_ms']:>7.3f} "
-              f"{r['ms'] / r['reference_ms']:>6.2f} {r['error_px']:>11.1e} "
-              f"{r['reference_error_px']:>11.1e}")  # fmt: skip
+        print(
+            f"{r['lens']:<34} {r['points']:>6} {r['ms']:>7.3f} {r['reference_ms']:>7.3f} "
+            f"{r['ms'] / r['reference_ms']:>6.2f} {r['error_px']:>11.1e} "
+            f"{r['reference_error_px']:>11.1e}"
+        )
     write_json(args.json, {"machine": machine_info(), "rows": rows})
     return 0
 

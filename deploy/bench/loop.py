@@ -11,12 +11,12 @@ import os
 from pathlib import Path
 from typing import Any
 
-from deploy.bench.common import machine_info, percentiles, stamp_arrivals
-from deploy.output import write_json
-from deploy.runner import RunOptions, run
-from deploy.supervisor import Supervisor
-from shared.bus import DEFAULT_ENDPOINT
-from shared.messages import Command, Image, Matches, ServoError
+from vservo.deploy.bench.common import machine_info, percentiles, stamp_arrivals
+from vservo.deploy.output import write_json
+from vservo.deploy.runner import RunOptions, run
+from vservo.deploy.supervisor import Supervisor
+from vservo.shared.bus import DEFAULT_ENDPOINT
+from vservo.shared.messages import Command, Image, Matches, ServoError
 
 
 def bench_realtime(
@@ -56,7 +56,7 @@ def bench_realtime(
         restarts = sup.restarts()
         cpu_latency = sup.cpu_latency.status
     finally:
-        sup.stop()
+        sup.shutdown()
     latency = [(command_at[s] - image_at[s]) * 1e3 for s in list(command_at) if s in image_at]
     stage = {k: percentiles(v) for k, v in stages.items()}
     processing = sum(
@@ -103,9 +103,9 @@ def cmd_loop(args: argparse.Namespace) -> int:
         "overrides": args.set,
         "machine": machine_info(),
         "lockstep": {
-            "iterations": lock.summary["iterations"],
+            "iterations": lock.summary.iterations,
             "iterations_per_s": lock.iterations_per_s,
-            "stage_ms": lock.summary["stage_ms"],
+            "stage_ms": lock.summary.stage_ms,
         },
         "realtime": rt,
     }
@@ -114,7 +114,7 @@ def cmd_loop(args: argparse.Namespace) -> int:
     for name in ("render", "detect", "match", "estimate", "control"):
         rs = rt["stage_ms"].get(name, {})
         print(
-            f"{name + ' (ms)':<22}{lock.summary['stage_ms'].get(name, float('nan')):>16.2f}"
+            f"{name + ' (ms)':<22}{lock.summary.stage_ms.get(name, float('nan')):>16.2f}"
             f"{(rs.get('median') or float('nan')):>18.2f}{(rs.get('p99') or float('nan')):>15.2f}"
         )
     e2e = rt["image_to_command_ms"]

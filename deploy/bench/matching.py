@@ -12,9 +12,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from deploy.bench.common import machine_info
-from deploy.bench.evaluation import corner_error
-from deploy.bench.photos import (
+from vservo.deploy.bench.common import machine_info
+from vservo.deploy.bench.evaluation import corner_error
+from vservo.deploy.bench.photos import (
     N_FEATURES,
     PHOTOS,
     SURF_THRESHOLD,
@@ -23,10 +23,10 @@ from deploy.bench.photos import (
     oxford_pairs,
     photo_pairs,
 )
-from deploy.output import write_json
-from shared.geometry.homography import transfer
-from shared.vision import robust, surf
-from shared.vision.matching import match
+from vservo.deploy.output import write_json
+from vservo.shared.geometry.homography import transfer
+from vservo.shared.vision import robust, surf
+from vservo.shared.vision.matching import match
 
 MATCHING_FAMILIES = {
     "perspective": "viewpoint",

@@ -11,8 +11,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from deploy.bench.evaluation import synthetic_warps
-from shared.vision import surf
+from vservo.deploy.bench.evaluation import synthetic_warps
+from vservo.shared.vision import surf
 
 N_FEATURES = 1000
 PHOTO_SIZE = (640, 480)  # (width, height) the photos are resized to

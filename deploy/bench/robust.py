@@ -10,10 +10,16 @@ from typing import Any
 import cv2
 import numpy as np
 
-from deploy.bench.common import machine_info
-from deploy.bench.evaluation import HARD_CASES, ORDERS, corner_error, hard_scene, homography_scene
-from deploy.output import write_json
-from shared.vision import robust
+from vservo.deploy.bench.common import machine_info
+from vservo.deploy.bench.evaluation import (
+    HARD_CASES,
+    ORDERS,
+    corner_error,
+    hard_scene,
+    homography_scene,
+)
+from vservo.deploy.output import write_json
+from vservo.shared.vision import robust
 
 ROBUST_RATIOS = (0.9, 0.5, 0.3, 0.15)
 ROBUST_SIZES = (500, 50)
@@ -83,9 +89,14 @@ def bench_hard(trials: int, seed: int, methods: tuple[str, ...]) -> list[dict[st
             errors, times = [], []
             for t, sc in enumerate(scenes):
                 r = robust.estimate_homography(
-                    sc.src, sc.dst, method=method, threshold_px=3.0, confidence=0.995,
-                    max_iterations=10000, rng=t,
-                )  # fmt: skip
+                    sc.src,
+                    sc.dst,
+                    method=method,
+                    threshold_px=3.0,
+                    confidence=0.995,
+                    max_iterations=10000,
+                    rng=t,
+                )
                 errors.append(corner_error(r.H, sc.H))
                 times.append(r.time_s * 1e3)
             rows.append(
@@ -103,7 +114,7 @@ def bench_hard(trials: int, seed: int, methods: tuple[str, ...]) -> list[dict[st
 
 
 def _robust_targets(rows: list[dict[str, Any]]) -> dict[str, Any]:
-    """The issue's targets on N = 500, sorted: success ≥ USAC_PROSAC's, median time ≤ 2× its,
+    """The targets on N = 500, sorted: success ≥ USAC_PROSAC's, median time ≤ 2× its,
     hypotheses ≤ 1/10 of own RANSAC's at w ≤ 0.3."""
     cell = {(r["n"], r["order"], r["inlier_ratio"], r["method"]): r for r in rows}
     out = []

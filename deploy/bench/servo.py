@@ -10,15 +10,17 @@ from __future__ import annotations
 import argparse
 import io
 import tempfile
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from deploy.bench.common import fmt, free_endpoint, machine_info
-from deploy.catalogue import load_scenario
-from deploy.interrupt import keep_on_interrupt
-from deploy.output import write_json
-from deploy.runner import RunFailed, RunOptions, run
-from deploy.supervisor import SupervisorError
+from vservo.deploy.bench.common import fmt, free_endpoint, machine_info
+from vservo.deploy.catalogue import load_scenario
+from vservo.deploy.interrupt import keep_on_interrupt
+from vservo.deploy.output import write_json
+from vservo.deploy.results import RunRow
+from vservo.deploy.runner import RunFailed, RunOptions, run
+from vservo.deploy.supervisor import SupervisorError
 
 PAPER_SCENARIOS = ("paper-exp1", "table1-brightness", "table1-rotation", "table1-scale")
 # The paper's iteration counts (Section 4 and Table 1), SURF + PROSAC unless noted.
@@ -33,7 +35,19 @@ DETECTORS = ("surf", "sift")
 ESTIMATORS = ("prosac", "ransac", "opencv-prosac", "opencv-ransac", "opencv-magsac")
 
 
-def run_combination(scenario: str, detector: str, estimator: str, folder: Path) -> dict[str, Any]:
+@dataclass(frozen=True, kw_only=True)
+class ServoRow(RunRow):
+    """One scenario × detector × estimator: the run's row, and its speed (ms per iteration
+    of the servo loop) and the largest |component| it commanded."""
+
+    scenario: str
+    detector: str
+    estimator: str
+    ms_per_iteration: float | None = None
+    max_velocity: tuple[float, ...] = ()
+
+
+def run_combination(scenario: str, detector: str, estimator: str, folder: Path) -> ServoRow:
     """One lockstep run; the row of the JSON table."""
     opts = RunOptions(
         scenario=scenario,
@@ -43,7 +57,7 @@ def run_combination(scenario: str, detector: str, estimator: str, folder: Path) 
         overrides=[f'features.detector="{detector}"', f'features.estimator="{estimator}"'],
         quiet_services=True,
     )
-    row: dict[str, Any] = {
+    name: dict[str, Any] = {
         "scenario": Path(scenario).stem,
         "detector": detector,
         "estimator": estimator,
@@ -51,21 +65,14 @@ def run_combination(scenario: str, detector: str, estimator: str, folder: Path) 
     try:
         result = run(opts, out=io.StringIO())
     except (RunFailed, SupervisorError) as exc:
-        return {**row, "converged": False, "iterations": None, "final_feature_error_px": None,
-                "final_pose_error": None, "mismatches": None, "ms_per_iteration": None,
-                "error": str(exc)}  # fmt: skip
-    s = result.summary
+        return ServoRow(**name, **RunRow.stack_failure(str(exc)))
     rate = result.iterations_per_s
-    return {
-        **row,
-        "converged": s["converged"],
-        "iterations": s["iterations"],
-        "final_feature_error_px": s["final_feature_error_px"],
-        "final_pose_error": s["final_pose_error"],
-        "mismatches": result.mismatches,
-        "ms_per_iteration": 1e3 / rate if rate else None,
-        "max_velocity": [float(v) for v in result.max_velocity],
-    }
+    return ServoRow(
+        **name,
+        **RunRow.outcome(result.summary, result.mismatches),
+        ms_per_iteration=1e3 / rate if rate else None,
+        max_velocity=tuple(float(v) for v in result.max_velocity),
+    )
 
 
 def cmd_servo(args: argparse.Namespace) -> int:
@@ -74,7 +81,7 @@ def cmd_servo(args: argparse.Namespace) -> int:
         load_scenario(name)  # a bad name fails before anything runs (ConfigError → exit 2)
     detectors = tuple(args.detectors)
     estimators = tuple(args.estimators)
-    rows: list[dict[str, Any]] = []
+    rows: list[ServoRow] = []
     partial = keep_on_interrupt(args.json, lambda: {"benchmark": "servo", "rows": rows})
     with partial, tempfile.TemporaryDirectory(prefix="vservo-bench-servo-") as tmp:
         for sc in scenarios:
@@ -83,9 +90,9 @@ def cmd_servo(args: argparse.Namespace) -> int:
                     row = run_combination(sc, det, est, Path(tmp))
                     rows.append(row)
                     print(
-                        f"  {row['scenario']:<18} {det:<5} {est:<14} "
-                        f"{'converged' if row['converged'] else 'NOT converged':<14} "
-                        f"{fmt(row['iterations'], 'd')} iterations",
+                        f"  {row.scenario:<18} {det:<5} {est:<14} "
+                        f"{'converged' if row.converged else 'NOT converged':<14} "
+                        f"{fmt(row.iterations, 'd')} iterations",
                         flush=True,
                     )
     sc0 = load_scenario(scenarios[0])
@@ -100,20 +107,15 @@ def cmd_servo(args: argparse.Namespace) -> int:
         f"{'feat. px':>9}{'ΔTx cm':>8}{'ΔTz cm':>8}{'Δθ rad':>9}{'mism.':>7}{'ms/it':>7}"
     )
     for r in rows:
-        pe = r["final_pose_error"] or {}
-        paper = (
-            PAPER_ITERATIONS.get((r["scenario"], r["estimator"]))
-            if r["detector"] == "surf"
-            else None
-        )
+        pe = r.final_pose_error.cells() if r.final_pose_error is not None else {}
+        paper = PAPER_ITERATIONS.get((r.scenario, r.estimator)) if r.detector == "surf" else None
         print(
-            f"{r['scenario']:<18}{r['detector']:<9}{r['estimator']:<15}"
-            f"{'yes' if r['converged'] else 'no':<6}{fmt(r['iterations'], 'd'):>6}"
-            f"{fmt(paper, 'd'):>7}{fmt(r['final_feature_error_px'], '.2f'):>9}"
-            f"{fmt(pe.get('x_m', None) and pe['x_m'] * 100, '+.2f'):>8}"
-            f"{fmt(pe.get('z_m', None) and pe['z_m'] * 100, '+.2f'):>8}"
-            f"{fmt(pe.get('theta_rad'), '+.4f'):>9}{fmt(r['mismatches'], 'd'):>7}"
-            f"{fmt(r['ms_per_iteration'], '.1f'):>7}"
+            f"{r.scenario:<18}{r.detector:<9}{r.estimator:<15}"
+            f"{'yes' if r.converged else 'no':<6}{fmt(r.iterations, 'd'):>6}"
+            f"{fmt(paper, 'd'):>7}{fmt(r.final_feature_error_px, '.2f'):>9}"
+            f"{fmt(pe.get('x_cm'), '+.2f'):>8}{fmt(pe.get('z_cm'), '+.2f'):>8}"
+            f"{fmt(pe.get('theta_rad'), '+.4f'):>9}{fmt(r.mismatches, 'd'):>7}"
+            f"{fmt(r.ms_per_iteration, '.1f'):>7}"
         )
     papers = {f"{k[0]}/{k[1]}": v for k, v in PAPER_ITERATIONS.items()}
     out = {

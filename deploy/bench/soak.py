@@ -26,10 +26,10 @@ import time
 from pathlib import Path
 from typing import Any
 
-from deploy.bench.common import free_endpoint, machine_info, percentiles, stamp_arrivals
-from deploy.output import write_json
-from deploy.supervisor import Supervisor, recording_args
-from shared.messages import Command, State
+from vservo.deploy.bench.common import free_endpoint, machine_info, percentiles, stamp_arrivals
+from vservo.deploy.output import write_json
+from vservo.deploy.supervisor import Supervisor, recording_args
+from vservo.shared.messages import Command, State
 
 
 def rss_mb(pid: int | None) -> float | None:
@@ -84,9 +84,11 @@ def soak(
         end = started + 60.0 * minutes
         published = {"camera": 0, "features": 0}
         seen_commands: set[int] = set()
-        echo(f"{'t s':>6}  {'RSS MB: ' + ' '.join(n[:4] for n in sup.children):<40}"
-             f"{'queued':>7}{'skipped':>9}{'cam fr':>8}{'feat fr':>8}"
-             f"{'p50 ms':>8}{'p90 ms':>8}{'p99 ms':>8}")  # fmt: skip
+        echo(
+            f"{'t s':>6}  {'RSS MB: ' + ' '.join(n[:4] for n in sup.children):<40}"
+            f"{'queued':>7}{'skipped':>9}{'cam fr':>8}{'feat fr':>8}"
+            f"{'p50 ms':>8}{'p90 ms':>8}{'p99 ms':>8}"
+        )
         while time.monotonic() < end and not sup.failure:
             sup.wait(timeout=max(0.0, min(window_s, end - time.monotonic())))  # one window
             rows = {r["name"]: r for r in sup.table()}
@@ -123,7 +125,7 @@ def soak(
                 command_at.pop(s, None)
         failure = sup.failure
     finally:
-        sup.stop()  # the stamping subscriptions end with the bus
+        sup.shutdown()  # the stamping subscriptions end with the bus
         recording.with_suffix(".sim-state").unlink(missing_ok=True)
         if not keep:
             for old in folder.glob("soak*.rrd"):

@@ -8,11 +8,11 @@ a restart of this process (``shared.sim.camera.FrameNoise`` draws the next frame
 
 from __future__ import annotations
 
-from shared.geometry.lens import Lens
-from shared.messages import Image
-from shared.runtime import Service, service_main
-from shared.sim.camera import FrameNoise, perturb
-from shared.sim.scene import Scene
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.messages import Image
+from vservo.shared.runtime import Service, service_main
+from vservo.shared.sim.camera import FrameNoise, perturb
+from vservo.shared.sim.scene import Scene
 
 
 def loop(svc: Service) -> None:

@@ -5,11 +5,11 @@ pre-flight probes; publishes the command (when there is one), then the servo err
 
 from __future__ import annotations
 
-from shared.control.servo import Frame
-from shared.control.session import ServoSession
-from shared.geometry.lens import Lens
-from shared.messages import Command, Matches, PreflightReport, ServoError, ServoRequest
-from shared.runtime import Service, service_main
+from vservo.shared.control.servo import Frame
+from vservo.shared.control.session import ServoSession
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.messages import Command, Matches, PreflightReport, ServoError, ServoRequest
+from vservo.shared.runtime import Service, service_main
 
 
 def _note(state: str, reason: str) -> str:
@@ -35,24 +35,42 @@ def loop(svc: Service) -> None:
             svc.report()  # `vservo servo` waits for the controller to say so
             continue
         last, lens = m, Lens(m.camera_matrix, m.width, m.height)
-        d = session.step(Frame(m.seq, m.stamp, m.desired_xy, m.current_xy, m.inlier,
-                               m.homography, lens))  # fmt: skip
+        d = session.step(
+            Frame(m.seq, m.stamp, m.desired_xy, m.current_xy, m.inlier, m.homography, lens)
+        )
         out = d.output
         svc.counters["lost"] += out.status == "lost"
         if d.command is not None:  # the command first: the robot waits for it
             command_pub.put(Command(seq=m.seq, stamp=m.stamp, model=model, values=d.command))
         if (result := session.checked) is not None and result is not reported:
             reported = result
-            report_pub.put(PreflightReport(
-                seq=m.seq, stamp=m.stamp, passed=result.passed, failure=result.failure,
-                verdicts={a: r.verdict for a, r in result.axes.items()},
-                details={a: r.text() for a, r in result.axes.items()}))  # fmt: skip
+            report_pub.put(
+                PreflightReport(
+                    seq=m.seq,
+                    stamp=m.stamp,
+                    passed=result.passed,
+                    failure=result.failure,
+                    verdicts={a: r.verdict for a, r in result.axes.items()},
+                    details={a: r.text() for a, r in result.axes.items()},
+                )
+            )
         norm = float((out.error**2).sum() ** 0.5)
-        error_pub.put(ServoError(
-            seq=m.seq, stamp=m.stamp, error=out.error, error_norm=norm,
-            mean_px=out.mean_px or 0.0, n_features=out.n_features, converged=out.converged,
-            status=out.status, servo=d.servo, reason=d.reason, gain=out.gain,
-            control_ms=out.control_ms))  # fmt: skip
+        error_pub.put(
+            ServoError(
+                seq=m.seq,
+                stamp=m.stamp,
+                error=out.error,
+                error_norm=norm,
+                mean_px=out.mean_px or 0.0,
+                n_features=out.n_features,
+                converged=out.converged,
+                status=out.status,
+                servo=d.servo,
+                reason=d.reason,
+                gain=out.gain,
+                control_ms=out.control_ms,
+            )
+        )
         svc.notes["servo"] = _note(d.servo, d.reason)
         svc.seq = m.seq
         svc.counters["published"] += 1

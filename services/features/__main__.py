@@ -8,10 +8,10 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from shared.geometry.lens import Lens, lens_of
-from shared.messages import Image, Matches
-from shared.runtime import Service, service_main
-from shared.vision.pipeline import FeaturePipeline
+from vservo.shared.geometry.lens import Lens, lens_of
+from vservo.shared.messages import Image, Matches
+from vservo.shared.runtime import Service, service_main
+from vservo.shared.vision.pipeline import FeaturePipeline
 
 REFERENCE_TIMEOUT_S = 60.0
 
@@ -36,7 +36,7 @@ def loop(svc: Service) -> None:
     keys = svc.bus.keys
     reference = _reference(svc)
     if reference is None:
-        if not svc.stopping:
+        if not svc.loop_ending:
             raise RuntimeError(
                 f"no reference image on {keys.reference} within {REFERENCE_TIMEOUT_S:.0f} s"
             )
@@ -77,7 +77,7 @@ def loop(svc: Service) -> None:
                 timings_ms={
                     **({"render": image.render_ms} if image.pose is not None else {}),
                     **fm.timings_ms,
-                },  # fmt: skip
+                },
                 stop_reason=fm.stop_reason,
                 estimator_stats=fm.estimator_stats,
             )

@@ -7,11 +7,11 @@ no restart reopens it in a loop); the robot holds still."""
 
 from __future__ import annotations
 
-from shared.bus import Inbox
-from shared.devices.video import STALL_S, Frame, VideoSource
-from shared.geometry.lens import Lens
-from shared.messages import Image
-from shared.runtime import Service, service_main
+from vservo.shared.bus import Inbox
+from vservo.shared.devices.video import STALL_S, Frame, VideoSource
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.messages import Image
+from vservo.shared.runtime import Service, service_main
 
 
 def loop(svc: Service) -> None:
@@ -19,8 +19,12 @@ def loop(svc: Service) -> None:
     lens = Lens.of_config(sc.camera)
     frames: Inbox[Frame] = Inbox(depth=1)  # latest wins: a slow pipeline skips frames
     fields = lens.fields()
-    with VideoSource(sc.camera_device, lens.width, lens.height,
-                     lambda f: frames.put("device", f, f.pixels.nbytes)) as video:  # fmt: skip
+    with VideoSource(
+        sc.camera_device,
+        lens.width,
+        lens.height,
+        lambda f: frames.put("device", f, f.pixels.nbytes),
+    ) as video:
         svc.log.info("%s: %d×%d, %s", sc.camera.device, lens.width, lens.height, lens.describe())
         image_pub = svc.bus.publisher(svc.bus.keys.image, latest=True)
         svc.ready()
@@ -28,8 +32,16 @@ def loop(svc: Service) -> None:
             if frame is None:
                 video.check()  # raises once the camera stopped delivering
                 continue
-            image_pub.put(Image(seq=frame.index, stamp=frame.stamp, pose=None,
-                                pixels=frame.pixels, render_ms=0.0, **fields))  # fmt: skip
+            image_pub.put(
+                Image(
+                    seq=frame.index,
+                    stamp=frame.stamp,
+                    pose=None,
+                    pixels=frame.pixels,
+                    render_ms=0.0,
+                    **fields,
+                )
+            )
             svc.seq = frame.index
             svc.counters["published"] += 1
             svc.counters["skipped"] = frames.overflow_total()

@@ -10,10 +10,10 @@ import time
 import uuid
 from pathlib import Path
 
-from shared.messages import Image, Message
-from shared.recording import DiskGuard, SegmentedRecording
-from shared.runtime import Service, service_main
-from shared.vision.features import Detector
+from vservo.shared.messages import Image, Message
+from vservo.shared.recording import DiskGuard, SegmentedRecording
+from vservo.shared.runtime import Service, service_main
+from vservo.shared.vision.features import Detector
 
 FLUSH_S = 1.0
 SEGMENT_S = 60.0

@@ -13,11 +13,11 @@ import argparse
 
 import numpy as np
 
-from shared.geometry.lens import Lens
-from shared.messages import Image
-from shared.recording import RecordingError, entities, read_run
-from shared.runtime import Service, service_main
-from shared.sim.ticking import Lockstep, RealTime
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.messages import Image
+from vservo.shared.recording import RecordingError, entities, read_run
+from vservo.shared.runtime import Service, service_main
+from vservo.shared.sim.ticking import Lockstep, RealTime
 
 FRAME_TIMEOUT_S = 60.0  # lockstep: give up on a frame that gets no command for this long
 
@@ -49,8 +49,11 @@ def loop(svc: Service) -> None:
         state = run.state(frame, mode, sc.run.dt_s)
         pixels, ms = run.images[frame], run.value(entities.timing("render"), frame)
         state_pub.put(state)
-        image_pub.put(Image(seq=frame, stamp=state.stamp, pose=state.pose, pixels=pixels,
-                            render_ms=ms, **lens))  # fmt: skip
+        image_pub.put(
+            Image(
+                seq=frame, stamp=state.stamp, pose=state.pose, pixels=pixels, render_ms=ms, **lens
+            )
+        )
         svc.seq = frame
         svc.counters["published"] += 1
 
@@ -78,7 +81,7 @@ def loop(svc: Service) -> None:
     if k == len(frames):
         svc.counters["done"] = 1
         svc.log.info("replay done: %d frames", len(frames))
-        svc.wait_until_stopped()  # stay up until the supervisor stops the stack
+        svc.wait_for_loop_end()  # stay up until the supervisor stops the stack
 
 
 if __name__ == "__main__":

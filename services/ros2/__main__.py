@@ -11,12 +11,12 @@ import time
 
 import numpy as np
 
-from shared.messages import Command, ServoError, ServoRequest
-from shared.ros2 import convert
-from shared.ros2.node import Input, Received, Ros2Node
-from shared.ros2.odometry import OdometryCheck
-from shared.ros2.wire import BOOL, DIAGNOSTIC, FLOAT64_ARRAY, ODOMETRY, TWIST, TWIST_STAMPED
-from shared.runtime import Service, service_main
+from vservo.shared.messages import Command, ServoError, ServoRequest
+from vservo.shared.ros2 import convert
+from vservo.shared.ros2.node import Input, Received, Ros2Node
+from vservo.shared.ros2.odometry import OdometryCheck
+from vservo.shared.ros2.wire import BOOL, DIAGNOSTIC, FLOAT64_ARRAY, ODOMETRY, TWIST, TWIST_STAMPED
+from vservo.shared.runtime import Service, service_main
 
 ZERO = np.zeros(3)
 
@@ -31,8 +31,10 @@ def loop(svc: Service) -> None:
     error_pub = node.publisher(cfg.feature_error, FLOAT64_ARRAY)
     request_pub = svc.bus.publisher(svc.bus.keys.servo_request)
     inbox = svc.inbox(depth=16)
-    ros_inputs = {cfg.enable: Input(BOOL, lambda m: bool(m.data)),
-                  cfg.odom: Input(ODOMETRY, convert.twist_of_odometry)}  # fmt: skip
+    ros_inputs = {
+        cfg.enable: Input(BOOL, lambda m: bool(m.data)),
+        cfg.odom: Input(ODOMETRY, convert.twist_of_odometry),
+    }
     node.subscribe(ros_inputs, depth=16, into=inbox)
     moving, last_at, odometry = False, time.monotonic(), OdometryCheck()
 

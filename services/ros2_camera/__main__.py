@@ -8,12 +8,12 @@ the robot holds still (no command comes)."""
 
 from __future__ import annotations
 
-from shared.geometry.lens import Lens
-from shared.messages import Image
-from shared.ros2 import convert
-from shared.ros2.node import Input, Ros2Node
-from shared.ros2.wire import CAMERA_INFO, IMAGE, SENSOR_QOS
-from shared.runtime import Service, service_main
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.messages import Image
+from vservo.shared.ros2 import convert
+from vservo.shared.ros2.node import Input, Ros2Node
+from vservo.shared.ros2.wire import CAMERA_INFO, IMAGE, SENSOR_QOS
+from vservo.shared.runtime import Service, service_main
 
 
 def loop(svc: Service) -> None:
@@ -50,8 +50,16 @@ def loop(svc: Service) -> None:
                 svc.notes["image"] = f"images of {pixels.shape[1]}×{pixels.shape[0]} pixels"
             continue
         svc.notes.pop("image", None)
-        image_pub.put(Image(seq=seq, stamp=convert.stamp_s(header), pose=None, pixels=pixels,
-                            render_ms=0.0, **lens.fields()))  # fmt: skip
+        image_pub.put(
+            Image(
+                seq=seq,
+                stamp=convert.stamp_s(header),
+                pose=None,
+                pixels=pixels,
+                render_ms=0.0,
+                **lens.fields(),
+            )
+        )
         svc.seq, seq = seq, seq + 1
         svc.counters["published"] += 1
 

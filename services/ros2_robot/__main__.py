@@ -14,16 +14,16 @@ import time
 
 import numpy as np
 
-from shared.geometry.kinematics import base_pose
-from shared.geometry.lens import Lens
-from shared.ros2 import convert
-from shared.ros2.node import Input, Ros2Node
-from shared.ros2.wire import CAMERA_INFO, IMAGE, ODOMETRY, SENSOR_QOS, TWIST, TWIST_STAMPED
-from shared.runtime import Service, service_main
-from shared.sim.camera import FrameNoise, perturb
-from shared.sim.robot import make_robot, simulated_base
-from shared.sim.scene import Scene
-from shared.sim.ticking import RealTime
+from vservo.shared.geometry.kinematics import base_pose
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.ros2 import convert
+from vservo.shared.ros2.node import Input, Ros2Node
+from vservo.shared.ros2.wire import CAMERA_INFO, IMAGE, ODOMETRY, SENSOR_QOS, TWIST, TWIST_STAMPED
+from vservo.shared.runtime import Service, service_main
+from vservo.shared.sim.camera import FrameNoise, perturb
+from vservo.shared.sim.robot import make_robot, simulated_base
+from vservo.shared.sim.scene import Scene
+from vservo.shared.sim.ticking import RealTime
 
 CAMERA_FRAME = "camera_optical_frame"
 

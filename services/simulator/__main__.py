@@ -9,12 +9,12 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.keys import SERVICES
-from shared.messages import Command, State
-from shared.runtime import Service, service_main
-from shared.sim.persist import Ticks
-from shared.sim.robot import make_robot
-from shared.sim.ticking import Lockstep, RealTime
+from vservo.shared.keys import SERVICES
+from vservo.shared.messages import Command, State
+from vservo.shared.runtime import Service, service_main
+from vservo.shared.sim.persist import Ticks
+from vservo.shared.sim.robot import make_robot
+from vservo.shared.sim.ticking import Lockstep, RealTime
 
 
 def _arguments(parser: argparse.ArgumentParser) -> None:

@@ -2,8 +2,8 @@
 the TOML ↔ dataclass conversion they share (``toml``), and the ``[ros2]`` section
 (``ros2``). The names are re-exported here."""
 
-from shared.config.ros2 import Ros2Config
-from shared.config.scenario import (
+from vservo.shared.config.ros2 import Ros2Config
+from vservo.shared.config.scenario import (
     ASSET_DIR,
     CameraConfig,
     ControlConfig,
@@ -19,8 +19,8 @@ from shared.config.scenario import (
     load_scenario,
     scenario_from_toml,
 )
-from shared.config.stack import ServiceConfig, StackConfig, load_stack
-from shared.config.toml import ConfigError, to_toml
+from vservo.shared.config.stack import ServiceConfig, StackConfig, load_stack
+from vservo.shared.config.toml import ConfigError, to_toml
 
 __all__ = [
     "ASSET_DIR",

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from shared.config.toml import ConfigError
+from vservo.shared.config.toml import ConfigError
 
 # OpenCV's own YAML tags its matrices; ROS's is plain YAML.
 OPENCV_MATRIX = "!!opencv-matrix"
@@ -60,8 +60,12 @@ def _ros(text: str) -> dict[str, Any]:
     if "distortion_coefficients" in doc:
         d = _matrix(doc["distortion_coefficients"], "distortion_coefficients", ())
     model = str(doc.get("distortion_model") or doc.get("camera_model") or "")
-    return {"size": (doc["image_width"], doc["image_height"]), "k": k, "d": d,
-            "model": _model(model, d)}  # fmt: skip
+    return {
+        "size": (doc["image_width"], doc["image_height"]),
+        "k": k,
+        "d": d,
+        "model": _model(model, d),
+    }
 
 
 def _opencv(path: Path) -> dict[str, Any]:
@@ -93,8 +97,12 @@ def _opencv(path: Path) -> dict[str, Any]:
         is_fisheye = fisheye is not None and bool(fisheye.real())
         model_node = first("distortion_model")
         model = model_node.string() if model_node is not None else ""
-        return {"size": (int(width.real()), int(height.real())), "k": kmat.reshape(-1),
-                "d": d, "model": _model(model, d, is_fisheye)}  # fmt: skip
+        return {
+            "size": (int(width.real()), int(height.real())),
+            "k": kmat.reshape(-1),
+            "d": d,
+            "model": _model(model, d, is_fisheye),
+        }
     finally:
         storage.release()
 

@@ -7,8 +7,8 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
-from shared.config.toml import require
-from shared.keys import Ros2Names, check_ros_name
+from vservo.shared.config.toml import require
+from vservo.shared.keys import Ros2Names, check_ros_name
 
 # The camera optical frame (x right, y down, z forward) of a camera looking along the base's
 # x axis (REP-103: x forward, y left, z up).
@@ -20,11 +20,10 @@ class Ros2Config:
     """``enabled``: run the ROS 2 bridge. ``distro``: the robot's ROS 2 release — ``jazzy``
     (and later: type hashes in key expressions, REP-2016) or ``humble`` (rmw_zenoh's Humble
     branch writes ``TypeHashNotSupported`` where the hash goes). ``domain_id``
-    (``ROS_DOMAIN_ID``), ``namespace``
-    (absolute, or empty) and ``node_name`` name the node. ``router``: the Zenoh endpoint of
-    the ROS 2 graph's router (``rmw_zenohd``, e.g. ``tcp/127.0.0.1:7447``), joined as a
-    client; empty: the stack's own hub, which ROS 2 nodes can join as they would join
-    ``rmw_zenohd``.
+    (``ROS_DOMAIN_ID``), ``namespace`` (absolute, or empty) and ``node_name`` name the node.
+    ``router``: the Zenoh endpoint of the ROS 2 graph's router (``rmw_zenohd``, e.g.
+    ``tcp/127.0.0.1:7447``), joined as a client; empty: the stack's own hub, which ROS 2
+    nodes can join as they would join ``rmw_zenohd``.
 
     Out: ``cmd_vel`` (geometry_msgs/msg/Twist, or TwistStamped with ``cmd_vel_stamped``, in
     ``frame_id`` — the base frame), converted from the camera-frame command through the

@@ -12,10 +12,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from shared.config.calibration import read_calibration
-from shared.config.ros2 import Ros2Config
-from shared.config.toml import ConfigError, FieldError, build, load_toml, require
-from shared.messages import DISTORTION_COEFFICIENTS, distortion_count_error
+from vservo.shared.config.calibration import read_calibration
+from vservo.shared.config.ros2 import Ros2Config
+from vservo.shared.config.toml import ConfigError, FieldError, build, load_toml, require
+from vservo.shared.messages import DISTORTION_COEFFICIENTS, distortion_count_error
 
 ASSET_DIR = Path(__file__).resolve().parent.parent / "assets"
 
@@ -100,12 +100,21 @@ class RobotConfig:
         require(self.max_linear_accel_mps2 > 0, "max_linear_accel_mps2", "must be > 0")
         require(self.max_angular_accel_rps2 > 0, "max_angular_accel_rps2", "must be > 0")
         require(abs(self.camera_offset_m) <= 2.0, "camera_offset_m", "must be within ±2 m")
-        require(all(abs(v) <= 0.5 for v in self.camera_xyz_m), "camera_xyz_m",
-                "the camera must be within 0.5 m of the flange")  # fmt: skip
-        require(all(abs(v) <= 2 * math.pi for v in self.camera_rpy_rad), "camera_rpy_rad",
-                "angles must be within ±2π")  # fmt: skip
-        require(not self.holonomic or self.model == "planar3", "holonomic",
-                "only a planar3 robot is holonomic")  # fmt: skip
+        require(
+            all(abs(v) <= 0.5 for v in self.camera_xyz_m),
+            "camera_xyz_m",
+            "the camera must be within 0.5 m of the flange",
+        )
+        require(
+            all(abs(v) <= 2 * math.pi for v in self.camera_rpy_rad),
+            "camera_rpy_rad",
+            "angles must be within ±2π",
+        )
+        require(
+            not self.holonomic or self.model == "planar3",
+            "holonomic",
+            "only a planar3 robot is holonomic",
+        )
 
 
 @dataclass(frozen=True)
@@ -162,14 +171,23 @@ class CameraConfig:
         require(0 < self.height_m < 5, "height_m", "must be 0…5 m")
         why = check_distortion(self.distortion_model, self.distortion)
         require(why is None, "distortion", str(why))
-        require(self.intrinsics != "camera_info" or self.source == "ros2", "intrinsics",
-                "'camera_info' needs a ROS 2 camera (source = 'ros2')")  # fmt: skip
+        require(
+            self.intrinsics != "camera_info" or self.source == "ros2",
+            "intrinsics",
+            "'camera_info' needs a ROS 2 camera (source = 'ros2')",
+        )
         opencv = self.source == "opencv"
-        require(bool(self.device.strip()) == opencv, "device",
-                "is the OpenCV camera: needed with source = 'opencv', only then")  # fmt: skip
-        require(not (self.calibration and self.from_camera_info), "calibration",
-                "a calibration file gives the intrinsics: set intrinsics = 'config' with it, "
-                "or leave it out to take them from camera_info")  # fmt: skip
+        require(
+            bool(self.device.strip()) == opencv,
+            "device",
+            "is the OpenCV camera: needed with source = 'opencv', only then",
+        )
+        require(
+            not (self.calibration and self.from_camera_info),
+            "calibration",
+            "a calibration file gives the intrinsics: set intrinsics = 'config' with it, "
+            "or leave it out to take them from camera_info",
+        )
 
 
 @dataclass(frozen=True)
@@ -269,7 +287,7 @@ class WorldConfig:
 class FeaturesConfig:
     """Detector, Lowe ratio, robust estimator and its reprojection threshold (pixels).
     ``max_features``: the strongest N points of each image (500: the campaigns converge as
-    with 1000, on the same trials, for 4 ms less image→command latency; docs/benchmarks.md).
+    with 1000, on the same trials, at a lower latency; docs/benchmarks.md).
     ``surf_initial_step``: SURF's sampling step in its first octave (1 or 2).
     ``threads``: the threads SURF's kernels and the matcher run on (the same features and
     matches whatever the count; 2, the measured winner for image→command latency on a 2-core
@@ -287,8 +305,8 @@ class FeaturesConfig:
     max_iterations: int = 10000
     max_features: int = 500
     # SURF's sampling step in its first octave: 1 (OpenCV's) samples every pixel, which is
-    # what matches OpenCV's SURF on real JPEG and blurred photographs; 2 is the paper's, for
-    # about 0.7× the time (docs/benchmarks.md, "Features").
+    # what matches OpenCV's SURF on real JPEG and blurred photographs; 2 is the paper's, faster
+    # and less repeatable (docs/benchmarks.md, "Features").
     surf_initial_step: int = 1
     threads: int = 2
     reference_image: str = ""
@@ -358,8 +376,11 @@ class ControlConfig:
         require(self.min_features >= 2, "min_features", "must be ≥ 2 (3 DOF need 2 points)")
         require(self.convergence_px > 0, "convergence_px", "must be > 0")
         require(self.convergence_frames >= 1, "convergence_frames", "must be ≥ 1")
-        require(0 < self.convergence_twist <= 1, "convergence_twist",
-                "must be in (0, 1]: a fraction of the robot's limits")  # fmt: skip
+        require(
+            0 < self.convergence_twist <= 1,
+            "convergence_twist",
+            "must be in (0, 1]: a fraction of the robot's limits",
+        )
 
 
 @dataclass(frozen=True)
@@ -479,25 +500,36 @@ class Scenario:
         if cam.source != "sim":
             why = f"a real camera (camera.source = {cam.source!r})"
             require(self.run.mode == "realtime", "run.mode", f"must be 'realtime' for {why}")
-            require(bool(self.features.reference_image), "features.reference_image",
-                    f"must name the goal image for {why}: taken at the goal with "
-                    "'vservo capture'")  # fmt: skip
+            require(
+                bool(self.features.reference_image),
+                "features.reference_image",
+                f"must name the goal image for {why}: taken at the goal with 'vservo capture'",
+            )
         if ros2.simulate_robot:
-            require(cam.source == "ros2", "ros2.simulate_robot",
-                    "the simulated ROS 2 robot needs camera.source = 'ros2'")  # fmt: skip
+            require(
+                cam.source == "ros2",
+                "ros2.simulate_robot",
+                "the simulated ROS 2 robot needs camera.source = 'ros2'",
+            )
         if ros2.enabled and robot.model == "planar3":
-            require(robot.holonomic, "robot.model",
-                    "'planar3' commands the lateral velocity (cmd_vel's linear.y), which a "
-                    "differential base ignores: set robot.model = 'unicycle' for a "
-                    "differential base, or robot.holonomic = true for a holonomic one "
-                    "(mecanum, omnidirectional)")  # fmt: skip
+            require(
+                robot.holonomic,
+                "robot.model",
+                "'planar3' commands the lateral velocity (cmd_vel's linear.y), which a "
+                "differential base ignores: set robot.model = 'unicycle' for a "
+                "differential base, or robot.holonomic = true for a holonomic one "
+                "(mecanum, omnidirectional)",
+            )
         if ros2.enabled and robot.model == "unicycle":
             x, y, _ = ros2.camera_xyz_m
-            require(abs(x - robot.camera_offset_m) <= 1e-3, "ros2.camera_xyz_m",
-                    f"puts the camera {x:g} m ahead of base_link, robot.camera_offset_m "
-                    f"{robot.camera_offset_m:g} m ahead of the wheel axis: on a "
-                    "differential base they are one distance (base_link on the axis), "
-                    "make them equal")  # fmt: skip
+            require(
+                abs(x - robot.camera_offset_m) <= 1e-3,
+                "ros2.camera_xyz_m",
+                f"puts the camera {x:g} m ahead of base_link, robot.camera_offset_m "
+                f"{robot.camera_offset_m:g} m ahead of the wheel axis: on a "
+                "differential base they are one distance (base_link on the axis), "
+                "make them equal",
+            )
             require(
                 abs(y) <= 0.01,
                 "ros2.camera_xyz_m",
@@ -505,23 +537,32 @@ class Scenario:
             )
         if ros2.simulated_base != "auto":
             planar = robot.model != "arm" and not self.perturbations.command_scale
-            require(planar, "ros2.simulated_base",
-                    "is a planar robot's, without command_scale")  # fmt: skip
+            require(planar, "ros2.simulated_base", "is a planar robot's, without command_scale")
         n_command = len(robot.command_limits)
-        require(len(self.perturbations.command_scale) in (0, n_command),
-                "perturbations.command_scale",
-                f"a {robot.model} robot's command has {n_command} components")  # fmt: skip
+        require(
+            len(self.perturbations.command_scale) in (0, n_command),
+            "perturbations.command_scale",
+            f"a {robot.model} robot's command has {n_command} components",
+        )
         if self.control.law == "unicycle":
-            require(robot.model == "unicycle", "control.law",
-                    "'unicycle' steers a unicycle robot (robot.model = 'unicycle')")  # fmt: skip
+            require(
+                robot.model == "unicycle",
+                "control.law",
+                "'unicycle' steers a unicycle robot (robot.model = 'unicycle')",
+            )
         if robot.model == "arm":
-            require((self.start.x_m, self.start.z_m, self.start.theta_rad) == (0, 0, 0),
-                    "start", "an arm's start is start.cMo, not x_m, z_m, theta_rad")  # fmt: skip
-            require(self.world.room == "empty", "world.room",
-                    "the cluttered room is laid out for the planar robots' floor")  # fmt: skip
+            require(
+                (self.start.x_m, self.start.z_m, self.start.theta_rad) == (0, 0, 0),
+                "start",
+                "an arm's start is start.cMo, not x_m, z_m, theta_rad",
+            )
+            require(
+                self.world.room == "empty",
+                "world.room",
+                "the cluttered room is laid out for the planar robots' floor",
+            )
         else:
-            require(self.start.cMo == (), "start.cMo",
-                    "is an arm's start (robot.model = 'arm')")  # fmt: skip
+            require(self.start.cMo == (), "start.cMo", "is an arm's start (robot.model = 'arm')")
 
     @property
     def starts_paused(self) -> bool:
@@ -546,8 +587,9 @@ class Scenario:
         try:
             camera = build(CameraConfig, merged, "camera")
         except FieldError as exc:
-            raise ConfigError(f"{where}: camera.calibration: {path}: {exc.reason} "
-                              f"({exc.path})") from None  # fmt: skip
+            raise ConfigError(
+                f"{where}: camera.calibration: {path}: {exc.reason} ({exc.path})"
+            ) from None
         return dataclasses.replace(self, camera=camera)
 
     @property

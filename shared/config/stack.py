@@ -8,9 +8,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
-from shared.config.scenario import Scenario
-from shared.config.toml import load_toml, require
-from shared.keys import ALL_SERVICES
+from vservo.shared.config.scenario import Scenario
+from vservo.shared.config.toml import load_toml, require
+from vservo.shared.keys import ALL_SERVICES
 
 NO_CPU_LATENCY_REQUEST = -1  # leave the CPUs' idle states to the kernel
 MAX_CPU_LATENCY_US = 2_000_000_000  # the kernel's own default: no constraint
@@ -75,7 +75,7 @@ class StackConfig:
             require(name in ALL_SERVICES, "stages", f"unknown service {name!r}")
         require(len(set(names)) == len(names), "stages", "lists a service twice")
         for name in self.services:
-            require(name in names, f"services.{name}", "is not in any stage")
+            require(name in names, f"vservo.services.{name}", "is not in any stage")
 
     @property
     def order(self) -> tuple[str, ...]:

@@ -19,9 +19,9 @@ from typing import Literal
 
 import numpy as np
 
-from shared.control.interaction import point_interaction
-from shared.geometry.camera import normalise
-from shared.geometry.homography import (
+from vservo.shared.control.interaction import point_interaction
+from vservo.shared.geometry.camera import normalise
+from vservo.shared.geometry.homography import (
     depths_from_homography,
     euclidean_homography,
     planar_pose,

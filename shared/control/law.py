@@ -15,9 +15,9 @@ from typing import Literal
 
 import numpy as np
 
-from shared.control.features import Feature, Interaction, PointFeatures
-from shared.control.interaction import CAMERA6_COLUMNS, PLANAR3_COLUMNS
-from shared.geometry.kinematics import saturate, unicycle_jacobian
+from vservo.shared.control.features import Feature, Interaction, PointFeatures
+from vservo.shared.control.interaction import CAMERA6_COLUMNS, PLANAR3_COLUMNS
+from vservo.shared.geometry.kinematics import saturate, unicycle_jacobian
 
 
 def adaptive_gain(error_norm: float, gain_zero: float, gain_inf: float, slope: float) -> float:

@@ -35,12 +35,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.config import Scenario
-from shared.control.features import Camera, Lost, PointFeatures
-from shared.control.interaction import PLANAR3_COLUMNS
-from shared.control.servo import Frame, target_grid
-from shared.geometry.homography import transfer
-from shared.geometry.kinematics import camera_twist
+from vservo.shared.config import Scenario
+from vservo.shared.control.features import Camera, Lost, PointFeatures
+from vservo.shared.control.interaction import PLANAR3_COLUMNS
+from vservo.shared.control.servo import Frame, target_grid
+from vservo.shared.geometry.homography import transfer
+from vservo.shared.geometry.kinematics import camera_twist
 
 # The linear probes' length (m): at a target a metre away, 5 mm forward grows the image by a
 # pixel at its corners, which a real-time loop resolved with residuals of 0.4–0.7 of the
@@ -144,9 +144,9 @@ class Preflight:
         return points if np.all(np.isfinite(points)) else None
 
     def step(self, frame: Frame, dt: float) -> np.ndarray | None:
-        """The command for ``frame``, ``dt`` seconds
-        after the last one. Per axis: the image ``before`` (the last axis's ``home``), the
-        probe, the image ``after``, the probe back, the image at ``home``."""
+        """The command for ``frame``, ``dt`` seconds after the last one. Per axis: the image
+        ``before`` (the last axis's ``home``), the probe, the image ``after``, the probe back,
+        the image at ``home``."""
         if self._axis >= len(self.axes) or self._result.failure:
             return None
         points = self._points(frame)
@@ -234,14 +234,18 @@ class Preflight:
 
     def _inverted_fix(self, axis: str) -> str:
         if self.scenario.ros2.enabled:
-            return (f"the base moves {axis} the other way: check the base driver's sign "
-                    "convention (REP-103) and ros2.camera_rpy_rad")  # fmt: skip
+            return (
+                f"the base moves {axis} the other way: check the base driver's sign "
+                "convention (REP-103) and ros2.camera_rpy_rad"
+            )
         return f"the robot moves {axis} the other way than it is commanded"
 
     def _ignored_fix(self, axis: str) -> str:
         if self.model == "planar3" and axis == "lateral":
-            return ("the base does not move sideways: a differential base needs "
-                    "robot.model = 'unicycle' (and robot.holonomic = false)")  # fmt: skip
+            return (
+                "the base does not move sideways: a differential base needs "
+                "robot.model = 'unicycle' (and robot.holonomic = false)"
+            )
         return f"the robot did not move {axis}: is the base enabled and listening on cmd_vel?"
 
     def _mounting(self, axis: str, d: np.ndarray, L: np.ndarray, command: np.ndarray) -> str | None:
@@ -260,8 +264,10 @@ class Preflight:
             return None
         where = "ros2.camera_rpy_rad" if self.scenario.ros2.enabled else "its mounting"
         side = "right" if yaw > 0 else "left"
-        return (f"driving forward moves the camera {abs(math.degrees(yaw)):.0f}° off its "
-                f"optical axis: it looks {side} of the base's forward axis ({where})")  # fmt: skip
+        return (
+            f"driving forward moves the camera {abs(math.degrees(yaw)):.0f}° off its "
+            f"optical axis: it looks {side} of the base's forward axis ({where})"
+        )
 
     @staticmethod
     def _fits(d: np.ndarray, model: np.ndarray) -> bool:

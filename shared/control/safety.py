@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.config import Scenario
+from vservo.shared.config import Scenario
 
 MIN_START_DISTANCE_M = 0.1  # the travel bound of a start nearer than this is this one's
 # The growth bound of a first error below this share of the image's width is this share's:

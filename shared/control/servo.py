@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.config import Scenario
-from shared.control.features import (
+from vservo.shared.config import Scenario
+from vservo.shared.control.features import (
     Camera,
     Feature,
     HomographyPose,
@@ -24,10 +24,10 @@ from shared.control.features import (
     PointFeatures,
     TransferredGrid,
 )
-from shared.control.law import CommandResult, ConvergenceMonitor, Ibvs, LawSettings
-from shared.control.unicycle import FINAL_PX, UnicycleLaw, UnicycleSettings
-from shared.geometry.camera import project, target_corners
-from shared.geometry.lens import Lens
+from vservo.shared.control.law import CommandResult, ConvergenceMonitor, Ibvs, LawSettings
+from vservo.shared.control.unicycle import FINAL_PX, UnicycleLaw, UnicycleSettings
+from vservo.shared.geometry.camera import project, target_corners
+from vservo.shared.geometry.lens import Lens
 
 
 @dataclass(frozen=True)

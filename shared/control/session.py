@@ -22,13 +22,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from shared.config import Scenario
-from shared.control.preflight import Preflight, PreflightResult
-from shared.control.safety import AccelerationLimit, Bounds
-from shared.control.servo import Frame, ServoController, ServoOutput
-from shared.geometry.frames import rotation_thetau
-from shared.geometry.homography import euclidean_homography, homography_pose
-from shared.geometry.kinematics import camera_twist
+from vservo.shared.config import Scenario
+from vservo.shared.control.preflight import Preflight, PreflightResult
+from vservo.shared.control.safety import AccelerationLimit, Bounds
+from vservo.shared.control.servo import Frame, ServoController, ServoOutput
+from vservo.shared.geometry.frames import rotation_thetau
+from vservo.shared.geometry.homography import euclidean_homography, homography_pose
+from vservo.shared.geometry.kinematics import camera_twist
 
 
 @dataclass(frozen=True)

@@ -59,9 +59,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.control.features import Feature, PlanarPose, PointFeatures
-from shared.control.law import CommandResult
-from shared.geometry.kinematics import saturate, unicycle_jacobian
+from vservo.shared.control.features import Feature, PlanarPose, PointFeatures
+from vservo.shared.control.law import CommandResult
+from vservo.shared.geometry.kinematics import saturate, unicycle_jacobian
 
 KAPPA = 1.5  # φ ∝ |L|^κ on the approach
 ROOM = 0.5  # the back-off ends with this margin inside the approach's bound

@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.config import ConfigError
+from vservo.shared.config import ConfigError
 
 STALL_S = 2.0  # no frame for this long: the camera stopped delivering
 FILE_FPS = 30.0  # a video file that does not say its frame rate is played at this one
@@ -86,8 +86,7 @@ class VideoSource:
                 f"camera's calibration is for {width}×{height} (camera.calibration, or "
                 "camera.width and camera.height)"
             )
-        self._thread = threading.Thread(target=self._run, args=(first,), name="video",
-                                        daemon=True)  # fmt: skip
+        self._thread = threading.Thread(target=self._run, args=(first,), name="video", daemon=True)
         self._thread.start()
 
     def _read(self) -> np.ndarray | None:

@@ -9,8 +9,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from shared.config import CameraConfig, TargetConfig
-from shared.geometry.kinematics import ground_to_camera
+from vservo.shared.config import CameraConfig, TargetConfig
+from vservo.shared.geometry.kinematics import ground_to_camera
 
 
 def _points(a: np.ndarray, dim: int, what: str) -> np.ndarray:

@@ -10,10 +10,13 @@ x_c = (cos θ, −sin θ) and z_c = (sin θ, cos θ) in (x, z) components.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-from shared.geometry.frames import thetau_rotation
+from vservo.shared.geometry.frames import thetau_rotation
 
 
 def integrate_planar(pose: np.ndarray, twist: np.ndarray, dt: float) -> np.ndarray:
@@ -73,17 +76,106 @@ def path_length(poses: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(camera_position(poses), axis=0), axis=1).sum())
 
 
-def pose_error(pose: np.ndarray) -> dict[str, float]:
-    """Pose error with respect to the desired pose (zero): (ΔTx, ΔTz, Δθy) of a planar pose
-    (3,); of an arm's (6,) cdMc (t m, θu rad), its components and the translation's length
-    (m) and rotation's angle (rad)."""
-    if len(pose) == 6:
-        names = ("tx_m", "ty_m", "tz_m", "tux_rad", "tuy_rad", "tuz_rad")
-        out = {n: float(v) for n, v in zip(names, pose, strict=True)}
-        out["translation_m"] = float(np.linalg.norm(pose[:3]))
-        out["rotation_rad"] = float(np.linalg.norm(pose[3:]))
-        return out
-    return {"x_m": float(pose[0]), "z_m": float(pose[1]), "theta_rad": float(pose[2])}
+def _median_magnitudes(
+    columns: tuple[str, ...], errors: Sequence[PoseError]
+) -> dict[str, float | None]:
+    """The median of |value| of each of ``columns`` over ``errors`` (None when empty)."""
+    cells = [e.cells() for e in errors]
+    return {c: float(np.median([abs(x[c]) for x in cells])) if cells else None for c in columns}
+
+
+@dataclass(frozen=True)
+class PlanarPoseError:
+    """A planar robot's pose error with respect to the desired pose (zero): ΔTx, ΔTz (m) and
+    Δθy (rad) in the ground frame g."""
+
+    x_m: float
+    z_m: float
+    theta_rad: float
+
+    NAMES: ClassVar[tuple[str, ...]] = ("x_m", "z_m", "theta_rad")  # a pose's (3,) components
+    COLUMNS: ClassVar[tuple[str, ...]] = ("x_cm", "z_cm", "theta_rad")
+
+    @classmethod
+    def of(cls, pose: np.ndarray) -> PlanarPoseError:
+        """From a pose (3,) (x_m, z_m, theta_rad)."""
+        return cls(*(float(v) for v in pose))
+
+    def cells(self) -> dict[str, float]:
+        """The error in the units tables show it: ΔTx, ΔTz in cm, Δθy in rad (signed)."""
+        return {"x_cm": self.x_m * 100.0, "z_cm": self.z_m * 100.0, "theta_rad": self.theta_rad}
+
+    def text(self) -> str:
+        """As the run's summary prints it."""
+        x, z = self.x_m * 100, self.z_m * 100
+        return f"x {x:+.2f} cm   z {z:+.2f} cm   θ {self.theta_rad:+.4f} rad"
+
+    @classmethod
+    def medians(cls, errors: Sequence[PoseError]) -> dict[str, float | None]:
+        """Median |ΔTx|, |ΔTz| (cm) and |Δθy| (rad) over ``errors`` (planar robots')."""
+        return _median_magnitudes(cls.COLUMNS, errors)
+
+
+@dataclass(frozen=True)
+class ArmPoseError:
+    """An arm's pose error: the current camera in the desired one, cdMc, as t (m) and θu (rad),
+    with the translation's length (m) and the rotation's angle (rad)."""
+
+    tx_m: float
+    ty_m: float
+    tz_m: float
+    tux_rad: float
+    tuy_rad: float
+    tuz_rad: float
+    translation_m: float
+    rotation_rad: float
+
+    NAMES: ClassVar[tuple[str, ...]] = ("tx_m", "ty_m", "tz_m", "tux_rad", "tuy_rad", "tuz_rad")
+    COLUMNS: ClassVar[tuple[str, ...]] = ("translation_mm", "rotation_deg")
+
+    @classmethod
+    def of(cls, pose: np.ndarray) -> ArmPoseError:
+        """From cdMc as a pose vector (6,) (t m, θu rad)."""
+        p = np.asarray(pose, dtype=np.float64)
+        tx, ty, tz, ux, uy, uz = (float(v) for v in p)
+        t, r = float(np.linalg.norm(p[:3])), float(np.linalg.norm(p[3:]))
+        return cls(tx, ty, tz, ux, uy, uz, translation_m=t, rotation_rad=r)
+
+    def cells(self) -> dict[str, float]:
+        """The error in the units tables show it: |t| in mm, |θu| in degrees."""
+        return {
+            "translation_mm": self.translation_m * 1e3,
+            "rotation_deg": math.degrees(self.rotation_rad),
+        }
+
+    def text(self) -> str:
+        """As the run's summary prints it: length and components (mm), angle and θu (°)."""
+        t = "  ".join(f"{v * 1e3:+.2f}" for v in (self.tx_m, self.ty_m, self.tz_m))
+        r = "  ".join(f"{math.degrees(v):+.3f}" for v in (self.tux_rad, self.tuy_rad, self.tuz_rad))
+        return (
+            f"{self.translation_m * 1e3:.2f} mm ({t})   "
+            f"{math.degrees(self.rotation_rad):.3f}° (θu {r})"
+        )
+
+    @classmethod
+    def medians(cls, errors: Sequence[PoseError]) -> dict[str, float | None]:
+        """Median translation length (mm) and rotation angle (deg) over ``errors`` (an
+        arm's)."""
+        return _median_magnitudes(cls.COLUMNS, errors)
+
+
+PoseError = PlanarPoseError | ArmPoseError
+# The pose error of a pose by its size: (3,) a planar robot's, (6,) an arm's.
+POSE_ERRORS: dict[int, type[PlanarPoseError] | type[ArmPoseError]] = {
+    len(PlanarPoseError.NAMES): PlanarPoseError,
+    len(ArmPoseError.NAMES): ArmPoseError,
+}
+
+
+def pose_error(pose: np.ndarray) -> PoseError:
+    """Pose error with respect to the desired pose (zero) of a planar pose (3,) or an arm's
+    (6,) cdMc."""
+    return POSE_ERRORS[len(pose)].of(pose)
 
 
 def unicycle_jacobian(camera_offset_m: float) -> np.ndarray:

@@ -29,8 +29,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from shared.config.scenario import CameraConfig, DistortionModel, check_distortion
-from shared.geometry.camera import intrinsic_matrix, normalise
+from vservo.shared.config.scenario import CameraConfig, DistortionModel, check_distortion
+from vservo.shared.geometry.camera import intrinsic_matrix, normalise
 
 # OpenCV undistorts the pinhole models by a fixed-point iteration (linear convergence): 20
 # steps bring a k1 = −0.25 lens to 1e-8 px in the image corners in 0.3 ms per 1000 points;
@@ -98,8 +98,11 @@ class Lens:
 
     def fields(self) -> dict[str, Any]:
         """The fields of a ``shared.messages.Image`` that carry this lens."""
-        return {"camera_matrix": self.K, "distortion": self.coefficients,
-                "distortion_model": self.model}  # fmt: skip
+        return {
+            "camera_matrix": self.K,
+            "distortion": self.coefficients,
+            "distortion_model": self.model,
+        }
 
     @property
     def effective_coefficients(self) -> np.ndarray:

@@ -1,17 +1,18 @@
-"""A run in a rerun recording: the entity names (``entities``), writing (``writer``), reading
-back (``reader``) and salvage of a file cut short (``salvage``). Only this package imports
+"""A run in a rerun recording: the entity names (``entities``), writing (``writer``), the
+recorder's low-disk policy (``disk``), reading back (``reader``) and salvage of a file cut
+short (``salvage``). Only this package imports
 rerun. The names are re-exported here."""
 
-from shared.recording.entities import COMMAND_NAMES, POSE_NAMES, TWIST_NAMES
-from shared.recording.reader import (
+from vservo.shared.recording.disk import DiskGuard
+from vservo.shared.recording.entities import COMMAND_NAMES, POSE_NAMES, TWIST_NAMES
+from vservo.shared.recording.reader import (
     RecordedRun,
     RecordingError,
     read_run,
     rrd_version,
     segments,
 )
-from shared.recording.writer import (
-    DiskGuard,
+from vservo.shared.recording.writer import (
     RunRecording,
     SegmentedRecording,
     blueprint,

@@ -38,37 +38,51 @@ Entity tree (pixels: x right, y down, origin at the centre of the top-left pixel
 
 from __future__ import annotations
 
+from vservo.shared.geometry.kinematics import ArmPoseError, PlanarPoseError
+
 FRAME, SIM_TIME = "frame", "sim_time"  # the timelines
 
 SCENARIO = "scenario"
 CAMERA_META = "meta/camera"
-REFERENCE = "reference/image"
-REFERENCE_KEYPOINTS = "reference/image/keypoints"
-REFERENCE_TARGET = "reference/image/target"
+# The roots of the tree: each view of the default layout shows one (``writer.blueprint``).
+REFERENCE_ROOT = "reference"
 CAMERA = "camera"
-IMAGE = "camera/image"
-KEYPOINTS = "camera/image/keypoints"
-INLIERS = "camera/image/inliers"
-OUTLIERS = "camera/image/outliers"
-TARGET = "camera/image/target"
 MATCH_LINES = "matches"  # matches/inliers, matches/outliers
-SERVO_ERROR = "servo/error"
-ERROR_NORM = "servo/error_norm"
-MEAN_PX = "servo/mean_px"
-N_FEATURES = "servo/n_features"
-N_INLIERS = "servo/n_inliers"
-GAIN = "servo/gain"
-STOP_REASON = "estimator/stop_reason"
-PREFLIGHT = "control/preflight"
-TOP_TARGET = "top/target"
-TOP_GOAL = "top/goal"
-TOP_PATH = "top/path"
-TOP_HEADING = "top/heading"
+SERVO = "servo"
+COMMAND = "command"
+POSE = "pose"
+TWIST = "twist"
+JOINTS = "joints"
+TIMING = "timing"
+ESTIMATOR = "estimator"
+TOP = "top"
 WORLD = "world"
-WORLD_TARGET = "world/target"
-WORLD_GOAL = "world/goal"
-WORLD_CAMERA = "world/camera"
-WORLD_ARM = "world/arm"
+SERVICES = "services"
+
+REFERENCE = f"{REFERENCE_ROOT}/image"
+REFERENCE_KEYPOINTS = f"{REFERENCE}/keypoints"
+REFERENCE_TARGET = f"{REFERENCE}/target"
+IMAGE = f"{CAMERA}/image"
+KEYPOINTS = f"{IMAGE}/keypoints"
+INLIERS = f"{IMAGE}/inliers"
+OUTLIERS = f"{IMAGE}/outliers"
+TARGET = f"{IMAGE}/target"
+SERVO_ERROR = f"{SERVO}/error"
+ERROR_NORM = f"{SERVO}/error_norm"
+MEAN_PX = f"{SERVO}/mean_px"
+N_FEATURES = f"{SERVO}/n_features"
+N_INLIERS = f"{SERVO}/n_inliers"
+GAIN = f"{SERVO}/gain"
+STOP_REASON = f"{ESTIMATOR}/stop_reason"
+PREFLIGHT = "control/preflight"
+TOP_TARGET = f"{TOP}/target"
+TOP_GOAL = f"{TOP}/goal"
+TOP_PATH = f"{TOP}/path"
+TOP_HEADING = f"{TOP}/heading"
+WORLD_TARGET = f"{WORLD}/target"
+WORLD_GOAL = f"{WORLD}/goal"
+WORLD_CAMERA = f"{WORLD}/camera"
+WORLD_ARM = f"{WORLD}/arm"
 
 CAMERA6_NAMES = ("vx_mps", "vy_mps", "vz_mps", "wx_rps", "wy_rps", "wz_rps")
 COMMAND_NAMES = {
@@ -77,8 +91,8 @@ COMMAND_NAMES = {
     "camera6": CAMERA6_NAMES,
 }
 TWIST_NAMES = ("vx_mps", "vz_mps", "wy_rps")
-POSE_NAMES = ("x_m", "z_m", "theta_rad")
-ARM_POSE_NAMES = ("tx_m", "ty_m", "tz_m", "tux_rad", "tuy_rad", "tuz_rad")
+POSE_NAMES = PlanarPoseError.NAMES
+ARM_POSE_NAMES = ArmPoseError.NAMES
 JOINT_NAMES = tuple(f"q{i}_rad" for i in range(1, 8))
 JOINT_VELOCITY_NAMES = tuple(f"dq{i}_rps" for i in range(1, 8))
 
@@ -96,34 +110,39 @@ def twist_names(size: int) -> tuple[str, ...]:
 def joint(component: str) -> str:
     """``joints/<component>``: an arm's joint position or velocity (``JOINT_NAMES``,
     ``JOINT_VELOCITY_NAMES``)."""
-    return f"joints/{component}"
+    return f"{JOINTS}/{component}"
 
 
 def command(component: str) -> str:
     """``command/<component>``: one velocity component (``COMMAND_NAMES``)."""
-    return f"command/{component}"
+    return f"{COMMAND}/{component}"
 
 
 def pose(component: str) -> str:
     """``pose/<component>``: the true pose (``POSE_NAMES``)."""
-    return f"pose/{component}"
+    return f"{POSE}/{component}"
 
 
 def twist(component: str) -> str:
     """``twist/<component>``: the twist applied in the previous tick (``TWIST_NAMES``)."""
-    return f"twist/{component}"
+    return f"{TWIST}/{component}"
 
 
 def timing(stage: str) -> str:
     """``timing/<stage>_ms``: a stage's wall time in ms."""
-    return f"timing/{stage}_ms"
+    return f"{TIMING}/{stage}_ms"
 
 
 def estimator(stat: str) -> str:
     """``estimator/<stat>``: robust estimator telemetry."""
-    return f"estimator/{stat}"
+    return f"{ESTIMATOR}/{stat}"
+
+
+def subtree(entity: str) -> str:
+    """The query of ``entity`` and everything under it, as a view's contents say it."""
+    return f"/{entity}/**"
 
 
 def service(name: str) -> str:
     """``services/<name>``: a service's status changes."""
-    return f"services/{name}"
+    return f"{SERVICES}/{name}"

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 import tempfile
+import tomllib
 import warnings
 from collections import defaultdict
 from pathlib import Path
@@ -15,10 +16,10 @@ import cv2
 import numpy as np
 import rerun as rr
 
-from shared.geometry.lens import Lens
-from shared.messages import State
-from shared.recording import entities as E
-from shared.recording.salvage import complete_prefix
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.messages import State
+from vservo.shared.recording import entities as E
+from vservo.shared.recording.salvage import complete_prefix
 
 RRD_MAGIC = b"RRF2"
 
@@ -126,9 +127,22 @@ class RecordedRun:
         return self.series.get(name, {}).get(frame, default)
 
     @property
+    def robot_model(self) -> str:
+        """The robot the run drove, as its scenario says (``[robot] model``: ``planar3``,
+        ``unicycle`` or ``arm``; ``planar3`` where the scenario leaves it to its default).
+        ``RecordingError`` for a recording without a scenario."""
+        if self.scenario_toml is None:
+            raise RecordingError(f"{self.paths[0]}: holds no scenario: which robot ran is unknown")
+        try:
+            robot = tomllib.loads(self.scenario_toml).get("robot", {})
+        except tomllib.TOMLDecodeError as exc:
+            raise RecordingError(f"{self.paths[0]}: its scenario is not TOML ({exc})") from None
+        return str(robot.get("model", "planar3"))
+
+    @property
     def arm(self) -> bool:
-        """Whether an arm ran: its pose is 6-DOF, and it has joints."""
-        return E.pose(E.ARM_POSE_NAMES[0]) in self.series
+        """Whether an arm ran (its pose is 6-DOF, and it has joints)."""
+        return self.robot_model == "arm"
 
     def pose(self, frame: int) -> np.ndarray:
         """The true pose the simulator had at ``frame``: (3,) (x_m, z_m, theta_rad) of a planar
@@ -154,9 +168,15 @@ class RecordedRun:
         velocities = None
         if self.arm:
             velocities = np.array([self.value(E.joint(n), frame) for n in E.JOINT_VELOCITY_NAMES])
-        return State(seq=frame, stamp=self.stamps.get(frame, frame * dt_s), pose=self.pose(frame),
-                     twist=self.twist(frame), mode=mode, joints=self.joints(frame),
-                     joint_velocities=velocities)  # fmt: skip
+        return State(
+            seq=frame,
+            stamp=self.stamps.get(frame, frame * dt_s),
+            pose=self.pose(frame),
+            twist=self.twist(frame),
+            mode=mode,
+            joints=self.joints(frame),
+            joint_velocities=velocities,
+        )
 
     def signal(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         """(frames, values) of one scalar series, sorted by frame."""

@@ -1,9 +1,8 @@
 """Writing a run into a rerun recording: what goes where (``shared.recording.entities``), the
-default viewer layout, one-minute segments and the low-disk guard."""
+default viewer layout built from those names, and one-minute segments."""
 
 from __future__ import annotations
 
-import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -14,11 +13,11 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from shared.config import Scenario, to_toml
-from shared.geometry.camera import project, target_corners
-from shared.geometry.homography import transfer
-from shared.geometry.lens import Lens, lens_of
-from shared.messages import (
+from vservo.shared.config import Scenario, to_toml
+from vservo.shared.geometry.camera import project, target_corners
+from vservo.shared.geometry.homography import transfer
+from vservo.shared.geometry.lens import Lens, lens_of
+from vservo.shared.messages import (
     Command,
     Image,
     Matches,
@@ -28,7 +27,7 @@ from shared.messages import (
     State,
     Status,
 )
-from shared.recording import entities as E
+from vservo.shared.recording import entities as E
 
 INLIER_COLOUR = (40, 220, 60)
 OUTLIER_COLOUR = (230, 40, 40)
@@ -52,29 +51,29 @@ def blueprint() -> rrb.Blueprint:
     return rrb.Blueprint(
         rrb.Horizontal(
             rrb.Vertical(
-                rrb.Spatial2DView(name="camera", origin="/camera"),
+                rrb.Spatial2DView(name="camera", origin=f"/{E.CAMERA}"),
                 rrb.Spatial2DView(
                     name="matches",
                     origin="/",
-                    contents=["/reference/**", "/camera/**", "/matches/**"],
+                    contents=[E.subtree(r) for r in (E.REFERENCE_ROOT, E.CAMERA, E.MATCH_LINES)],
                 ),
             ),
             rrb.Vertical(
                 rrb.Spatial2DView(
-                    name="path (top-down, m)", origin="/top", time_ranges=EVERY_FRAME_SO_FAR
+                    name="path (top-down, m)", origin=f"/{E.TOP}", time_ranges=EVERY_FRAME_SO_FAR
                 ),
-                rrb.Spatial3DView(name="cameras, arm and target", origin="/world"),
+                rrb.Spatial3DView(name="cameras, arm and target", origin=f"/{E.WORLD}"),
             ),
             rrb.Vertical(
                 rrb.TimeSeriesView(
                     name="feature error",
-                    origin="/servo",
-                    contents=["/servo/mean_px", "/servo/error_norm"],
+                    origin=f"/{E.SERVO}",
+                    contents=[f"/{E.MEAN_PX}", f"/{E.ERROR_NORM}"],
                 ),
-                rrb.TimeSeriesView(name="velocities", origin="/command"),
-                rrb.TimeSeriesView(name="pose error", origin="/pose"),
-                rrb.TimeSeriesView(name="timings (ms)", origin="/timing"),
-                rrb.TimeSeriesView(name="estimator", origin="/estimator"),
+                rrb.TimeSeriesView(name="velocities", origin=f"/{E.COMMAND}"),
+                rrb.TimeSeriesView(name="pose error", origin=f"/{E.POSE}"),
+                rrb.TimeSeriesView(name="timings (ms)", origin=f"/{E.TIMING}"),
+                rrb.TimeSeriesView(name="estimator", origin=f"/{E.ESTIMATOR}"),
             ),
             column_shares=[3, 2, 2],
         ),
@@ -108,6 +107,16 @@ class RunRecording:
         self._log_world()
         self.last_seq = -1
         self._status: dict[str, tuple[str, int]] = {}
+        # What each kind of bus message becomes in the recording; other kinds are not recorded.
+        self._writers: dict[type, Callable[[Any], None]] = {
+            State: self._at_frame(self._log_state),
+            Image: self._at_frame(self._log_image),
+            Matches: self._at_frame(self._log_matches),
+            ServoError: self._at_frame(self._log_servo_error),
+            Command: self._at_frame(self._log_command),
+            PreflightReport: self._at_frame(self._log_preflight),
+            Status: self._log_status,  # at the latest frame: a status has none of its own
+        }
 
     def _log_camera_meta(self) -> None:
         """The camera (static): its intrinsics and lens, where the composite view puts the
@@ -115,14 +124,28 @@ class RunRecording:
         lens, rec = self.lens, self.stream
         K = lens.K
         meta = rr.AnyValues(
-            fx=K[0, 0], fy=K[1, 1], cx=K[0, 2], cy=K[1, 2], width=lens.width, height=lens.height,
-            distortion_model=lens.model, distortion=list(lens.coefficients))  # fmt: skip
+            fx=K[0, 0],
+            fy=K[1, 1],
+            cx=K[0, 2],
+            cy=K[1, 2],
+            width=lens.width,
+            height=lens.height,
+            distortion_model=lens.model,
+            distortion=list(lens.coefficients),
+        )
         rec.log(E.CAMERA_META, meta, static=True)
         rec.log(E.CAMERA, rr.Transform3D(translation=[lens.width + GAP_PX, 0.0, 0.0]), static=True)
         self.target_ref = project(target_corners(self.scenario.target), K)  # (4, 2) ideal px
         for path in (E.WORLD_GOAL, E.WORLD_CAMERA):
-            rec.log(path, rr.Pinhole(image_from_camera=K, resolution=[lens.width, lens.height],
-                                     image_plane_distance=0.2), static=True)  # fmt: skip
+            rec.log(
+                path,
+                rr.Pinhole(
+                    image_from_camera=K,
+                    resolution=[lens.width, lens.height],
+                    image_plane_distance=0.2,
+                ),
+                static=True,
+            )
 
     def set_lens(self, lens: Lens) -> None:
         """The camera the images come from, when it is not ``[camera]``'s (intrinsics from a
@@ -152,13 +175,22 @@ class RunRecording:
         rec, sc = self.stream, self.scenario
         corners = target_corners(sc.target)
         half, d = sc.target.width_m / 2, sc.target.distance_m
-        rec.log(E.TOP_TARGET, rr.LineStrips2D([[[-half, -d], [half, -d]]], colors=TARGET_COLOUR,
-                                              radii=0.01), static=True)  # fmt: skip
-        rec.log(E.TOP_GOAL, rr.Arrows2D(origins=[[0.0, 0.0]], vectors=[[0.0, -HEADING_M]],
-                                        colors=INLIER_COLOUR), static=True)  # fmt: skip
+        rec.log(
+            E.TOP_TARGET,
+            rr.LineStrips2D([[[-half, -d], [half, -d]]], colors=TARGET_COLOUR, radii=0.01),
+            static=True,
+        )
+        rec.log(
+            E.TOP_GOAL,
+            rr.Arrows2D(origins=[[0.0, 0.0]], vectors=[[0.0, -HEADING_M]], colors=INLIER_COLOUR),
+            static=True,
+        )
         rec.log(E.WORLD, rr.ViewCoordinates.RDF, static=True)
-        rec.log(E.WORLD_TARGET, rr.LineStrips3D([np.vstack([corners, corners[:1]])],
-                                                colors=TARGET_COLOUR), static=True)  # fmt: skip
+        rec.log(
+            E.WORLD_TARGET,
+            rr.LineStrips3D([np.vstack([corners, corners[:1]])], colors=TARGET_COLOUR),
+            static=True,
+        )
         rec.log(E.WORLD_GOAL, rr.Transform3D(translation=[0.0, 0.0, 0.0]), static=True)
 
     def _log_pose(self, pose: np.ndarray) -> None:
@@ -167,8 +199,9 @@ class RunRecording:
         c, s = float(np.cos(theta)), float(np.sin(theta))
         rec = self.stream
         rec.log(E.TOP_PATH, rr.Points2D([[x, -z]], radii=0.004))
-        rec.log(E.TOP_HEADING, rr.Arrows2D(origins=[[x, -z]],
-                                           vectors=[[HEADING_M * s, -HEADING_M * c]]))  # fmt: skip
+        rec.log(
+            E.TOP_HEADING, rr.Arrows2D(origins=[[x, -z]], vectors=[[HEADING_M * s, -HEADING_M * c]])
+        )
         # Columns: the camera's axes in the desired camera's frame (a turn θ about y).
         rotation = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
         rec.log(E.WORLD_CAMERA, rr.Transform3D(translation=[x, 0.0, z], mat3x3=rotation))
@@ -211,47 +244,61 @@ class RunRecording:
         rec.log(E.REFERENCE_TARGET, rr.LineStrips2D([outline], colors=TARGET_COLOUR), static=True)
 
     def log(self, msg: Message) -> None:
-        if isinstance(msg, Status):
-            self._log_status(msg)
-            return
-        self._set_time(msg)
+        """Record one bus message at its frame (a service's status: at the latest frame)."""
+        write = self._writers.get(type(msg))
+        if write is not None:
+            write(msg)
+
+    def _at_frame(self, write: Callable[[Any], None]) -> Callable[[Any], None]:
+        """``write`` of a message logged at its own frame and simulated time."""
+
+        def timed(msg: Any) -> None:
+            self._set_time(msg)
+            write(msg)
+
+        return timed
+
+    def _log_state(self, msg: State) -> None:
         rec = self.stream
-        if isinstance(msg, State):
-            for name, value in zip(E.pose_names(len(msg.pose)), msg.pose, strict=True):
-                rec.log(E.pose(name), rr.Scalars(float(value)))
-            for name, value in zip(E.twist_names(len(msg.twist)), msg.twist, strict=True):
-                rec.log(E.twist(name), rr.Scalars(float(value)))
-            if msg.joints is not None and msg.joint_velocities is not None:
-                for names, values in ((E.JOINT_NAMES, msg.joints),
-                                      (E.JOINT_VELOCITY_NAMES, msg.joint_velocities)):  # fmt: skip
-                    for name, value in zip(names, values, strict=True):
-                        rec.log(E.joint(name), rr.Scalars(float(value)))
-                self._log_camera(msg.pose)
-                if msg.links is not None:
-                    rec.log(E.WORLD_ARM, rr.LineStrips3D([msg.links], colors=ARM_COLOUR,
-                                                         radii=0.012))  # fmt: skip
-            else:
-                self._log_pose(msg.pose)
-        elif isinstance(msg, Image):
-            self.set_lens(lens_of(msg))
-            rec.log(E.IMAGE, self._image(msg.pixels))
-        elif isinstance(msg, Matches):
-            self._log_matches(msg)
-        elif isinstance(msg, ServoError):
-            rec.log(E.SERVO_ERROR, rr.BarChart(msg.error))
-            rec.log(E.ERROR_NORM, rr.Scalars(msg.error_norm))
-            rec.log(E.MEAN_PX, rr.Scalars(msg.mean_px))
-            rec.log(E.N_FEATURES, rr.Scalars(float(msg.n_features)))
-            rec.log(E.GAIN, rr.Scalars(msg.gain))
-            rec.log(E.timing("control"), rr.Scalars(msg.control_ms))
-        elif isinstance(msg, Command):
-            for name, value in zip(E.COMMAND_NAMES[msg.model], msg.values, strict=True):
-                rec.log(E.command(name), rr.Scalars(float(value)))
-        elif isinstance(msg, PreflightReport):
-            lines = [f"{axis}: {text}" for axis, text in msg.details.items()]
-            verdict = "passed" if msg.passed else f"failed {msg.failure}".rstrip()
-            text = "\n".join([f"pre-flight check {verdict}", *lines])
-            rec.log(E.PREFLIGHT, rr.TextLog(text, level="INFO" if msg.passed else "ERROR"))
+        for name, value in zip(E.pose_names(len(msg.pose)), msg.pose, strict=True):
+            rec.log(E.pose(name), rr.Scalars(float(value)))
+        for name, value in zip(E.twist_names(len(msg.twist)), msg.twist, strict=True):
+            rec.log(E.twist(name), rr.Scalars(float(value)))
+        if msg.joints is None or msg.joint_velocities is None:
+            self._log_pose(msg.pose)
+            return
+        for names, values in (
+            (E.JOINT_NAMES, msg.joints),
+            (E.JOINT_VELOCITY_NAMES, msg.joint_velocities),
+        ):
+            for name, value in zip(names, values, strict=True):
+                rec.log(E.joint(name), rr.Scalars(float(value)))
+        self._log_camera(msg.pose)
+        if msg.links is not None:
+            rec.log(E.WORLD_ARM, rr.LineStrips3D([msg.links], colors=ARM_COLOUR, radii=0.012))
+
+    def _log_image(self, msg: Image) -> None:
+        self.set_lens(lens_of(msg))
+        self.stream.log(E.IMAGE, self._image(msg.pixels))
+
+    def _log_servo_error(self, msg: ServoError) -> None:
+        rec = self.stream
+        rec.log(E.SERVO_ERROR, rr.BarChart(msg.error))
+        rec.log(E.ERROR_NORM, rr.Scalars(msg.error_norm))
+        rec.log(E.MEAN_PX, rr.Scalars(msg.mean_px))
+        rec.log(E.N_FEATURES, rr.Scalars(float(msg.n_features)))
+        rec.log(E.GAIN, rr.Scalars(msg.gain))
+        rec.log(E.timing("control"), rr.Scalars(msg.control_ms))
+
+    def _log_command(self, msg: Command) -> None:
+        for name, value in zip(E.COMMAND_NAMES[msg.model], msg.values, strict=True):
+            self.stream.log(E.command(name), rr.Scalars(float(value)))
+
+    def _log_preflight(self, msg: PreflightReport) -> None:
+        lines = [f"{axis}: {text}" for axis, text in msg.details.items()]
+        verdict = "passed" if msg.passed else f"failed {msg.failure}".rstrip()
+        text = "\n".join([f"pre-flight check {verdict}", *lines])
+        self.stream.log(E.PREFLIGHT, rr.TextLog(text, level="INFO" if msg.passed else "ERROR"))
 
     def _log_matches(self, msg: Matches) -> None:
         rec = self.stream
@@ -386,39 +433,3 @@ class SegmentedRecording:
 
     def close(self) -> None:
         self.current.close()
-
-
-class DiskGuard:
-    """Whether camera images are stored: not while the recording's disk has less than
-    ``min_free_mb`` free, again above twice that. The rest of a run (scalars, matches,
-    commands) is always recorded. ``check`` returns a line for the log when that changes."""
-
-    def __init__(self, folder: Path, min_free_mb: float) -> None:
-        self.folder, self.min_free_mb = folder, min_free_mb
-        self.images = True
-        self.skipped = 0
-        self.note: str | None = None  # the condition while images are not stored
-
-    def check(self) -> str | None:
-        try:
-            free_mb = shutil.disk_usage(self.folder).free / 1e6
-        except OSError as exc:  # the folder went away: nothing to decide on
-            return f"cannot read the free space of {self.folder}: {exc}"
-        if self.images and free_mb < self.min_free_mb:
-            self.images = False
-            self.note = f"low: {free_mb:.0f} MB free on {self.folder}, camera images not recorded"
-            return (
-                f"disk {self.note} (below recording.min_free_mb = {self.min_free_mb:.0f}); "
-                "scalars still are"
-            )
-        if not self.images and free_mb > 2 * self.min_free_mb:
-            self.images, self.note = True, None
-            return f"disk has {free_mb:.0f} MB free again: recording camera images"
-        return None
-
-    def keep(self, msg: Message) -> bool:
-        """Whether to record ``msg`` now (not a camera image while the disk is low)."""
-        if self.images or not isinstance(msg, Image):
-            return True
-        self.skipped += 1
-        return False

@@ -10,11 +10,16 @@ from typing import Any
 
 import numpy as np
 
-from shared.config.ros2 import Ros2Config
-from shared.geometry.frames import Frame, planar_pose_rep103, thetau_quaternion, yaw_quaternion
-from shared.geometry.lens import Lens
-from shared.messages import ServoError
-from shared.ros2.wire import (
+from vservo.shared.config.ros2 import Ros2Config
+from vservo.shared.geometry.frames import (
+    Frame,
+    planar_pose_rep103,
+    thetau_quaternion,
+    yaw_quaternion,
+)
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.messages import ServoError
+from vservo.shared.ros2.wire import (
     CAMERA_INFO,
     DIAGNOSTIC,
     FLOAT64_ARRAY,
@@ -185,10 +190,12 @@ class CameraInfoGate:
         bad = []
         if (got.width, got.height) != (want.width, want.height):
             bad.append(f"size {got.width}×{got.height} (scenario {want.width}×{want.height})")
-        for name, (i, j), tol in (("fx", (0, 0), FOCAL_TOLERANCE * want.K[0, 0]),
-                                  ("fy", (1, 1), FOCAL_TOLERANCE * want.K[1, 1]),
-                                  ("cx", (0, 2), CENTRE_TOLERANCE_PX),
-                                  ("cy", (1, 2), CENTRE_TOLERANCE_PX)):  # fmt: skip
+        for name, (i, j), tol in (
+            ("fx", (0, 0), FOCAL_TOLERANCE * want.K[0, 0]),
+            ("fy", (1, 1), FOCAL_TOLERANCE * want.K[1, 1]),
+            ("cx", (0, 2), CENTRE_TOLERANCE_PX),
+            ("cy", (1, 2), CENTRE_TOLERANCE_PX),
+        ):
             if abs(got.K[i, j] - want.K[i, j]) > tol:
                 bad.append(f"{name} {got.K[i, j]:g} (scenario {want.K[i, j]:g})")
         g, w = got.effective_coefficients, want.effective_coefficients
@@ -301,8 +308,13 @@ def joint_state_message(
     position, velocity = np.asarray(position, np.float64), np.asarray(velocity, np.float64)
     if position.shape != (len(names),) or velocity.shape != (len(names),):
         raise ValueError(f"joint state: {len(names)} names, {position.shape} and {velocity.shape}")
-    return JOINT_STATE.cls()(header=header("", ns), name=list(names), position=position,
-                             velocity=velocity, effort=np.zeros(0))  # fmt: skip
+    return JOINT_STATE.cls()(
+        header=header("", ns),
+        name=list(names),
+        position=position,
+        velocity=velocity,
+        effort=np.zeros(0),
+    )
 
 
 def odometry_message(

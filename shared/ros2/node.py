@@ -11,10 +11,10 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from shared.bus import Bus, Inbox
-from shared.config.ros2 import Ros2Config
-from shared.keys import Ros2Names
-from shared.ros2.wire import DEFAULT_QOS, Attachment, QoS, RosType, check_key, gid_of
+from vservo.shared.bus import Bus, Inbox
+from vservo.shared.config.ros2 import Ros2Config
+from vservo.shared.keys import Ros2Names
+from vservo.shared.ros2.wire import DEFAULT_QOS, Attachment, QoS, RosType, check_key, gid_of
 
 NODE_ID = 0
 

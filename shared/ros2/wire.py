@@ -27,7 +27,7 @@ import xxhash
 from rosbags.serde import SerdeError
 from rosbags.typesys import Stores, get_typestore
 
-from shared.messages import MessageError
+from vservo.shared.messages import MessageError
 
 DISTROS = ("jazzy", "humble")
 TYPESTORES = {

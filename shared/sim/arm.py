@@ -30,8 +30,8 @@ from dataclasses import dataclass
 import numpy as np
 import pybullet
 
-from shared.config import RobotConfig
-from shared.geometry.frames import (
+from vservo.shared.config import RobotConfig
+from vservo.shared.geometry.frames import (
     Frame,
     homogeneous,
     pose_vector,
@@ -39,7 +39,7 @@ from shared.geometry.frames import (
     target_frame,
     thetau_rotation,
 )
-from shared.sim.urdf import ARM_JOINTS, arm_joints, urdf_path
+from vservo.shared.sim.urdf import ARM_JOINTS, arm_joints, urdf_path
 
 FLANGE_LINK = 7  # panda_link8
 # A ready pose of Franka's own examples: elbow up, flange pointing down (rad).

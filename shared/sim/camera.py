@@ -14,8 +14,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from shared.config import CameraConfig, ConfigError, PerturbationConfig, Scenario
-from shared.geometry.lens import Lens
+from vservo.shared.config import CameraConfig, ConfigError, PerturbationConfig, Scenario
+from vservo.shared.geometry.lens import Lens
 
 # A lens whose view needs a pinhole render of more than this many times its own pixels (a
 # fisheye of 150°, say) is too wide for a pinhole renderer.
@@ -138,8 +138,14 @@ class LensView:
 
     def apply(self, rendered: np.ndarray) -> np.ndarray:
         """The raw (distorted) (H, W, 3) uint8 image of a render of ``render``."""
-        return cv2.remap(rendered, self.map_x, self.map_y, cv2.INTER_LINEAR,
-                         borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))  # fmt: skip
+        return cv2.remap(
+            rendered,
+            self.map_x,
+            self.map_y,
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_CONSTANT,
+            borderValue=(0, 0, 0),
+        )
 
 
 def lens_view(cam: CameraConfig, lens: Lens) -> LensView | None:

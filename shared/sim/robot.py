@@ -9,10 +9,10 @@ from typing import TypedDict
 
 import numpy as np
 
-from shared.config import ConfigError, PerturbationConfig, RobotConfig, Scenario
-from shared.geometry.frames import pose_vector
-from shared.geometry.kinematics import camera_twist, integrate_planar, saturate
-from shared.sim.arm import ARM_JOINTS, arm_at_goal, camera_start
+from vservo.shared.config import ConfigError, PerturbationConfig, RobotConfig, Scenario
+from vservo.shared.geometry.frames import pose_vector
+from vservo.shared.geometry.kinematics import camera_twist, integrate_planar, saturate
+from vservo.shared.sim.arm import ARM_JOINTS, arm_at_goal, camera_start
 
 
 class Reading(TypedDict):
@@ -46,9 +46,12 @@ class Robot:
         self.scale = _faults(faults, len(config.command_limits))
         yaw = faults.camera_yaw_error_rad  # the camera looks this far right of forward
         self.mounting = np.array(
-            [[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0],
-             [0.0, 0.0, 1.0]]
-        )  # fmt: skip
+            [
+                [math.cos(yaw), -math.sin(yaw), 0.0],
+                [math.sin(yaw), math.cos(yaw), 0.0],
+                [0.0, 0.0, 1.0],
+            ]
+        )
 
     def twist_for(self, model: str, values: np.ndarray) -> np.ndarray:
         """The camera twist (vx, vz, ωy) a command produces, saturated to the robot's limits
@@ -150,8 +153,9 @@ def simulated_base(scenario: Scenario) -> Scenario:
     was told."""
     base, r = scenario.ros2.simulated_base, scenario.robot
     if base == "differential" and r.model != "unicycle":
-        r = dataclasses.replace(r, model="unicycle", holonomic=False,
-                                camera_offset_m=scenario.ros2.camera_xyz_m[0])  # fmt: skip
+        r = dataclasses.replace(
+            r, model="unicycle", holonomic=False, camera_offset_m=scenario.ros2.camera_xyz_m[0]
+        )
     elif base == "holonomic" and r.model != "planar3":
         r = dataclasses.replace(r, model="planar3", holonomic=True)
     return dataclasses.replace(scenario, robot=r)

@@ -17,7 +17,7 @@ import numpy as np
 import pybullet
 import pybullet_data
 
-from shared.config import Scenario
+from vservo.shared.config import Scenario
 
 WALL_COLOUR = [0.82, 0.80, 0.74, 1.0]
 FURNITURE = (  # (URDF in pybullet_data, scaling, x_w, y_w) beside and behind the target
@@ -69,31 +69,42 @@ def build_room(
     pybullet.setAdditionalSearchPath(pybullet_data.getDataPath(), physicsClientId=client)
     pybullet.loadURDF("plane.urdf", [0, 0, 0], useFixedBase=True, physicsClientId=client)
     back = target_y + 1.5
-    for half, pos in (([3.0, 0.05, 1.5], [0.0, back, 1.5]),
-                      ([0.05, 3.0, 1.5], [-2.5, back - 3.0, 1.5]),
-                      ([0.05, 3.0, 1.5], [2.5, back - 3.0, 1.5])):  # fmt: skip
+    for half, pos in (
+        ([3.0, 0.05, 1.5], [0.0, back, 1.5]),
+        ([0.05, 3.0, 1.5], [-2.5, back - 3.0, 1.5]),
+        ([0.05, 3.0, 1.5], [2.5, back - 3.0, 1.5]),
+    ):
         shape = pybullet.createVisualShape(
             pybullet.GEOM_BOX, halfExtents=half, rgbaColor=WALL_COLOUR, physicsClientId=client
         )
-        pybullet.createMultiBody(baseVisualShapeIndex=shape, basePosition=pos,
-                                 physicsClientId=client)  # fmt: skip
+        pybullet.createMultiBody(
+            baseVisualShapeIndex=shape, basePosition=pos, physicsClientId=client
+        )
     if sc.world.furniture:
         for urdf, scale, x, y in FURNITURE:
-            pybullet.loadURDF(urdf, [x, target_y + (y - 1.0), 0.0], useFixedBase=True,
-                              globalScaling=scale, physicsClientId=client)  # fmt: skip
+            pybullet.loadURDF(
+                urdf,
+                [x, target_y + (y - 1.0), 0.0],
+                useFixedBase=True,
+                globalScaling=scale,
+                physicsClientId=client,
+            )
     for k, texture in enumerate(textures):
         side = float(rng.uniform(0.5, 0.9))
         # A mesh file of its own: pybullet shares one file's visual shape, texture and all.
         mesh = quad_obj.with_name(f"poster{k}.obj")
         mesh.write_text(quad_obj.read_text())
         quad = pybullet.createVisualShape(
-            pybullet.GEOM_MESH, fileName=str(mesh), meshScale=[side, 1.0, side],
+            pybullet.GEOM_MESH,
+            fileName=str(mesh),
+            meshScale=[side, 1.0, side],
             physicsClientId=client,
-        )  # fmt: skip
+        )
         x = float(rng.choice([-1.0, 1.0]) * rng.uniform(0.7, 1.8))
         z = float(rng.uniform(0.4, 1.4))
-        body = pybullet.createMultiBody(baseVisualShapeIndex=quad,
-                                        basePosition=[x, back - 0.06, z],
-                                        physicsClientId=client)  # fmt: skip
-        pybullet.changeVisualShape(body, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1],
-                                   physicsClientId=client)  # fmt: skip
+        body = pybullet.createMultiBody(
+            baseVisualShapeIndex=quad, basePosition=[x, back - 0.06, z], physicsClientId=client
+        )
+        pybullet.changeVisualShape(
+            body, -1, textureUniqueId=texture, rgbaColor=[1, 1, 1, 1], physicsClientId=client
+        )

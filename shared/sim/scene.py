@@ -31,12 +31,17 @@ import cv2
 import numpy as np
 import pybullet
 
-from shared.config import Scenario
-from shared.geometry.camera import target_corners
-from shared.geometry.frames import homogeneous, rotation_thetau, target_frame, thetau_quaternion
-from shared.sim.arm import Arm, arm_at_goal
-from shared.sim.camera import gl_projection, lens_view, simulated_lens
-from shared.sim.room import build_room, poster_textures
+from vservo.shared.config import Scenario
+from vservo.shared.geometry.camera import target_corners
+from vservo.shared.geometry.frames import (
+    homogeneous,
+    rotation_thetau,
+    target_frame,
+    thetau_quaternion,
+)
+from vservo.shared.sim.arm import Arm, arm_at_goal
+from vservo.shared.sim.camera import gl_projection, lens_view, simulated_lens
+from vservo.shared.sim.room import build_room, poster_textures
 
 NEAR_M, FAR_M = 0.05, 30.0
 # Light (used by the TinyRenderer; the EGL renderer lights the scene its own way): a fixed

@@ -34,8 +34,9 @@ def urdf_path() -> str:
 def arm_joints() -> tuple[tuple[str, ...], JointLimits]:
     """The names and limits of the arm's joints: its first ``ARM_JOINTS`` revolute joints, in
     the URDF's order (which is pybullet's joint order)."""
-    joints = [j for j in ET.parse(urdf_path()).getroot().iter("joint")
-              if j.get("type") == "revolute"][:ARM_JOINTS]  # fmt: skip
+    joints = [
+        j for j in ET.parse(urdf_path()).getroot().iter("joint") if j.get("type") == "revolute"
+    ][:ARM_JOINTS]
     limits = [j.find("limit") for j in joints]
     if len(joints) != ARM_JOINTS or any(lim is None for lim in limits):
         raise RuntimeError(f"{urdf_path()}: expected {ARM_JOINTS} revolute joints with limits")

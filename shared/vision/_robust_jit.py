@@ -576,9 +576,20 @@ def estimate(
     hn = np.zeros((3, 3))
     mask = np.zeros(n, np.bool_)
     drawn, verified, best, n_star, i_min, code = search(
-        s, d, thr2, confidence, max_iterations, progressive, t_n, beta, psi, n_floor, seed,
-        hn, mask,
-    )  # fmt: skip
+        s,
+        d,
+        thr2,
+        confidence,
+        max_iterations,
+        progressive,
+        t_n,
+        beta,
+        psi,
+        n_floor,
+        seed,
+        hn,
+        mask,
+    )
     if code == STOP_NO_MODEL:
         return drawn, verified, n_star, i_min, code
     trial = np.zeros((3, 3))

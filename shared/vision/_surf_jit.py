@@ -1,14 +1,14 @@
 """numba kernels for SURF's hot loops (Bay et al., §3–4): the integral image, the box-filter
 Hessian maps (rows vectorised: each box corner's samples are one view of an integral-image
-row), their 3×3×3 maxima (a vectorised in-row test first), the sub-sample refinement, and
-orientation plus descriptor per point.
+row), their 3×3×3 maxima (a vectorised in-row test first), the sub-sample refinement, the
+orientation and the descriptor per point.
 
-They compute what the numpy path in ``surf.py`` computes, in the same order of operations
-(the integral image, the Hessian maps, the maxima and the refinement agree bit for bit), so
-that ``tests/test_surf.py`` can hold the two paths to each other. Every kernel releases the
-GIL, so that ``SurfParams.threads`` can run disjoint shares of one on threads. Compiled once
-and cached on disk (``cache=True``); call ``surf.warm_up()`` at process start so that no
-frame pays for loading or compiling.
+Each has a numpy counterpart of the same signature in ``_surf_numpy``, computing the same
+values in the same order of operations (the integral image, the Hessian maps, the maxima and
+the refinement agree bit for bit), so that ``tests/test_surf.py`` holds the two to each
+other. Every kernel releases the GIL, so that ``SurfParams.threads`` can run disjoint shares
+of one on threads. Compiled once and cached on disk (``cache=True``); call
+``surf.warm_up()`` at process start so that no frame pays for loading or compiling.
 """
 
 from __future__ import annotations
@@ -19,17 +19,15 @@ import numpy as np
 from numba import njit
 
 # The orientation and the descriptor fuse multiply-adds (LLVM's ``contract``; no
-# reassociation, so every sum keeps its order): a fifth faster, and the numpy path agrees to
-# 1e-15. Every function they call carries the flag too: numba compiles a callee with its
-# caller's flags added to its own, so a callee without it would round one way or the other
-# depending on which caller compiled it first.
+# reassociation, so every sum keeps its order: the numpy reference agrees to 1e-15; the gain
+# is in docs/benchmarks.md). Every function they call carries the flag too: numba compiles a
+# callee with its caller's flags added to its own, so a callee without it would round one way
+# or the other depending on which caller compiled it first.
 CONTRACT = {"contract"}
 
 
 @njit(cache=True, nogil=True)
-def integral(
-    img: np.ndarray, scale: float, pad: int, out: np.ndarray, phases: np.ndarray
-) -> None:  # fmt: skip
+def integral(img: np.ndarray, scale: float, pad: int, out: np.ndarray, phases: np.ndarray) -> None:
     """The integral image of ``img`` / ``scale`` (``img`` (h, w) uint8 or float64, each
     pixel divided as it is read) into ``out`` (h + 1 + 2·pad, w + 1 + 2·pad) float64:
     out[pad + y, pad + x] = Σ img[r < y, c < x] / scale (Bay et al., §3.1), padded as
@@ -76,20 +74,47 @@ def _split(row: np.ndarray, phases: np.ndarray, r: int) -> None:
 
 @njit(cache=True, nogil=True)
 def _hessian_views(
-    side: int, weight: float, drow: np.ndarray, srow: np.ndarray,
-    ya0: np.ndarray, ya1: np.ndarray, yb0: np.ndarray, yb1: np.ndarray,
-    yc0: np.ndarray, yc1: np.ndarray, yd0: np.ndarray, yd1: np.ndarray,
-    xa0: np.ndarray, xa1: np.ndarray, xb0: np.ndarray, xb1: np.ndarray,
-    xm0: np.ndarray, xm1: np.ndarray, xn0: np.ndarray, xn1: np.ndarray,
-    g_l: np.ndarray, g_c: np.ndarray, g_1: np.ndarray, g_p: np.ndarray,
-    h_l: np.ndarray, h_c: np.ndarray, h_1: np.ndarray, h_p: np.ndarray,
-    i_l: np.ndarray, i_c: np.ndarray, i_1: np.ndarray, i_p: np.ndarray,
-    j_l: np.ndarray, j_c: np.ndarray, j_1: np.ndarray, j_p: np.ndarray,
-) -> None:  # fmt: skip
+    side: int,
+    weight: float,
+    drow: np.ndarray,
+    srow: np.ndarray,
+    ya0: np.ndarray,
+    ya1: np.ndarray,
+    yb0: np.ndarray,
+    yb1: np.ndarray,
+    yc0: np.ndarray,
+    yc1: np.ndarray,
+    yd0: np.ndarray,
+    yd1: np.ndarray,
+    xa0: np.ndarray,
+    xa1: np.ndarray,
+    xb0: np.ndarray,
+    xb1: np.ndarray,
+    xm0: np.ndarray,
+    xm1: np.ndarray,
+    xn0: np.ndarray,
+    xn1: np.ndarray,
+    g_l: np.ndarray,
+    g_c: np.ndarray,
+    g_1: np.ndarray,
+    g_p: np.ndarray,
+    h_l: np.ndarray,
+    h_c: np.ndarray,
+    h_1: np.ndarray,
+    h_p: np.ndarray,
+    i_l: np.ndarray,
+    i_c: np.ndarray,
+    i_1: np.ndarray,
+    i_p: np.ndarray,
+    j_l: np.ndarray,
+    j_c: np.ndarray,
+    j_1: np.ndarray,
+    j_p: np.ndarray,
+) -> None:
     """det(H) and the Laplacian's sign of one row from the integral image at each box
     corner, one view per corner (x0/x1: the box's left/right column; a/b: its top/bottom
     row; see ``_hessian_row``). Each box sum is ii[r1, c1] − ii[r0, c1] − ii[r1, c0] +
-    ii[r0, c0], in the numpy path's order of operations, so that the maps agree with it bit
+    ii[r0, c0], in the numpy reference's order of operations, so that the maps agree with it bit
     for bit."""
     area = float(side * side)
     for ix in range(drow.shape[0]):
@@ -111,9 +136,15 @@ def _hessian_views(
 
 @njit(cache=True, nogil=True)
 def _hessian_row(
-    ii: np.ndarray, r: int, pad: int, side: int, step: int, weight: float, drow: np.ndarray,
+    ii: np.ndarray,
+    r: int,
+    pad: int,
+    side: int,
+    step: int,
+    weight: float,
+    drow: np.ndarray,
     srow: np.ndarray,
-) -> None:  # fmt: skip
+) -> None:
     """One row of ``hessian_octave`` at a sampling step without a phased copy (4 and more:
     small maps, for which the copy costs what it saves): as ``_hessian_phased_row``, through
     strided views."""
@@ -130,16 +161,43 @@ def _hessian_row(
     cl, c1, cp = c - lobe, c + 1, c + lobe + 1
     k = step
     _hessian_views(
-        side, weight, drow, srow,
-        ya[q0 : q0 + n : k], ya[q1 : q1 + n : k], yb[q0 : q0 + n : k], yb[q1 : q1 + n : k],
-        yc[q0 : q0 + n : k], yc[q1 : q1 + n : k], yd[q0 : q0 + n : k], yd[q1 : q1 + n : k],
-        xa[e0 : e0 + n : k], xa[e1 : e1 + n : k], xb[e0 : e0 + n : k], xb[e1 : e1 + n : k],
-        xa[m0 : m0 + n : k], xa[m1 : m1 + n : k], xb[m0 : m0 + n : k], xb[m1 : m1 + n : k],
-        g[cl : cl + n : k], g[c : c + n : k], g[c1 : c1 + n : k], g[cp : cp + n : k],
-        h[cl : cl + n : k], h[c : c + n : k], h[c1 : c1 + n : k], h[cp : cp + n : k],
-        i[cl : cl + n : k], i[c : c + n : k], i[c1 : c1 + n : k], i[cp : cp + n : k],
-        j[cl : cl + n : k], j[c : c + n : k], j[c1 : c1 + n : k], j[cp : cp + n : k],
-    )  # fmt: skip
+        side,
+        weight,
+        drow,
+        srow,
+        ya[q0 : q0 + n : k],
+        ya[q1 : q1 + n : k],
+        yb[q0 : q0 + n : k],
+        yb[q1 : q1 + n : k],
+        yc[q0 : q0 + n : k],
+        yc[q1 : q1 + n : k],
+        yd[q0 : q0 + n : k],
+        yd[q1 : q1 + n : k],
+        xa[e0 : e0 + n : k],
+        xa[e1 : e1 + n : k],
+        xb[e0 : e0 + n : k],
+        xb[e1 : e1 + n : k],
+        xa[m0 : m0 + n : k],
+        xa[m1 : m1 + n : k],
+        xb[m0 : m0 + n : k],
+        xb[m1 : m1 + n : k],
+        g[cl : cl + n : k],
+        g[c : c + n : k],
+        g[c1 : c1 + n : k],
+        g[cp : cp + n : k],
+        h[cl : cl + n : k],
+        h[c : c + n : k],
+        h[c1 : c1 + n : k],
+        h[cp : cp + n : k],
+        i[cl : cl + n : k],
+        i[c : c + n : k],
+        i[c1 : c1 + n : k],
+        i[cp : cp + n : k],
+        j[cl : cl + n : k],
+        j[c : c + n : k],
+        j[c1 : c1 + n : k],
+        j[cp : cp + n : k],
+    )
 
 
 @njit(cache=True, nogil=True)
@@ -151,9 +209,14 @@ def _run(phased: np.ndarray, r: int, c: int, n: int) -> np.ndarray:
 
 @njit(cache=True, nogil=True)
 def _hessian_phased_row(
-    phased: np.ndarray, r: int, pad: int, side: int, weight: float, drow: np.ndarray,
+    phased: np.ndarray,
+    r: int,
+    pad: int,
+    side: int,
+    weight: float,
+    drow: np.ndarray,
     srow: np.ndarray,
-) -> None:  # fmt: skip
+) -> None:
     """One row of ``hessian_octave`` from ``phased`` (the integral image as its step's column
     phases, made by ``integral``; at step 1 the image itself): each box corner's samples are one
     contiguous view, so that the loop over them vectorises. Dyy: rows ±half (outer box) and
@@ -172,16 +235,43 @@ def _hessian_phased_row(
     cl, c1, cp = c - lobe, c + 1, c + lobe + 1
     v = phased
     _hessian_views(
-        side, weight, drow, srow,
-        _run(v, ya, q0, n), _run(v, ya, q1, n), _run(v, yb, q0, n), _run(v, yb, q1, n),
-        _run(v, yc, q0, n), _run(v, yc, q1, n), _run(v, yd, q0, n), _run(v, yd, q1, n),
-        _run(v, xa, e0, n), _run(v, xa, e1, n), _run(v, xb, e0, n), _run(v, xb, e1, n),
-        _run(v, xa, m0, n), _run(v, xa, m1, n), _run(v, xb, m0, n), _run(v, xb, m1, n),
-        _run(v, g, cl, n), _run(v, g, c, n), _run(v, g, c1, n), _run(v, g, cp, n),
-        _run(v, h, cl, n), _run(v, h, c, n), _run(v, h, c1, n), _run(v, h, cp, n),
-        _run(v, i, cl, n), _run(v, i, c, n), _run(v, i, c1, n), _run(v, i, cp, n),
-        _run(v, j, cl, n), _run(v, j, c, n), _run(v, j, c1, n), _run(v, j, cp, n),
-    )  # fmt: skip
+        side,
+        weight,
+        drow,
+        srow,
+        _run(v, ya, q0, n),
+        _run(v, ya, q1, n),
+        _run(v, yb, q0, n),
+        _run(v, yb, q1, n),
+        _run(v, yc, q0, n),
+        _run(v, yc, q1, n),
+        _run(v, yd, q0, n),
+        _run(v, yd, q1, n),
+        _run(v, xa, e0, n),
+        _run(v, xa, e1, n),
+        _run(v, xb, e0, n),
+        _run(v, xb, e1, n),
+        _run(v, xa, m0, n),
+        _run(v, xa, m1, n),
+        _run(v, xb, m0, n),
+        _run(v, xb, m1, n),
+        _run(v, g, cl, n),
+        _run(v, g, c, n),
+        _run(v, g, c1, n),
+        _run(v, g, cp, n),
+        _run(v, h, cl, n),
+        _run(v, h, c, n),
+        _run(v, h, c1, n),
+        _run(v, h, cp, n),
+        _run(v, i, cl, n),
+        _run(v, i, c, n),
+        _run(v, i, c1, n),
+        _run(v, i, cp, n),
+        _run(v, j, cl, n),
+        _run(v, j, c, n),
+        _run(v, j, c1, n),
+        _run(v, j, cp, n),
+    )
 
 
 @njit(cache=True, nogil=True)
@@ -202,7 +292,7 @@ def hessian_octave(
     """Rows ``y0``…``y1 - 1`` of layers ``k0``…``k1 - 1`` of one octave: det(H) into ``det``
     (layers, ny, nx) float64 and the sign of the Laplacian into ``sign`` (layers, ny, nx)
     int8, for the box filters of sides ``sides`` (layers,) sampled every ``step`` pixels
-    (Bay et al., §3.2–3.4), bit for bit as the numpy path computes them. ``phased``: the
+    (Bay et al., §3.2–3.4), bit for bit as the numpy reference computes them. ``phased``: the
     integral image ``ii`` as ``step`` column phases (see ``integral``) when it has ``step``
     of them, read contiguously (a box corner's samples are then one run of a phase's row, a
     loop that vectorises); otherwise ``ii`` is read through strided views. The detector
@@ -255,9 +345,16 @@ def det_at(
 
 @njit(cache=True, nogil=True)
 def _value(
-    stack: np.ndarray, ii: np.ndarray, pad: int, sides: np.ndarray, step: int, weight: float,
-    k: int, y: int, x: int,
-) -> float:  # fmt: skip
+    stack: np.ndarray,
+    ii: np.ndarray,
+    pad: int,
+    sides: np.ndarray,
+    step: int,
+    weight: float,
+    k: int,
+    y: int,
+    x: int,
+) -> float:
     """stack[k, y, x], computed by ``det_at`` in the outer layers (0 and the last), which
     the detector does not map: only their samples next to a candidate are ever read."""
     if k == 0 or k == stack.shape[0] - 1:
@@ -287,9 +384,16 @@ _AROUND_X = np.array([0, -1, 1, 0, 0, -1, 1, -1, 1])
 
 @njit(cache=True, nogil=True)
 def local_maxima(
-    stack: np.ndarray, ii: np.ndarray, pad: int, sides: np.ndarray, step: int, weight: float,
-    threshold: float, y0: int, y1: int,
-) -> np.ndarray:  # fmt: skip
+    stack: np.ndarray,
+    ii: np.ndarray,
+    pad: int,
+    sides: np.ndarray,
+    step: int,
+    weight: float,
+    threshold: float,
+    y0: int,
+    y1: int,
+) -> np.ndarray:
     """(k, y, x) rows (M, 3) int64 of inner-layer samples of rows ``y0``…``y1 - 1`` above
     ``threshold`` and ≥ all 26 neighbours in their 3×3×3 block (outside the map counts as
     −∞), in C order (Bay et al., §3.2–3.4). The outer layers of ``stack`` are not read:
@@ -339,12 +443,19 @@ def local_maxima(
 
 @njit(cache=True, nogil=True)
 def _fit(
-    stack: np.ndarray, ii: np.ndarray, pad: int, sides: np.ndarray, step: int, weight: float,
-    k: int, y: int, x: int,
-) -> tuple[float, float, float, float, bool]:  # fmt: skip
+    stack: np.ndarray,
+    ii: np.ndarray,
+    pad: int,
+    sides: np.ndarray,
+    step: int,
+    weight: float,
+    k: int,
+    y: int,
+    x: int,
+) -> tuple[float, float, float, float, bool]:
     """One Newton step of the 3-D quadratic fit at interior sample (k, y, x): the offset
     (dk, dy, dx) in samples, the interpolated response, and whether H was solvable. H is
-    solved by Cramer's rule, in the order of operations of the numpy path's ``_fit``. The
+    solved by Cramer's rule, in the order of operations of ``_surf_numpy._fit``. The
     layers k ± 1 are read through ``_value`` (an outer one is not mapped)."""
 
     def at(dk: int, dy: int, dx: int) -> float:
@@ -357,18 +468,14 @@ def _fit(
     h00 = at(1, 0, 0) + at(-1, 0, 0) - 2 * c
     h11 = stack[k, y + 1, x] + stack[k, y - 1, x] - 2 * c
     h22 = stack[k, y, x + 1] + stack[k, y, x - 1] - 2 * c
-    h01 = 0.25 * (
-        at(1, 1, 0) - at(1, -1, 0)
-        - at(-1, 1, 0) + at(-1, -1, 0)
-    )  # fmt: skip
-    h02 = 0.25 * (
-        at(1, 0, 1) - at(1, 0, -1)
-        - at(-1, 0, 1) + at(-1, 0, -1)
-    )  # fmt: skip
+    h01 = 0.25 * (at(1, 1, 0) - at(1, -1, 0) - at(-1, 1, 0) + at(-1, -1, 0))
+    h02 = 0.25 * (at(1, 0, 1) - at(1, 0, -1) - at(-1, 0, 1) + at(-1, 0, -1))
     h12 = 0.25 * (
-        stack[k, y + 1, x + 1] - stack[k, y + 1, x - 1]
-        - stack[k, y - 1, x + 1] + stack[k, y - 1, x - 1]
-    )  # fmt: skip
+        stack[k, y + 1, x + 1]
+        - stack[k, y + 1, x - 1]
+        - stack[k, y - 1, x + 1]
+        + stack[k, y - 1, x - 1]
+    )
     a00 = h11 * h22 - h12 * h12
     a01 = h02 * h12 - h01 * h22
     a02 = h01 * h12 - h02 * h11
@@ -396,13 +503,19 @@ def _toward(offset: float) -> int:
 
 @njit(cache=True, nogil=True)
 def refine(
-    stack: np.ndarray, ii: np.ndarray, pad: int, sides: np.ndarray, step: int, weight: float,
-    cand: np.ndarray, iterations: int,
-) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
-    """The numpy path's ``_refine`` (Bay et al., §3.2–3.4) per candidate: fit; where an
+    stack: np.ndarray,
+    ii: np.ndarray,
+    pad: int,
+    sides: np.ndarray,
+    step: int,
+    weight: float,
+    cand: np.ndarray,
+    iterations: int,
+) -> tuple[np.ndarray, np.ndarray]:
+    """``_surf_numpy.refine`` (Bay et al., §3.2–3.4) per candidate: fit; where an
     offset exceeds 0.5 sample, move one sample toward the peak and fit again, at most
     ``iterations`` fits. Returns (k, y, x, dk, dy, dx) rows (N, 6) and responses (N,), one per
-    distinct final sample (its first fit in the numpy path's order), sorted by (k, y, x)."""
+    distinct final sample (its first fit in the numpy reference's order), sorted by (k, y, x)."""
     n, ny, nx = stack.shape
     m = cand.shape[0]
     rows = np.empty((m, 6))
@@ -474,7 +587,7 @@ ATAN_A, ATAN_B = 0.2447, 0.0663
 def direction(dx: float, dy: float) -> float:
     """The direction of (dx, dy) in [0, 2π), atan2's within 0.0015 rad: octant symmetry
     around ``ATAN_A``/``ATAN_B``'s approximation, written as selects rather than branches,
-    one division; ``surf._angle`` is the same arithmetic on arrays. (0, 0) gives 0."""
+    one division; ``_surf_numpy.direction`` is the same arithmetic on arrays. (0, 0) gives 0."""
     ax, ay = abs(dx), abs(dy)
     swap = ay > ax
     big = ay if swap else ax
@@ -502,27 +615,24 @@ def _haar_lattice(lattice: np.ndarray, r: int, c: int, h: int) -> tuple[float, f
 
 
 @njit(cache=True, nogil=True, fastmath=CONTRACT)
-def describe(
+def orientation(
     ii: np.ndarray,
     pad: int,
     xy: np.ndarray,
     scale: np.ndarray,
-    upright: bool,
-    extended: bool,
     orient_i: np.ndarray,
     orient_j: np.ndarray,
     orient_w: np.ndarray,
     n_bins: int,
     bins_per_window: int,
-    desc_w: np.ndarray,
     angle: np.ndarray,
-    out: np.ndarray,
 ) -> None:
-    """Orientation (Bay et al., §4.1; unless ``upright``) into ``angle`` (N,) float32 and the unit
-    descriptor (Bay et al., §4.2) into ``out`` (N, 64 or 128) float32 for points ``xy`` (N, 2),
-    ``scale`` (N,). Sample layouts, weights and the angle bins come from the caller (the numpy
-    path's; the descriptor's 4×4 cells are ``side // 4`` samples square, row-major), so that
-    both paths compute the same sums in the same order."""
+    """The dominant orientation (Bay et al., §4.1) of points ``xy`` (N, 2), ``scale`` (N,)
+    into ``angle`` (N,) float32: Haar responses of side 4s at the samples (``orient_i``,
+    ``orient_j``) in units of s, weighted by ``orient_w``, binned by ``direction`` into
+    ``n_bins`` bins; the angle of the longest sum over a window of ``bins_per_window`` bins.
+    The sample layout, weights and bins come from the caller, so that the numpy reference
+    (``_surf_numpy.orientation``) sums the same samples in the same order."""
     n = xy.shape[0]
     m = orient_i.shape[0]
     # The angle bins, extended by the window's length − 1 with their first entries, so that
@@ -530,14 +640,8 @@ def describe(
     bin_x = np.empty(n_bins + bins_per_window - 1)
     bin_y = np.empty(n_bins + bins_per_window - 1)
     two_pi = 2 * math.pi
-    width = out.shape[1]
-    per_cell = width // 16
-    acc = np.empty(width)
-    side = int(round(math.sqrt(desc_w.shape[0])))  # the window: side × side cells of s
-    per = side // 4
-    patch = np.empty((side + 1, side + 1))
-    # The orientation's Haar boxes (side 4s around samples on a grid of spacing s) have their
-    # corners on the lattice p + (m, n)·s, |m|, |n| ≤ reach: each lattice value once per point.
+    # The Haar boxes (side 4s around samples on a grid of spacing s) have their corners on
+    # the lattice p + (m, n)·s, |m|, |n| ≤ reach: each lattice value once per point.
     reach = int(np.max(np.abs(orient_i))) + 2
     hp, wp = ii.shape
     lattice = np.empty((2 * reach + 1, 2 * reach + 1))
@@ -557,52 +661,80 @@ def describe(
         px = np.float64(xy[p, 0])
         py = np.float64(xy[p, 1])
         s = np.float64(scale[p])
-        theta = 0.0
-        if not upright:
-            for d in range(2 * reach + 1):
-                lat_r[d], lat_a[d] = _coord(py + (d - reach) * s, pad, hp)
-                lat_c[d], lat_b[d] = _coord(px + (d - reach) * s, pad, wp)
-            for e in range(need_u.shape[0]):
-                u, v = need_u[e], need_v[e]
-                lattice[u, v] = _at(ii, lat_r[u], lat_a[u], lat_c[v], lat_b[v])
-            # Responses and their bins first, then the sums: one loop doing both waits on each
-            # response's direction before its bin can be read (a third slower).
-            for q in range(m):
-                dx, dy = _haar_lattice(lattice, sample_r[q], sample_c[q], 2)
-                sample_x[q] = dx * orient_w[q]
-                sample_y[q] = dy * orient_w[q]
-                sample_bin[q] = min(
-                    int(direction(sample_x[q], sample_y[q]) / two_pi * n_bins), n_bins - 1
-                )
-            bin_x[:] = 0.0
-            bin_y[:] = 0.0
-            for q in range(m):
-                if sample_x[q] != 0.0 or sample_y[q] != 0.0:
-                    bin_x[sample_bin[q]] += sample_x[q]
-                    bin_y[sample_bin[q]] += sample_y[q]
-            best = -1.0
-            bx = 0.0
-            by = 0.0
-            for k in range(bins_per_window - 1):
-                bin_x[n_bins + k] = bin_x[k]
-                bin_y[n_bins + k] = bin_y[k]
-            for k in range(n_bins):
-                sx = bin_x[k]
-                sy = bin_y[k]
-                for d in range(1, bins_per_window):
-                    sx += bin_x[k + d]
-                    sy += bin_y[k + d]
-                norm2 = sx * sx + sy * sy
-                if norm2 > best:
-                    best = norm2
-                    bx = sx
-                    by = sy
-            theta = math.atan2(by, bx)
-        angle[p] = theta
-        co = math.cos(np.float64(np.float32(theta)))
-        sn = math.sin(np.float64(np.float32(theta)))
+        for d in range(2 * reach + 1):
+            lat_r[d], lat_a[d] = _coord(py + (d - reach) * s, pad, hp)
+            lat_c[d], lat_b[d] = _coord(px + (d - reach) * s, pad, wp)
+        for e in range(need_u.shape[0]):
+            u, v = need_u[e], need_v[e]
+            lattice[u, v] = _at(ii, lat_r[u], lat_a[u], lat_c[v], lat_b[v])
+        # Responses and their bins first, then the sums: one loop doing both waits on each
+        # response's direction before its bin can be read.
+        for q in range(m):
+            dx, dy = _haar_lattice(lattice, sample_r[q], sample_c[q], 2)
+            sample_x[q] = dx * orient_w[q]
+            sample_y[q] = dy * orient_w[q]
+            sample_bin[q] = min(
+                int(direction(sample_x[q], sample_y[q]) / two_pi * n_bins), n_bins - 1
+            )
+        bin_x[:] = 0.0
+        bin_y[:] = 0.0
+        for q in range(m):
+            if sample_x[q] != 0.0 or sample_y[q] != 0.0:
+                bin_x[sample_bin[q]] += sample_x[q]
+                bin_y[sample_bin[q]] += sample_y[q]
+        best = -1.0
+        bx = 0.0
+        by = 0.0
+        for k in range(bins_per_window - 1):
+            bin_x[n_bins + k] = bin_x[k]
+            bin_y[n_bins + k] = bin_y[k]
+        for k in range(n_bins):
+            sx = bin_x[k]
+            sy = bin_y[k]
+            for d in range(1, bins_per_window):
+                sx += bin_x[k + d]
+                sy += bin_y[k + d]
+            norm2 = sx * sx + sy * sy
+            if norm2 > best:
+                best = norm2
+                bx = sx
+                by = sy
+        angle[p] = math.atan2(by, bx)
+
+
+@njit(cache=True, nogil=True, fastmath=CONTRACT)
+def descriptors(
+    ii: np.ndarray,
+    pad: int,
+    xy: np.ndarray,
+    scale: np.ndarray,
+    angle: np.ndarray,
+    extended: bool,
+    desc_w: np.ndarray,
+    out: np.ndarray,
+) -> None:
+    """The unit descriptor (Bay et al., §4.2) of points ``xy`` (N, 2), ``scale`` (N,),
+    ``angle`` (N,) float32 into ``out`` (N, 64 or 128) float32: the window of side × side cells
+    of s (side² = len(``desc_w``)) rotated by the angle, a lattice of box sums of side s at the
+    exact rotated positions, each cell's Haar responses the differences of its 2×2 corners,
+    weighted by ``desc_w``, summed per 4×4 sub-square (``side // 4`` cells square,
+    row-major) as the numpy reference (``_surf_numpy.descriptors``) sums them."""
+    n = xy.shape[0]
+    width = out.shape[1]
+    per_cell = width // 16
+    acc = np.empty(width)
+    side = int(round(math.sqrt(desc_w.shape[0])))
+    per = side // 4
+    patch = np.empty((side + 1, side + 1))
+    hp, wp = ii.shape
+    for p in range(n):
+        px = np.float64(xy[p, 0])
+        py = np.float64(xy[p, 1])
+        s = np.float64(scale[p])
+        co = math.cos(np.float64(angle[p]))
+        sn = math.sin(np.float64(angle[p]))
         # The window as a lattice of box sums of side s at the rotated positions (u, v) =
-        # (b − 10, a − 10)·s; each cell's Haar responses are differences of its 2×2 corners.
+        # (b − side/2, a − side/2)·s.
         half = 0.5 * s
         for a in range(side + 1):
             vv = a - side / 2
@@ -615,13 +747,13 @@ def describe(
                 c0, b0 = _coord(cx - half, pad, wp)
                 c1, b1 = _coord(cx + half, pad, wp)
                 patch[a, b] = (
-                    _at(ii, r1, a1, c1, b1) - _at(ii, r0, a0, c1, b1)
-                    - _at(ii, r1, a1, c0, b0) + _at(ii, r0, a0, c0, b0)
-                )  # fmt: skip
-        # Each of the 4×4 cells (``surf._descriptor_samples``' layout: per × per samples each,
-        # row-major)
-        # summed in registers, its samples in the same order as a row-major pass over all of
-        # them adds them: the same sums, without a store and reload per sample.
+                    _at(ii, r1, a1, c1, b1)
+                    - _at(ii, r0, a0, c1, b1)
+                    - _at(ii, r1, a1, c0, b0)
+                    + _at(ii, r0, a0, c0, b0)
+                )
+        # Each cell summed in registers, its samples in the order a row-major pass over all
+        # of them adds them: the same sums, without a store and reload per sample.
         for cell in range(16):
             v0, u0 = (cell // 4) * per, (cell % 4) * per
             s0 = s1 = s2 = s3 = s4 = s5 = s6 = s7 = 0.0

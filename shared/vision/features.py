@@ -13,9 +13,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from shared.config import FeaturesConfig
-from shared.geometry.lens import Lens
-from shared.vision import surf
+from vservo.shared.config import FeaturesConfig
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.vision import surf
 
 DETECTORS = ("surf", "sift", "orb")
 

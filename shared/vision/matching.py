@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import threadpoolctl
 
-from shared.vision import _matching_jit, parallel
+from vservo.shared.vision import _matching_jit, parallel
 
 
 @dataclass(frozen=True)

@@ -10,11 +10,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.config import FeaturesConfig
-from shared.geometry.lens import Lens
-from shared.vision import matching, robust
-from shared.vision.features import Detector, Features
-from shared.vision.robust import HomographyResult, estimate_homography
+from vservo.shared.config import FeaturesConfig
+from vservo.shared.geometry.lens import Lens
+from vservo.shared.vision import matching, robust
+from vservo.shared.vision.features import Detector, Features
+from vservo.shared.vision.robust import HomographyResult, estimate_homography
 
 
 @dataclass(frozen=True)

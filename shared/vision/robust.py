@@ -38,7 +38,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from shared.vision import _robust_jit
+from vservo.shared.vision import _robust_jit
 
 OWN_METHODS = ("prosac", "ransac")
 METHODS = (*OWN_METHODS, "opencv-prosac", "opencv-ransac", "opencv-magsac")
