@@ -365,7 +365,7 @@ class Supervisor:
         if self._monitor is not None and self._monitor is not threading.current_thread():
             self._monitor.join(timeout=5.0)
         with self._cond:
-            children = [c for c in map(self.children.get, reversed(self.stack.order)) if c]
+            children = [self.children[n] for n in reversed(self.stack.order)]
         running = [c for c in children if c.proc is not None]
 
         def killing(i: int) -> None:

@@ -5,6 +5,7 @@ SDK's own reader; a file cut short is read up to its last whole message
 from __future__ import annotations
 
 import dataclasses
+import functools
 import tempfile
 import tomllib
 import warnings
@@ -126,7 +127,7 @@ class RecordedRun:
         """One scalar series' value at ``frame`` (``default`` where it was not recorded)."""
         return self.series.get(name, {}).get(frame, default)
 
-    @property
+    @functools.cached_property
     def robot_model(self) -> str:
         """The robot the run drove, as its scenario says (``[robot] model``: ``planar3``,
         ``unicycle`` or ``arm``; ``planar3`` where the scenario leaves it to its default).
