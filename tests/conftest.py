@@ -17,8 +17,8 @@ from typing import Any, TypeVar
 import numpy as np
 import pytest
 
-from vservo.deploy.bench.common import free_port
 from vservo.deploy.catalogue import scenario_file
+from vservo.deploy.processes import free_port
 from vservo.shared.bus import Bus, BusConfig
 from vservo.shared.config import CameraConfig
 from vservo.shared.geometry.lens import Lens

@@ -16,7 +16,7 @@ import pytest
 
 from tests.conftest import REPO, wait_for
 from tests.test_lens import _ros_yaml
-from vservo.deploy.bench.common import free_port
+from vservo.deploy.processes import free_port
 from vservo.deploy.status import query_status
 from vservo.shared.bus import Bus, BusConfig
 from vservo.shared.config import Scenario

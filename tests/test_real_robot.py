@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from tests.conftest import REPO, vservo, wait_for
-from vservo.deploy.bench.common import free_port
+from vservo.deploy.processes import free_port
 from vservo.deploy.status import query_status
 from vservo.shared.bus import Bus, BusConfig
 from vservo.shared.messages import Command, ServoError

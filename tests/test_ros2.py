@@ -285,7 +285,7 @@ def test_the_bridge_joins_a_ros2_graphs_own_router(
 ) -> None:
     """``ros2.router``: the ROS 2 side goes to another router (a robot's rmw_zenohd) as a
     client, while vservo's own messages stay on the hub."""
-    from vservo.deploy.bench.common import free_port
+    from vservo.deploy.processes import free_port
 
     router = f"tcp/127.0.0.1:{free_port()}"
     with Bus(BusConfig(robot="ros", listen=(router,), connect=())) as ros_router:

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import os
 import platform
-import random
-import socket
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -34,40 +32,6 @@ def machine_info() -> dict[str, Any]:
         "python": platform.python_version(),
         "platform": platform.platform(),
     }
-
-
-def _ephemeral_ports() -> tuple[int, int]:
-    """The kernel's range for the local ports of outgoing connections."""
-    try:
-        lo, hi = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
-        return int(lo), int(hi)
-    except (OSError, ValueError):
-        return 32768, 60999
-
-
-def free_port() -> int:
-    """A loopback TCP port free now, outside the ephemeral range: a port the kernel hands
-    out (bind to port 0) can be taken by any outgoing connection before it is listened on,
-    and a stack's ten sessions make many."""
-    lo, hi = _ephemeral_ports()
-    start, stop = (20000, lo) if lo > 21000 else (hi + 1, 65536)
-    pick = random.SystemRandom()
-    for _ in range(100):
-        port = pick.randrange(start, stop)
-        with socket.socket() as s:
-            try:
-                s.bind(("127.0.0.1", port))
-            except OSError:
-                continue
-            return port
-    with socket.socket() as s:  # every try taken: whatever the kernel gives
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
-def free_endpoint() -> str:
-    """A loopback endpoint on a port free now: each benchmark run gets its own network."""
-    return f"tcp/127.0.0.1:{free_port()}"
 
 
 def stamp_arrivals(bus: Bus, key: str, cls: type[Message], arrivals: dict[int, float]) -> None:

@@ -39,10 +39,11 @@ from typing import Any
 
 import numpy as np
 
-from vservo.deploy.bench.common import fmt, free_endpoint, machine_info
+from vservo.deploy.bench.common import fmt, machine_info
 from vservo.deploy.catalogue import load_scenario
 from vservo.deploy.interrupt import keep_on_interrupt
 from vservo.deploy.output import write_json
+from vservo.deploy.processes import free_endpoint
 from vservo.deploy.results import RunRow
 from vservo.deploy.runner import RunOptions, run
 from vservo.deploy.supervisor import Supervisor

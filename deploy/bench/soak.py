@@ -26,8 +26,9 @@ import time
 from pathlib import Path
 from typing import Any
 
-from vservo.deploy.bench.common import free_endpoint, machine_info, percentiles, stamp_arrivals
+from vservo.deploy.bench.common import machine_info, percentiles, stamp_arrivals
 from vservo.deploy.output import write_json
+from vservo.deploy.processes import free_endpoint
 from vservo.deploy.supervisor import Supervisor, recording_args
 from vservo.shared.messages import Command, State
 

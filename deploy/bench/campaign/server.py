@@ -18,9 +18,8 @@ import threading
 from typing import Any
 
 from vservo.deploy.bench.campaign.results import TrialRow
-from vservo.deploy.bench.common import free_endpoint
 from vservo.deploy.interrupt import exit_quietly_on_interrupt
-from vservo.deploy.processes import terminate
+from vservo.deploy.processes import free_endpoint, terminate
 from vservo.deploy.results import RunRow, to_json
 from vservo.shared.config import ConfigError
 from vservo.shared.runtime import die_with_parent
