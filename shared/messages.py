@@ -20,6 +20,8 @@ from typing import Any, ClassVar, Self
 import msgpack
 import numpy as np
 
+from vservo.shared.codec import decode_image, encode_jpeg
+
 VERSION = 1
 MAX_PAYLOAD_BYTES = 64 * 1024 * 1024
 MAX_MATCHES = 100_000
@@ -160,10 +162,15 @@ class Message:
     seq: int
     stamp: float
 
+    def _not_sent(self) -> frozenset[str]:
+        """Fields that travel as None although they are set (derived from another field)."""
+        return frozenset()
+
     def encode(self) -> bytes:
         body: dict[str, Any] = {"schema": self.SCHEMA, "v": VERSION}
+        skipped = self._not_sent()
         for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
+            value = None if f.name in skipped else getattr(self, f.name)
             if "array" in f.metadata and value is not None:
                 value = _encode_array(np.asarray(value), f.metadata["array"][0])
             body[f.name] = value
@@ -278,15 +285,46 @@ class Image(Message):
     none: a pinhole). ``pose``: (3,) or (6,) float64, the true pose it was rendered at (see
     ``State``), or None from a real camera, which does not know it. ``render_ms``: time to
     render and perturb it.
+
+    ``jpeg``: (n,) uint8, the JPEG file the image travels as (``camera.encoding = "jpeg"``),
+    or None for raw pixels. With it, the wire carries the JPEG and no pixels, and ``pixels``
+    are the JPEG decoded (``shared.codec.decode_image``): every receiver, and the sender,
+    sees the same pixels, and a recording that keeps the bytes keeps them too.
     """
 
     SCHEMA: ClassVar[str] = "vservo.image"
     pose: np.ndarray | None = _array_spec("float64", (None,), optional=True)
-    pixels: np.ndarray = _array_spec("uint8", (None, None, 3))
+    # Always set after construction; None on the wire when ``jpeg`` carries the image.
+    pixels: np.ndarray = _array_spec("uint8", (None, None, 3), optional=True)
     camera_matrix: np.ndarray = _array_spec("float64", (3, 3))
     distortion: np.ndarray = _array_spec("float64", (None,))
     distortion_model: str = _choice(*DISTORTION_COEFFICIENTS)
     render_ms: float = 0.0
+    jpeg: np.ndarray | None = _array_spec("uint8", (None,), optional=True)
+
+    def __post_init__(self) -> None:
+        if self.pixels is not None:
+            return
+        if self.jpeg is None:
+            raise MessageError(f"{self.SCHEMA}: neither pixels nor a JPEG")
+        try:
+            self.pixels = decode_image(self.jpeg)
+        except ValueError as exc:
+            raise MessageError(f"{self.SCHEMA}.jpeg: {exc}") from None
+
+    def _not_sent(self) -> frozenset[str]:
+        return frozenset({"pixels"}) if self.jpeg is not None else frozenset()
+
+    def for_bus(self, encoding: str, quality: int) -> Image:
+        """This image as ``camera.encoding`` says it travels: itself for ``raw``; for
+        ``jpeg``, encoded at ``quality`` and its pixels replaced by the JPEG decoded, so that
+        the sender holds what every receiver gets."""
+        if encoding == "raw":
+            return self
+        if encoding != "jpeg":
+            raise ValueError(f"unknown image encoding {encoding!r}")
+        jpeg = encode_jpeg(self.pixels, quality)
+        return dataclasses.replace(self, pixels=decode_image(jpeg), jpeg=jpeg)
 
     def validate(self) -> None:
         super().validate()

@@ -17,7 +17,8 @@ PACKAGES = ("shared", "services", "deploy")
 # What each part of the library may import from the rest of it (besides itself).
 ALLOWED = {
     "shared.keys": set(),
-    "shared.messages": set(),
+    "shared.codec": set(),
+    "shared.messages": {"shared.codec"},
     "shared.config": {"shared.keys", "shared.messages"},
     "shared.geometry": {"shared.config"},
     "shared.topology": {"shared.keys", "shared.messages"},
@@ -27,7 +28,7 @@ ALLOWED = {
     "shared.control": {"shared.config", "shared.geometry"},
     "shared.sim": {"shared.config", "shared.geometry"},
     "shared.devices": {"shared.config"},
-    "shared.recording": {"shared.config", "shared.geometry", "shared.messages"},
+    "shared.recording": {"shared.codec", "shared.config", "shared.geometry", "shared.messages"},
     "shared.ros2": {
         "shared.bus",
         "shared.config",

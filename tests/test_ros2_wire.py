@@ -364,7 +364,9 @@ def test_a_ros2_robot_must_say_what_its_base_can_do_and_where_its_camera_is() ->
     """What users got wrong on a real robot is refused at load: a planar3 law (which sends
     linear.y) on a base not said to be holonomic, and a unicycle whose two camera positions
     (ahead of the axle for the law, in base_link for the bridge) disagree."""
-    with pytest.raises(ConfigError, match=r"robot.model: 'planar3' commands the lateral.*unicycle"):
+    with pytest.raises(
+        ConfigError, match=r"ros2.enabled: .*robot.model = 'planar3' commands the lateral.*unicycle"
+    ):
         Scenario("x").with_overrides(ros2={"enabled": True})
     with pytest.raises(ConfigError, match=r"ros2.camera_xyz_m: puts the camera 0.2 m ahead.*0.1"):
         Scenario("x").with_overrides(

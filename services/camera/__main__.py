@@ -41,7 +41,7 @@ def loop(svc: Service) -> None:
                     pixels=rgb,
                     render_ms=render_ms,
                     **lens,
-                )
+                ).for_bus(sc.camera.encoding, sc.camera.jpeg_quality)
             )
             svc.seq = state.seq
             svc.counters["published"] += 1

@@ -40,7 +40,7 @@ def loop(svc: Service) -> None:
                     pixels=frame.pixels,
                     render_ms=0.0,
                     **fields,
-                )
+                ).for_bus(sc.camera.encoding, sc.camera.jpeg_quality)
             )
             svc.seq = frame.index
             svc.counters["published"] += 1

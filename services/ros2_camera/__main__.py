@@ -58,7 +58,7 @@ def loop(svc: Service) -> None:
                 pixels=pixels,
                 render_ms=0.0,
                 **lens.fields(),
-            )
+            ).for_bus(sc.camera.encoding, sc.camera.jpeg_quality)
         )
         svc.seq, seq = seq, seq + 1
         svc.counters["published"] += 1

@@ -137,7 +137,10 @@ class CameraConfig:
     camera_calibration and camera_info_manager write, or OpenCV's FileStorage YAML), relative
     to the scenario file: its size, K and distortion replace these fields when the scenario
     is loaded. ``renderer``: ``auto`` (EGL when available, else the TinyRenderer), ``egl``
-    or ``tiny`` (see ``shared.sim.scene``)."""
+    or ``tiny`` (see ``shared.sim.scene``). ``encoding``: how the images travel on the bus —
+    ``raw`` pixels (one host: 9 MB/s at 640×480, 10 Hz) or ``jpeg`` at ``jpeg_quality``
+    (between hosts; the recorder keeps the very bytes, so that a real-time run replays
+    exactly within the recording's size budget)."""
 
     source: Literal["sim", "ros2", "opencv"] = "sim"
     intrinsics: Literal["auto", "camera_info", "config"] = "auto"
@@ -153,6 +156,8 @@ class CameraConfig:
     distortion_model: DistortionModel = "plumb_bob"
     distortion: tuple[float, ...] = ()
     height_m: float = 0.5
+    encoding: Literal["raw", "jpeg"] = "raw"
+    jpeg_quality: int = 90
 
     @property
     def from_camera_info(self) -> bool:
@@ -169,6 +174,7 @@ class CameraConfig:
         require(0 <= self.cx < self.width, "cx", "must lie inside the image (0 ≤ cx < width)")
         require(0 <= self.cy < self.height, "cy", "must lie inside the image (0 ≤ cy < height)")
         require(0 < self.height_m < 5, "height_m", "must be 0…5 m")
+        require(1 <= self.jpeg_quality <= 100, "jpeg_quality", "must be 1…100")
         why = check_distortion(self.distortion_model, self.distortion)
         require(why is None, "distortion", str(why))
         require(
@@ -514,11 +520,11 @@ class Scenario:
         if ros2.enabled and robot.model == "planar3":
             require(
                 robot.holonomic,
-                "robot.model",
-                "'planar3' commands the lateral velocity (cmd_vel's linear.y), which a "
-                "differential base ignores: set robot.model = 'unicycle' for a "
-                "differential base, or robot.holonomic = true for a holonomic one "
-                "(mecanum, omnidirectional)",
+                "ros2.enabled",
+                "sends cmd_vel to a real base, and robot.model = 'planar3' commands the "
+                "lateral velocity (cmd_vel's linear.y), which a differential base ignores: "
+                "set robot.model = 'unicycle' for a differential base, or robot.holonomic = "
+                "true for a holonomic one (mecanum, omnidirectional)",
             )
         if ros2.enabled and robot.model == "unicycle":
             x, y, _ = ros2.camera_xyz_m

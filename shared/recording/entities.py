@@ -6,12 +6,18 @@ Timelines: ``frame`` (sequence: the simulator tick of the message) and ``sim_tim
 
 Entity tree (pixels: x right, y down, origin at the centre of the top-left pixel):
     scenario                          the effective scenario as TOML (static)
+    meta/recording                    what wrote the recording (static): ``format`` (this
+                                      layout's number, ``FORMAT``), ``vservo`` (the version),
+                                      ``mode`` (lockstep, realtime), ``images`` (how camera
+                                      images are stored: raw, png, jpeg) and ``bus_encoding``
+                                      (how they travelled: raw, jpeg — then the very bytes)
     meta/camera                       intrinsics fx, fy, cx, cy, width, height and the lens:
                                       distortion_model, distortion (static; again if a ROS 2
                                       camera's camera_info says otherwise than the scenario)
-    reference/image                   the desired view (static); …/keypoints, …/target
+    reference/image                   the desired view (static, PNG); …/keypoints, …/target
     camera                            placed right of the reference in the composite view
     camera/image                      current image (raw, PNG or JPEG: ``[recording]``)
+    camera/stamp_s                    its stamp (s), exactly (the sim_time timeline is in ns)
     camera/image/keypoints            every current keypoint (drawn where the lens put it:
                                       the matches' ideal pixels distorted back)
     camera/image/inliers, …/outliers  matched points kept / rejected by the estimator
@@ -42,8 +48,12 @@ from vservo.shared.geometry.kinematics import ArmPoseError, PlanarPoseError
 
 FRAME, SIM_TIME = "frame", "sim_time"  # the timelines
 
+# The recording layout's number: raised whenever an entity, a timeline or a meaning changes,
+# so that a reader never misreads a recording of another layout. 1: before it was written.
+FORMAT = 2
 SCENARIO = "scenario"
 CAMERA_META = "meta/camera"
+RECORDING_META = "meta/recording"
 # The roots of the tree: each view of the default layout shows one (``writer.blueprint``).
 REFERENCE_ROOT = "reference"
 CAMERA = "camera"
@@ -63,6 +73,7 @@ REFERENCE = f"{REFERENCE_ROOT}/image"
 REFERENCE_KEYPOINTS = f"{REFERENCE}/keypoints"
 REFERENCE_TARGET = f"{REFERENCE}/target"
 IMAGE = f"{CAMERA}/image"
+STAMP = f"{CAMERA}/stamp_s"
 KEYPOINTS = f"{IMAGE}/keypoints"
 INLIERS = f"{IMAGE}/inliers"
 OUTLIERS = f"{IMAGE}/outliers"

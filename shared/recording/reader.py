@@ -13,14 +13,15 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 import rerun as rr
 
+from vservo.shared.codec import decode_image
 from vservo.shared.geometry.lens import Lens
 from vservo.shared.messages import State
 from vservo.shared.recording import entities as E
 from vservo.shared.recording.salvage import complete_prefix
+from vservo.shared.recording.writer import vservo_version
 
 RRD_MAGIC = b"RRF2"
 
@@ -107,7 +108,9 @@ class RecordedRun:
     ``stamps``: frame → sim time (s); ``scenario_toml``: the scenario it ran;
     ``reference``: the desired view or None; ``lens``: the camera the images came from
     (``meta/camera``; None in a recording without it); ``truncated``: files cut short (read
-    up to their last whole message)."""
+    up to their last whole message); ``meta``: ``meta/recording`` (``format``, ``vservo``,
+    ``mode``, ``images``, ``bus_encoding``; empty in a recording of layout 1, which had
+    none)."""
 
     paths: list[Path]
     recording_id: str | None
@@ -118,10 +121,67 @@ class RecordedRun:
     series: dict[str, dict[int, float]]
     truncated: list[Path]
     lens: Lens | None = None
+    meta: dict[str, str | int] = dataclasses.field(default_factory=dict)
 
     @property
     def frames(self) -> list[int]:
         return sorted(self.images)
+
+    @property
+    def format(self) -> int:
+        """The recording layout's number (``entities.FORMAT``; 1: before it was written)."""
+        return int(self.meta.get("format", 1))
+
+    @property
+    def mode(self) -> str:
+        """``lockstep`` or ``realtime``: how the run was driven."""
+        if "mode" in self.meta:
+            return str(self.meta["mode"])
+        if self.scenario_toml is None:
+            return "lockstep"
+        run = tomllib.loads(self.scenario_toml).get("run", {})
+        return str(run.get("mode", "lockstep"))
+
+    @property
+    def commanded(self) -> list[int]:
+        """The frames the live pipeline turned into a command and an error, in order: in
+        lockstep every frame, in real time the ones it did not skip."""
+        names = [n for n in self.series if n.startswith(E.command(""))]
+        with_command = set().union(*(self.series[n] for n in names)) if names else set()
+        errors = self.series.get(E.ERROR_NORM, {})
+        return [f for f in self.frames if f in with_command and f in errors]
+
+    def replay_frames(self, mode: str) -> list[int]:
+        """The frames a replay in ``mode`` sends: every recorded frame, but for a lockstep
+        replay of a real-time run, the frames the live pipeline processed (``commanded``), so
+        that the controller sees the same frames with the same stamps as it did live."""
+        if mode == "lockstep" and self.mode == "realtime":
+            return self.commanded
+        return self.frames
+
+    def format_error(self) -> str | None:
+        """Why today's reader cannot take this recording's numbers at their word (another
+        layout), or None."""
+        if self.format == E.FORMAT:
+            return None
+        by = f"vservo {self.meta['vservo']}" if "vservo" in self.meta else "a vservo before 0.2"
+        return (
+            f"{self.paths[0]}: recording layout {self.format} (written by {by}); this "
+            f"vservo {vservo_version()} reads layout {E.FORMAT}: check it with the version "
+            "that wrote it, or record it again"
+        )
+
+    def inexact_images(self) -> str | None:
+        """Why the recorded camera images are not the pixels the features service consumed
+        (then no replay can reproduce the run exactly), or None."""
+        if self.meta.get("images") != "jpeg" or self.meta.get("bus_encoding") == "jpeg":
+            return None
+        return (
+            f"{self.paths[0]}: its camera images were re-encoded as JPEG by the recorder "
+            '(recording.images = "jpeg", the real-time default): they are not the pixels the '
+            'features service saw. Record with camera.encoding = "jpeg" (images travel as '
+            'JPEG and the recorder keeps those bytes) or recording.images = "png" (lossless)'
+        )
 
     def value(self, name: str, frame: int, default: float = 0.0) -> float:
         """One scalar series' value at ``frame`` (``default`` where it was not recorded)."""
@@ -201,8 +261,10 @@ def _decode_image(batch: Any, row: int) -> np.ndarray | None:
         blob = batch.column("EncodedImage:blob")[row].as_py()
         if not blob:
             return None
-        bgr = cv2.imdecode(np.frombuffer(bytes(blob[0]), np.uint8), cv2.IMREAD_COLOR)
-        return None if bgr is None else cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        try:  # the decoder the features service uses on images that travel encoded
+            return decode_image(bytes(blob[0]))
+        except ValueError:
+            return None
     return None
 
 
@@ -220,6 +282,17 @@ def _lens(batch: Any) -> Lens | None:
         return None
 
 
+def _meta(batch: Any) -> dict[str, str | int]:
+    """The fields of a ``meta/recording`` row (scalars: a string or an integer each)."""
+    row = batch.to_pylist()[-1]
+    out: dict[str, str | int] = {}
+    for key in ("format", "vservo", "mode", "images", "bus_encoding"):
+        value = row.get(key)
+        if value:
+            out[key] = int(value[0]) if key == "format" else str(value[0])
+    return out
+
+
 def read_run(path: str | Path) -> RecordedRun:
     """Read a recording and its later segments (``<name>.partN.rrd``); raise
     ``RecordingError`` with the file and the reason when one cannot be read."""
@@ -230,6 +303,7 @@ def read_run(path: str | Path) -> RecordedRun:
     scenario = None
     reference = None
     lens = None
+    meta: dict[str, str | int] = {}
     recording_id = None
     truncated = []
     for f in files:
@@ -248,6 +322,8 @@ def read_run(path: str | Path) -> RecordedRun:
                     reference = _decode_image(batch, 0)
                 elif entity == E.CAMERA_META:
                     lens = _lens(batch) or lens
+                elif entity == E.RECORDING_META:
+                    meta = _meta(batch)
                 continue
             if E.FRAME not in names:
                 continue
@@ -274,6 +350,7 @@ def read_run(path: str | Path) -> RecordedRun:
                         series[entity][int(fr)] = float(v[0])
     if not images and not series:
         raise RecordingError(f"{files[0]}: holds no frames of a vservo run")
+    stamps.update(series.pop(E.STAMP, {}))  # exact where recorded (sim_time is whole ns)
     return RecordedRun(
         paths=files,
         recording_id=recording_id,
@@ -284,4 +361,5 @@ def read_run(path: str | Path) -> RecordedRun:
         series=dict(series),
         truncated=truncated,
         lens=lens,
+        meta=meta,
     )

@@ -36,6 +36,16 @@ ARM_COLOUR = (200, 200, 210)
 GAP_PX = 16  # between the reference and the current image in the composite view
 
 
+def vservo_version() -> str:
+    """The installed vservo's version (``unknown`` when run from a tree never installed)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("vservo")
+    except PackageNotFoundError:
+        return "unknown"
+
+
 HEADING_M = 0.08  # length of a heading arrow in the top-down view
 EDGE_POINTS = 16  # an outline drawn over a distorted image bends: points per edge
 EVERY_FRAME_SO_FAR = rrb.VisibleTimeRange(
@@ -81,6 +91,14 @@ def blueprint() -> rrb.Blueprint:
     )
 
 
+def _png(pixels: np.ndarray) -> Any:
+    """(H, W, 3) uint8 RGB as a lossless PNG image of the recording."""
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR))
+    if not ok:
+        raise RuntimeError("PNG encoding failed")
+    return rr.EncodedImage(contents=buf.tobytes(), media_type="image/png")
+
+
 class RunRecording:
     """One rerun recording stream saved to ``path`` (and streamed to a viewer at
     ``viewer_url`` if given); ``log(msg)`` for every bus message."""
@@ -101,6 +119,17 @@ class RunRecording:
         self.stream.set_sinks(*sinks, default_blueprint=blueprint())
         self.stream.log(
             E.SCENARIO, rr.TextDocument(to_toml(scenario), media_type="text/plain"), static=True
+        )
+        self.stream.log(
+            E.RECORDING_META,
+            rr.AnyValues(
+                format=E.FORMAT,
+                vservo=vservo_version(),
+                mode=scenario.run.mode,
+                images=scenario.recording.image_format(scenario.run.mode),
+                bus_encoding=scenario.camera.encoding,
+            ),
+            static=True,
         )
         self.lens = Lens.of_config(scenario.camera)
         self._log_camera_meta()
@@ -228,16 +257,14 @@ class RunRecording:
         if images == "raw":
             return rr.Image(pixels)
         if images == "png":
-            ok, buf = cv2.imencode(".png", cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR))
-            if not ok:
-                raise RuntimeError("PNG encoding failed")
-            return rr.EncodedImage(contents=buf.tobytes(), media_type="image/png")
+            return _png(pixels)
         return rr.Image(pixels).compress(jpeg_quality=fmt.jpeg_quality)
 
     def log_reference(self, image: Image, keypoints_xy: np.ndarray | None = None) -> None:
-        """The desired view and its features, once (static)."""
+        """The desired view and its features, once (static). The view is always lossless
+        (PNG): a replay serves it to the features service as the reference."""
         rec = self.stream
-        rec.log(E.REFERENCE, self._image(image.pixels), static=True)
+        rec.log(E.REFERENCE, _png(image.pixels), static=True)
         if keypoints_xy is not None:  # raw pixels: the recorder detects them itself
             rec.log(E.REFERENCE_KEYPOINTS, rr.Points2D(keypoints_xy, radii=1.5), static=True)
         outline = self._outline(self.target_ref)
@@ -279,7 +306,13 @@ class RunRecording:
 
     def _log_image(self, msg: Image) -> None:
         self.set_lens(lens_of(msg))
-        self.stream.log(E.IMAGE, self._image(msg.pixels))
+        if msg.jpeg is not None:  # the bytes that travelled: replay decodes what features did
+            image = rr.EncodedImage(contents=msg.jpeg.tobytes(), media_type="image/jpeg")
+        else:
+            image = self._image(msg.pixels)
+        self.stream.log(E.IMAGE, image)
+        # the stamp as sent: sim_time holds whole ns, and the law's dt is taken from stamps
+        self.stream.log(E.STAMP, rr.Scalars(msg.stamp))
 
     def _log_servo_error(self, msg: ServoError) -> None:
         rec = self.stream
