@@ -31,7 +31,7 @@ typecheck: $(STAMP)
 	$(BIN)/mypy vservo tests  # the code by its installed name (vservo/ links to the folders)
 
 test: lint typecheck
-	$(BIN)/python -m pytest -q --durations=25 tests
+	$(BIN)/python -m pytest -q --durations=25 --vservo-baselines tests/data/golden.rrd tests
 
 # Everyday work: the tests not marked slow (no whole stack, no long bench), in a few minutes.
 # CI runs `make test`, every test.

@@ -1,4 +1,6 @@
-"""``vservo view RUN.rrd [--web]`` and the live viewer behind ``vservo run|up --view``.
+"""``vservo view RUN.rrd [--web]``, ``vservo view BASE.rrd OTHER.rrd`` (two runs side by side on
+one frame timeline, with their deviations: ``shared.recording.sidebyside``) and the live
+viewer behind ``vservo run|up --view``.
 
 The viewer is the ``rerun`` executable of the environment. Its servers bind to 127.0.0.1
 only, and rerun's usage analytics are switched off (``rerun analytics disable``, a setting
@@ -12,13 +14,15 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import time
 import urllib.parse
 from pathlib import Path
 from typing import Any
 
 from vservo.deploy.processes import terminate
-from vservo.shared.recording import RecordingError, rrd_version, segments
+from vservo.shared.recording import RecordingError, read_run, rrd_version, segments
+from vservo.shared.recording.sidebyside import write_side_by_side
 
 DEFAULT_WEB_PORT = 9090
 DEFAULT_GRPC_PORT = 9876
@@ -96,20 +100,45 @@ def start_viewer(
 
 
 def cmd_view(args: argparse.Namespace) -> int:
-    path = Path(args.recording)
+    paths = [Path(p) for p in args.recordings]
+    if len(paths) > 2:
+        print("vservo view: one recording, or two to compare (BASE OTHER)", file=sys.stderr)
+        return 2
     try:
-        rrd_version(path)
+        for path in paths:
+            rrd_version(path)
     except RecordingError as exc:
         print(f"vservo view: {exc}", file=sys.stderr)
         return 2
-    files = [p for p in segments(path) if p.exists()]
-    proc = start_viewer(files, web=args.web, web_port=args.web_port, grpc_port=args.port)
-    if args.web:
-        print(f"web viewer: {web_url(args.web_port, args.port)}  (Ctrl-C stops it)", flush=True)
-    try:
-        return proc.wait()
-    finally:  # Ctrl-C or SIGTERM (deploy.interrupt): the viewer stops with us
-        terminate([proc], 5.0)
+    if args.save and len(paths) != 2:
+        print("vservo view: --save writes the comparison of two recordings", file=sys.stderr)
+        return 2
+    with tempfile.TemporaryDirectory(prefix="vservo-view-") as tmp:
+        if len(paths) == 2:
+            out = Path(args.save) if args.save else Path(tmp) / "comparison.rrd"
+            try:
+                base, other = (read_run(p) for p in paths)
+            except RecordingError as exc:
+                print(f"vservo view: {exc}", file=sys.stderr)
+                return 2
+            parts = write_side_by_side(base, other, out)
+            for stage, frame in sorted(parts.items(), key=lambda kv: kv[1]):
+                print(f"{stage:<11} parts at frame {frame}")
+            if not parts:
+                print("the two runs do not part")
+            if args.save:
+                print(f"wrote {out}")
+                return 0
+            files = [out]
+        else:
+            files = [p for p in segments(paths[0]) if p.exists()]
+        proc = start_viewer(files, web=args.web, web_port=args.web_port, grpc_port=args.port)
+        if args.web:
+            print(f"web viewer: {web_url(args.web_port, args.port)}  (Ctrl-C stops it)", flush=True)
+        try:
+            return proc.wait()
+        finally:  # Ctrl-C or SIGTERM (deploy.interrupt): the viewer stops with us
+            terminate([proc], 5.0)
 
 
 def wait_listening(port: int, timeout: float = 20.0) -> bool:
@@ -127,8 +156,19 @@ def wait_listening(port: int, timeout: float = 20.0) -> bool:
 
 
 def add_parser(sub: Any) -> None:
-    p = sub.add_parser("view", help="open a recording in rerun's viewer (or its web viewer)")
-    p.add_argument("recording", help="the .rrd file (later .partN.rrd segments are included)")
+    p = sub.add_parser(
+        "view", help="open a recording, or two side by side, in rerun's viewer (or its web viewer)"
+    )
+    p.add_argument(
+        "recordings",
+        nargs="+",
+        metavar="RECORDING",
+        help="the .rrd file (later .partN.rrd segments are included); two: BASE OTHER on one "
+        "frame timeline with their deviations",
+    )
+    p.add_argument(
+        "--save", default=None, metavar="OUT.rrd", help="write the comparison of two, do not open"
+    )
     p.add_argument("--web", action="store_true", help="serve the web viewer and print its URL")
     p.add_argument("--web-port", type=int, default=DEFAULT_WEB_PORT)
     p.add_argument("--port", type=int, default=DEFAULT_GRPC_PORT, help="the viewer's gRPC port")

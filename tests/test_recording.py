@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.conftest import REPO, free_port, vservo, wait_for
+from tests.conftest import PINHOLE, REPO, free_port, vservo, wait_for
 from vservo.shared.config import scenario_from_toml
 from vservo.shared.recording import RecordingError, read_run
 
@@ -71,8 +71,8 @@ def test_replay_check_reproduces_the_golden_run(tmp_path: Path) -> None:
         "replay", str(GOLDEN), "--check", "--json", str(out), "--record", str(again), *_endpoint()
     )
     assert r.returncode == 0, r.stdout + r.stderr
-    result = json.loads(out.read_text())
-    assert result["within_tolerance"] and result["recomputed"] == 15 and not result["missing"]
+    result = json.loads(out.read_text())["recordings"][0]
+    assert result["result"] == "pass" and result["recomputed"] == 15 and not result["missing"]
     assert set(result["signals"]) >= {"command/vx_mps", "servo/mean_px", "servo/error_norm"}
     # Record → replay gives the same commands back, bit for bit, with the same code and
     # libraries. (The golden run was recorded by an older build: another numpy or CPU may
@@ -89,19 +89,24 @@ def test_replay_check_reproduces_the_golden_run(tmp_path: Path) -> None:
         np.testing.assert_array_equal(va[np.isin(fa, common)], vb[np.isin(fb, common)])
 
 
-@pytest.mark.slow
-def test_replay_check_fails_when_the_recorded_commands_are_not_the_pipelines(
-    tmp_path: Path,
-) -> None:
-    """The golden run rewritten with every recorded command doubled: --check must fail, name
-    the signals and exit 1 — the check can fail."""
+def _rewrite(
+    path: Path,
+    *,
+    scenario: str | None = None,
+    command_scale: float = 1.0,
+    meta: dict[str, object] | None = None,
+) -> Path:
+    """The golden run written anew at ``path`` through rerun: its scenario replaced, its
+    commands scaled, its ``meta/recording`` replaced (``{}``: none, a layout-1 recording)."""
     import rerun as rr
 
     golden = read_run(GOLDEN)
-    tampered = tmp_path / "tampered.rrd"
-    rec = rr.RecordingStream("vservo", recording_id="tampered")
-    rec.save(str(tampered))
-    rec.log("scenario", rr.TextDocument(golden.scenario_toml or ""), static=True)
+    rec = rr.RecordingStream("vservo", recording_id=path.stem)
+    rec.save(str(path))
+    rec.log("scenario", rr.TextDocument(scenario or golden.scenario_toml or ""), static=True)
+    fields = golden.meta if meta is None else meta
+    if fields:
+        rec.log("meta/recording", rr.AnyValues(**fields), static=True)
     rec.log("reference/image", rr.Image(golden.reference), static=True)
     for f in golden.frames:
         rec.set_time("frame", sequence=f)
@@ -109,16 +114,226 @@ def test_replay_check_fails_when_the_recorded_commands_are_not_the_pipelines(
         rec.log("camera/image", rr.Image(golden.images[f]))
         for name, values in golden.series.items():
             if f in values:
-                scale = 2.0 if name.startswith("command/") else 1.0
+                scale = command_scale if name.startswith("command/") else 1.0
                 rec.log(name, rr.Scalars(values[f] * scale))
     rec.flush(timeout_sec=10.0)
     rec.disconnect()
-    out = tmp_path / "check.json"
-    r = vservo("replay", str(tampered), "--check", "--json", str(out), *_endpoint())
+    return path
+
+
+def test_stamps_read_back_exactly_as_the_frames_carried_them(tmp_path: Path) -> None:
+    """The law's dt comes from the frames' stamps, so a replay must send the very floats the
+    live frames carried: 0.1·3 is 0.30000000000000004, which the whole-nanosecond sim_time
+    timeline would give back as 0.3 (and a replayed unicycle command 1 ulp off)."""
+    from vservo.deploy.catalogue import load_scenario
+    from vservo.shared.messages import Image
+    from vservo.shared.recording.writer import RunRecording
+
+    sc = load_scenario("paper-exp1")
+    rec = RunRecording(tmp_path / "stamps.rrd", "stamps", sc)
+    pixels = np.zeros((sc.camera.height, sc.camera.width, 3), np.uint8)
+    stamps = [0.1 * k for k in range(6)] + [1734567890.123456789]
+    for k, stamp in enumerate(stamps):
+        rec.log(Image(seq=k, stamp=stamp, pose=np.zeros(3), pixels=pixels, **PINHOLE))
+    rec.close()
+    run = read_run(tmp_path / "stamps.rrd")
+    assert 0.1 * 3 != 0.3 and [run.stamps[k] for k in range(len(stamps))] == stamps
+    assert run.state(3, "lockstep", sc.run.dt_s).stamp == 0.1 * 3
+
+
+def test_the_golden_recording_says_what_wrote_it() -> None:
+    run = read_run(GOLDEN)
+    assert run.format == 2 and run.meta["mode"] == "lockstep" and run.meta["images"] == "png"
+    assert run.format_error() is None and run.inexact_images() is None
+    assert run.replay_frames("lockstep") == run.commanded == run.frames
+
+
+def test_check_refuses_a_recording_it_would_misread(tmp_path: Path) -> None:
+    """A recording of the layout before (no ``meta/recording``) and one whose images the
+    recorder re-encoded as JPEG: refused with the reason and the way out, exit 2, nothing
+    replayed."""
+    old = _rewrite(tmp_path / "old.rrd", meta={})
+    r = vservo("replay", str(old), "--check", "--json", str(tmp_path / "old.json"), *_endpoint())
+    assert r.returncode == 2, r.stdout + r.stderr
+    assert "recording layout 1" in r.stderr and "reads layout 2" in r.stderr
+    result = json.loads((tmp_path / "old.json").read_text())["recordings"][0]
+    assert result["result"] == "refused" and result["frames"] == 0
+    lossy = _rewrite(
+        tmp_path / "lossy.rrd",
+        meta={
+            "format": 2,
+            "vservo": "0.2.0",
+            "mode": "realtime",
+            "images": "jpeg",
+            "bus_encoding": "raw",
+        },
+    )
+    r = vservo("replay", str(lossy), "--check", *_endpoint())
+    assert r.returncode == 2 and 'camera.encoding = "jpeg"' in r.stderr, r.stdout + r.stderr
+    assert 'recording.images = "png"' in r.stderr
+
+
+def test_the_side_by_side_view_shows_where_two_runs_part(tmp_path: Path) -> None:
+    """``vservo view BASE OTHER --save``: one recording with both runs and their deviation
+    curves, read back with rerun's own reader; the runs part at the command, frame 0."""
+    from rerun.chunk import RrdReader
+
+    other = _rewrite(tmp_path / "other.rrd", command_scale=2.0)
+    out = tmp_path / "cmp.rrd"
+    r = vservo("view", str(GOLDEN), str(other), "--save", str(out))
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "command     parts at frame 0" in r.stdout and "error" not in r.stdout
+    entities: dict[str, dict[int, float]] = {}
+    for chunk in RrdReader(out).stream().to_chunks():
+        batch = chunk.to_record_batch()
+        if "Scalars:scalars" in batch.schema.names and "frame" in batch.schema.names:
+            name = str(chunk.entity_path).lstrip("/")
+            for f, v in zip(
+                batch.column("frame").to_pylist(),
+                batch.column("Scalars:scalars").to_pylist(),
+                strict=True,
+            ):
+                entities.setdefault(name, {})[f] = v[0]
+    golden = read_run(GOLDEN)
+    vx = golden.series["command/vx_mps"]
+    dev = entities["deviation/command/vx_mps"]
+    assert sorted(dev) == sorted(vx)
+    assert all(dev[f] == pytest.approx(abs(vx[f])) for f in vx)
+    assert all(v == 0 for v in entities["deviation/servo/mean_px"].values())
+    assert entities["base/servo/mean_px"] == entities["other/servo/mean_px"]
+
+
+@pytest.mark.slow
+def test_a_suite_of_baselines_fails_on_the_one_with_a_changed_setting(tmp_path: Path) -> None:
+    """A folder of two baselines: the golden run, and the golden run whose recorded scenario
+    says another gain than the one its commands were computed with. The suite fails on that
+    one, names frame 0 and a command axis, and says the other passed; ``--set`` of the same
+    change on the golden run is a what-if: reported, not failed."""
+    suite = tmp_path / "baselines"
+    suite.mkdir()
+    (suite / "golden.rrd").write_bytes(GOLDEN.read_bytes())
+    changed = read_run(GOLDEN).scenario_toml or ""
+    assert 'gain_mode = "adaptive"' in changed and "\ngain = 1.0\n" in changed
+    changed = changed.replace('gain_mode = "adaptive"', 'gain_mode = "constant"')
+    changed = changed.replace("\ngain = 1.0\n", "\ngain = 0.3\n")
+    _rewrite(suite / "changed.rrd", scenario=changed)
+    out = tmp_path / "suite.json"
+    r = vservo("replay", str(suite), "--check", "--json", str(out), "--jobs", "2", *_endpoint())
+    print(r.stdout)
     assert r.returncode == 1, r.stdout + r.stderr
-    assert "OUT OF TOLERANCE" in r.stdout and "check: FAILED" in r.stdout
-    signals = json.loads(out.read_text())["signals"]
-    assert not signals["command/vx_mps"]["ok"] and signals["servo/mean_px"]["ok"]
+    assert "check: FAILED (1 of 2 passed)" in r.stdout
+    result = json.loads(out.read_text())
+    assert result["passed"] == 1 and result["failed"] == 1 and not result["all_passed"]
+    by_name = {Path(x["recording"]).name: x for x in result["recordings"]}
+    assert by_name["golden.rrd"]["result"] == "pass" and by_name["golden.rrd"]["recomputed"] == 15
+    bad = by_name["changed.rrd"]
+    assert bad["result"] == "fail" and bad["first_deviation"]["frame"] == 0
+    assert bad["first_deviation"]["signal"].startswith("command/")
+    assert bad["signals"]["servo/mean_px"]["ok"]  # the features did not change: the law did
+    assert not bad["signals"]["command/vx_mps"]["ok"]
+    assert "0 command/" in r.stdout  # the table's first deviation
+    loose = vservo(
+        "replay", str(suite / "changed.rrd"), "--check", "--tolerance", "command=10", *_endpoint()
+    )
+    assert loose.returncode == 0, loose.stdout + loose.stderr
+    what_if = tmp_path / "what-if.json"
+    w = vservo(
+        "replay",
+        str(GOLDEN),
+        "--check",
+        "--set",
+        'control.gain_mode="constant"',
+        "--set",
+        "control.gain=0.3",
+        "--json",
+        str(what_if),
+        *_endpoint(),
+    )
+    assert w.returncode == 0, w.stdout + w.stderr
+    assert "what-if: leaves the recording at frame 0" in w.stdout and "open-loop" in w.stdout
+    assert json.loads(what_if.read_text())["recordings"][0]["result"] == "what-if"
+
+
+@pytest.mark.slow
+def test_a_real_time_run_with_images_encoded_on_the_bus_replays_exactly(tmp_path: Path) -> None:
+    """Real time, the camera's images travel as JPEG and the recorder keeps those bytes: the
+    lockstep replay of the frames the pipeline processed gives the recorded commands and
+    errors exactly. The same run with raw images, recorded as JPEG, is refused."""
+    rec = tmp_path / "rt.rrd"
+    r = vservo(
+        "run",
+        "--scenario",
+        str(GOLDEN_SCENARIO),
+        "--realtime",
+        "--max-iterations",
+        "20",
+        "--set",
+        'camera.encoding="jpeg"',
+        "--set",
+        'recording.images="jpeg"',
+        "--record",
+        str(rec),
+        *_endpoint(),
+    )
+    assert rec.exists(), r.stdout + r.stderr
+    run = read_run(rec)
+    assert run.mode == "realtime" and run.meta["bus_encoding"] == "jpeg"
+    assert len(run.commanded) >= 15 and run.inexact_images() is None
+    out = tmp_path / "rt.json"
+    c = vservo("replay", str(rec), "--check", "--json", str(out), *_endpoint())
+    assert c.returncode == 0, c.stdout + c.stderr
+    result = json.loads(out.read_text())["recordings"][0]
+    assert result["replayed"] == "lockstep" and result["recomputed"] == len(run.commanded)
+    assert all(s["max_abs_deviation"] == 0.0 for s in result["signals"].values()), result
+    lossy = tmp_path / "lossy.rrd"
+    vservo(
+        "run",
+        "--scenario",
+        str(GOLDEN_SCENARIO),
+        "--realtime",
+        "--max-iterations",
+        "5",
+        "--set",
+        'recording.images="jpeg"',
+        "--record",
+        str(lossy),
+        *_endpoint(),
+    )
+    refused = vservo("replay", str(lossy), "--check", *_endpoint())
+    assert refused.returncode == 2 and "camera.encoding" in refused.stderr, refused.stderr
+
+
+@pytest.mark.slow
+def test_the_pytest_plugin_makes_each_baseline_a_test(tmp_path: Path) -> None:
+    """pytest itself, in a subprocess, with ``--vservo-baselines``: one item per recording,
+    named by it; the failing one's message names the frame and the signal."""
+    suite = tmp_path / "baselines"
+    suite.mkdir()
+    (suite / "golden.rrd").write_bytes(GOLDEN.read_bytes())
+    _rewrite(suite / "doubled.rrd", command_scale=2.0)
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "pytest",
+            "--vservo-baselines",
+            str(suite),
+            "-p",
+            "no:cacheprovider",
+            "-rf",
+            "-v",
+        ],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        check=False,
+    )
+    print(r.stdout)
+    assert r.returncode == 1, r.stdout + r.stderr
+    assert "collected 2 items" in r.stdout and "1 failed, 1 passed" in r.stdout
+    assert "baselines/doubled.rrd::replay" in r.stdout and "golden.rrd::replay" in r.stdout
+    assert "frame 0: command/vx_mps out of tolerance" in r.stdout
 
 
 @pytest.mark.slow

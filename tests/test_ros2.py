@@ -570,7 +570,7 @@ def test_the_whole_loop_through_ros2_converges(tmp_path: Path, endpoint: str) ->
 
         run = read_run(tmp_path / "loop.rrd")
         assert run.reference is not None and run.scenario_toml is not None
-        replayed = load_file(_scenario_file(run.scenario_toml, "realtime", tmp_path))
+        replayed = load_file(_scenario_file(run, "realtime", [], tmp_path))
         assert replayed.camera.source == "sim" and not replayed.ros2.enabled
     finally:
         if peer is not None:

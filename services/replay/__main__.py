@@ -43,7 +43,9 @@ def loop(svc: Service) -> None:
     svc.ready()
     svc.wait_for_consumers("image", ("features",))
     svc.wait_for_consumers("matches", ("controller",))
-    svc.log.info("replaying %d frames (%s) from %s", len(run.frames), mode, svc.args.input)
+    svc.log.info(
+        "replaying %d frames (%s) from %s", len(run.replay_frames(mode)), mode, svc.args.input
+    )
 
     def publish(frame: int) -> None:
         state = run.state(frame, mode, sc.run.dt_s)
@@ -57,7 +59,7 @@ def loop(svc: Service) -> None:
         svc.seq = frame
         svc.counters["published"] += 1
 
-    frames, k = run.frames, 0  # frames[k] is out, waiting for its command
+    frames, k = run.replay_frames(mode), 0  # frames[k] is out, waiting for its command
     if frames:
         publish(frames[0])
     lockstep = Lockstep(sc.run.resend_s)
