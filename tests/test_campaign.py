@@ -3,9 +3,11 @@ campaign's trial generator."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
+import re
 import tomllib
 from functools import partial
 from pathlib import Path
@@ -14,7 +16,8 @@ import numpy as np
 import pytest
 
 from tests.conftest import free_port, vservo
-from vservo.deploy.bench.campaign.sampling import CONFIGURATIONS, trial_scenario
+from vservo.deploy.bench.campaign.sampling import by_configuration, trial_scenario
+from vservo.deploy.bench.campaign.spec import builtin
 from vservo.deploy.cli import build_parser
 from vservo.deploy.output import write_atomic
 from vservo.shared.config import scenario_from_toml
@@ -24,14 +27,15 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 _vservo = partial(vservo, timeout=600.0)
+PLANAR, ARM = builtin()
 
 
 def test_arm_trials_start_within_15_cm_and_20_degrees_of_the_goal() -> None:
     textures = ["astronaut.png"]
     angles = []
     for k in range(60):
-        arm = scenario_from_toml(trial_scenario(1, k, textures, 300, arm=True))
-        planar = scenario_from_toml(trial_scenario(1, k, textures, 300))
+        arm = scenario_from_toml(trial_scenario(ARM, 1, k, textures, 300))
+        planar = scenario_from_toml(trial_scenario(PLANAR, 1, k, textures, 300))
         assert arm.robot.model == "arm" and arm.perturbations == planar.perturbations
         assert arm.target.texture == planar.target.texture
         d = arm.target.distance_m
@@ -40,18 +44,20 @@ def test_arm_trials_start_within_15_cm_and_20_degrees_of_the_goal() -> None:
         assert np.all(np.abs(cdTc[:3, 3]) <= 0.15 + 1e-12)
         angles.append(math.degrees(float(np.linalg.norm(rotation_thetau(cdTc[:3, :3])))))
     assert max(angles) <= 20 + 1e-9 and min(angles) < 5 and max(angles) > 15
-    assert trial_scenario(1, 3, textures, 300, arm=True) != trial_scenario(
-        1, 4, textures, 300, True
-    )
+    assert trial_scenario(ARM, 1, 3, textures, 300) != trial_scenario(ARM, 1, 4, textures, 300)
 
 
 def test_trials_are_seeded_and_inside_the_papers_ranges() -> None:
     textures = ["astronaut.png"]
-    assert trial_scenario(7, 3, textures, 300) == trial_scenario(7, 3, textures, 300)
-    assert trial_scenario(7, 3, textures, 300) != trial_scenario(7, 4, textures, 300)
+    assert trial_scenario(PLANAR, 7, 3, textures, 300) == trial_scenario(
+        PLANAR, 7, 3, textures, 300
+    )
+    assert trial_scenario(PLANAR, 7, 3, textures, 300) != trial_scenario(
+        PLANAR, 7, 4, textures, 300
+    )
     occluded = 0
     for k in range(60):
-        sc = scenario_from_toml(trial_scenario(1, k, textures, 300))
+        sc = scenario_from_toml(trial_scenario(PLANAR, 1, k, textures, 300))
         assert abs(sc.start.x_m) <= 0.25 and -0.5 <= sc.start.z_m <= 0.2
         assert abs(sc.start.theta_rad) <= 0.3
         assert 0.5 <= sc.perturbations.illumination <= 1.5
@@ -135,7 +141,8 @@ def test_campaign_runs_trials_per_configuration_and_reports(tmp_path: Path) -> N
         assert row["episode"] >= 2, rows
         config = row["config"]
         scenario = tmp_path / "c" / f"trial-{row['trial']}{arm}.toml"
-        sets = [a for item in CONFIGURATIONS[config] for a in ("--set", item)]
+        overrides = by_configuration(builtin())[config].configurations[config]
+        sets = [a for item in overrides for a in ("--set", item)]
         fresh = _vservo(
             "run",
             "--scenario",
@@ -205,7 +212,7 @@ def test_a_result_is_written_whole_or_not_at_all(
 
 def test_the_campaign_defaults_fit_the_common_question() -> None:
     args = build_parser().parse_args(["bench", "campaign"])
-    assert args.configs == "default" and args.workers == (os.cpu_count() or 1)
+    assert args.configs is None and args.workers == (os.cpu_count() or 1)  # None: "default"
 
 
 @pytest.mark.slow
@@ -246,3 +253,140 @@ def test_bench_servo_prints_the_table_with_the_papers_numbers(tmp_path: Path) ->
     assert "λ = 1" in r.stdout and "70" in r.stdout  # the paper's count beside ours
     bad = _vservo("bench", "servo", "--scenarios", "no-such-scenario")
     assert bad.returncode == 2 and "no such scenario" in bad.stderr
+
+
+def test_the_packaged_campaigns_draw_the_trials_of_vservo_0_1() -> None:
+    """The built-in configurations became campaign files: their trial scenarios are those of
+    the release before (digests in tests/data, taken from it; the two camera fields added
+    since, at their defaults, left out), so that a seeded campaign's rows are too."""
+    ref = json.loads((REPO / "tests" / "data" / "campaign-trials-0.1.0.json").read_text())
+    for name, digest in ref["sha256"].items():
+        kind, k = name.split("-")
+        text = trial_scenario(
+            ARM if kind == "arm" else PLANAR, ref["seed"], int(k), ref["textures"], 300
+        )
+        old = "".join(
+            line
+            for line in text.splitlines(keepends=True)
+            if line not in ('encoding = "raw"\n', "jpeg_quality = 90\n")
+        )
+        assert hashlib.sha256(old.encode()).hexdigest() == digest, name
+    names = list(by_configuration(builtin()))
+    assert names[:2] == ["default", "paper"] and names[-1] == "arm" and len(names) == 16
+
+
+USER_CAMPAIGN = """
+name = "my-robot"
+seed = 4
+
+[robot]
+model = "unicycle"
+camera_offset_m = 0.1
+
+[camera]
+width = 320
+height = 240
+fx = 300.0
+fy = 300.0
+cx = 159.5
+cy = 119.5
+
+[target]
+texture = "poster.png"
+
+[run]
+max_iterations = 60
+
+[campaign]
+textures = ["scenario"]
+
+[campaign.start]
+x_m = [-0.05, 0.05]
+z_m = [-0.1, 0.0]
+theta_rad = [-0.05, 0.05]
+
+[campaign.perturbations]
+illumination = [0.9, 1.1]
+noise_sigma = [0.0, 1.0]
+blur_sigma_px = [0.0, 0.5]
+occlusion_probability = 0.0
+
+[campaign.configurations]
+mine = []
+slow = ["control.gain=0.3", 'control.gain_mode="constant"']
+"""
+
+
+def _user_campaign(folder: Path) -> Path:
+    import cv2
+    import skimage.data
+
+    img = skimage.data.coffee()
+    cv2.imwrite(str(folder / "poster.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    path = folder / "my-robot.toml"
+    path.write_text(USER_CAMPAIGN)
+    return path
+
+
+def test_a_campaign_file_of_ones_own_scenario_is_validated_and_drawn_from(tmp_path: Path) -> None:
+    from vservo.deploy.bench.campaign.sampling import textures
+    from vservo.deploy.bench.campaign.spec import load_campaign
+    from vservo.shared.config import ConfigError
+
+    path = _user_campaign(tmp_path)
+    campaign = load_campaign(path)
+    assert campaign.key == "my-robot" and not campaign.arm
+    assert list(campaign.configurations) == ["mine", "slow"]
+    out = tmp_path / "out"
+    out.mkdir()
+    tex = textures(campaign, out)
+    assert (
+        tex == ["poster.png"]
+        and (out / "poster.png").read_bytes() == (tmp_path / "poster.png").read_bytes()
+    )
+    for k in range(20):
+        sc = scenario_from_toml(trial_scenario(campaign, 2, k, tex, 60))
+        assert sc.robot.model == "unicycle" and sc.camera.width == 320
+        assert abs(sc.start.x_m) <= 0.05 and -0.1 <= sc.start.z_m <= 0.0
+        assert 0.9 <= sc.perturbations.illumination <= 1.1 and not sc.perturbations.occlusions
+        assert sc.target.texture == "poster.png"
+    bad = {
+        "x_m = [-0.05, 0.05]": ("x_m = [0.05, -0.05]", "campaign.start.x_m"),
+        "z_m = [-0.1, 0.0]": ("translation_m = [0.1, 0.1, 0.1]", "not a start range"),
+        'slow = ["control.gain=0.3"': ('slow = ["control.gian=0.3"', "configurations.slow"),
+        "[campaign": ("[campagne", "no [campaign] section"),
+        'textures = ["scenario"]': ('textures = ["nope.png"]', "no file"),
+    }
+    for old, (new, said) in bad.items():
+        path.write_text(USER_CAMPAIGN.replace(old, new))
+        with pytest.raises(ConfigError, match=re.escape(said)):
+            load_campaign(path)
+
+
+@pytest.mark.slow
+def test_a_campaign_of_a_user_scenario_runs_its_configurations(tmp_path: Path) -> None:
+    path = _user_campaign(tmp_path)
+    out = tmp_path / "campaign.json"
+    r = _vservo(
+        "bench",
+        "campaign",
+        "--scenario",
+        str(path),
+        "--trials",
+        "2",
+        "--seed",
+        "2",
+        "--workers",
+        "2",
+        "--out",
+        str(tmp_path / "c"),
+        "--json",
+        str(out),
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
+    result = json.loads(out.read_text())
+    assert list(result["configurations"]) == ["mine", "slow"]
+    for c in result["configurations"].values():
+        assert len(c["trials"]) == 2 and all(row["cause"] != "stack" for row in c["trials"])
+    assert (tmp_path / "c" / "trial-1-my-robot.toml").exists()
+    assert (tmp_path / "c" / "poster.png").exists()

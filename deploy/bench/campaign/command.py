@@ -30,8 +30,8 @@ from vservo.deploy.bench.campaign.results import (
     summarise,
 )
 from vservo.deploy.bench.campaign.sampling import (
-    CONFIGURATIONS,
-    is_arm,
+    assets,
+    by_configuration,
     pose_type,
     stem,
     textures,
@@ -39,6 +39,7 @@ from vservo.deploy.bench.campaign.sampling import (
     trial_scenario,
 )
 from vservo.deploy.bench.campaign.server import TrialServer
+from vservo.deploy.bench.campaign.spec import Campaign, builtin, builtin_names, load_campaign
 from vservo.deploy.bench.campaign.task import campaign_task, stack_failure
 from vservo.deploy.bench.common import fmt, machine_info
 from vservo.deploy.interrupt import Progress, exit_interrupted
@@ -54,47 +55,63 @@ class _Plan:
     do (``jobs``: one description per Dask task)."""
 
     names: list[str]
+    campaigns: dict[str, Campaign]  # configuration → its campaign
     out_dir: Path
     done: dict[tuple[int, str], TrialRow]
     jobs: list[dict[str, Any]]
 
 
+def configurations(args: argparse.Namespace) -> dict[str, Campaign]:
+    """The configurations a campaign can compare, each with its campaign: those of
+    ``--scenario``'s file, else the built-in ones."""
+    if args.scenario:
+        return by_configuration([load_campaign(args.scenario)])
+    return by_configuration(builtin())
+
+
 def _plan(args: argparse.Namespace) -> _Plan:
     """Check the options, write the manifest, the textures and every trial's scenario into the
     campaign's folder, and list the runs to do."""
-    names = list(CONFIGURATIONS) if args.configs == "all" else args.configs.split(",")
+    known = configurations(args)
+    configs = args.configs or ("all" if args.scenario else "default")
+    names = list(known) if configs == "all" else configs.split(",")
     if args.workers < 1 or args.trials < 1:
         raise ConfigError("--workers and --trials must be at least 1")
-    unknown = sorted(set(names) - set(CONFIGURATIONS))
+    unknown = sorted(set(names) - set(known))
     if unknown:
-        raise ConfigError(
-            f"unknown configuration(s) {unknown} (known: {', '.join(CONFIGURATIONS)}, all)"
-        )
+        raise ConfigError(f"unknown configuration(s) {unknown} (known: {', '.join(known)}, all)")
     out_dir = Path(args.out or Path("runs") / f"campaign-{args.seed}").resolve()
-    done = results_done(out_dir, args) if out_dir.exists() or args.resume else {}
+    arm = {n: c.arm for n, c in known.items()}
+    done = results_done(out_dir, args, arm) if out_dir.exists() or args.resume else {}
     out_dir.mkdir(parents=True, exist_ok=True)
     write_json(out_dir / MANIFEST, manifest(args), say=False)
-    tex = textures(out_dir)
-    scenarios = {}
-    for k in range(args.trials):
-        for arm in sorted({is_arm(n) for n in names}):
-            scenarios[k, arm] = trial_scenario(args.seed, k, tex, args.max_iterations, arm)
-            write_atomic(out_dir / trial_file(k, arm), scenarios[k, arm].encode())
+    used = {known[n].key: known[n] for n in names}.values()
+    scenarios: dict[tuple[int, str], str] = {}
+    for campaign in used:
+        tex = textures(campaign, out_dir)
+        for k in range(args.trials):
+            text = trial_scenario(
+                campaign, args.seed, k, tex, args.max_iterations, args.keep == "all"
+            )
+            scenarios[k, campaign.key] = text
+            write_atomic(out_dir / trial_file(k, campaign), text.encode())
     jobs = [
         {
             "trial": k,
             "config": name,
-            "overrides": CONFIGURATIONS[name],
+            "overrides": known[name].configurations[name],
             "keep": args.keep,
-            "scenario_file": trial_file(k, is_arm(name)),
-            "scenario": scenarios[k, is_arm(name)],
+            "scenario_file": trial_file(k, known[name]),
+            "scenario": scenarios[k, known[name].key],
             "folder": str(out_dir) if args.files == "shared" else None,
+            "assets": {} if args.files == "shared" else assets(known[name]),
+            "arm": known[name].arm,
         }
         for name in names
         for k in range(args.trials)
         if (k, name) not in done
     ]
-    return _Plan(names, out_dir, done, jobs)
+    return _Plan(names, known, out_dir, done, jobs)
 
 
 @contextlib.contextmanager
@@ -228,7 +245,10 @@ def cmd_campaign(args: argparse.Namespace) -> int:
     if not interrupted:
         shutil.rmtree(plan.out_dir / ".running", ignore_errors=True)
     rows = [_located(r, plan.out_dir) for r in resumed + ran]
-    configs = {n: summarise([r for r in rows if r.config == n], pose_type(n)) for n in plan.names}
+    configs = {
+        n: summarise([r for r in rows if r.config == n], pose_type(plan.campaigns[n]))
+        for n in plan.names
+    }
     print_table(configs)
     print_failures(configs)
     per_hour = runs_per_hour(len(ran), wall_s)
@@ -292,16 +312,25 @@ def add_parser(bsub: Any) -> None:
         help="continue the campaign in --out, skipping the runs done",
     )
     p.add_argument(
+        "--scenario",
+        default=None,
+        metavar="CAMPAIGN.toml",
+        help="a campaign of your own scenario: a scenario file with a [campaign] section "
+        "(docs/campaigns.md); default: the built-in campaigns",
+    )
+    p.add_argument(
         "--configs",
-        default="default",
-        help=f"comma list of {', '.join(CONFIGURATIONS)}, or all (default: default)",
+        default=None,
+        help="comma list of configurations, or all (default: default; with --scenario: all "
+        f"of its file). Built in: {', '.join(builtin_names())}",
     )
     p.add_argument("--max-iterations", type=int, default=300)
     p.add_argument(
         "--keep",
         choices=("failures", "all"),
         default="failures",
-        help="which recordings to keep (JPEG frames)",
+        help="which recordings to keep (failures: JPEG frames; all: PNG frames, baselines "
+        "that vservo replay --check reproduces)",
     )
     p.add_argument("--out", default=None, help="folder for trial scenarios and recordings")
     p.add_argument("--json", default=None)

@@ -15,10 +15,10 @@ from typing import Any, Self
 
 import numpy as np
 
-from vservo.deploy.bench.campaign.sampling import pose_type
 from vservo.deploy.bench.common import fmt
 from vservo.deploy.results import PoseErrorType, RunRow
 from vservo.shared.config import ConfigError
+from vservo.shared.geometry.kinematics import ArmPoseError, PlanarPoseError
 
 MANIFEST = "campaign.json"  # what a campaign's folder holds results of: seed, limits, keep
 
@@ -36,9 +36,9 @@ class TrialRow(RunRow):
     log: str | None = None
 
     @classmethod
-    def read(cls, data: dict[str, Any]) -> Self:
-        """A row from its JSON, its pose error that of its configuration's robot."""
-        return cls.from_json(data, pose_type(str(data["config"])))
+    def read(cls, data: dict[str, Any], arm: bool) -> Self:
+        """A row from its JSON, its pose error an arm's (``arm``) or a planar robot's."""
+        return cls.from_json(data, ArmPoseError if arm else PlanarPoseError)
 
 
 @dataclass(frozen=True)
@@ -136,14 +136,22 @@ def summarise(rows: Sequence[TrialRow], pose: PoseErrorType) -> ConfigSummary:
 
 def manifest(args: argparse.Namespace) -> dict[str, Any]:
     """What a campaign's results depend on, beyond the trial and the configuration."""
-    return {"seed": args.seed, "max_iterations": args.max_iterations, "keep": args.keep}
+    return {
+        "seed": args.seed,
+        "max_iterations": args.max_iterations,
+        "keep": args.keep,
+        "scenario": str(Path(args.scenario).resolve()) if args.scenario else None,
+    }
 
 
-def results_done(out_dir: Path, args: argparse.Namespace) -> dict[tuple[int, str], TrialRow]:
+def results_done(
+    out_dir: Path, args: argparse.Namespace, arm: dict[str, bool]
+) -> dict[tuple[int, str], TrialRow]:
     """The results already in ``out_dir``, by (trial, configuration): none for a new campaign
     (a folder holding one is refused), those of the same campaign with ``--resume`` (one run
     with another seed, iteration limit or keep is refused: its results would not mix). A
-    stack that failed is no result: that run is run again."""
+    stack that failed is no result: that run is run again. ``arm``: whether each
+    configuration drives an arm."""
     if not args.resume:
         taken = sorted(out_dir.glob("trial-*.rrd")) + sorted(out_dir.glob("trial-*.json"))
         taken += sorted(out_dir.glob("trial-*.log"))  # a manifest alone: nothing ran
@@ -174,8 +182,16 @@ def results_done(out_dir: Path, args: argparse.Namespace) -> dict[tuple[int, str
     done = {}
     for path in sorted(out_dir.glob("trial-*.json")):
         try:
-            row = TrialRow.read(json.loads(path.read_text(encoding="utf-8")))
-        except (ValueError, KeyError, TypeError) as exc:  # not written by a campaign
+            data = json.loads(path.read_text(encoding="utf-8"))
+            if data.get("config") not in arm:
+                continue  # another campaign's configuration: not asked for
+            row = TrialRow.read(data, arm[data["config"]])
+        except (
+            ValueError,
+            KeyError,
+            TypeError,
+            AttributeError,
+        ) as exc:  # not written by a campaign
             print(
                 f"--resume: {path.name} is not a result ({exc}); that run is run again",
                 file=sys.stderr,

@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Any
 
 from vservo.deploy.bench.campaign.results import TrialRow
-from vservo.deploy.bench.campaign.sampling import stem, textures
+from vservo.deploy.bench.campaign.sampling import photos, stem
 from vservo.deploy.bench.campaign.server import TrialServer
 from vservo.deploy.interrupt import EXIT_INTERRUPTED
 from vservo.deploy.output import write_json
@@ -40,7 +40,9 @@ def campaign_task(job: dict[str, Any], stop: str) -> tuple[TrialRow, dict[str, b
     work = Path(tempfile.mkdtemp(prefix=f"{name}.", dir=running(folder) if folder else None))
     try:
         if folder is None:  # the scenario and its textures, on this host
-            textures(work)
+            photos(work)
+            for asset, data in job["assets"].items():
+                (work / asset).write_bytes(data)
             (work / job["scenario_file"]).write_text(job["scenario"], encoding="utf-8")
         trial = {
             "trial": job["trial"],
@@ -88,7 +90,7 @@ def _row(job: dict[str, Any], code: int | None, line: str | None, stderr: str) -
     """The row a trial server printed, or (it printed none) a stack failure saying how the
     server ended."""
     try:
-        return TrialRow.read(json.loads(line or ""))
+        return TrialRow.read(json.loads(line or ""), job["arm"])
     except json.JSONDecodeError:
         said = (stderr.strip().splitlines() or ["(no output)"])[-1]
         return stack_failure(job, f"the trial server ended with code {code}: {said}")
