@@ -159,13 +159,19 @@ class SuiteResult:
 
 def recordings_in(paths: list[str]) -> list[Path]:
     """The recordings ``paths`` name: files as given, folders searched for ``*.rrd`` (the
-    later segments of a run, ``<name>.partN.rrd``, go with their first); ``ValueError`` for a
-    path that does not exist or a folder without one."""
+    later segments of a run, ``<name>.partN.rrd``, go with their first; hidden folders, such
+    as a campaign's ``.running/`` of runs not finished, are not searched); ``ValueError`` for
+    a path that does not exist or a folder without one."""
     found: list[Path] = []
     for item in paths:
         p = Path(item)
         if p.is_dir():
-            files = sorted(f for f in p.rglob("*.rrd") if ".part" not in f.stem)
+            files = sorted(
+                f
+                for f in p.rglob("*.rrd")
+                if ".part" not in f.stem
+                and not any(d.startswith(".") for d in f.relative_to(p).parts[:-1])
+            )
             if not files:
                 raise ValueError(f"{p}: no .rrd recording in this folder")
             found += files

@@ -121,6 +121,27 @@ def _rewrite(
     return path
 
 
+def test_a_suite_is_the_recordings_its_paths_name(tmp_path: Path) -> None:
+    """Folders are searched (sorted, nested too); a run's later segments go with its first;
+    a campaign's unfinished runs (.running/) are not baselines; a missing path or an empty
+    folder is an error naming it."""
+    from vservo.deploy.replay import recordings_in
+
+    for name in ("b.rrd", "a.rrd", "a.part1.rrd", "sub/c.rrd", ".running/d.rrd", "notes.txt"):
+        (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / name).write_bytes(b"")
+    assert recordings_in([str(tmp_path), str(tmp_path / "b.rrd")]) == [
+        tmp_path / "a.rrd",
+        tmp_path / "b.rrd",
+        tmp_path / "sub" / "c.rrd",
+    ]
+    with pytest.raises(ValueError, match="no such file or folder"):
+        recordings_in([str(tmp_path / "nowhere")])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ValueError, match="no .rrd recording in this folder"):
+        recordings_in([str(tmp_path / "empty")])
+
+
 def test_stamps_read_back_exactly_as_the_frames_carried_them(tmp_path: Path) -> None:
     """The law's dt comes from the frames' stamps, so a replay must send the very floats the
     live frames carried: 0.1·3 is 0.30000000000000004, which the whole-nanosecond sim_time
