@@ -18,6 +18,7 @@ import pytest
 from tests.conftest import free_port, vservo
 from vservo.deploy.bench.campaign.sampling import by_configuration, trial_scenario
 from vservo.deploy.bench.campaign.spec import builtin
+from vservo.deploy.catalogue import load_scenario
 from vservo.deploy.cli import build_parser
 from vservo.deploy.output import write_atomic
 from vservo.shared.config import scenario_from_toml
@@ -336,6 +337,8 @@ def test_a_campaign_file_of_ones_own_scenario_is_validated_and_drawn_from(tmp_pa
     path = _user_campaign(tmp_path)
     campaign = load_campaign(path)
     assert campaign.key == "my-robot" and not campaign.arm
+    # the same file is the user's scenario: `vservo run --scenario` leaves [campaign] out
+    assert load_scenario(path) == campaign.scenario
     assert list(campaign.configurations) == ["mine", "slow"]
     out = tmp_path / "out"
     out.mkdir()

@@ -682,10 +682,16 @@ def scenario_from_toml(text: str, where: str = "(recorded scenario)") -> Scenari
         raise ConfigError(f"{where}: {exc.path}: {exc.reason}") from None
 
 
+# Tables a scenario file may hold for another reader: ``[campaign]``, the Monte Carlo study
+# around the scenario, is ``vservo bench campaign --scenario``'s (validated there); a run
+# leaves it out.
+OTHER_SECTIONS = ("campaign",)
+
+
 def load_scenario(path: str | Path) -> Scenario:
     """Load and validate the scenario file ``path``, and check the files it names (the goal
     image only where it is read: ``check_reference``); raise ``ConfigError``. (Scenarios by
     name: ``deploy.catalogue``.)"""
-    scenario = load_toml(Scenario, Path(path))
+    scenario = load_toml(Scenario, Path(path), OTHER_SECTIONS)
     scenario.check_files()
     return scenario.with_calibration()

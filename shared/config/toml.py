@@ -109,9 +109,10 @@ def build(cls: type[T], data: Any, path: str) -> T:
         raise FieldError(f"{prefix}{exc.path}", exc.reason) from None
 
 
-def load_toml(cls: type[T], path: Path) -> T:
+def load_toml(cls: type[T], path: Path, others: tuple[str, ...] = ()) -> T:
     """A config dataclass read from the TOML file ``path`` and validated (``path`` set on it);
-    raise ``ConfigError`` naming the file, the field and the reason."""
+    raise ``ConfigError`` naming the file, the field and the reason. ``others``: top-level
+    tables of the file that another reader owns and validates, left out here."""
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
@@ -120,6 +121,8 @@ def load_toml(cls: type[T], path: Path) -> T:
         raise ConfigError(f"{path}: cannot read ({exc})") from None
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: not valid TOML ({exc})") from None
+    for name in others:
+        data.pop(name, None)
     try:
         obj = build(cls, data, "")
     except FieldError as exc:
