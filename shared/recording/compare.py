@@ -2,12 +2,13 @@
 ones (``vservo replay --check``), and the deviation curves ``vservo view BASE REPLAY`` draws.
 
 A signal is a scalar series of the recording (``entities``): ``{frame: value}``. The checked
-signals and their default tolerances (absolute; lockstep replay of an unchanged pipeline on
-the same machine reproduces them exactly, the tolerances absorb floating-point differences
-between machines and libraries, not algorithm changes):
+signals and their default tolerances (absolute; a lockstep replay of an unchanged pipeline
+reproduces them exactly, so they sit far above floating-point noise, ~1e-15, and far below a
+change of behaviour: commands are small near the goal, and 1.5 × the adaptive gain's
+exponential term moved a run's commands by at most 0.96e-3 m/s, 1.01 × by 1.9e-5):
 
-- every command component ``command/<axis>``: 1e-3 (m/s or rad/s);
-- ``servo/mean_px``: 0.05 px; ``servo/error_norm``: 1e-3 (normalised image units).
+- every command component ``command/<axis>``: 1e-6 (m/s or rad/s);
+- ``servo/mean_px``: 1e-4 px; ``servo/error_norm``: 1e-6 (normalised image units).
 
 The pipeline's stages, in the order a frame goes through them (``STAGES``), name where two
 runs part: the features found, the matches kept by the estimator, the homography's support,
@@ -24,7 +25,7 @@ from vservo.shared.recording import entities as E
 Series = Mapping[str, Mapping[int, float]]  # signal → {frame: value}
 
 COMMANDS = "command"  # a tolerance for every command component at once
-TOLERANCES: dict[str, float] = {COMMANDS: 1e-3, E.MEAN_PX: 0.05, E.ERROR_NORM: 1e-3}
+TOLERANCES: dict[str, float] = {COMMANDS: 1e-6, E.MEAN_PX: 1e-4, E.ERROR_NORM: 1e-6}
 STAGES: tuple[tuple[str, tuple[str, ...]], ...] = (
     ("features", (E.N_FEATURES,)),
     ("matches", (E.N_INLIERS, E.estimator("inliers"))),
