@@ -14,13 +14,16 @@ import sys
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import pytest
 
-from vservo.deploy.processes import free_endpoint
-from vservo.deploy.replay import CheckResult, recordings_in
-from vservo.shared.recording.compare import parse_tolerances
+if TYPE_CHECKING:
+    from vservo.deploy.replay import CheckResult
+
+# vservo itself is imported only when baselines are asked for: pytest loads this plugin in
+# every run in an environment where vservo is installed, and importing the replay (Zenoh,
+# rerun, OpenCV) costs about a second.
 
 ITEM = "replay"
 
@@ -60,6 +63,9 @@ class BaselineItem(pytest.Item):
         self.tolerances = tolerances
 
     def runtest(self) -> None:
+        from vservo.deploy.processes import free_endpoint
+        from vservo.deploy.replay import CheckResult
+
         with tempfile.TemporaryDirectory(prefix="vservo-baseline-") as tmp:
             out = Path(tmp) / "check.json"
             cmd = [sys.executable, "-m", "vservo.deploy.cli", "replay", str(self.recording)]
@@ -111,6 +117,9 @@ def pytest_collection_modifyitems(
     paths = config.getoption("vservo_baselines")
     if not paths:
         return
+    from vservo.deploy.replay import recordings_in
+    from vservo.shared.recording.compare import parse_tolerances
+
     try:
         files = recordings_in(paths)
         parse_tolerances(config.getoption("vservo_tolerance"))

@@ -324,6 +324,18 @@ def test_a_real_time_run_with_images_encoded_on_the_bus_replays_exactly(tmp_path
     assert refused.returncode == 2 and "camera.encoding" in refused.stderr, refused.stderr
 
 
+def test_the_pytest_plugin_costs_nothing_until_baselines_are_asked_for() -> None:
+    """pytest loads the plugin in every run where vservo is installed: importing it must not
+    import the replay (Zenoh, rerun, OpenCV, NumPy), about a second each time."""
+    code = (
+        "import sys, vservo.deploy.pytest_plugin; "
+        "print(sorted(m for m in sys.modules if m.startswith('vservo') "
+        "or m in ('zenoh', 'rerun', 'cv2', 'numpy')))"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert r.stdout.split() == ["['vservo',", "'vservo.deploy',", "'vservo.deploy.pytest_plugin']"]
+
+
 @pytest.mark.slow
 def test_the_pytest_plugin_makes_each_baseline_a_test(tmp_path: Path) -> None:
     """pytest itself, in a subprocess, with ``--vservo-baselines``: one item per recording,
