@@ -11,8 +11,8 @@ exponential term moved a run's commands by at most 0.96e-3 m/s, 1.01 × by 1.9e-
 - ``servo/mean_px``: 1e-4 px; ``servo/error_norm``: 1e-6 (normalised image units).
 
 The pipeline's stages, in the order a frame goes through them (``STAGES``), name where two
-runs part: the features found, the matches kept by the estimator, the homography's support,
-the feature error, the command.
+runs part: the point features the law stacks, the matches kept by the estimator, the
+homography's support, the feature error, the command.
 """
 
 from __future__ import annotations
