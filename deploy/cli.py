@@ -77,7 +77,10 @@ def cmd_status(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(answer, indent=2))
         return 0
-    print(f"robot {answer['robot']}   scenario {answer['scenario']}")
+    print(
+        f"robot {answer['robot']}   scenario {answer['scenario']} ({answer.get('mode', '?')})"
+        f"   CPU wake-up latency {answer.get('cpu_latency', 'unknown')}"
+    )
     print(f"{'service':<12}{'pid':>8}  {'state':<11}{'restarts':>8}{'seq':>8}  rejected")
     for row in answer["services"]:
         rejected = ", ".join(f"{k.rsplit('/', 1)[-1]} {v}" for k, v in row["rejected"].items())

@@ -67,12 +67,15 @@ class CpuLatencyRequest:
         self.status = f"held at {self.latency_us} µs"
         return True
 
-    def release(self) -> None:
-        """Close the file, which ends the request. Safe to call twice."""
+    def release(self, why: str = "") -> None:
+        """Close the file, which ends the request; ``why`` (if given) becomes the status,
+        also when nothing was held. Safe to call twice."""
         fd, self._fd = self._fd, None
         if fd is not None:
             os.close(fd)
             self.status = f"released (was {self.latency_us} µs)"
+        if why:
+            self.status = why
 
 
 def effective_latency_us(path: Path = PM_QOS_FILE) -> int | None:

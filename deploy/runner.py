@@ -85,6 +85,7 @@ class RunResult:
     mismatches: int = 0  # kept inliers off the true homography (see ``count_mismatches``)
     max_velocity: tuple[float, ...] = ()  # largest |component| commanded, per component
     preflight: PreflightReport | None = None  # the pre-flight check's report, if one ran
+    cpu_latency: str = ""  # the CPU wake-up latency request while it ran (deploy.cpu_latency)
 
 
 def run(
@@ -143,7 +144,7 @@ def _run(
         seen = _observe(stack, opts, scenario, out, deadline=started + scenario.run.timeout_s)
     finally:
         state_file.unlink(missing_ok=True)
-    return _summarise(seen, stack.supervisor, scenario, recording, started)
+    return _summarise(seen, stack, scenario, recording, started)
 
 
 @dataclass
@@ -159,6 +160,7 @@ class _Stack:
     states: Any
     commands: Any
     reports: Any
+    cpu_latency: str = ""  # the request's status once the stack started
 
 
 def _open_stack(
@@ -207,6 +209,7 @@ def _open_stack(
             bus.subscribe({keys.preflight: PreflightReport}, depth=16),
         )
         supervisor.start()
+        stack.cpu_latency = supervisor.cpu_latency.status
     except SupervisorError as exc:
         supervisor.shutdown()
         raise RunFailed(str(exc)) from None
@@ -352,9 +355,10 @@ def _observe(stack: _Stack, opts: RunOptions, scenario: Any, out: TextIO, deadli
 
 
 def _summarise(
-    seen: _Seen, supervisor: Supervisor, scenario: Any, recording: Path, started: float
+    seen: _Seen, stack: _Stack, scenario: Any, recording: Path, started: float
 ) -> RunResult:
     """The run's summary and the bench's extras from what the runner saw."""
+    supervisor = stack.supervisor
     last, poses = seen.last, seen.poses
     final_pose = poses.get(last.seq)
     iterations = last.seq + 1
@@ -396,7 +400,15 @@ def _summarise(
     )
     rate = (iterations - 1) / seen.loop_s if iterations > 1 and seen.loop_s > 0 else None
     mismatches = sum(count_mismatches(m, poses.get(m.seq), scenario) for m in seen.matches)
-    return RunResult(summary, scenario.run.mode, rate, mismatches, tuple(seen.peak), seen.report)
+    return RunResult(
+        summary,
+        scenario.run.mode,
+        rate,
+        mismatches,
+        tuple(seen.peak),
+        seen.report,
+        stack.cpu_latency,
+    )
 
 
 LAST_MATCHES_S = 5.0  # how long a run's end waits for its last frame's matches
@@ -494,6 +506,7 @@ def format_summary(result: RunResult) -> str:
         "stages (median ms)  " + "  ".join(f"{k} {v:.1f}" for k, v in s.stage_ms.items()),
         f"wall time     {s.wall_s:.1f} s{rate}",
         "restarts      " + (", ".join(f"{k} {v}" for k, v in s.restarts.items() if v) or "none"),
+        f"CPU wake-up   {result.cpu_latency or 'not requested'}",
         f"recording     {s.recording}",
         f"view it with  {_vservo_command()} view {s.recording}",
         "              (add --web where there is no display: it prints the URL to open)",

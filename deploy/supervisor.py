@@ -6,9 +6,10 @@ backoff, answers status queries over Zenoh, and stops everything cleanly.
 in-process; ``deploy.status`` asks a running one for its table. The supervisor's session
 listens on the stack's endpoint; services connect to it. Children get SIGTERM if the
 supervisor dies (Linux parent-death signal) and run in their own session, so a terminal's
-Ctrl-C reaches only the supervisor, which then stops them in order. While it runs, it holds
-the stack's CPU wake-up latency request (``deploy.cpu_latency``), which the kernel drops when
-the supervisor ends, however it ends.
+Ctrl-C reaches only the supervisor, which then stops them in order. While it runs an episode
+in a mode the stack file lists (real time by default), it holds the stack's CPU wake-up
+latency request (``deploy.cpu_latency``), which the kernel drops when the supervisor ends,
+however it ends.
 
 A started stack can serve one run after another (``begin_episode``, then ``start`` again):
 instead of new processes, each stage is announced an ``Episode`` with its services' command
@@ -164,6 +165,7 @@ class Supervisor:
         self._shutdown = threading.Event()
         self._monitor: threading.Thread | None = None
         self.cpu_latency = CpuLatencyRequest(self.stack.cpu_latency_us)
+        self._said_cpu_latency = False
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -175,11 +177,6 @@ class Supervisor:
             self.bus.open()
         except BusError as exc:
             raise SupervisorError(f"on {self.endpoint}: {exc}") from None
-        if self.cpu_latency.latency_us != NO_CPU_LATENCY_REQUEST and not self.cpu_latency.hold():
-            self.log(
-                f"[supervisor] CPU wake-up latency {self.cpu_latency.status}: frames after an "
-                "idle gap wait for the CPUs to wake (stack files: cpu_latency_us)"
-            )
         self.bus.declare_alive("supervisor")
         self._alive_watch = self.bus.watch_alive(self._on_alive_in(0))
         self._episodes.open()
@@ -190,6 +187,27 @@ class Supervisor:
         self.bus.queryable(self.bus.keys.supervisor, self._answer_status)
         self._monitor = threading.Thread(target=self._monitor_loop, name="monitor", daemon=True)
         self._monitor.start()
+
+    def _request_cpu_latency(self) -> None:
+        """Hold the stack's CPU wake-up latency request for an episode whose run mode asks
+        for it (``StackConfig.cpu_latency_modes``), release it for one that does not; say
+        once why where it cannot be held."""
+        mode = self.config.run.mode
+        if self.stack.cpu_latency_us == NO_CPU_LATENCY_REQUEST:
+            self.cpu_latency.release(
+                f"not requested (stack files: cpu_latency_us = {NO_CPU_LATENCY_REQUEST})"
+            )
+            return
+        if not self.stack.wants_cpu_latency(mode):
+            self.cpu_latency.release(f"not requested in {mode} (stack files: cpu_latency_modes)")
+            return
+        if not self.cpu_latency.held and not self.cpu_latency.hold():
+            if not self._said_cpu_latency:
+                self._said_cpu_latency = True
+                self.log(
+                    f"[supervisor] CPU wake-up latency {self.cpu_latency.status}: frames after "
+                    "an idle gap wait for the CPUs to wake (stack files: cpu_latency_us)"
+                )
 
     def _set_argv(
         self, scenario: str, overrides: Sequence[str], service_args: dict[str, list[str]]
@@ -240,6 +258,7 @@ class Supervisor:
         with self._cond:
             self.episode += 1
             self.scenario = scenario
+            self.config = sc
             self._set_argv(scenario, overrides, service_args or {})
             for child in self.children.values():
                 child.argv += ["--episode", str(self.episode)]  # for a restart during it
@@ -275,9 +294,12 @@ class Supervisor:
     def idle(self, names: Sequence[str] | None = None, timeout: float = STOP_TIMEOUT_S) -> None:
         """End the loops of ``names`` (default: every service) without stopping their
         processes, and wait until each says it idles (the recorder: its file closed) or is
-        not running; ``SupervisorError`` if one does not within ``timeout``."""
+        not running; ``SupervisorError`` if one does not within ``timeout``. Idling the
+        whole stack ends its CPU wake-up latency request until the next episode starts."""
         names = list(names or self.stack.order)
         self._announce(names, idle=True)
+        if set(names) == set(self.stack.order):
+            self.cpu_latency.release()
 
         def idling() -> bool:
             return all(
@@ -297,6 +319,7 @@ class Supervisor:
         ``begin_episode``: the episode announced to them), waiting for its tokens; raise
         ``SupervisorError`` (after stopping what started) if a stage does not come up."""
         self.open()
+        self._request_cpu_latency()
         try:
             for stage in self.stack.stages:
                 if self._spawned:
@@ -556,6 +579,8 @@ class Supervisor:
             {
                 "robot": self.robot,
                 "scenario": self.scenario,
+                "mode": self.config.run.mode,
+                "cpu_latency": self.cpu_latency.status,
                 "services": self.table(),
                 "failure": self.failure,
             },

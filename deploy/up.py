@@ -61,7 +61,8 @@ def run_foreground(args: argparse.Namespace) -> int:
     names = ", ".join(supervisor.stack.order)
     recorded = f"; recording to {recording}" if "recorder" in supervisor.stack.order else ""
     print(
-        f"[supervisor] {names} up {where} (robot {args.robot}){recorded}; Ctrl-C stops it",
+        f"[supervisor] {names} up {where} (robot {args.robot}){recorded}; CPU wake-up latency "
+        f"{supervisor.cpu_latency.status}; Ctrl-C stops it",
         flush=True,
     )
     if "controller" in supervisor.stack.order and supervisor.config.starts_paused:

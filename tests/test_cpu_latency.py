@@ -8,12 +8,16 @@ import struct
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from tests.conftest import REPO, free_port
+from vservo.deploy.catalogue import load_stack
 from vservo.deploy.cpu_latency import PM_QOS_FILE, CpuLatencyRequest, effective_latency_us
+from vservo.deploy.status import query_status
 from vservo.deploy.supervisor import Supervisor
+from vservo.shared.config import ConfigError, StackConfig
 from vservo.shared.config.stack import NO_CPU_LATENCY_REQUEST
 
 LATENCY_US = 7  # a value nothing else asks for, so the kernel's answer shows our request
@@ -59,6 +63,7 @@ def test_no_request_and_a_refused_one_say_why(tmp_path: Path) -> None:
     assert effective_latency_us(tmp_path / "short") is None
 
 
+@pytest.mark.alone
 def test_the_kernel_drops_the_request_of_a_killed_process() -> None:
     baseline = _kernel_baseline()
     request = CpuLatencyRequest(LATENCY_US)
@@ -90,30 +95,101 @@ def test_the_kernel_drops_the_request_of_a_killed_process() -> None:
     assert effective_latency_us() == baseline  # SIGKILL closed its file: no request is left
 
 
-def test_the_supervisor_holds_the_stacks_request_while_it_runs(tmp_path: Path) -> None:
+def _controller_only(**fields: object) -> StackConfig:
+    """The lightest stack that runs episodes: the controller alone (it waits for features)."""
+    return StackConfig(stages=(("controller",),), **fields)  # type: ignore[arg-type]
+
+
+@pytest.mark.slow
+@pytest.mark.alone
+def test_the_supervisor_holds_the_request_only_while_it_runs_in_real_time() -> None:
     baseline = _kernel_baseline()
+    assert load_stack().cpu_latency_us == 0  # the shipped stack's choice…
+    assert load_stack().cpu_latency_modes == ("realtime",)  # …for real-time runs only
     sup = Supervisor(
-        "paper-exp1", robot="qos", endpoint=f"tcp/127.0.0.1:{free_port()}", log=lambda line: None
+        "paper-exp1",
+        robot="qos",
+        endpoint=f"tcp/127.0.0.1:{free_port()}",
+        stack=_controller_only(),
+        overrides=['run.mode="realtime"'],
+        log=lambda line: None,
     )
-    assert sup.stack.cpu_latency_us == 0  # the shipped stack's choice
     sup.open()
     try:
+        assert not sup.cpu_latency.held  # an open stack runs nothing yet
+        sup.start()
+        assert sup.cpu_latency.held and effective_latency_us() == 0
+        assert status_of(sup)["cpu_latency"] == "held at 0 µs"
+        sup.idle()
+        assert not sup.cpu_latency.held and effective_latency_us() == baseline
+        sup.begin_episode("paper-exp1", ['run.mode="lockstep"'])
+        sup.start()  # a lockstep run paces itself: no request
+        assert not sup.cpu_latency.held and effective_latency_us() == baseline
+        assert status_of(sup)["mode"] == "lockstep"
+        assert "not requested in lockstep" in status_of(sup)["cpu_latency"]
+        sup.idle()
+        sup.begin_episode("paper-exp1", ['run.mode="realtime"'])
+        sup.start()
         assert sup.cpu_latency.held and effective_latency_us() == 0
     finally:
         sup.shutdown()
     assert effective_latency_us() == baseline and not sup.cpu_latency.held
 
 
+@pytest.mark.slow
+@pytest.mark.alone
+def test_a_stack_file_that_lists_lockstep_holds_it_there_too(tmp_path: Path) -> None:
+    baseline = _kernel_baseline()
+    path = tmp_path / "stack.toml"
+    path.write_text(
+        'stages = [["controller"]]\ncpu_latency_us = 5\ncpu_latency_modes = ["lockstep"]\n'
+    )
+    sup = Supervisor(
+        "paper-exp1",
+        robot="qoslock",
+        endpoint=f"tcp/127.0.0.1:{free_port()}",
+        stack=load_stack(path),
+        log=lambda line: None,
+    )
+    try:
+        sup.start()
+        assert sup.cpu_latency.held and effective_latency_us() == 5
+    finally:
+        sup.shutdown()
+    assert effective_latency_us() == baseline
+
+
+def test_an_unknown_run_mode_in_the_stack_file_is_refused(tmp_path: Path) -> None:
+    path = tmp_path / "stack.toml"
+    path.write_text('stages = [["controller"]]\ncpu_latency_modes = ["real-time"]\n')
+    with pytest.raises(ConfigError, match=r"cpu_latency_modes\[0\]: 'real-time' is not one of"):
+        load_stack(path)
+
+
+@pytest.mark.slow
 def test_a_supervisor_that_cannot_hold_the_request_runs_and_says_why(tmp_path: Path) -> None:
     said: list[str] = []
     sup = Supervisor(
-        "paper-exp1", robot="noqos", endpoint=f"tcp/127.0.0.1:{free_port()}", log=said.append
+        "paper-exp1",
+        robot="noqos",
+        endpoint=f"tcp/127.0.0.1:{free_port()}",
+        stack=_controller_only(),
+        overrides=['run.mode="realtime"'],
+        log=said.append,
     )
     sup.cpu_latency = CpuLatencyRequest(0, tmp_path / "absent")  # as where the file is missing
-    sup.open()
     try:
+        sup.start()
         assert not sup.cpu_latency.held
         assert [line for line in said if "CPU wake-up latency not held" in line], said
         assert str(tmp_path / "absent") in said[0]
+        assert str(tmp_path / "absent") in status_of(sup)["cpu_latency"]
     finally:
         sup.shutdown()
+
+
+def status_of(sup: Supervisor) -> dict[str, Any]:
+    """The supervisor's status as ``vservo status`` receives it, over the bus."""
+    answer = query_status(sup.robot, sup.endpoint)
+    assert answer is not None
+    return answer

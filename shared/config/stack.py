@@ -51,9 +51,12 @@ class ServiceConfig:
 class StackConfig:
     """The services to start, in stages: the services of one stage start together, the next
     stage once all of them are ready (the simulator last, so no tick is lost); each service
-    with its restart policy. ``cpu_latency_us``: while the stack runs, its supervisor asks
-    the kernel that idle CPUs wake within this many µs (0: they poll; −1: no request;
-    ``deploy.cpu_latency``)."""
+    with its restart policy. ``cpu_latency_us``: while the stack runs an episode in one of
+    ``cpu_latency_modes`` (the scenario's ``run.mode``: by default only ``realtime``, where a
+    camera's idle gap is followed by a frame that must not wait), its supervisor asks the
+    kernel that idle CPUs wake within this many µs (0: they poll; −1: no request;
+    ``deploy.cpu_latency``). Lockstep runs (campaigns, replays, most tests) pace themselves
+    and leave every core's idle states alone unless the file lists ``lockstep``."""
 
     stages: tuple[tuple[str, ...], ...] = (
         ("recorder", "camera", "features", "controller"),
@@ -61,6 +64,7 @@ class StackConfig:
     )
     services: dict[str, ServiceConfig] = field(default_factory=dict)
     cpu_latency_us: int = 0
+    cpu_latency_modes: tuple[Literal["lockstep", "realtime"], ...] = ("realtime",)
     path: str = ""
 
     def __post_init__(self) -> None:
@@ -104,6 +108,10 @@ class StackConfig:
         kept = tuple(tuple(stage) for stage in stages if stage)
         services = {n: c for n, c in self.services.items() if n not in drop}
         return dataclasses.replace(self, stages=kept, services=services)
+
+    def wants_cpu_latency(self, mode: str) -> bool:
+        """Whether an episode in run ``mode`` asks for the CPU wake-up latency request."""
+        return self.cpu_latency_us != NO_CPU_LATENCY_REQUEST and mode in self.cpu_latency_modes
 
     def policy(self, name: str) -> ServiceConfig:
         return self.services.get(name, ServiceConfig())
