@@ -136,17 +136,19 @@ class CameraConfig:
     fields; the default otherwise). ``calibration``: a calibration file (the YAML that ROS's
     camera_calibration and camera_info_manager write, or OpenCV's FileStorage YAML), relative
     to the scenario file: its size, K and distortion replace these fields when the scenario
-    is loaded. ``renderer``: ``auto`` (EGL when available, else the TinyRenderer), ``egl``
-    or ``tiny`` (see ``shared.sim.scene``). ``encoding``: how the images travel on the bus —
-    ``raw`` pixels (one host: 9 MB/s at 640×480, 10 Hz) or ``jpeg`` at ``jpeg_quality``
-    (between hosts; the recorder keeps the very bytes, so that a real-time run replays
-    exactly within the recording's size budget)."""
+    is loaded. ``renderer``: ``auto`` (``warp`` where it draws the scene, else EGL when
+    available, else the TinyRenderer), ``warp`` (the target by its exact homography: a
+    planar robot in an empty room), ``egl`` or ``tiny`` (see ``shared.sim.scene``).
+    ``encoding``: how the images travel on the bus — ``raw`` pixels (one host: 9 MB/s at
+    640×480, 10 Hz) or ``jpeg`` at ``jpeg_quality`` (between hosts; the recorder keeps the
+    very bytes, so that a real-time run replays exactly within the recording's size
+    budget)."""
 
     source: Literal["sim", "ros2", "opencv"] = "sim"
     intrinsics: Literal["auto", "camera_info", "config"] = "auto"
     calibration: str = ""
     device: str = ""
-    renderer: Literal["auto", "egl", "tiny"] = "auto"
+    renderer: Literal["auto", "warp", "egl", "tiny"] = "auto"
     width: int = 640
     height: int = 480
     fx: float = 600.0
@@ -556,6 +558,12 @@ class Scenario:
                 "control.law",
                 "'unicycle' steers a unicycle robot (robot.model = 'unicycle')",
             )
+        require(
+            self.camera.renderer != "warp" or (robot.model != "arm" and self.world.room == "empty"),
+            "camera.renderer",
+            "'warp' draws the target alone, for a planar robot in an empty room "
+            "(world.room = 'empty'); 'auto' chooses pybullet's renderer elsewhere",
+        )
         if robot.model == "arm":
             require(
                 (self.start.x_m, self.start.z_m, self.start.theta_rad) == (0, 0, 0),

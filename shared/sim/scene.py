@@ -5,11 +5,14 @@ World frame W (pybullet, z up): X_w = x_g, Y_w = z_g, Z_w = camera height − y_
 ground frame of ``shared.geometry.kinematics``. The target stands ``distance_m`` ahead of the
 desired camera, facing it, its centre on the desired optical axis.
 
-Renderers (``camera.renderer``): ``egl`` is pybullet's OpenGL renderer through its EGL plugin
-(Mesa's llvmpipe on a machine without a GPU); ``tiny`` is the TinyRenderer, slower, whose
-cost grows with every pixel it shades (hence no floor; times in docs/benchmarks.md);
-``auto`` takes ``egl`` when the plugin loads and ``tiny`` otherwise. Each renderer puts pixel
-centres slightly differently; ``PIXEL_OFFSET`` holds what ``tests/test_scene.py`` measured.
+Renderers (``camera.renderer``): ``warp`` draws the target alone by its exact homography
+(``shared.sim.warp``: no pybullet, ~2 ms a frame), for a planar robot in an empty room, where
+the target is all there is to see; ``egl`` is pybullet's OpenGL renderer through its EGL
+plugin (Mesa's llvmpipe on a machine without a GPU); ``tiny`` is the TinyRenderer, slower,
+whose cost grows with every pixel it shades (hence no floor; times in docs/benchmarks.md);
+``auto`` takes ``warp`` where it draws the scene, else ``egl`` when the plugin loads and
+``tiny`` otherwise. Each pybullet renderer puts pixel centres slightly differently;
+``PIXEL_OFFSET`` holds what ``tests/test_scene.py`` measured.
 """
 
 from __future__ import annotations
@@ -32,16 +35,18 @@ import numpy as np
 import pybullet
 
 from vservo.shared.config import Scenario
-from vservo.shared.geometry.camera import target_corners
+from vservo.shared.geometry.camera import intrinsic_matrix, target_corners
 from vservo.shared.geometry.frames import (
     homogeneous,
     rotation_thetau,
     target_frame,
     thetau_quaternion,
 )
+from vservo.shared.geometry.kinematics import ground_to_camera
 from vservo.shared.sim.arm import Arm, arm_at_goal
 from vservo.shared.sim.camera import gl_projection, lens_view, simulated_lens
 from vservo.shared.sim.room import build_room, poster_textures
+from vservo.shared.sim.warp import PlanarWarp
 
 NEAR_M, FAR_M = 0.05, 30.0
 # Light (used by the TinyRenderer; the EGL renderer lights the scene its own way): a fixed
@@ -79,6 +84,21 @@ def _quiet_stdout(*fds: int) -> Iterator[None]:
         for fd, copy in zip(fds, saved, strict=True):
             os.dup2(copy, fd)
             os.close(copy)
+
+
+def warp_draws(scenario: Scenario) -> bool:
+    """Whether the ``warp`` renderer draws ``scenario``'s world: the target alone (an empty
+    room) seen by a planar robot's camera (an arm's flange camera is placed by pybullet's
+    kinematics, and may see the arm)."""
+    return scenario.robot.model != "arm" and scenario.world.room == "empty"
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    """An image file as (H, W, 3) uint8 RGB."""
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise RuntimeError(f"cannot read the texture {path}")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
 def _load_egl(client: int) -> str | None:
@@ -129,11 +149,25 @@ class Scene:
         self.lens = simulated_lens(scenario)
         self.view = lens_view(scenario.camera, self.lens)
         self._render = self.view.render if self.view is not None else scenario.camera
+        self._client = -1
+        self._tmp = Path(tempfile.mkdtemp(prefix="vservo-scene-"))
+        self.arm: Arm | None = None
+        self._warp: PlanarWarp | None = None
+        if scenario.camera.renderer in ("auto", "warp") and warp_draws(scenario):
+            self.renderer = "warp"
+            self._warp = PlanarWarp(
+                _read_rgb(scenario.texture_path()),
+                intrinsic_matrix(self._render),
+                self._render.width,
+                self._render.height,
+                NEAR_M,
+                FAR_M,
+            )
+            return
         with _quiet_stdout():
             self._client = pybullet.connect(pybullet.DIRECT)
         if self._client < 0:
             raise RuntimeError("pybullet could not start a DIRECT client")
-        self._tmp = Path(tempfile.mkdtemp(prefix="vservo-scene-"))
         try:
             self.renderer = self._choose_renderer(scenario.camera.renderer)
             offset = PIXEL_OFFSET[self.renderer]
@@ -176,7 +210,6 @@ class Scene:
         # axis. Planar robots: the desired camera is at the height of the camera, looking
         # along the world's y (o's axes: x_w, −z_w, y_w; the quad's are the world's). The arm:
         # the camera on its flange at the goal joint positions.
-        self.arm: Arm | None = None
         # Textures first: pybullet's OpenGL renderer gives a texture loaded after a URDF's
         # meshes one of the URDF's.
         texture = pybullet.loadTexture(str(self._texture_file()), physicsClientId=c)
@@ -256,6 +289,12 @@ class Scene:
         """The camera image at ``pose`` (x_m, z_m, theta_rad): (H, W, 3) uint8 RGB, rows top
         to bottom, and the time it took in ms."""
         started = time.perf_counter()
+        if self._warp is not None:
+            corners = ground_to_camera(target_corners(self.scenario.target), np.asarray(pose))
+            rgb = self._warp.render(corners)
+            if self.view is not None:
+                rgb = self.view.apply(rgb)
+            return rgb, (time.perf_counter() - started) * 1e3
         self.place_robot(pose)
         cam = self.scenario.camera
         x, z, th = (float(v) for v in pose)
