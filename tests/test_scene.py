@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +19,7 @@ from vservo.shared.geometry.camera import intrinsic_matrix, project
 from vservo.shared.geometry.kinematics import ground_to_camera
 from vservo.shared.sim.camera import FrameNoise, perturb, sensor_noise
 from vservo.shared.sim.scene import Scene, _load_egl
+from vservo.shared.sim.warp import BACKGROUND_RGB, SHADE
 
 
 def _egl_missing() -> str | None:
@@ -32,9 +34,11 @@ def _egl_missing() -> str | None:
 
 EGL_MISSING = _egl_missing()
 RENDERERS = [
+    "warp",
     "tiny",
     pytest.param("egl", marks=pytest.mark.skipif(bool(EGL_MISSING), reason=str(EGL_MISSING))),
 ]
+needs_egl = pytest.mark.skipif(bool(EGL_MISSING), reason=str(EGL_MISSING))
 
 
 def _with_renderer(sc: Scenario, renderer: str) -> Scenario:
@@ -160,11 +164,102 @@ def test_perturbations_are_seeded() -> None:
     assert 4.0 < a[30:, 40:].astype(float).std() < 6.0
 
 
-def test_auto_takes_egl_where_it_loads() -> None:
+def test_sensor_noise_is_gaussian_and_each_value_rounds_to_the_nearest_grey_level() -> None:
+    from scipy import stats
+
+    pert = PerturbationConfig(noise_sigma=4.0)
+    shape = (480, 640, 3)
+    noise = sensor_noise(pert, shape, np.random.default_rng([3, 0]))
+    assert noise is not None and noise.shape == shape and noise.dtype == np.int16
+    grey = noise / 16.0
+    assert abs(grey.mean()) < 0.02 and grey.std() == pytest.approx(4.0, rel=0.005)
+    assert abs(stats.kurtosis(grey, axis=None)) < 0.02 and abs(stats.skew(grey, axis=None)) < 0.01
+    ks = stats.kstest(grey.ravel()[::7], stats.norm(scale=4.0).cdf)
+    # the steps of the 1/16 grey level the values are quantised to are 0.006 high at the mode;
+    # a σ 10 % off would give 0.04
+    assert ks.statistic < 0.01
+    img = np.random.default_rng(4).integers(0, 256, shape, dtype=np.uint8)
+    want = np.clip(np.floor(img + grey + 0.5), 0, 255).astype(np.uint8)
+    np.testing.assert_array_equal(perturb(img, pert, noise), want)
+
+
+def test_auto_takes_the_warp_where_it_draws_the_scene_else_egl_where_it_loads() -> None:
     sc = load_scenario("paper-exp1")
     assert sc.camera.renderer == "auto"
     with Scene(sc) as scene:
+        assert scene.renderer == "warp"  # a planar robot in an empty room
+    room = sc.with_overrides(world={"room": "cluttered"})
+    with Scene(room) as scene:
         assert scene.renderer == ("tiny" if EGL_MISSING else "egl")
+
+
+def test_the_warp_draws_only_the_target_alone() -> None:
+    from vservo.shared.config import ConfigError
+
+    sc = load_scenario("paper-exp1")
+    with pytest.raises(ConfigError, match="camera.renderer: 'warp' draws the target alone"):
+        sc.with_overrides(camera={"renderer": "warp"}, world={"room": "cluttered"})
+    with pytest.raises(ConfigError, match="camera.renderer: 'warp'"):
+        load_scenario("arm-visp-tutorial").with_overrides(camera={"renderer": "warp"})
+
+
+# Poses (x_m, z_m, theta_rad) from the goal outwards, then the hard cases of a renderer: the
+# camera at the target with part of it behind the near plane, turned away, and behind it.
+WARP_POSES = [
+    [0.0, 0.0, 0.0],
+    [0.11, 0.13, 0.12],
+    [0.3, -0.8, 0.3],
+    [-0.2, -1.5, -0.2],
+    [0.4, -2.5, 0.1],
+    [0.0, 0.9, 0.0],
+    [0.2, 0.9, -1.3],
+    [0.0, 0.96, 1.2],
+    [0.5, 0.7, 1.2],
+    [0.0, 1.3, math.pi],
+]
+
+
+@needs_egl
+def test_the_warp_draws_what_pybullets_opengl_renderer_draws() -> None:
+    """The same background, shade, outline and texture: on every pose within a grey level
+    on average, and 99 % of the pixels within a tenth of the range (the rest are the
+    target's edges and its finest texture, filtered otherwise)."""
+    sc = load_scenario("paper-exp1")
+    with Scene(sc) as warp, Scene(_with_renderer(sc, "egl")) as egl:
+        assert warp.renderer == "warp"
+        for pose in WARP_POSES:
+            a, _ = warp.render(np.array(pose))
+            b, _ = egl.render(np.array(pose))
+            d = np.abs(a.astype(np.int16) - b.astype(np.int16))
+            assert d.mean() < 1.0 and np.percentile(d, 99) <= 12, (pose, d.mean())
+        # The shade: pybullet's light on the texture at the goal, where a texel is a pixel.
+        goal, _ = egl.render(np.zeros(3))
+        bgr = cv2.imread(str(sc.texture_path()))
+        assert bgr is not None
+        texture = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+        # The target spans u 80…560, v 0…480 (0.8 m at 1 m, f 600 px): its inner part.
+        drawn = cv2.resize(texture, (480, 480), interpolation=cv2.INTER_AREA)[60:420, 60:420]
+        x = drawn.astype(float).ravel()
+        y = goal[60:420, 140:500].astype(float).ravel()
+        assert float(x @ y / (x @ x)) == pytest.approx(SHADE, abs=0.003)
+        assert tuple(goal[0, 0]) == BACKGROUND_RGB  # a corner pixel: the clear colour
+
+
+def test_the_warp_clips_at_the_near_plane_and_culls_the_back() -> None:
+    """The camera at the target: the part of it behind the near plane is not drawn, nor
+    anything mirrored behind the camera; from behind, the one-sided target is not drawn."""
+    sc = load_scenario("paper-exp1").with_overrides(target={"texture": "astronaut.png"})
+    with Scene(sc) as scene:
+        behind, _ = scene.render(np.array([0.0, 1.3, math.pi]))  # looking back at its back
+        assert np.all(behind == BACKGROUND_RGB)
+        away, _ = scene.render(np.array([0.0, 0.5, math.pi]))  # in front, looking away
+        assert np.all(away == BACKGROUND_RGB)
+        near, _ = scene.render(np.array([0.2, 0.9, -1.3]))  # 0.1 m off the plane, turned
+        target = np.any(near != BACKGROUND_RGB, axis=2)
+        # the target's edge is a vertical line: columns left of it see the room's grey only
+        cols = np.nonzero(target.any(axis=0))[0]
+        assert 0 < cols.min() and target[:, cols.min() + 2 :].mean() > 0.95
+        assert not target[:, : cols.min()].any()
 
 
 def test_frame_noise_drawn_ahead_is_each_frames_own() -> None:

@@ -7,6 +7,7 @@ Pixel coordinates: u right, v down, origin at the centre of the top-left pixel (
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -45,19 +46,38 @@ def gl_projection(
     )
 
 
+NOISE_STEPS = 16  # sensor noise is drawn in sixteenths of a grey level
+
+
+@functools.lru_cache(maxsize=8)
+def _noise_table(sigma: float) -> np.ndarray:
+    """σ·Φ⁻¹((k + ½)/65536) for k = 0…65535, in sixteenths of a grey level (65536,) int16:
+    a uniform 16-bit draw looked up here is N(0, σ²), quantised to 1/16 grey level, its
+    tails cut at ±4.2σ (inverse transform sampling)."""
+    from scipy.special import ndtri  # here: the camera of a scenario without noise needs none
+
+    z = ndtri((np.arange(65536) + 0.5) / 65536)
+    return np.rint(z * sigma * NOISE_STEPS).astype(np.int16)
+
+
 def sensor_noise(
     pert: PerturbationConfig, shape: tuple[int, ...], rng: np.random.Generator
 ) -> np.ndarray | None:
-    """The sensor noise of one frame: σ·N(0, 1) per pixel and channel, float64 of ``shape``
-    (H, W, 3), drawn from ``rng`` (seed it per frame); None for a scenario without noise."""
-    return rng.normal(0.0, pert.noise_sigma, shape) if pert.noise_sigma > 0 else None
+    """The sensor noise of one frame: σ·N(0, 1) per pixel and channel, in sixteenths of a
+    grey level (``NOISE_STEPS``), int16 of ``shape`` (H, W, 3), drawn from ``rng`` (seed it
+    per frame) by inverse transform sampling: a uniform 16-bit integer per value through
+    ``_noise_table`` (a tenth of the time of ``rng.normal``); None for a scenario without
+    noise."""
+    if pert.noise_sigma <= 0:
+        return None
+    return _noise_table(pert.noise_sigma)[rng.integers(0, 65536, shape, dtype=np.uint16)]
 
 
 def perturb(rgb: np.ndarray, pert: PerturbationConfig, noise: np.ndarray | None) -> np.ndarray:
     """The scenario's perturbations applied to a rendered (H, W, 3) uint8 image, in the order a
     camera would see them: illumination (every pixel scaled, saturating at 255, like a change of
     light or exposure), blur, occluding patches, then the sensor noise ``noise``
-    (``sensor_noise``, used up: it is added in place)."""
+    (``sensor_noise``: each value rounded to the nearest grey level and clipped to 0…255)."""
     img = rgb
     if pert.illumination != 1.0:  # per grey level: a table of 256 (as float32 arithmetic)
         levels = np.arange(256, dtype=np.float32) * pert.illumination
@@ -69,20 +89,26 @@ def perturb(rgb: np.ndarray, pert: PerturbationConfig, noise: np.ndarray | None)
         h, w = img.shape[:2]
         for u0, v0, u1, v1 in pert.occlusions:
             img[round(v0 * h) : round(v1 * h), round(u0 * w) : round(u1 * w)] = 128
-    if noise is not None:  # in place: a frame's temporaries are 7 MB each
+    if noise is not None:
         if noise.shape != img.shape:
             raise ValueError(f"noise of shape {noise.shape} for an image of {img.shape}")
-        noise += img
-        img = np.clip(np.rint(noise, out=noise), 0, 255, out=noise).astype(np.uint8)
+        # ⌊(16·grey + noise + 8) / 16⌋ = grey + noise/16 rounded, in int16 (at most 255·16 +
+        # 4.2·100·16 = 10800: noise_sigma is at most 100)
+        acc = img.astype(np.int16)
+        acc <<= 4
+        acc += noise
+        acc += NOISE_STEPS // 2
+        acc >>= 4
+        img = np.clip(acc, 0, 255, out=acc).astype(np.uint8)
     return np.ascontiguousarray(img)
 
 
 class FrameNoise:
     """Each frame's sensor noise, from ``numpy.random.default_rng([seed, seq])`` (a frame's
     image does not depend on the frames rendered before it), the next frame's (seq + 1: a
-    lockstep run's next) drawn ahead on a thread while the camera waits for its state:
-    900 000 normals are a sixth of a frame's work, off the loop's path. What ``take`` returns
-    is what ``sensor_noise`` would, whichever frame comes. Use as a context manager."""
+    lockstep run's next) drawn ahead on a thread while the camera waits for its state, off
+    the loop's path. What ``take`` returns is what ``sensor_noise`` would, whichever frame
+    comes. Use as a context manager."""
 
     def __init__(self, seed: int, pert: PerturbationConfig, shape: tuple[int, ...]) -> None:
         self._seed, self._pert, self._shape = seed, pert, shape
