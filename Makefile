@@ -30,8 +30,15 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(BIN)/mypy vservo tests  # the code by its installed name (vservo/ links to the folders)
 
+# The suite on $(JOBS) workers (tests that share a costly module fixture on one), then the few
+# marked `alone`, which need the machine to themselves (the kernel's CPU latency requests).
+JOBS ?= 3
 test: lint typecheck
-	$(BIN)/python -m pytest -q --durations=25 --vservo-baselines tests/data/golden.rrd tests
+	$(BIN)/python -m pytest -q -n $(JOBS) --dist loadgroup -m "not alone" --durations=25 \
+		--vservo-baselines tests/data/golden.rrd tests; \
+	status=$$?; \
+	$(BIN)/python -m pytest -q -n 0 -m alone tests || status=1; \
+	exit $$status
 
 # Everyday work: the tests not marked slow (no whole stack, no long bench), in a few minutes.
 # CI runs `make test`, every test.

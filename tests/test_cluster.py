@@ -59,6 +59,10 @@ def _results(path: Path) -> dict[tuple[int, str], dict[str, Any]]:
     return out
 
 
+# Its tests share a costly module fixture: one worker runs them all (`make test`, xdist).
+pytestmark = pytest.mark.xdist_group("test_cluster")
+
+
 @pytest.fixture(scope="module")
 def local(tmp_path_factory: pytest.TempPathFactory) -> dict[tuple[int, str], dict[str, Any]]:
     """Six trials on this machine (Dask in this process), the reference."""

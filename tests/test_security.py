@@ -39,6 +39,10 @@ def _make_profile(folder: Path) -> Path:
     return folder
 
 
+# Its tests share a costly module fixture: one worker runs them all (`make test`, xdist).
+pytestmark = pytest.mark.xdist_group("test_security")
+
+
 @pytest.fixture(scope="module")
 def profile(tmp_path_factory: pytest.TempPathFactory) -> Path:
     if shutil.which("openssl") is None:

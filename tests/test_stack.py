@@ -455,6 +455,7 @@ def test_an_arm_start_out_of_reach_is_one_clear_error_not_a_restart_loop(tmp_pat
 
 
 @pytest.mark.slow
+@pytest.mark.alone  # it reads the kernel's CPU latency requests
 def test_services_stop_when_the_supervisor_is_killed(tmp_path: Path) -> None:
     endpoint, robot = f"tcp/127.0.0.1:{free_port()}", "orphans"
     baseline = effective_latency_us()  # None where the kernel's file cannot be read
@@ -466,6 +467,8 @@ def test_services_stop_when_the_supervisor_is_killed(tmp_path: Path) -> None:
         robot,
         "--record",
         str(tmp_path / "o.rrd"),
+        "--set",
+        'run.mode="realtime"',  # the mode that holds the CPU wake-up latency request
         output=subprocess.DEVNULL,
     )
     try:
@@ -499,6 +502,11 @@ def test_run_reports_a_stalled_loop_with_the_services_table(tmp_path: Path) -> N
         str(tmp_path / "s.rrd"),
         "--set",
         "run.stall_timeout_s=5.0",
+        # a run that lasts (300 frames at 10 Hz, none converging) until its features hang
+        "--set",
+        'run.mode="realtime"',
+        "--set",
+        "control.convergence_frames=100000",
     )
     try:
         status = _wait_ready(endpoint, robot)

@@ -31,6 +31,10 @@ def _visp_flags() -> list[str] | None:
     return r.stdout.split() if r.returncode == 0 else None
 
 
+# Its tests share a costly module fixture: one worker runs them all (`make test`, xdist).
+pytestmark = pytest.mark.xdist_group("test_visp")
+
+
 @pytest.fixture(scope="module")
 def visp(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Reference]:
     flags = _visp_flags()
