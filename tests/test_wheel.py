@@ -75,7 +75,9 @@ def installed(tmp_path_factory: pytest.TempPathFactory) -> Path:
     venv = where / "venv"
     subprocess.run([base, "-m", "venv", str(venv)], check=True, timeout=300, env=_env())
     pip = subprocess.run(
-        [str(venv / "bin" / "python"), "-m", "pip", "install", "-q", str(wheel)],
+        # --no-compile: Python compiles what is imported when it is, not every module of every
+        # dependency now (half of this install's time)
+        [str(venv / "bin" / "python"), "-m", "pip", "install", "-q", "--no-compile", str(wheel)],
         capture_output=True,
         text=True,
         timeout=1800,
