@@ -4,11 +4,12 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import sys
 
-from vservo.deploy import bench, capture, export, init, interrupt, replay, report, ros2, servo, view
+from vservo.deploy import interrupt
 from vservo.deploy.catalogue import scenario_names
 from vservo.deploy.output import write_json
 from vservo.deploy.runner import (
@@ -98,8 +99,27 @@ def cmd_status(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """Every command's options and defaults."""
+# Commands whose module defines them, by name (and whether its ``add_parser`` takes the robot
+# and endpoint defaults). A command line imports only the module of its own command: `vservo
+# run` or `vservo status` loads no rerun, numba or bench (a second less at each start).
+MODULE_COMMANDS = {
+    "servo": True,
+    "bench": False,
+    "replay": True,
+    "view": False,
+    "report": False,
+    "export": False,
+    "ros2": False,
+    "capture": False,
+    "init": False,
+}
+OWN_COMMANDS = ("run", "check", "up", "status")
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """Every command's options and defaults; with ``command`` (one of ``OWN_COMMANDS`` or
+    ``MODULE_COMMANDS``) only that command's module is imported and added besides this
+    module's own commands."""
     parser = argparse.ArgumentParser(prog="vservo", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
     robot_default = os.environ.get("VSERVO_ROBOT", "robot0")
@@ -124,15 +144,14 @@ def build_parser() -> argparse.ArgumentParser:
     add_profile_argument(p)
     p.set_defaults(func=cmd_status)
 
-    servo.add_parser(sub, robot_default, endpoint_default)
-    bench.add_parser(sub)
-    replay.add_parser(sub, robot_default, endpoint_default)
-    view.add_parser(sub)
-    report.add_parser(sub)
-    export.add_parser(sub)
-    ros2.add_parser(sub)
-    capture.add_parser(sub)
-    init.add_parser(sub)
+    for name, takes_defaults in MODULE_COMMANDS.items():
+        if command is not None and command != name:
+            continue
+        module = importlib.import_module(f"vservo.deploy.{name}")
+        if takes_defaults:
+            module.add_parser(sub, robot_default, endpoint_default)
+        else:
+            module.add_parser(sub)
     return parser
 
 
@@ -168,7 +187,10 @@ def _run_arguments(p: argparse.ArgumentParser, robot_default: str, endpoint_defa
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = sys.argv[1:] if argv is None else argv
+    first = argv[0] if argv else None
+    known = first in MODULE_COMMANDS or first in OWN_COMMANDS
+    args = build_parser(first if known else None).parse_args(argv)
     interrupt.install()
     try:
         code: int = args.func(args)

@@ -76,13 +76,6 @@ VALID_MESSAGES: dict[type[Message], Message] = {
 }
 
 
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    """The tests marked slow (whole stacks) first, each group in file order: spread over
-    workers (``make test``), the short ones then fill the gaps at the end, instead of one long
-    test running alone while the other workers idle."""
-    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
-
-
 @pytest.fixture
 def endpoint() -> str:
     return f"tcp/127.0.0.1:{free_port()}"

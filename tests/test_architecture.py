@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import ast
 import re
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -195,3 +197,34 @@ def test_the_documented_data_flow_is_the_one_services_use() -> None:
 
     documented = {names(s)[0]: (names(i), names(o), names(q)) for s, i, o, q in rows}
     assert documented == {s: (f.inputs, f.outputs, f.serves) for s, f in FLOW.items()}
+
+
+def test_a_command_line_imports_only_its_own_commands_module() -> None:
+    """`vservo run`, `status` and `up` start without the recorder's viewer library, the
+    compiled kernels or the benches: each `vservo …` a test or a user starts pays for what
+    its command uses only."""
+    heavy = (
+        "rerun",
+        "numba",
+        "vservo.deploy.bench",
+        "vservo.deploy.export",
+        "vservo.shared.recording",
+    )
+    code = (
+        "import sys\n"
+        "from vservo.deploy import cli\n"
+        "for command in cli.OWN_COMMANDS:\n"
+        "    cli.build_parser(command).parse_args([command])\n"
+        f"print(sorted(m for m in {heavy!r} if m in sys.modules))\n"
+    )
+    loaded = subprocess.run(
+        [sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, check=True
+    ).stdout.strip()
+    assert loaded == "[]", loaded
+    full = subprocess.run(
+        [sys.executable, "-m", "vservo.deploy.cli", "bench", "--help"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+    )
+    assert full.returncode == 0 and "campaign" in full.stdout, full.stdout + full.stderr
