@@ -559,7 +559,7 @@ class Scenario:
                 "'unicycle' steers a unicycle robot (robot.model = 'unicycle')",
             )
         require(
-            self.camera.renderer != "warp" or (robot.model != "arm" and self.world.room == "empty"),
+            self.camera.renderer != "warp" or self.target_alone,
             "camera.renderer",
             "'warp' draws the target alone, for a planar robot in an empty room "
             "(world.room = 'empty'); 'auto' chooses pybullet's renderer elsewhere",
@@ -577,6 +577,13 @@ class Scenario:
             )
         else:
             require(self.start.cMo == (), "start.cMo", "is an arm's start (robot.model = 'arm')")
+
+    @property
+    def target_alone(self) -> bool:
+        """Whether the target is all the simulated camera can see: a planar robot (an arm's
+        flange camera may see the arm) in an empty room. The ``warp`` renderer draws such a
+        world (``shared.sim.warp``)."""
+        return self.robot.model != "arm" and self.world.room == "empty"
 
     @property
     def starts_paused(self) -> bool:

@@ -86,19 +86,12 @@ def _quiet_stdout(*fds: int) -> Iterator[None]:
             os.close(copy)
 
 
-def warp_draws(scenario: Scenario) -> bool:
-    """Whether the ``warp`` renderer draws ``scenario``'s world: the target alone (an empty
-    room) seen by a planar robot's camera (an arm's flange camera is placed by pybullet's
-    kinematics, and may see the arm)."""
-    return scenario.robot.model != "arm" and scenario.world.room == "empty"
-
-
-def _read_rgb(path: Path) -> np.ndarray:
-    """An image file as (H, W, 3) uint8 RGB."""
+def _read_bgr(path: Path) -> np.ndarray:
+    """A texture file as (H, W, 3) uint8 BGR (OpenCV's order)."""
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise RuntimeError(f"cannot read the texture {path}")
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return img
 
 
 def _load_egl(client: int) -> str | None:
@@ -153,10 +146,10 @@ class Scene:
         self._tmp = Path(tempfile.mkdtemp(prefix="vservo-scene-"))
         self.arm: Arm | None = None
         self._warp: PlanarWarp | None = None
-        if scenario.camera.renderer in ("auto", "warp") and warp_draws(scenario):
+        if scenario.camera.renderer in ("auto", "warp") and scenario.target_alone:
             self.renderer = "warp"
             self._warp = PlanarWarp(
-                _read_rgb(scenario.texture_path()),
+                cv2.cvtColor(_read_bgr(scenario.texture_path()), cv2.COLOR_BGR2RGB),
                 intrinsic_matrix(self._render),
                 self._render.width,
                 self._render.height,
@@ -265,9 +258,7 @@ class Scene:
         an image is resampled to the next width that is a multiple of 4; the texture covers
         the target whatever its size."""
         path = self.scenario.texture_path()
-        img = cv2.imread(str(path), cv2.IMREAD_COLOR)
-        if img is None:
-            raise RuntimeError(f"cannot read the texture {path}")
+        img = _read_bgr(path)
         h, w = img.shape[:2]
         if w % 4 == 0:
             return path
