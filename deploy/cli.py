@@ -6,8 +6,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import json
+import logging
 import os
 import sys
+from typing import NoReturn
 
 from vservo.deploy import interrupt
 from vservo.deploy.catalogue import scenario_names
@@ -204,5 +206,23 @@ def main(argv: list[str] | None = None) -> int:
     return code
 
 
+def run_and_exit() -> NoReturn:
+    """The ``vservo`` command (its console script, and ``python -m vservo.deploy.cli``):
+    ``main``, then the process ends at once with its exit code, stdio and logging flushed,
+    without finalising the interpreter. Native threads (Zenoh's runtime, rerun's) can still
+    touch Python objects of closed sessions while it finalises; CPython 3.11 ends such a
+    thread with ``pthread_exit``, whose unwinding through their Rust frames aborts the
+    process ("FATAL: exception not rethrown", exit −6) after a command that succeeded. Every
+    file, recording and stack a command opens is closed before ``main`` returns."""
+    code = main()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except OSError:  # a reader that went away (`vservo … | head`): nothing to flush to
+            pass
+    logging.shutdown()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    raise SystemExit(main())
+    run_and_exit()
