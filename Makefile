@@ -34,7 +34,8 @@ typecheck: $(STAMP)
 	$(BIN)/mypy vservo tests  # the code by its installed name (vservo/ links to the folders)
 
 # The suite on $(JOBS) workers (tests that share a costly module fixture on one), then the few
-# marked `alone`, which need the machine to themselves (the kernel's CPU latency requests).
+# marked `alone`, which need the machine to themselves (the kernel's CPU latency requests,
+# and real-time pre-flight checks, whose probes a machine loaded three times over answers late).
 JOBS ?= 3
 test: lint typecheck
 	$(BIN)/python -m pytest -q -n $(JOBS) --dist loadgroup -m "not alone" --durations=25 \

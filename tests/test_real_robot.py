@@ -143,6 +143,7 @@ def _from_zero(
 
 
 @pytest.mark.slow
+@pytest.mark.alone  # a real-time pre-flight check: its probes need the machine's pace
 def test_a_turtlebot_from_zero_with_a_wide_angle_lens(tmp_path: Path) -> None:
     sim: Edits = {
         "camera": {"distortion": [-0.25, 0.0, 0.0, 0.0, 0.0]},  # what its camera_info says
@@ -166,6 +167,7 @@ def test_a_turtlebot_from_zero_with_a_wide_angle_lens(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.alone  # a real-time pre-flight check: its probes need the machine's pace
 def test_an_arm_through_moveit_servo_from_zero(tmp_path: Path) -> None:
     sim: Edits = {
         "robot": {
@@ -190,6 +192,7 @@ def test_an_arm_through_moveit_servo_from_zero(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
+@pytest.mark.alone  # a real-time pre-flight check: its probes need the machine's pace
 def test_a_wide_angle_lens_converges_with_its_calibration_and_is_stopped_without(
     tmp_path: Path,
 ) -> None:
@@ -220,6 +223,7 @@ def test_a_wide_angle_lens_converges_with_its_calibration_and_is_stopped_without
 
 
 @pytest.mark.slow
+@pytest.mark.alone  # a real-time pre-flight check: its probes need the machine's pace
 def test_check_passes_a_robot_and_catches_a_base_that_turns_the_wrong_way(
     tmp_path: Path,
 ) -> None:
@@ -240,6 +244,7 @@ def test_check_passes_a_robot_and_catches_a_base_that_turns_the_wrong_way(
 
 
 @pytest.mark.slow
+@pytest.mark.alone  # a real-time pre-flight check: its probes need the machine's pace
 def test_a_differential_base_told_planar3_is_caught_by_odometry_and_the_progress_checker(
     tmp_path: Path,
 ) -> None:
